@@ -116,3 +116,18 @@ def test_bad_inputs_give_one_line_and_write_nothing(tmp_path, files, capsys):
 def test_debug_shows_the_traceback(tmp_path, capsys):
     with pytest.raises(Exception):
         main(["evaluate", "--model", str(tmp_path / "none.pt"), "--data", "x.csv", "--debug"])
+
+
+def test_threads_option_sets_torch_threads(tmp_path, capsys):
+    import torch
+    before = torch.get_num_threads()
+    try:
+        out = tmp_path / "s.npz"
+        assert main(["simulate", "--excitation", "sin", "--duration", "0.2", "--out", str(out),
+                     "--quiet", "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+        with pytest.raises(SystemExit) as exc:
+            main(["simulate", "--excitation", "sin", "--duration", "0.2", "--out", str(out), "--threads", "0"])
+        assert exc.value.code == 2 and "positive integer" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(before)

@@ -35,12 +35,12 @@ def test_rbf_gp_matches_sklearn_at_fixed_hyperparameters():
         gp.kernel.log_lengthscale.copy_(torch.as_tensor(np.log(ls)))
         gp.kernel.log_outputscale.fill_(0.5 * math.log(sf2))
         gp.log_noise.fill_(math.log(sn2))
-    ys = (y - y.mean()) / y.std(ddof=1)
+    ys = (y - y.mean()) / y.std()   # our targets: centred, over their RMS (ddof 0)
     sk = GaussianProcessRegressor(ConstantKernel(sf2) * SkRBF(ls) + WhiteKernel(sn2),
                                   optimizer=None, normalize_y=False).fit(X, ys)
     mu_sk, sd_sk = sk.predict(Xs, return_std=True)
     mu, var = gp.predict(Xs)
-    scale = y.std(ddof=1)
+    scale = y.std()
     assert np.allclose(mu.numpy(), mu_sk * scale + y.mean(), rtol=1e-8, atol=1e-10)
     # sklearn's std includes the WhiteKernel noise; ours is the latent variance.
     assert np.allclose(var.numpy() + sn2 * scale**2, (sd_sk * scale) ** 2, rtol=1e-7)
@@ -87,7 +87,7 @@ def test_training_improves_likelihood_and_predicts():
     gp = ExactGP(RBF(Block("x", LAYOUT)))
     gp.set_data(X, y)
     gp.kernel.init_from_data(gp.X)
-    before = float(gp.nll())
+    before = float(gp.nll().detach())
     report = gp.fit(X, y, max_iter=60)
     assert report.nll < before and math.isfinite(report.nll)
     Xt, yt = toy(100, seed=5)
@@ -132,3 +132,26 @@ def test_loading_a_broken_or_foreign_model_is_a_clear_error(tmp_path):
     torch.save({"format": "dfsb-model", "format_version": 99, "dfsb_version": "9.9"}, other)
     with pytest.raises(ModelError, match="refit"):
         DynamicsModel.load(other)
+
+
+def test_physics_kernels_keep_the_targets_mean():
+    """y = 2 x + 3 exactly: a GP with a linear kernel cannot represent the offset, so it is scaled
+    but not centred only when the kernel has a constant term to carry it (as PI files declare)."""
+    from dfsb.kernels import Constant, Poly, Sum
+    X = np.linspace(-1, 1, 30)[:, None]
+    y = 2 * X[:, 0] + 3
+    gp = ExactGP(Sum(Poly(Block("x", {"x": slice(0, 1)})), Constant()), center=False)
+    gp.set_data(X, y)
+    assert float(gp.y_mean) == 0.0 and float(gp.y_scale) == pytest.approx(np.sqrt(np.mean(y ** 2)))
+    gp.fit(X, y, max_iter=100)
+    mu, _ = gp.predict(np.array([[0.0], [2.0]]))
+    assert mu.numpy() == pytest.approx([3.0, 7.0], abs=1e-3)
+    centred = ExactGP(Poly(Block("x", {"x": slice(0, 1)})))
+    centred.set_data(X, y)
+    assert float(centred.y_mean) == pytest.approx(3.0)
+
+
+def test_model_kinds_center_only_nonparametric_targets():
+    from dfsb.physics import centers_targets
+    assert centers_targets("np") and centers_targets("der")
+    assert not any(centers_targets(k) for k in ("pi", "sp", "pi-der", "sp-der"))

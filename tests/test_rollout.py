@@ -73,3 +73,20 @@ def test_metrics():
     r = kstep_rmse(e)
     lo, hi = kstep_band(e)
     assert np.all(lo <= r) and np.all(r <= hi) and r[-1] > r[0]
+
+
+def test_arx_select_prefers_the_smaller_model_among_ties():
+    """An exact ARX(1, 2) system with small output noise: larger orders fit as well (ties within
+    noise), and the parsimonious choice is the true order."""
+    rng = np.random.default_rng(3)
+    n = 3000
+    u = np.sin(np.arange(n) * 0.05) + 0.5 * np.sin(np.arange(n) * 0.013)
+    q = np.zeros(n)
+    for k in range(1, n - 1):
+        q[k + 1] = 0.8 * q[k] + 0.15 * u[k] + 0.05 * u[k - 1]
+    tr = Trajectory(t=np.arange(n) * 0.01, columns={"alpha": q + rng.normal(0, 1e-4, n), "u": u})
+    m = ARXModel.select([tr], "alpha", "u")
+    assert (m.na, m.nb) == (1, 2)
+    assert m.coef[:3] == pytest.approx([0.8, 0.15, 0.05], abs=5e-3)
+    strict = ARXModel.select([tr], "alpha", "u", tolerance=0.0)
+    assert strict.na + strict.nb >= m.na + m.nb

@@ -38,3 +38,15 @@ def test_results_json_keys(study):
     assert isinstance(sw["predicted_vs_plant_rmse"], (float, type(None)))
     report = (study / "report.md").read_text()
     assert "0.305" in report and "fig1_nrmse.png" in report   # the paper's numbers beside ours
+
+
+def test_known_alpha_rollouts_and_noise_floor(study):
+    r = json.loads((study / "results.json").read_text())
+    for test_set in ("D_sin", "D_trw"):
+        ks = r["kstep_rmse_known_alpha"][test_set]
+        assert set(ks) == {"der", "np", "pi", "sp", "pi-der", "sp-der"}
+        assert all(len(v) == 100 for v in ks.values())
+        f = r["test_signal"][test_set]
+        # 4096 counts/rev and 2e-4 rad noise: sqrt(q^2/12 + 2e-4^2), q = 2 pi / 4096
+        assert f["encoder_noise_rmse"] == pytest.approx(math.hypot(2 * math.pi / 4096 / math.sqrt(12), 2e-4))
+        assert 0 < f["nrmse_floor"] < r["nrmse"][test_set]["sp"]

@@ -15,6 +15,9 @@ import torch
 
 from .data import Trajectory
 
+# relative validation-error margin within which the smaller ARX model is preferred (select)
+PARSIMONY_TOLERANCE = 0.02
+
 
 @dataclass
 class ARXModel:
@@ -52,12 +55,21 @@ class ARXModel:
     @classmethod
     def select(cls, trajs: Sequence[Trajectory], output: str, input: str,
                na_grid=(1, 2, 3, 4, 6), nb_grid=(2, 4, 6, 8, 12), horizon: int = 100,
-               fraction: float = 0.75) -> "ARXModel":
-        """Orders by the open-loop `horizon`-step error on the last part of each trajectory,
-        then a refit on all the data with the chosen orders."""
+               fraction: float = 0.75, tolerance: float = PARSIMONY_TOLERANCE) -> "ARXModel":
+        """Orders by the open-loop `horizon`-step error on the last part of each trajectory, then
+        a refit on all the data with the chosen orders.
+
+        Parsimony: of the orders whose validation error is within `tolerance` (relative) of the
+        best, the one with the fewest coefficients (then the fewest output lags) is chosen. On
+        smooth excitation every order reaches the encoder's noise floor, the ranking among them is
+        noise, and the larger models buy it with large alternating input coefficients that
+        amplify sharp set-point turns: measured on the study's D_trw (seeds 0-2, quick data),
+        100-step error 7.7e-3 / 8.3e-3 / 7.6e-3 rad for the best-ranked order, 1.6e-3 / 2.9e-3 /
+        4.8e-3 for the parsimonious one, with validation errors within 2 % of each other.
+        """
         fit_part = [t.segment(0, int(len(t) * fraction)) for t in trajs]
         val_part = [t.segment(int(len(t) * fraction)) for t in trajs]
-        best, best_err = (3, 6), np.inf
+        scores = {}
         for na in na_grid:
             for nb in nb_grid:
                 m = cls.fit(fit_part, output, input, na, nb)
@@ -68,10 +80,12 @@ class ARXModel:
                         continue
                     for s in np.linspace(m.lags, len(v) - horizon - 1, 10).astype(int):
                         errs.append(m.simulate(v, s, horizon) - q[s + 1: s + horizon + 1])
-                err = float(np.sqrt(np.mean(np.square(errs)))) if errs else np.inf
-                if err < best_err:
-                    best, best_err = (na, nb), err
-        return cls.fit(trajs, output, input, *best)
+                scores[(na, nb)] = float(np.sqrt(np.mean(np.square(errs)))) if errs else np.inf
+        best_err = min(scores.values())
+        if not np.isfinite(best_err):
+            return cls.fit(trajs, output, input, 3, 6)
+        near = [k for k, e in scores.items() if e <= (1.0 + tolerance) * best_err]
+        return cls.fit(trajs, output, input, *min(near, key=lambda k: (k[0] + k[1], k[0])))
 
     def __call__(self, buffers: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Next output from (B, t+1) buffers: a rollout predictor."""

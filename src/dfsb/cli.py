@@ -14,6 +14,11 @@ from pathlib import Path
 from .errors import DfsbError
 
 R_CHOICES = ("identity", "diagonal", "lowrank", "structured")
+# One torch thread unless asked: the GP work here (n <= a few thousand) gains little from more on
+# a quiet machine and loses badly when processes share the cores (OpenMP threads spin-wait).
+# Measured, quick study on 2 cores: alone 51 s with 2 threads; two at once 475 s each with 2
+# threads, 33 s each with 1 (docs/decisions.md).
+DEFAULT_THREADS = 1
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -59,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     common.add_argument("--quiet", action="store_true", help="no progress output")
     common.add_argument("--seed", type=int, default=0, help="seed of every random generator")
+    common.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS,
+                        help=f"torch threads (default {DEFAULT_THREADS}: see docs/decisions.md)")
 
     parser = argparse.ArgumentParser(
         prog="dfsb",
@@ -235,6 +242,8 @@ COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "simulate": cmd_simulate,
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    import torch
+    torch.set_num_threads(args.threads)
     try:
         return COMMANDS[args.command](args)
     except DfsbError as exc:

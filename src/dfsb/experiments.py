@@ -9,6 +9,7 @@ report.md. Everything goes through the library's public API.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import sys
@@ -198,7 +199,12 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
                                        predictors={"alpha": arx}, particles=settings.particles,
                                        seed=seed)
                          for kind, m in models.items()}
+            # the same starts with alpha from the file: the theta model's own error, without ARX's
+            known[name] = {kind: kstep_rmse(rollout(m, tr, settings.horizon, starts=starts,
+                                                    known=("alpha",)).errors)
+                           for kind, m in models.items()}
         return res
+    known: dict = {}
     rolls = st.run("100-step open-loop rollouts", rollouts)
 
     kstep = {name: {k: kstep_rmse(r.errors) for k, r in by.items()} for name, by in rolls.items()}
@@ -222,6 +228,9 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
         "kstep_rmse_extra": {name: {k: [float(v) for v in kstep[name][k]] for k in kstep[name]
                                     if name != "D_trw" or k not in ("np", "pi", "sp")}
                              for name in kstep},
+        "kstep_rmse_known_alpha": {name: {k: [float(x) for x in v] for k, v in by.items()}
+                                   for name, by in known.items()},
+        "test_signal": {name: signal_floor(tr) for name, tr in tests.items()},
         "swingup": swing["keys"],
         "swingup_detail": swing.get("detail", {}),
         "np_selection": choice,
@@ -261,6 +270,20 @@ def run_swingup(model, arx, out: Path, seed: int, quick: bool, quiet: bool,
                             settings=options, gif=study.swingup_gif)
 
 
+def signal_floor(traj: Trajectory) -> dict:
+    """std of the one-step target and the nRMSE that the encoder alone costs on it.
+
+    A perfect model still errs by the measurement noise of theta_{k+1}: quantisation (uniform,
+    step q: variance q^2/12) plus the additive noise. nRMSE divides by std(Delta theta), so a test
+    set on which the pendulum swings less has a higher floor.
+    """
+    from .plant.params import FurutaParams
+    p = FurutaParams.from_dict(traj.meta["plant"]) if "plant" in traj.meta else FurutaParams()
+    std = float(np.std(np.diff(traj.column("theta"))))
+    noise = math.sqrt(p.encoder_step ** 2 / 12 + p.noise_std ** 2)
+    return {"std_delta_theta": std, "encoder_noise_rmse": noise, "nrmse_floor": noise / std}
+
+
 def claims(table: dict, kstep_trw: dict) -> dict:
     """The study's claims (issue 4), each true or false, with the numbers behind it."""
     s, t = table["D_sin"], table["D_trw"]
@@ -296,11 +319,21 @@ def report_markdown(r: dict) -> str:
             lines.append(f"| {name} | {k} | {n[name][k]:.4f} | {p[name][k]:.3f} |")
         for k in EXTRA_KINDS:
             lines.append(f"| {name} | {k} (derivative features) | {r['nrmse_extra'][name][k]:.4f} | - |")
+    lines += ["", "What a perfect model would score (the encoder's quantisation and noise on theta_{k+1}, "
+              "divided by std(Delta theta)), and SP's nRMSE in units of it:", "",
+              "| test set | std(Delta theta) [rad] | nRMSE floor | SP / floor |", "| --- | --- | --- | --- |"]
+    for name, f in r["test_signal"].items():
+        lines.append(f"| {name} | {f['std_delta_theta']:.4f} | {f['nrmse_floor']:.4f} | "
+                     f"{n[name]['sp'] / f['nrmse_floor']:.2f} |")
     lines += ["", "![Figure 1](fig1_nrmse.png)", "", "## k-step open-loop RMSE of theta on D_trw (Figure 2)",
               "", "alpha is predicted by the ARX model during rollouts (as in control).", "",
               "| model | k = 1 | k = 10 | k = 50 | k = 100 |", "| --- | --- | --- | --- | --- |"]
     ks = {**r["kstep_rmse"]["D_trw"], **r["kstep_rmse_extra"].get("D_trw", {})}
     for k, v in ks.items():
+        lines.append(f"| {k} | " + " | ".join(f"{v[i - 1]:.4g}" for i in (1, 10, 50, 100) if i <= len(v)) + " |")
+    lines += ["", "The same rollouts with alpha taken from the file (the theta model's own error, without "
+              "the ARX model's):", "", "| model | k = 1 | k = 10 | k = 50 | k = 100 |", "| --- | --- | --- | --- | --- |"]
+    for k, v in r["kstep_rmse_known_alpha"]["D_trw"].items():
         lines.append(f"| {k} | " + " | ".join(f"{v[i - 1]:.4g}" for i in (1, 10, 50, 100) if i <= len(v)) + " |")
     lines += ["", "![Figure 2](fig2_kstep.png)", "", "![one rollout with particles](fig_rollout_sp.png)", "",
               "## Claims of the paper, checked on this plant", ""]

@@ -117,9 +117,13 @@ class TrainReport:
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
-    def __init__(self, kernel: Kernel, noise_var: float = 0.01):
+    def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
+        """`center`: subtract the training targets' mean (the prior mean is then that constant).
+        Physics kernels take `center=False`: their basis functions say what the mean structure
+        is, and a homogeneous polynomial cannot represent a constant shift (docs/decisions.md)."""
         super().__init__()
         self.kernel = kernel
+        self.center = center
         self.log_noise = nn.Parameter(torch.tensor(math.log(noise_var), dtype=torch.float64))
         self.register_buffer("X", torch.zeros(0, 0, dtype=torch.float64))
         self.register_buffer("y", torch.zeros(0, dtype=torch.float64))
@@ -136,8 +140,10 @@ class ExactGP(nn.Module):
     def set_data(self, X, y) -> None:
         X = torch.as_tensor(X, dtype=torch.float64)
         y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
-        self.X, self.y_mean = X, y.mean()
-        self.y_scale = y.std().clamp(min=1e-12) if y.numel() > 1 else torch.ones((), dtype=torch.float64)
+        self.X = X
+        self.y_mean = y.mean() if self.center else torch.zeros((), dtype=torch.float64)
+        spread = (y - self.y_mean).square().mean().sqrt() if y.numel() > 1 else torch.ones(())
+        self.y_scale = spread.to(torch.float64).clamp(min=1e-12)
         self.y = (y - self.y_mean) / self.y_scale
         self._cache = None
 

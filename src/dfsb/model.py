@@ -22,7 +22,7 @@ from . import __version__
 from .data import DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows
 from .errors import ModelError
 from .gp import ExactGP, TrainReport
-from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, lags_needed
+from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
 FORMAT = "dfsb-model"
 FORMAT_VERSION = 1
@@ -87,7 +87,7 @@ class DynamicsModel:
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
                               cfg.dt, physics=self.physics, r_kind=cfg.r_kind,
                               lags=cfg.spec.lags, der_pole=cfg.der_pole, rank=cfg.rank)
-        self.gp = ExactGP(kernel)
+        self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
         self.report: TrainReport | None = None
 
     @classmethod

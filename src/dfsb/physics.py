@@ -236,7 +236,7 @@ def build_kernel(kind: str, layout: dict[str, slice], positions, inputs, dt: flo
     """
     if kind not in MODEL_KINDS:
         raise ModelError(f"unknown model kind {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
-    if kind in ("pi", "sp", "pi-der", "sp-der") and physics is None:
+    if kind in PHYSICS_KINDS and physics is None:
         raise ModelError(f"model {kind!r} needs a physical model (--physics FILE.toml)")
     input_maps = [Block(u, layout) for u in inputs]
     if kind in ("der", "pi-der", "sp-der"):
@@ -264,6 +264,21 @@ def build_kernel(kind: str, layout: dict[str, slice], positions, inputs, dt: flo
         return Sum(derivative_free_kernel(physics, layout, dt), rbf_np())
     phi = Poly(PhiFeatures(physics, layout, dt, der_lags(der_pole), der_pole), degree=1)
     return phi if kind == "pi-der" else Sum(phi, rbf_der())
+
+
+PHYSICS_KINDS = ("pi", "sp", "pi-der", "sp-der")
+
+
+def centers_targets(kind: str) -> bool:
+    """Whether a model kind's GP subtracts the target mean: only the purely nonparametric ones.
+
+    A physics kernel is a sum of homogeneous polynomials of its basis functions, which cannot
+    represent a constant: centring would add one (e.g. the mean of Delta theta is 14.9 rad /
+    4200 samples when the training pendulum turned over, and the quick seed-2 f_PI collapsed to
+    NLL/n -1.07 with the gravity and coupling terms switched off; -2.20 uncentred). A physical
+    model that needs an offset says so with an empty [[term]] (a constant kernel).
+    """
+    return kind not in PHYSICS_KINDS
 
 
 def lags_needed(kind: str, lags: int, der_pole: float = DEFAULT_DER_POLE) -> int:
