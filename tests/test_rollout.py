@@ -90,3 +90,10 @@ def test_arx_select_prefers_the_smaller_model_among_ties():
     assert m.coef[:3] == pytest.approx([0.8, 0.15, 0.05], abs=5e-3)
     strict = ARXModel.select([tr], "alpha", "u", tolerance=0.0)
     assert strict.na + strict.nb >= m.na + m.nb
+
+
+def test_robust_kstep_statistics():
+    from dfsb.metrics import diverged_fraction, kstep_median_abs
+    e = np.array([[0.1, -0.2], [0.0, 0.1], [1.0, 6.3]])
+    assert kstep_median_abs(e) == pytest.approx([0.1, 0.2])
+    assert diverged_fraction(e, 0.5) == pytest.approx(1 / 3)

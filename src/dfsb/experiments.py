@@ -26,7 +26,7 @@ from .arx import ARXModel
 from .data import Trajectory, WindowSpec, save_trajectory
 from .errors import DfsbError
 from .figures import fig1_nrmse, fig2_kstep, fig_rollout_particles
-from .metrics import kstep_band, kstep_rmse, nrmse, rmse
+from .metrics import diverged_fraction, kstep_band, kstep_median_abs, kstep_rmse, nrmse, rmse
 from .model import DynamicsModel
 from .physics import PhysicalModel
 from .rollout import default_starts, history_needed, rollout
@@ -36,6 +36,7 @@ PAPER_NRMSE = {"D_sin": {"der": 0.091, "np": 0.085, "pi": 0.084, "sp": 0.083},
 MAIN_KINDS = ("der", "np", "pi", "sp")
 EXTRA_KINDS = ("pi-der", "sp-der")
 R_KINDS = ("identity", "diagonal", "lowrank", "structured")
+DIVERGED_RAD = 0.5   # a rollout whose theta is this far off after 100 steps counts as diverged
 
 
 @dataclass(frozen=True)
@@ -230,6 +231,10 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
                              for name in kstep},
         "kstep_rmse_known_alpha": {name: {k: [float(x) for x in v] for k, v in by.items()}
                                    for name, by in known.items()},
+        "kstep_median_abs": {name: {k: [float(x) for x in kstep_median_abs(r.errors)] for k, r in by.items()}
+                             for name, by in rolls.items()},
+        "kstep_diverged": {name: {k: diverged_fraction(r.errors, DIVERGED_RAD) for k, r in by.items()}
+                           for name, by in rolls.items()},
         "test_signal": {name: signal_floor(tr) for name, tr in tests.items()},
         "swingup": swing["keys"],
         "swingup_detail": swing.get("detail", {}),
@@ -295,6 +300,12 @@ def claims(table: dict, kstep_trw: dict) -> dict:
         "der_30pct_worse_than_sp_on_D_trw": bool(t["der"] >= 1.3 * t["sp"]),
         "sp_lowest_rmse_at_100_steps": bool(r100["sp"] <= min(r100[k] for k in MAIN_KINDS if k in r100)),
         "rmse_100": r100,
+        # how close each comparison is: SP over the best of the other three (< 1: SP ahead)
+        "sp_over_best_other": {
+            "D_sin": float(s["sp"] / min(s[k] for k in MAIN_KINDS if k != "sp")),
+            "D_trw": float(t["sp"] / min(t[k] for k in MAIN_KINDS if k != "sp")),
+            "rmse_100": float(r100["sp"] / min(r100[k] for k in MAIN_KINDS if k in r100 and k != "sp")),
+        },
     }
 
 
@@ -331,6 +342,13 @@ def report_markdown(r: dict) -> str:
     ks = {**r["kstep_rmse"]["D_trw"], **r["kstep_rmse_extra"].get("D_trw", {})}
     for k, v in ks.items():
         lines.append(f"| {k} | " + " | ".join(f"{v[i - 1]:.4g}" for i in (1, 10, 50, 100) if i <= len(v)) + " |")
+    lines += ["", f"RMSE^k is dominated by the few rollouts that leave the data (e.g. over the top in the "
+              f"model, not on the plant). Robust view of the same rollouts: median |error| and the share "
+              f"of starts more than {DIVERGED_RAD} rad off after 100 steps:", "",
+              "| model | median k = 10 | median k = 50 | median k = 100 | diverged |", "| --- | --- | --- | --- | --- |"]
+    for k, v in r["kstep_median_abs"]["D_trw"].items():
+        lines.append(f"| {k} | {v[9]:.4g} | {v[49]:.4g} | {v[99]:.4g} | "
+                     f"{100 * r['kstep_diverged']['D_trw'][k]:.0f} % |" if len(v) >= 100 else f"| {k} | - | - | - | - |")
     lines += ["", "The same rollouts with alpha taken from the file (the theta model's own error, without "
               "the ARX model's):", "", "| model | k = 1 | k = 10 | k = 50 | k = 100 |", "| --- | --- | --- | --- | --- |"]
     for k, v in r["kstep_rmse_known_alpha"]["D_trw"].items():
@@ -338,8 +356,12 @@ def report_markdown(r: dict) -> str:
     lines += ["", "![Figure 2](fig2_kstep.png)", "", "![one rollout with particles](fig_rollout_sp.png)", "",
               "## Claims of the paper, checked on this plant", ""]
     for key, val in r["claims"].items():
-        if key != "rmse_100":
+        if key not in ("rmse_100", "sp_over_best_other"):
             lines.append(f"- {key.replace('_', ' ')}: **{'holds' if val else 'does not hold'}**")
+    m = r["claims"]["sp_over_best_other"]
+    lines += ["", f"SP over the best other model (< 1: SP ahead): nRMSE D_sin {m['D_sin']:.3f}, "
+              f"D_trw {m['D_trw']:.3f}, RMSE^100 on D_trw {m['rmse_100']:.3f}. SP over its own D_sin: "
+              f"{r['nrmse']['D_trw']['sp'] / r['nrmse']['D_sin']['sp']:.2f}."]
     sw = r["swingup"]
     lines += ["", "## iLQG swing-up (Figure 5)", "",
               f"success: **{sw['success']}**, final |theta - pi| = {sw['final_theta_error']:.3f} rad, "

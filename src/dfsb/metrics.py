@@ -28,3 +28,15 @@ def kstep_band(errors: np.ndarray, level: float = 0.95, draws: int = 500, seed: 
     boot = np.sqrt(e2[picks].mean(axis=1))                       # (draws, K)
     lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2], axis=0)
     return lo, hi
+
+
+def kstep_median_abs(errors: np.ndarray) -> np.ndarray:
+    """Median over starting points of |error| after k steps, k = 1..K: robust to the few rollouts
+    that cross a separatrix (the pendulum goes over the top in the model and not on the plant,
+    an error near 2 pi that dominates RMSE^k)."""
+    return np.median(np.abs(np.asarray(errors, float)), axis=0)
+
+
+def diverged_fraction(errors: np.ndarray, threshold: float) -> float:
+    """Share of rollouts whose error at the last step exceeds `threshold`."""
+    return float(np.mean(np.abs(np.asarray(errors, float))[:, -1] > threshold))
