@@ -211,7 +211,9 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
     kstep = {name: {k: kstep_rmse(r.errors) for k, r in by.items()} for name, by in rolls.items()}
     bands = {name: {k: kstep_band(r.errors, seed=seed) for k, r in by.items()} for name, by in rolls.items()}
 
-    fig1_nrmse(table, PAPER_NRMSE, out / "fig1_nrmse.png")
+    signal = {name: signal_floor(tr) for name, tr in tests.items()}
+    fig1_nrmse(table, PAPER_NRMSE, out / "fig1_nrmse.png",
+               floors={name: f["nrmse_floor"] for name, f in signal.items()})
     fig2_kstep(kstep["D_trw"], bands["D_trw"], dt, out / "fig2_kstep.png")
     r = rolls["D_trw"]["sp"]
     i = int(np.argmin(np.abs(r.starts - np.median(r.starts))))
@@ -235,7 +237,7 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
                              for name, by in rolls.items()},
         "kstep_diverged": {name: {k: diverged_fraction(r.errors, DIVERGED_RAD) for k, r in by.items()}
                            for name, by in rolls.items()},
-        "test_signal": {name: signal_floor(tr) for name, tr in tests.items()},
+        "test_signal": signal,
         "swingup": swing["keys"],
         "swingup_detail": swing.get("detail", {}),
         "np_selection": choice,

@@ -22,8 +22,10 @@ def _plt():
     return plt
 
 
-def fig1_nrmse(nrmse: dict, paper: dict, path: Path, kinds=("der", "np", "pi", "sp")) -> None:
-    """Bar plot of one-step nRMSE per model on D_sin and D_trw, the paper's values beside."""
+def fig1_nrmse(nrmse: dict, paper: dict, path: Path, kinds=("der", "np", "pi", "sp"),
+               floors: dict | None = None) -> None:
+    """Bar plot of one-step nRMSE per model on D_sin and D_trw, the paper's values beside;
+    `floors[name]`: the nRMSE of a perfect model (encoder noise), drawn as a dashed line."""
     plt = _plt()
     fig, axes = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True)
     x = np.arange(len(kinds))
@@ -34,6 +36,8 @@ def fig1_nrmse(nrmse: dict, paper: dict, path: Path, kinds=("der", "np", "pi", "
                edgecolor=[COLOURS[k] for k in kinds], hatch="//", label="paper (real robot)")
         for b, v in zip(bars, ours):
             ax.text(b.get_x() + b.get_width() / 2, v, f"{v:.3f}", ha="center", va="bottom", fontsize=8)
+        if floors and name in floors:
+            ax.axhline(floors[name], color="k", ls="--", lw=0.9, label="encoder noise floor")
         ax.set_ylabel("nRMSE")
         ax.set_title(f"{name}: one-step $\\Delta\\theta$")
         ax.grid(axis="y", alpha=0.3)
