@@ -21,8 +21,8 @@ from dfsb.model import DynamicsModel
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
 from dfsb.rollout import history_needed, rollout
+from dfsb.gp import CompiledMean
 from dfsb.swingup import (
-    CompiledMean,
     PenaltyCost,
     PlanningDynamics,
     SwingupSettings,

@@ -316,3 +316,232 @@ class ExactGP(nn.Module):
         def mean(Xs):
             return self.kernel(Xs, X) @ alpha * scale + offset
         return mean
+
+
+# --------------------------------------------------------------------------- weight-space mean
+
+
+class CompiledMean:
+    """The GP posterior mean m(x) = k(x, X) alpha * scale + offset with everything that does not
+    depend on x computed once: the same function as ``ExactGP.mean_function`` (to rounding),
+    evaluated in torch (differentiable, ``__call__``) or numpy (``numpy``, for rollouts: numpy's
+    per-operation overhead is several times lower on these small arrays).
+
+    Every linear input map (blocks, differences, R projections, heads, concatenations) becomes
+    one column block of a single matrix P, so all features of all kernels are ``W @ P`` (one
+    matmul) followed by the transforms (sin, cos, ...).  Polynomial parts go to weight space:
+    a product of polynomial kernels (x^T S b)^p ... is linear in the Kronecker product of its
+    factors' features, so its whole contribution is phi(x)^T w with w = sum_i alpha_i phi(X_i)
+    precomputed (size prod d^p, independent of the number of training points; degree-1 terms
+    on linear features collapse into one vector on the window).  RBF kernels keep their cross
+    kernel against the cached training features.  Anything else falls back to the kernel's own
+    ``forward`` (torch only; correct, just slower).
+    """
+
+    MAX_WEIGHTS = 50_000   # largest weight-space expansion of one product term
+
+    def __init__(self, gp):
+        from . import kernels as K
+
+        self._K = K
+        with torch.no_grad():
+            _, alpha = gp._factor()
+            X = gp.X
+            self.D = X.shape[1]
+            self.scale = float(gp.y_scale)
+            self.offset = float(gp.y_mean)
+            self._eye = torch.eye(self.D, dtype=torch.float64)
+            self._P: list[torch.Tensor] = []    # linear column blocks
+            self._leaves: list[tuple] = []      # ("cols", slice, fn name | None, scale) | ("map", module)
+            self._leaf_ids: dict[int, int] = {}
+            self._ncol = 0
+            self.w_lin = torch.zeros(self.D, dtype=torch.float64)
+            self.terms: list[tuple] = []
+            self.X, self.alpha = X, alpha
+            self._build(gp.kernel, X, alpha)
+            self.P = torch.cat(self._P, 1) if self._P else torch.zeros(self.D, 0, dtype=torch.float64)
+        self.generic = sum(t[0] in ("generic", "map") for t in self.terms) + sum(
+            leaf[0] == "map" for leaf in self._leaves)
+        self._np = self._to_numpy() if not self.generic else None
+
+    # ---------------------------------------------------------------- compile
+    def _linear_matrix(self, imap):
+        """P with imap(W) = W @ P when imap is a composition of linear maps, else None."""
+        K = self._K
+        from .physics import _Head
+
+        def is_linear(m):
+            if isinstance(m, K.Block):
+                return True
+            if isinstance(m, K.Concat):
+                return all(is_linear(c) for c in m.parts)
+            return isinstance(m, (K.Difference, K.Projected, _Head)) and is_linear(m.inner)
+        return imap(self._eye).detach().clone() if is_linear(imap) else None
+
+    def _leaf(self, imap) -> int:
+        """Index of the features of one input map (shared when the same module recurs)."""
+        if id(imap) in self._leaf_ids:
+            return self._leaf_ids[id(imap)]
+        K = self._K
+        P, fn, scale = self._linear_matrix(imap), None, 1.0
+        if P is None and isinstance(imap, K.Transform) and imap.fn in _NUMPY_FN:
+            P = self._linear_matrix(imap.inner)
+            fn, scale = imap.fn, imap.scale
+        if P is None:
+            leaf = ("map", imap)
+        else:
+            sl = slice(self._ncol, self._ncol + P.shape[1])
+            self._ncol = sl.stop
+            self._P.append(P)
+            leaf = ("cols", sl, fn, scale)
+        self._leaves.append(leaf)
+        self._leaf_ids[id(imap)] = len(self._leaves) - 1
+        return len(self._leaves) - 1
+
+    def _build(self, k, X, alpha):
+        K = self._K
+        if isinstance(k, K.Sum):
+            for part in k.parts:
+                self._build(part, X, alpha)
+            return
+        parts = list(k.parts) if isinstance(k, K.Product) else [k]
+        if not all(isinstance(p, (K.Poly, K.RBF, K.Constant)) for p in parts):
+            self.terms.append(("generic", k, alpha))
+            return
+        const = 1.0
+        for p in parts:
+            if isinstance(p, K.Constant):
+                const *= float(p.log_c.exp())
+        polys = [p for p in parts if isinstance(p, K.Poly)]
+        rbfs = [p for p in parts if isinstance(p, K.RBF)]
+        a = const * alpha
+        # weight space of the polynomial factors: phi(x) = kron of each factor's scaled features
+        factors = []  # (leaf, power)
+        Phi = torch.ones(X.shape[0], 1, dtype=torch.float64)
+        size = 1
+        for p in polys:
+            b = p.inputs(X) * p.log_sigma.exp()
+            size *= b.shape[1] ** p.degree
+            if size > self.MAX_WEIGHTS:
+                break
+            for _ in range(p.degree):
+                Phi = (Phi[:, :, None] * b[:, None, :]).reshape(X.shape[0], -1)
+            factors.append((self._leaf(p.inputs), p.degree))
+        if size > self.MAX_WEIGHTS:
+            self.terms.append(("generic", k, alpha))
+            return
+        if rbfs:  # cross kernel: prod_rbf k_rbf(x, X_i) * (phi(x)^T phi(X_i)) summed with alpha
+            rb = []
+            for r in rbfs:
+                ls = r.log_lengthscale.exp()
+                b = r.inputs(X) / ls
+                rb.append((self._leaf(r.inputs), (1.0 / ls).clone(), b.T.contiguous(), (b * b).sum(1),
+                           float((2 * r.log_outputscale).exp())))
+            self.terms.append(("rbf", rb, factors, Phi.T.contiguous() if factors else None, a))
+            return
+        w = Phi.T @ a                                   # (size,)
+        if not factors:
+            self.offset += self.scale * float(w[0])
+            return
+        if len(factors) == 1 and factors[0][1] == 1:
+            leaf = self._leaves[factors[0][0]]
+            if leaf[0] == "cols" and leaf[2] is None:  # linear features: one vector on W
+                self.w_lin += self.P_block(leaf[1]) @ w
+                return
+        self.terms.append(("poly", factors, w))
+
+    def P_block(self, sl: slice) -> torch.Tensor:
+        start = 0
+        for P in self._P:
+            if start == sl.start:
+                return P
+            start += P.shape[1]
+        raise AssertionError("column block not found")
+
+    def _to_numpy(self):
+        def cv(v):
+            return v.detach().numpy().copy() if torch.is_tensor(v) else v
+        terms = []
+        for t in self.terms:
+            if t[0] == "poly":
+                terms.append(("poly", t[1], cv(t[2])))
+            else:
+                # numpy form of s2 exp(-|a - b|^2 / 2): exp(min(a.b - |a|^2/2 + c, log s2)),
+                # c = log s2 - |b|^2 / 2 precomputed (the min is the clamp |a - b|^2 >= 0)
+                rb = [(lf, cv(il), cv(Bt), cv(math.log(s2) - 0.5 * bb), math.log(s2))
+                      for lf, il, Bt, bb, s2 in t[1]]
+                terms.append(("rbf", rb, t[2], cv(t[3]), cv(t[4])))
+        return {"P": cv(self.P), "w_lin": cv(self.w_lin), "terms": terms}
+
+    # ---------------------------------------------------------------- evaluate
+    @staticmethod
+    def _kron(feats, factors, B):
+        phi = None
+        for leaf, power in factors:
+            f = feats[leaf]
+            for _ in range(power):
+                phi = f if phi is None else (phi[:, :, None] * f[:, None, :]).reshape(B, -1)
+        return phi
+
+    def __call__(self, W: torch.Tensor) -> torch.Tensor:
+        """m(W) for windows W (B, D), torch (differentiable in W)."""
+        B = W.shape[0]
+        Z = W @ self.P
+        feats = []
+        for leaf in self._leaves:
+            if leaf[0] == "map":
+                feats.append(leaf[1](W))
+            else:
+                z = Z[:, leaf[1]]
+                feats.append(z if leaf[2] is None else self._K.TRANSFORMS[leaf[2]](leaf[3] * z))
+        out = W @ self.w_lin
+        for t in self.terms:
+            if t[0] == "poly":
+                out = out + self._kron(feats, t[1], B) @ t[2]
+            elif t[0] == "rbf":
+                c = None
+                for leaf, inv_ls, Bt, bb, s2 in t[1]:
+                    a = feats[leaf] * inv_ls
+                    sq = (a * a).sum(1, keepdim=True) + bb - 2.0 * (a @ Bt)
+                    k = s2 * torch.exp(-0.5 * sq.clamp(min=0.0))
+                    c = k if c is None else c * k
+                if t[2]:
+                    c = c * (self._kron(feats, t[2], B) @ t[3])
+                out = out + c @ t[4]
+            else:
+                out = out + t[1](W, self.X) @ t[2]
+        return out * self.scale + self.offset
+
+    def numpy(self, W: np.ndarray) -> np.ndarray:
+        """m(W) in numpy (no autograd); falls back to torch for generic terms."""
+        if self._np is None:
+            with torch.no_grad():
+                return self(torch.from_numpy(W)).numpy()
+        d = self._np
+        B = W.shape[0]
+        Z = W @ d["P"]
+        feats = []
+        for _, sl, fn, scale in self._leaves:
+            z = Z[:, sl]
+            feats.append(z if fn is None else _NUMPY_FN[fn](scale * z))
+        out = W @ d["w_lin"]
+        for t in d["terms"]:
+            if t[0] == "poly":
+                out += self._kron(feats, t[1], B) @ t[2]
+            else:
+                c = None
+                for leaf, inv_ls, Bt, cb, logs2 in t[1]:
+                    a = feats[leaf] * inv_ls
+                    k = a @ Bt
+                    k += cb
+                    k -= 0.5 * (a * a).sum(1)[:, None]
+                    np.minimum(k, logs2, out=k)
+                    np.exp(k, out=k)
+                    c = k if c is None else c * k
+                if t[2]:
+                    c = c * (self._kron(feats, t[2], B) @ t[3])
+                out += c @ t[4]
+        return out * self.scale + self.offset
+
+
+_NUMPY_FN = {"sin": np.sin, "cos": np.cos, "sign": np.sign, "tanh": np.tanh, "abs": np.abs}
