@@ -63,9 +63,10 @@ class ARXModel:
         best, the one with the fewest coefficients (then the fewest output lags) is chosen. On
         smooth excitation every order reaches the encoder's noise floor, the ranking among them is
         noise, and the larger models buy it with large alternating input coefficients that
-        amplify sharp set-point turns: measured on the study's D_trw (seeds 0-2, quick data),
-        100-step error 7.7e-3 / 8.3e-3 / 7.6e-3 rad for the best-ranked order, 1.6e-3 / 2.9e-3 /
-        4.8e-3 for the parsimonious one, with validation errors within 2 % of each other.
+        amplify sharp set-point turns: measured on the study's D_trw (quick seeds 0-2, the
+        report's 30 starts), one-step / 100-step error 8.3e-3 / 1.7e-2, 5.8e-3 / 5.0e-3 and
+        1.2e-2 / 8.9e-3 rad for the best-ranked orders (4, 4), (4, 4), (1, 12); 5.4e-3 / 1.1e-2,
+        3.2e-3 / 2.8e-3 and 6.7e-3 / 1.2e-3 for the parsimonious (1, 4), (2, 4), (1, 4).
         """
         fit_part = [t.segment(0, int(len(t) * fraction)) for t in trajs]
         val_part = [t.segment(int(len(t) * fraction)) for t in trajs]
