@@ -192,7 +192,7 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
     table = st.run("one-step nRMSE", evaluate_all)
 
     def rollouts():
-        res = {}
+        res, known = {}, {}
         for name, tr in tests.items():
             starts = default_starts(tr, models["sp"], settings.horizon, settings.starts)
             starts = starts[starts >= max(history_needed(m, {"alpha": arx}) for m in models.values())]
@@ -204,9 +204,8 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
             known[name] = {kind: kstep_rmse(rollout(m, tr, settings.horizon, starts=starts,
                                                     known=("alpha",)).errors)
                            for kind, m in models.items()}
-        return res
-    known: dict = {}
-    rolls = st.run("100-step open-loop rollouts", rollouts)
+        return res, known
+    rolls, known = st.run("100-step open-loop rollouts", rollouts)
 
     kstep = {name: {k: kstep_rmse(r.errors) for k, r in by.items()} for name, by in rolls.items()}
     bands = {name: {k: kstep_band(r.errors, seed=seed) for k, r in by.items()} for name, by in rolls.items()}
@@ -317,6 +316,11 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _kstep_row(kind: str, v) -> str:
+    """A markdown row of RMSE^k at k = 1, 10, 50, 100."""
+    return f"| {kind} | " + " | ".join(f"{v[i - 1]:.4g}" for i in (1, 10, 50, 100) if i <= len(v)) + " |"
+
+
 def report_markdown(r: dict) -> str:
     """report.md: tables, figures, the paper's numbers beside ours, settings, timings."""
     n, p = r["nrmse"], PAPER_NRMSE
@@ -343,7 +347,7 @@ def report_markdown(r: dict) -> str:
               "| model | k = 1 | k = 10 | k = 50 | k = 100 |", "| --- | --- | --- | --- | --- |"]
     ks = {**r["kstep_rmse"]["D_trw"], **r["kstep_rmse_extra"].get("D_trw", {})}
     for k, v in ks.items():
-        lines.append(f"| {k} | " + " | ".join(f"{v[i - 1]:.4g}" for i in (1, 10, 50, 100) if i <= len(v)) + " |")
+        lines.append(_kstep_row(k, v))
     lines += ["", f"RMSE^k is dominated by the few rollouts that leave the data (e.g. over the top in the "
               f"model, not on the plant). Robust view of the same rollouts: median |error| and the share "
               f"of starts more than {DIVERGED_RAD} rad off after 100 steps:", "",
@@ -354,7 +358,7 @@ def report_markdown(r: dict) -> str:
     lines += ["", "The same rollouts with alpha taken from the file (the theta model's own error, without "
               "the ARX model's):", "", "| model | k = 1 | k = 10 | k = 50 | k = 100 |", "| --- | --- | --- | --- | --- |"]
     for k, v in r["kstep_rmse_known_alpha"]["D_trw"].items():
-        lines.append(f"| {k} | " + " | ".join(f"{v[i - 1]:.4g}" for i in (1, 10, 50, 100) if i <= len(v)) + " |")
+        lines.append(_kstep_row(k, v))
     lines += ["", "![Figure 2](fig2_kstep.png)", "", "![one rollout with particles](fig_rollout_sp.png)", "",
               "## Claims of the paper, checked on this plant", ""]
     for key, val in r["claims"].items():
