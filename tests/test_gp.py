@@ -155,3 +155,21 @@ def test_model_kinds_center_only_nonparametric_targets():
     from dfsb.physics import centers_targets
     assert centers_targets("np") and centers_targets("der")
     assert not any(centers_targets(k) for k in ("pi", "sp", "pi-der", "sp-der"))
+
+
+def test_physics_model_without_constant_warns_about_an_offset():
+    from dfsb.data import Trajectory, WindowSpec
+    from dfsb.model import DynamicsModel
+    t = np.arange(400) * 0.01
+    q = np.sin(t * 3.0)
+    f = 2.0 * np.gradient(np.gradient(q, 0.01), 0.01) + 40.0        # force with a large offset
+    tr = Trajectory(t=t, columns={"q": q, "f": f})
+    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
+    bare = PhysicalModel.from_toml('target = "f"\n[[term]]\nfactors = [{var = "q", order = 2}]\n')
+    with pytest.warns(UserWarning, match="no constant term"):
+        DynamicsModel.create("pi", spec, 0.01, physics=bare).fit([tr], max_iter=5)
+    offset = PhysicalModel.from_toml(bare.text + "[[term]]\nfactors = []\n")
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        DynamicsModel.create("pi", spec, 0.01, physics=offset).fit([tr], max_iter=5)

@@ -244,6 +244,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import torch
     torch.set_num_threads(args.threads)
+    if not args.debug:   # warnings as one line each, like errors
+        import warnings
+        warnings.showwarning = lambda message, *_a, **_k: print(f"dfsb: warning: {message}",
+                                                                file=sys.stderr)
     try:
         return COMMANDS[args.command](args)
     except DfsbError as exc:

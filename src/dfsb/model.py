@@ -11,6 +11,7 @@ import json
 import math
 import os
 import tempfile
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -26,6 +27,8 @@ from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targ
 
 FORMAT = "dfsb-model"
 FORMAT_VERSION = 1
+# |mean| / spread of the training targets above which a physics model without a constant warns
+OFFSET_WARNING = 0.5
 
 
 @dataclass
@@ -131,10 +134,22 @@ class DynamicsModel:
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
             progress: Callable[[int, float], None] | None = None) -> TrainReport:
         w = self.windows(trajs, max_points=max_points)
+        self._check_offset(w.y)
         torch.manual_seed(seed)
         self.report = self.gp.fit(self.prepare(w.X), w.y, max_iter=max_iter, restarts=restarts,
                                   seed=seed, progress=progress)
         return self.report
+
+    def _check_offset(self, y: np.ndarray) -> None:
+        """Warn when a physics model without a constant term meets targets with a clear offset:
+        its targets are not centred (docs/decisions.md), so the offset must be a [[term]]."""
+        if self.gp.center or self.physics is None or any(not t.factors for t in self.physics.terms):
+            return
+        mean, spread = float(np.mean(y)), float(np.std(y))
+        if abs(mean) > OFFSET_WARNING * spread:
+            warnings.warn(f"the training targets have mean {mean:.4g}, {abs(mean) / spread:.2g} times "
+                          f"their spread, and the physical model has no constant term: add an empty "
+                          f"[[term]] (factors = []) if the offset is real", stacklevel=3)
 
     def predict(self, X, *, with_var: bool = True):
         """Mean and latent variance of y at windows X (numpy in, torch out)."""
