@@ -196,14 +196,19 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
         for name, tr in tests.items():
             starts = default_starts(tr, models["sp"], settings.horizon, settings.starts)
             starts = starts[starts >= max(history_needed(m, {"alpha": arx}) for m in models.values())]
-            res[name] = {kind: rollout(m, tr, settings.horizon, starts=starts,
-                                       predictors={"alpha": arx}, particles=settings.particles,
-                                       seed=seed)
-                         for kind, m in models.items()}
-            # the same starts with alpha from the file: the theta model's own error, without ARX's
-            known[name] = {kind: kstep_rmse(rollout(m, tr, settings.horizon, starts=starts,
-                                                    known=("alpha",)).errors)
-                           for kind, m in models.items()}
+            res[name], known[name] = {}, {}
+            for kind, m in models.items():
+                t0 = time.perf_counter()
+                res[name][kind] = rollout(m, tr, settings.horizon, starts=starts,
+                                          predictors={"alpha": arx}, particles=settings.particles,
+                                          seed=seed)
+                # the same starts with alpha from the file: the theta model's own error, without ARX's
+                known[name][kind] = kstep_rmse(rollout(m, tr, settings.horizon, starts=starts,
+                                                       known=("alpha",)).errors)
+                if not quiet:
+                    print(f"    {name} {kind}: {len(starts)} starts x {1 + settings.particles} rollouts, "
+                          f"RMSE^{settings.horizon} {kstep_rmse(res[name][kind].errors)[-1]:.3f} rad "
+                          f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
         return res, known
     rolls, known = st.run("100-step open-loop rollouts", rollouts)
 
