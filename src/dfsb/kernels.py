@@ -446,7 +446,25 @@ class _LinearGroupTerm(GramTerm):
             t.finish()
 
 
-class _SumTerm(GramTerm):
+class _CompositeTerm(GramTerm):
+    """A term of parts (`self.terms`): their blocks reduced by `op` (a new tensor: each part keeps
+    its own block for block_grad, so nothing is accumulated into one), `finish` passed on."""
+
+    terms: list
+
+    def _reduce(self, I, J, op):
+        Ks = [t.block(I, J) for t in self.terms]
+        K = op(Ks[0], Ks[1]) if len(Ks) > 1 else Ks[0].clone()
+        for Kj in Ks[2:]:
+            op(K, Kj, out=K)
+        return K
+
+    def finish(self):
+        for t in self.terms:
+            t.finish()
+
+
+class _SumTerm(_CompositeTerm):
     """K = sum_i K_i; every part receives the same weight M. Degree-1 Poly parts are grouped."""
 
     def __init__(self, kernel: Sum, X):
@@ -459,23 +477,14 @@ class _SumTerm(GramTerm):
             self.terms += linear
 
     def block(self, I, J):
-        # a new tensor: a part keeps its own block (for block_grad), so never add into that one
-        Ks = [t.block(I, J) for t in self.terms]
-        K = Ks[0] + Ks[1] if len(Ks) > 1 else Ks[0].clone()
-        for Kj in Ks[2:]:
-            K += Kj
-        return K
+        return self._reduce(I, J, torch.add)
 
     def block_grad(self, I, J, M):
         for t in self.terms:
             t.block_grad(I, J, M)
 
-    def finish(self):
-        for t in self.terms:
-            t.finish()
 
-
-class _ProductTerm(GramTerm):
+class _ProductTerm(_CompositeTerm):
     """K = prod_i K_i; part i receives the weight M * prod_{j != i} K_j (product rule)."""
 
     def __init__(self, kernel: Product, X):
@@ -483,11 +492,7 @@ class _ProductTerm(GramTerm):
         self.trainable = [_trainable(k) for k in kernel.parts]
 
     def block(self, I, J):
-        Ks = [t.block(I, J) for t in self.terms]
-        K = Ks[0] * Ks[1] if len(Ks) > 1 else Ks[0].clone()
-        for Kj in Ks[2:]:
-            K *= Kj
-        return K
+        return self._reduce(I, J, torch.mul)
 
     def block_grad(self, I, J, M):
         Ks = [t.block(I, J) for t in self.terms]     # each part caches its block for block_grad
@@ -498,10 +503,6 @@ class _ProductTerm(GramTerm):
                     if j != i:
                         Mi = Mi * Kj
                 t.block_grad(I, J, Mi)
-
-    def finish(self):
-        for t in self.terms:
-            t.finish()
 
 
 class _ConstantTerm(GramTerm):
