@@ -299,19 +299,21 @@ def claims(table: dict, kstep_trw: dict) -> dict:
     """The study's claims (issue 4), each true or false, with the numbers behind it."""
     s, t = table["D_sin"], table["D_trw"]
     r100 = {k: float(v[-1]) for k, v in kstep_trw.items()}
+
+    def sp_over_best_other(scores: dict) -> float:
+        """SP over the best of the other main models (< 1: SP ahead, <= 1: SP lowest)."""
+        return float(scores["sp"] / min(scores[k] for k in MAIN_KINDS if k in scores and k != "sp"))
+
+    ratio = {"D_sin": sp_over_best_other(s), "D_trw": sp_over_best_other(t),
+             "rmse_100": sp_over_best_other(r100)}
     return {
-        "sp_lowest_nrmse_D_sin": bool(s["sp"] <= min(s[k] for k in MAIN_KINDS)),
-        "sp_lowest_nrmse_D_trw": bool(t["sp"] <= min(t[k] for k in MAIN_KINDS)),
+        "sp_lowest_nrmse_D_sin": bool(ratio["D_sin"] <= 1.0),
+        "sp_lowest_nrmse_D_trw": bool(ratio["D_trw"] <= 1.0),
         "sp_trw_within_30pct_of_sin": bool(t["sp"] <= 1.3 * s["sp"]),
         "der_30pct_worse_than_sp_on_D_trw": bool(t["der"] >= 1.3 * t["sp"]),
-        "sp_lowest_rmse_at_100_steps": bool(r100["sp"] <= min(r100[k] for k in MAIN_KINDS if k in r100)),
+        "sp_lowest_rmse_at_100_steps": bool(ratio["rmse_100"] <= 1.0),
         "rmse_100": r100,
-        # how close each comparison is: SP over the best of the other three (< 1: SP ahead)
-        "sp_over_best_other": {
-            "D_sin": float(s["sp"] / min(s[k] for k in MAIN_KINDS if k != "sp")),
-            "D_trw": float(t["sp"] / min(t[k] for k in MAIN_KINDS if k != "sp")),
-            "rmse_100": float(r100["sp"] / min(r100[k] for k in MAIN_KINDS if k in r100 and k != "sp")),
-        },
+        "sp_over_best_other": ratio,   # how close each comparison is
     }
 
 
