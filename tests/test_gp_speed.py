@@ -112,6 +112,30 @@ def test_fast_gradient_on_emps_physics_with_constant_and_sign(small_blocks):
     assert_same(*both_gradients(gp))
 
 
+SUMS = PhysicalModel.from_toml("""
+target = "theta"
+[[term]]
+factors = [{var = ["alpha", "theta"], fn = "cos"}]
+[[term]]
+factors = [{var = ["alpha", "theta"], coef = [1, -2], order = 2}, {var = "theta", fn = "sin"}]
+[[term]]
+factors = [{var = ["theta", "alpha"], coef = [-1, 1], order = 1, fn = "sign", power = 2}]
+""")
+
+
+@pytest.mark.parametrize("kind", ["pi", "sp", "pi-der", "sp-der"])
+def test_fast_gradient_on_sums_of_positions(kind, small_blocks):
+    """Factors of sum_i c_i q_i (LinearCombination, and phi's summed derivatives)."""
+    lags = lags_needed(kind, 6)
+    X, y, layout = furuta_windows(110, lags, seed=5)
+    k = build_kernel(kind, layout, ["alpha", "theta"], ["u"], 0.01, physics=SUMS, lags=6)
+    gp = ExactGP(k)
+    gp.set_data(X, y)
+    k.init_from_data(gp.X)
+    perturb(gp, seed=6)
+    assert_same(*both_gradients(gp))
+
+
 class Periodic(Kernel):
     """A kernel with no closed-form gram term: exercises the generic (autograd per block) route."""
 
@@ -154,9 +178,11 @@ def test_jitter_enters_value_and_gradient(small_blocks, monkeypatch):
     assert_same(*both_gradients(gp))
 
 
-def test_fast_gradient_matches_central_differences():
+@pytest.mark.parametrize("physics", ["furuta", "sums"])
+def test_fast_gradient_matches_central_differences(physics):
     X, y, layout = furuta_windows(60, 4)
-    k = build_kernel("sp", layout, ["alpha", "theta"], ["u"], 0.01, physics=FURUTA, lags=4)
+    k = build_kernel("sp", layout, ["alpha", "theta"], ["u"], 0.01,
+                     physics={"furuta": FURUTA, "sums": SUMS}[physics], lags=4)
     gp = ExactGP(k)
     gp.set_data(X, y)
     k.init_from_data(gp.X)

@@ -163,7 +163,7 @@ def test_physics_errors_name_the_term():
     with pytest.raises(ModelError, match="order must be"):
         PhysicalModel.from_toml('target = "theta"\n[[term]]\nfactors = [{var = "theta", order = 3}]')
     pm = PhysicalModel.from_toml('target = "theta"\n[[term]]\nfactors = [{var = "beta"}]')
-    with pytest.raises(ModelError, match="term 1 .*'beta'"):
+    with pytest.raises(ModelError, match=r"unknown variables \['beta'\] \(term 1"):
         derivative_free_kernel(pm, LAYOUT, 0.01)
     with pytest.raises(ModelError, match="not valid TOML"):
         PhysicalModel.from_toml("target = ")

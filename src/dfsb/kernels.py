@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from .errors import ModelError
-from .features import FeatureMap
+from .features import FeatureMap, FixedR
 
 TRANSFORMS = {
     "sin": torch.sin,
@@ -116,6 +116,28 @@ class Concat(InputMap):
 
     def forward(self, X):
         return torch.cat([p(X) for p in self.parts], dim=1)
+
+
+class LinearCombination(Projected):
+    """The history of s = sum_i c_i q_i: sum_i c_i [q_i,k, ..., q_i,k-M] (blocks of one length).
+
+    A fixed R = [c_1 I, c_2 I, ...] on the blocks side by side, so it composes with differences
+    and transforms like a block, and CompiledMean compiles it as a linear map.
+    """
+
+    def __init__(self, names, coef, layout: dict[str, slice]):
+        blocks = [Block(n, layout) for n in names]
+        widths = {b.out_dim for b in blocks}
+        if len(widths) > 1:
+            raise ModelError("a sum of variables needs histories of one length ("
+                             + ", ".join(f"{b.name} has {b.out_dim}" for b in blocks)
+                             + " samples; --lags and --input-lags set them)")
+        if len(coef) != len(blocks):
+            raise ModelError(f"a sum of {len(blocks)} variables needs {len(blocks)} coefficients")
+        L = blocks[0].out_dim
+        R = torch.cat([float(c) * torch.eye(L, dtype=torch.float64) for c in coef], 1)
+        super().__init__(Concat(blocks), FixedR(R))
+        self.names, self.coef = tuple(names), tuple(int(c) for c in coef)
 
 
 # ----------------------------------------------------------------------------- gram terms

@@ -75,16 +75,23 @@ def wrap_periodic(X: torch.Tensor, layout: dict[str, slice], periodic: Sequence[
     return X
 
 
+def _brief(exc: Exception, limit: int = 300) -> str:
+    """An exception as one line: its type and message, whitespace collapsed, cut at `limit`."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 class DynamicsModel:
     """A GP model of y_k (forward: target_{k+1} - target_k; inverse: target_k) on history windows."""
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, physics_source: str = "physical model"):
+        """physics_source: the name the physical model's errors carry (its file, when known)."""
         self.config = config
         cfg = config
         for name in cfg.periodic:
             if name not in cfg.spec.positions:
                 raise ModelError(f"periodic column {name!r} is not one of the positions")
-        self.physics = (PhysicalModel.from_toml(cfg.physics_text, "physical model")
+        self.physics = (PhysicalModel.from_toml(cfg.physics_text, physics_source)
                         if cfg.physics_text else None)
         self.spec = replace(cfg.spec, lags=lags_needed(cfg.kind, cfg.spec.lags, cfg.der_pole))
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
@@ -97,7 +104,8 @@ class DynamicsModel:
     def create(cls, kind: str, spec: WindowSpec, dt: float, *, physics: PhysicalModel | None = None,
                **options) -> "DynamicsModel":
         return cls(ModelConfig(kind=kind, spec=spec, dt=dt,
-                               physics_text=physics.text if physics else None, **options))
+                               physics_text=physics.text if physics else None, **options),
+                   physics_source=physics.source if physics else "physical model")
 
     @property
     def layout(self) -> dict[str, slice]:
@@ -191,16 +199,31 @@ class DynamicsModel:
             raise ModelError(f"{path}: model format {payload.get('format_version')} was written by "
                              f"dfsb {payload.get('dfsb_version')}; this dfsb {__version__} reads "
                              f"format {FORMAT_VERSION} only: refit the model")
+        written = f"written by dfsb {payload.get('dfsb_version')}, read by dfsb {__version__}"
         try:
-            model = cls(ModelConfig.from_json(json.loads(payload["description"])))
+            config = ModelConfig.from_json(json.loads(payload["description"]))
             state = payload["state"]
-            model.gp.X = state["X"]
-            model.gp.y = state["y"]
-            model.gp.load_state_dict(state)
+            X, y = state["X"], state["y"]
             report = json.loads(payload.get("report") or "null")
-            model.report = TrainReport(**report) if report else None
-        except ModelError:
-            raise
+            report = TrainReport(**report) if report else None
         except Exception as exc:
-            raise ModelError(f"{path}: the model file is damaged ({type(exc).__name__}: {exc})") from None
+            raise ModelError(f"{path}: its description or training data cannot be read ({written}: "
+                             f"{_brief(exc)}); the file is damaged or from an incompatible "
+                             f"dfsb") from None
+        try:   # the file reads; what fails now is rebuilding its kernel from the description
+            model = cls(config)
+        except ModelError as exc:
+            raise ModelError(f"{path}: cannot rebuild the {config.kind} model it describes "
+                             f"({written}): {exc}") from None
+        except Exception as exc:
+            raise ModelError(f"{path}: cannot rebuild the {config.kind} model it describes "
+                             f"({written}): {_brief(exc)}") from None
+        try:
+            model.gp.X, model.gp.y = X, y
+            model.gp.load_state_dict(state)
+        except Exception as exc:
+            raise ModelError(f"{path}: its stored hyperparameters do not fit the {config.kind} "
+                             f"kernel that this dfsb builds from its description ({written}: "
+                             f"{_brief(exc)}); refit the model") from None
+        model.report = report
         return model

@@ -18,6 +18,7 @@ product of factors `{var, order, power, fn, scale}` (see DESIGN.md). From one fi
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ from .errors import ModelError
 from .features import (FixedR, filtered_derivative_rows, fir_lags_for, increments_matrix,
                        make_feature_map)
 from .kernels import (RBF, TRANSFORMS, Block, Concat, Constant, Difference, InputMap, Kernel,
-                      Poly, Product, Projected, Sum, Transform)
+                      LinearCombination, Poly, Product, Projected, Sum, Transform)
 
 MODEL_KINDS = ("der", "np", "pi", "sp", "pi-der", "sp-der")
 DEFAULT_DER_POLE = 0.6
@@ -36,16 +37,51 @@ DEFAULT_DER_POLE = 0.6
 
 @dataclass(frozen=True)
 class Factor:
-    var: str
+    """One factor of a term: g(scale * s)^power, s = the order-th derivative of sum_i coef_i var_i.
+
+    `var` is a tuple of positions (one name for a plain factor, several for a sum such as
+    q2 + q3); `coef` their integer coefficients (all 1 unless given). A plain name is accepted.
+    """
+
+    var: tuple[str, ...]
     order: int = 0
     power: int = 1
     fn: str | None = None
     scale: float = 1.0
+    coef: tuple[int, ...] | None = None
+
+    def __post_init__(self):
+        var = (self.var,) if isinstance(self.var, str) else tuple(self.var)
+        coef = (1,) * len(var) if self.coef is None else tuple(int(c) for c in self.coef)
+        object.__setattr__(self, "var", var)
+        object.__setattr__(self, "coef", coef)
+
+    @property
+    def is_sum(self) -> bool:
+        return self.coef != (1,)
 
     def describe(self) -> str:
-        q = self.var + "'" * self.order
-        s = q if self.fn is None else f"{self.fn}({self.scale:g}*{q})"
+        """'q1', "q1''", "(q1 - q2)'", 'cos(q2 + q3)', 'sin(2*(q1 + q2))^2', '(q1 + q2)', ..."""
+        s, sum_ = _linear_text(self.var, self.coef), self.is_sum
+
+        def atom(text):
+            return f"({text})" if sum_ else text
+        if self.order:
+            s, sum_ = atom(s) + "'" * self.order, False
+        if self.fn is not None:
+            s, sum_ = f"{self.fn}({s if self.scale == 1 else f'{self.scale:g}*' + atom(s)})", False
+        s = atom(s)
         return s if self.power == 1 else f"{s}^{self.power}"
+
+
+def _linear_text(names, coef) -> str:
+    """'q2', 'q2 + q3', 'q1 - 2*q2', '2*q1' for sum_i coef_i name_i."""
+    parts = []
+    for i, (n, c) in enumerate(zip(names, coef)):
+        mag = "" if abs(c) == 1 else f"{abs(c)}*"
+        sign = ("-" if c < 0 else "") if i == 0 else (" - " if c < 0 else " + ")
+        parts.append(f"{sign}{mag}{n}")
+    return "".join(parts)
 
 
 @dataclass(frozen=True)
@@ -93,15 +129,66 @@ class PhysicalModel:
         return cls.from_toml(text, str(p))
 
     def variables(self) -> set[str]:
-        return {f.var for t in self.terms for f in t.factors}
+        return {v for t in self.terms for f in t.factors for v in f.var}
 
     def check_variables(self, layout: dict[str, slice]) -> None:
+        """ModelError naming every variable the terms use that the windows do not hold."""
+        unknown, where = [], []
         for i, term in enumerate(self.terms, 1):
-            for f in term.factors:
-                if f.var not in layout:
-                    raise ModelError(
-                        f"{self.source}: term {i} ({term.describe()}) uses {f.var!r}, which is not "
-                        f"among the model's positions/inputs ({', '.join(layout)})")
+            missing = [v for f in term.factors for v in f.var if v not in layout]
+            if missing:
+                where.append(f"term {i}: {term.describe()}")
+                unknown += [v for v in missing if v not in unknown]
+        if unknown:
+            raise ModelError(
+                f"{self.source}: unknown variables {unknown} ({'; '.join(where)}); the model's "
+                f"positions/inputs are {', '.join(layout)}")
+
+
+FACTOR_KEYS = ("var", "coef", "order", "power", "fn", "scale")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _parse_factor(f, where: str) -> Factor:
+    """One factor table: `var` a name or a list of names (their sum), `coef` integers for a
+    signed sum, `order` 0-2, `power` >= 1, `fn` a known transform, `scale` a number."""
+    if not isinstance(f, dict) or "var" not in f:
+        raise ModelError(f"{where}: each factor is a table with at least `var`")
+    extra = set(f) - set(FACTOR_KEYS)
+    if extra:
+        raise ModelError(f"{where}: unknown factor keys {sorted(extra)}; known: {', '.join(FACTOR_KEYS)}")
+    var = f["var"]
+    names = [var] if isinstance(var, str) else var
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise ModelError(f"{where}: var must be a position name or a non-empty list of names "
+                         f"(got {var!r})")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ModelError(f"{where}: var lists {twice} more than once (use coef for multiples)")
+    coef = f.get("coef")
+    if coef is not None:
+        if not isinstance(coef, list) or len(coef) != len(names):
+            raise ModelError(f"{where}: coef must be a list of {len(names)} integer(s), one per "
+                             f"name in var (got {coef!r})")
+        if not all(_is_int(c) and c != 0 for c in coef):
+            raise ModelError(f"{where}: coef entries must be non-zero integers (got {coef!r})")
+    order, power = f.get("order", 0), f.get("power", 1)
+    if not _is_int(order) or order not in (0, 1, 2):
+        raise ModelError(f"{where}: order must be 0, 1 or 2 (got {order!r})")
+    if not _is_int(power) or power < 1:
+        raise ModelError(f"{where}: power must be a positive integer (got {power!r})")
+    fn = f.get("fn")
+    if fn is not None and fn not in TRANSFORMS:
+        raise ModelError(f"{where}: unknown fn {fn!r}; known: {', '.join(TRANSFORMS)}")
+    scale = f.get("scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
+        raise ModelError(f"{where}: scale must be a finite number (got {scale!r})")
+    if "scale" in f and fn is None:
+        raise ModelError(f"{where}: scale is the frequency of a transform: it needs fn")
+    return Factor(tuple(names), order, power, fn, float(scale), tuple(coef) if coef else None)
 
 
 def _parse_term(raw, index: int, source: str) -> Term:
@@ -111,32 +198,22 @@ def _parse_term(raw, index: int, source: str) -> Term:
     factors = raw.get("factors", [])
     if not isinstance(factors, list):
         raise ModelError(f"{where}: `factors` must be a list of tables")
-    out = []
-    for f in factors:
-        if not isinstance(f, dict) or "var" not in f:
-            raise ModelError(f"{where}: each factor is a table with at least `var`")
-        extra = set(f) - {"var", "order", "power", "fn", "scale"}
-        if extra:
-            raise ModelError(f"{where}: unknown factor keys {sorted(extra)}")
-        order, power = f.get("order", 0), f.get("power", 1)
-        if order not in (0, 1, 2):
-            raise ModelError(f"{where}: order must be 0, 1 or 2 (got {order!r})")
-        if not isinstance(power, int) or power < 1:
-            raise ModelError(f"{where}: power must be a positive integer (got {power!r})")
-        fn = f.get("fn")
-        if fn is not None and fn not in TRANSFORMS:
-            raise ModelError(f"{where}: unknown fn {fn!r}; known: {', '.join(TRANSFORMS)}")
-        scale = f.get("scale", 1.0)
-        if not isinstance(scale, (int, float)):
-            raise ModelError(f"{where}: scale must be a number")
-        out.append(Factor(str(f["var"]), order, power, fn, float(scale)))
-    return Term(tuple(out))
+    return Term(tuple(_parse_factor(f, where) for f in factors))
 
 
 # ----------------------------------------------------------------------------- derivative-free
+def _history(f: Factor, layout) -> InputMap:
+    """The history the factor reads: its variable's block, or for a sum sum_i c_i q_i the same
+    linear map of the blocks (the derivatives of a sum are the sums of the derivatives, so every
+    order below treats it like one position)."""
+    if not f.is_sum:
+        return Block(f.var[0], layout)
+    return LinearCombination(f.var, f.coef, layout)
+
+
 def _factor_input(f: Factor, layout, dt: float) -> InputMap:
     """Guidelines 2-3: the history of the factor's variable, transformed by its fn if any."""
-    h: InputMap = Block(f.var, layout)
+    h: InputMap = _history(f, layout)
     if f.fn is None:
         return Projected(h, FixedR(increments_matrix(h.out_dim - 1)))
     if f.order > 0:
@@ -144,23 +221,42 @@ def _factor_input(f: Factor, layout, dt: float) -> InputMap:
     return Transform(h, f.fn, f.scale)
 
 
+def _probe(layout) -> torch.Tensor:
+    """A fixed random window matrix (4, D) on which two input maps are compared."""
+    width = max(sl.stop for sl in layout.values())
+    return torch.randn(4, width, generator=torch.Generator().manual_seed(1234), dtype=torch.float64)
+
+
+def _term_signature(parts: list[Poly], probe: torch.Tensor) -> tuple:
+    """What a product of polynomial kernels is as a function: each factor's degree and its input
+    map's values on the probe windows, sorted (a product does not depend on its order). Two terms
+    with equal signatures build the same kernel whatever `_factor_input` reads; only bytes and
+    ints are compared, so every factor has one."""
+    with torch.no_grad():
+        return tuple(sorted((p.degree, tuple(p.inputs(probe).shape),
+                             p.inputs(probe).numpy().tobytes()) for p in parts))
+
+
 def derivative_free_kernel(model: PhysicalModel, layout, dt: float) -> Kernel:
     """k_PI on histories by the three guidelines of Section 2.1 (eq. 8, with DESIGN.md's erratum)."""
     model.check_variables(layout)
-    terms, seen = [], set()
-    for term in model.terms:
-        # Terms that map to the same kernel (e.g. qd and qdd both become k_poly^1(q_{k-})) span
-        # the same functions: keep one, as a sum of identical-form kernels only adds redundancy.
-        signature = tuple(sorted((f.var, f.power, f.fn, f.scale if f.fn else None,
-                                  f.order if f.fn else None) for f in term.factors))
+    terms, seen, probe = [], set(), _probe(layout)
+    for i, term in enumerate(model.terms, 1):
+        try:
+            parts = [Poly(_factor_input(f, layout, dt), degree=f.power) for f in term.factors]
+        except ModelError as exc:
+            raise ModelError(f"{model.source}: term {i} ({term.describe()}): {exc}") from None
+        # Terms that map to the same kernel (e.g. qd and qdd both become k_poly^1 of the
+        # history's increments) span the same functions: keep one, as a sum of identical
+        # kernels only adds redundancy.
+        signature = _term_signature(parts, probe)
         if signature in seen:
             continue
         seen.add(signature)
-        if not term.factors:
+        if not parts:
             terms.append(Constant())
-            continue
-        parts = [Poly(_factor_input(f, layout, dt), degree=f.power) for f in term.factors]
-        terms.append(parts[0] if len(parts) == 1 else Product(*parts))
+        else:
+            terms.append(parts[0] if len(parts) == 1 else Product(*parts))
     return terms[0] if len(terms) == 1 else Sum(*terms)
 
 
@@ -175,6 +271,15 @@ class PhiFeatures(InputMap):
         self.blocks = torch.nn.ModuleDict({v: Block(v, layout) for v in sorted(model.variables())})
         self.register_buffer("D", filtered_derivative_rows(lags, dt, pole, pole))
         self.out_dim = len(model.terms)
+        for i, term in enumerate(model.terms, 1):
+            for f in term.factors:
+                short = [v for v in f.var if f.order > 0 and self.blocks[v].out_dim < lags + 1]
+                if short:
+                    raise ModelError(f"{model.source}: term {i} ({term.describe()}): "
+                                     f"{f.describe()} needs the filtered derivatives of "
+                                     f"{short[0]!r}, whose windows hold "
+                                     f"{self.blocks[short[0]].out_dim} sample(s) of the "
+                                     f"{lags + 1} they need")
 
     def _derivatives(self, h):
         """[q, qd, qdd] of a history block; an input block without history gives [u_k]."""
@@ -187,10 +292,8 @@ class PhiFeatures(InputMap):
         for term in self.model.terms:
             val = torch.ones(X.shape[0], dtype=X.dtype)
             for f in term.factors:
-                if f.order >= derivs[f.var].shape[1]:
-                    raise ModelError(f"{self.model.source}: {f.describe()} needs a history of "
-                                     f"{f.var!r}, but it is an input without lags")
-                x = derivs[f.var][:, f.order]
+                # the derivatives of sum_i c_i q_i are sum_i c_i of theirs (linear filters)
+                x = sum(c * derivs[v][:, f.order] for v, c in zip(f.var, f.coef))
                 if f.fn is not None:
                     x = TRANSFORMS[f.fn](f.scale * x)
                 val = val * x ** f.power
