@@ -105,7 +105,8 @@ def test_cli_evaluate_online(files, capsys):
     assert code == 0, out.err
     result = json.loads(out.out)
     assert ONLINE_KEYS <= set(result)
-    assert result["n"] == 400 - 10                               # lags 10, inverse windows
+    # inverse windows scored from step 13, as der's 14-lag filters need, whatever the kind
+    assert result["n"] == 400 - 1 - 13
     assert math.isfinite(result["online_nrmse"]) and math.isfinite(result["online_rmse"])
     assert result["online_budget"] == 200 and result["online_retrains"] == 2
     assert result["online_update_us"] > 0
@@ -129,7 +130,7 @@ def test_cli_fit_on_emps_slice(files, capsys, tmp_path):
     assert code == 0, capsys.readouterr().err
     code = main(["evaluate", "--model", str(model), "--data", str(files / "valid.npz"), "--json"])
     result = json.loads(capsys.readouterr().out)
-    assert code == 0 and result["n"] == 390 and result["nrmse"] < 1.0
+    assert code == 0 and result["n"] == 386 and result["nrmse"] < 1.0
 
 
 @pytest.mark.parametrize("variant", ["emps_no_coulomb.toml", "emps_tanh.toml"])

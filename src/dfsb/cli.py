@@ -200,6 +200,10 @@ def cmd_evaluate(args) -> int:
         print(json.dumps(result))
     else:
         print(f"n = {result['n']}  nRMSE = {result['nrmse']:.4f}  RMSE = {result['rmse']:.4g}")
+        ref = result["reference"]
+        print(f"NLPD = {result['nlpd']:.4g}  2-sigma coverage = {result['coverage_2sigma']:.3f}  "
+              f"reference ({ref['kind']}) nRMSE = "
+              + ("n/a" if ref["nrmse"] is None else f"{ref['nrmse']:.4f}"))
         if "online_nrmse" in result:
             print(f"online ({result['online_policy']}, budget {result['online_budget']}, "
                   f"{result['online_retrains']} retrainings): nRMSE = "

@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
 from .data import Trajectory, load_trajectory
-from .metrics import kstep_rmse, nrmse, rmse
+from .errors import DataError
+from .metrics import coverage, kstep_rmse, nlpd, nrmse, rmse
 from .model import DynamicsModel
+from .physics import lags_needed
 from .rollout import rollout
 
 DEFAULT_RETRAIN_ITER = 30
@@ -50,14 +53,16 @@ class OnlineResult:
     retrain_s: float = 0.0
     noise_var: float = 0.0
 
-    def summary(self) -> dict:
-        """The JSON keys of `dfsb evaluate --online` (nRMSE/RMSE of both, costs in microseconds)."""
+    def summary(self, first_step: int = 0) -> dict:
+        """The JSON keys of `dfsb evaluate --online` (nRMSE/RMSE of both on the windows at steps
+        >= first_step, costs in microseconds over every window)."""
         n = len(self.y)
+        s = self.step >= first_step
         return {
-            "nrmse": nrmse(self.fixed_mean, self.y), "rmse": rmse(self.fixed_mean, self.y),
-            "n": int(n),
-            "online_nrmse": nrmse(self.online_mean, self.y),
-            "online_rmse": rmse(self.online_mean, self.y),
+            "nrmse": nrmse(self.fixed_mean[s], self.y[s]), "rmse": rmse(self.fixed_mean[s], self.y[s]),
+            "n": int(s.sum()),
+            "online_nrmse": nrmse(self.online_mean[s], self.y[s]),
+            "online_rmse": rmse(self.online_mean[s], self.y[s]),
             "online_update_us": float(self.update_s.mean() * 1e6) if n else 0.0,
             "online_step_us": float((self.update_s.sum() + self.retrain_s) / max(n, 1) * 1e6),
             "online_budget": int(self.budget), "online_policy": self.policy,
@@ -155,27 +160,74 @@ def _online_predictions(model, traj, budget, policy, retrain_every, retrain_iter
         retrain_s=timer[0], noise_var=float(ogp.noise_var + ogp.jitter) * ogp.y_scale ** 2)
 
 
+def scoring_first_step(model: DynamicsModel) -> int:
+    """First step k scored in a file: that of the longest windows any kind with this model's
+    --lags and --der-pole reads (der's filters: `lags_needed("der", ...)`), so np, pi and sp are
+    scored on the same windows as der, and `n` does not depend on the kind."""
+    cfg = model.config
+    longest = replace(cfg.spec, lags=lags_needed("der", cfg.spec.lags, cfg.der_pole))
+    return longest.first_step
+
+
+def reference_prediction(model: DynamicsModel, traj: Trajectory, steps: np.ndarray):
+    """The trivial predictor of DESIGN.md on windows at `steps`: (kind, prediction or None).
+
+    forward: constant velocity, y_k = target_{k+1} - target_k guessed as target_k - target_{k-1};
+    inverse: the training targets' mean (None for a model file that holds neither)."""
+    if model.spec.task == "forward":
+        target = traj.column(model.spec.target)
+        return "constant_velocity", target[steps] - target[steps - 1]
+    mean = model.training_target_mean()
+    return "training_mean", None if mean is None else np.full(len(steps), mean)
+
+
+def one_step_scores(model: DynamicsModel, traj: Trajectory) -> dict:
+    """nRMSE, RMSE, NLPD and 2-sigma coverage of the one-step predictive distribution
+    N(mean, latent var + noise var), and the reference's nRMSE, on the scored windows of `traj`
+    (steps >= `scoring_first_step`). Warns when the model is worse than the reference."""
+    w = model.windows([traj], max_points=None)
+    keep = w.origin[:, 1] >= scoring_first_step(model)
+    if not keep.any():
+        raise DataError(f"{traj.source}: no window to score: the file has {len(traj)} samples, "
+                        f"scoring starts at step {scoring_first_step(model)}")
+    X, y, steps = w.X[keep], w.y[keep], w.origin[keep, 1]
+    mean, latent = model.predict(X)
+    mean = mean.numpy()
+    var = latent.numpy() + model.gp.noise_var * float(model.gp.y_scale) ** 2
+    out = {"nrmse": nrmse(mean, y), "rmse": rmse(mean, y), "n": int(len(y)),
+           "nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y)}
+    kind, ref = reference_prediction(model, traj, steps)
+    out["reference"] = {"kind": kind, "nrmse": None if ref is None else nrmse(ref, y)}
+    if ref is None:
+        warnings.warn("the model file holds no training targets: no training-mean reference")
+    elif out["nrmse"] > out["reference"]["nrmse"]:
+        warnings.warn(f"{traj.source}: the model's nRMSE {out['nrmse']:.4g} is worse than the "
+                      f"{kind.replace('_', '-')} reference's {out['reference']['nrmse']:.4g}",
+                      stacklevel=2)
+    return out
+
+
 def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Sequence[str] = (),
                   starts: int = 50, seed: int = 0, online: bool = False,
                   budget: int | None = None, policy: str = "window",
                   retrain_every: int | None = None,
                   retrain_iter: int = DEFAULT_RETRAIN_ITER) -> dict:
-    """{"nrmse", "rmse", "n"} of one-step predictions, plus "kstep_rmse" (K floats) with kstep,
-    plus with `online` the prequential "online_nrmse", "online_rmse" and the mean costs per
-    sample "online_update_us" (predict + learn + budget), "online_step_us" (the same with
-    retraining amortised) and the options used (see `online_predictions`)."""
+    """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "reference"} of one-step predictions on
+    the scored windows (`one_step_scores`: the same windows for every kind), plus "kstep_rmse"
+    (K floats) with kstep, plus with `online` the prequential "online_nrmse", "online_rmse" (on
+    the same windows; every window is learned) and the mean costs per sample
+    "online_update_us" (predict + learn + budget), "online_step_us" (the same with retraining
+    amortised) and the options used (see `online_predictions`)."""
     model = DynamicsModel.load(model_path)
     spec = model.spec
     needed = (*spec.positions, *spec.inputs, spec.target)
     traj = load_trajectory(data_path, required=needed)
+    out = one_step_scores(model, traj)
     if online:
-        out = online_predictions(model, traj, budget=budget, policy=policy,
-                                 retrain_every=retrain_every, retrain_iter=retrain_iter).summary()
-    else:
-        w = model.windows([traj], max_points=None)
-        mean, _ = model.predict(w.X, with_var=False)
-        pred = mean.numpy()
-        out = {"nrmse": nrmse(pred, w.y), "rmse": rmse(pred, w.y), "n": int(len(w.y))}
+        res = online_predictions(model, traj, budget=budget, policy=policy,
+                                 retrain_every=retrain_every, retrain_iter=retrain_iter)
+        summary = res.summary(first_step=scoring_first_step(model))
+        out.update({k: v for k, v in summary.items() if k.startswith("online_")})
     if kstep:
         from .rollout import default_starts
         res = rollout(model, traj, kstep, starts=default_starts(traj, model, kstep, starts),

@@ -1,4 +1,5 @@
-"""Error measures of DESIGN.md: nRMSE of one-step predictions, RMSE^k of open-loop rollouts."""
+"""Error measures of DESIGN.md: nRMSE of one-step predictions, RMSE^k of open-loop rollouts, and
+the calibration of the predictive distribution (NLPD, 2-sigma coverage)."""
 
 from __future__ import annotations
 
@@ -40,3 +41,17 @@ def kstep_median_abs(errors: np.ndarray) -> np.ndarray:
 def diverged_fraction(errors: np.ndarray, threshold: float) -> float:
     """Share of rollouts whose error at the last step exceeds `threshold`."""
     return float(np.mean(np.abs(np.asarray(errors, float))[:, -1] > threshold))
+
+
+def nlpd(mean, var, truth) -> float:
+    """Mean negative log predictive density of the truth under N(mean, var), var the predictive
+    variance (latent + noise), in the target's units: mean of 1/2 log(2 pi var) + (y - mean)^2 / 2 var."""
+    mean, var, truth = (np.asarray(a, float) for a in (mean, var, truth))
+    var = np.maximum(var, np.finfo(float).tiny)
+    return float(np.mean(0.5 * np.log(2 * np.pi * var) + 0.5 * (truth - mean) ** 2 / var))
+
+
+def coverage(mean, var, truth, k: float = 2.0) -> float:
+    """Share of the truth within mean +- k predictive std (var: latent + noise variance)."""
+    mean, var, truth = (np.asarray(a, float) for a in (mean, var, truth))
+    return float(np.mean(np.abs(truth - mean) <= k * np.sqrt(np.maximum(var, 0.0))))

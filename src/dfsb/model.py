@@ -143,6 +143,7 @@ class DynamicsModel:
             progress: Callable[[int, float], None] | None = None) -> TrainReport:
         w = self.windows(trajs, max_points=max_points)
         self._check_offset(w.y)
+        self.config.extra["target_mean"] = float(np.mean(w.y))   # the inverse models' reference
         torch.manual_seed(seed)
         self.report = self.gp.fit(self.prepare(w.X), w.y, max_iter=max_iter, restarts=restarts,
                                   seed=seed, progress=progress)
@@ -158,6 +159,16 @@ class DynamicsModel:
             warnings.warn(f"the training targets have mean {mean:.4g}, {abs(mean) / spread:.2g} times "
                           f"their spread, and the physical model has no constant term: add an empty "
                           f"[[term]] (factors = []) if the offset is real", stacklevel=3)
+
+    def training_target_mean(self) -> float | None:
+        """Mean of the training targets: stored at fit; for files written before that, the mean
+        of the training windows the GP keeps (the same windows for an exact GP); None if none."""
+        if "target_mean" in self.config.extra:
+            return float(self.config.extra["target_mean"])
+        y = self.gp.y
+        if y.numel() == 0:
+            return None
+        return float(self.gp.y_mean + self.gp.y_scale * y.mean())
 
     def predict(self, X, *, with_var: bool = True):
         """Mean and latent variance of y at windows X (numpy in, torch out)."""
