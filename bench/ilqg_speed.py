@@ -21,7 +21,7 @@ search) and per full solve; ``--json`` adds one JSON object as the last line.
 
     .venv/bin/python bench/ilqg_speed.py [--json] [--horizon 150] [--centres 2000]
 
-``--model PATH`` benchmarks the swing-up of ``dfsb.swingup`` instead, on a trained model
+``--model PATH`` benchmarks the swing-up of ``dfsb.tasks.furuta`` instead, on a trained model
 (e.g. ``OUT/models/sp.pt`` of ``dfsb reproduce``, which stores the alpha ARX): the history
 state of the SP model + ARX, the swing-up costs, at ``--horizon`` (150 by default):
 one dynamics call (numpy compiled GP mean vs the model's torch ``mean_function``), the
@@ -43,7 +43,8 @@ import time
 import numpy as np
 import torch
 
-from dfsb.control import QuadraticCost, QuadraticTerminalCost, _backward_pass, ilqg
+from dfsb.control import QuadraticCost, QuadraticTerminalCost, ilqg
+from dfsb.control.ilqg import _backward_pass
 
 CH, LAGS = 3, 11
 N = CH * LAGS  # 33
@@ -214,13 +215,12 @@ def _best_ms(fn, repeat=5, number=1):
 
 
 def bench_model(path, Hh, max_iter, repeat, replans):
-    """The swing-up problem of dfsb.swingup on a trained SP model (see the module docstring)."""
-    from dfsb.control import dynamics_jacobians
+    """The swing-up problem of dfsb.tasks.furuta on a trained SP model (see the module docstring)."""
+    from dfsb.control import (PlanningDynamics, dynamics_jacobians, finite_difference_jacobians,
+                              trajectory_costs)
     from dfsb.model import DynamicsModel
     from dfsb.plant.params import FurutaParams
-    from dfsb.swingup import (PlanningDynamics, SwingupSettings, finite_difference_jacobians,
-                              initial_guesses, swingup_costs)
-    from dfsb.control import _trajectory_costs
+    from dfsb.tasks.furuta import SwingupSettings, initial_guesses, swingup_costs
 
     model = DynamicsModel.load(path)
     arx = model.arx_predictors().get("alpha")
@@ -233,7 +233,7 @@ def bench_model(path, Hh, max_iter, repeat, replans):
     rc, tc = swingup_costs(dyn, s, p.dt, p.rate_max, np.pi)
     G = initial_guesses(Hh, p.dt, p.u_max, p.rate_max, p.pendulum_period)
     XG = dyn.simulate(dyn.rest_state(), G)
-    g = int(np.argmin(_trajectory_costs(rc, tc, XG, G[:, :, None])))
+    g = int(np.argmin(trajectory_costs(rc, tc, XG, G[:, :, None])))
     U0 = G[g][:, None]
     X0 = XG[g]
     out = {"model": str(path), "training_points": int(model.gp.X.shape[0]), "state_dim": dyn.n,

@@ -16,7 +16,7 @@ import torch
 from dfsb.arx import ARXModel
 from dfsb.experiments import StudySettings, fit_model
 from dfsb.plant import standard_datasets
-from dfsb.swingup import swingup_on_plant
+from dfsb.tasks.furuta import swingup_on_plant
 
 
 def main(argv):

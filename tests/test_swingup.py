@@ -1,4 +1,4 @@
-"""The iLQG swing-up (dfsb.swingup) on a tiny SP model trained here on a few hundred windows.
+"""The iLQG swing-up (dfsb.tasks.furuta on dfsb.control) on a tiny SP model trained here on a few hundred windows.
 
 References are independent of the planner: ``dfsb.rollout.rollout`` for the planning
 dynamics, central finite differences and ``torch.func`` (``control.dynamics_jacobians``) for the
@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from dfsb.arx import ARXModel
-from dfsb.control import dynamics_jacobians, running_cost_derivatives
+from dfsb.control import (PenaltyCost, PlanningDynamics, dynamics_jacobians, finite_difference_jacobians,
+                          running_cost_derivatives, wrap_angle)
 from dfsb.data import Trajectory
 from dfsb.errors import DfsbError
 from dfsb.experiments import make_model
@@ -22,11 +23,8 @@ from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
 from dfsb.rollout import history_needed, rollout
 from dfsb.gp import CompiledMean
-from dfsb.swingup import (
-    PenaltyCost,
-    PlanningDynamics,
+from dfsb.tasks.furuta import (
     SwingupSettings,
-    finite_difference_jacobians,
     initial_guesses,
     plan_swingup,
     swingup_command,
@@ -34,7 +32,6 @@ from dfsb.swingup import (
     swingup_mpc,
     swingup_on_plant,
     with_trajectory_data,
-    wrap_angle,
 )
 
 P = FurutaParams()
@@ -212,3 +209,19 @@ def test_mpc_diagnostic_runs_and_replans(tiny):
     assert r["replans"] == 2  # at steps 10 and 20; step 30 leaves fewer than 15 steps
     assert r["theta"].shape == (46,)
     assert np.abs(r["u_sent"]).max() <= P.u_max + 1e-12
+
+
+@pytest.mark.parametrize("k", [0, 1, 3, 40])
+def test_state_from_history_is_the_newest_first_window(tiny, k):
+    """s_k = [theta_k..theta_{k-M}, alpha_k.., u_{k-1}..], rest before the start, set-points 0."""
+    model, arx, _ = tiny
+    dyn = PlanningDynamics(model, arx)
+    rng = np.random.default_rng(k)
+    theta, alpha, sent = rng.standard_normal(k + 1), rng.standard_normal(k + 1), rng.standard_normal(k)
+    x = dyn.state_from_history(theta, alpha, sent)
+    for name, h, lag0 in (("theta", theta, 0), ("alpha", alpha, 0), ("u_past", sent, 1)):
+        sl = dyn.slices[name]
+        for j in range(sl.stop - sl.start):
+            i = k - lag0 - j
+            want = (h[max(i, 0)] if name != "u_past" else (h[i] if i >= 0 else 0.0))
+            assert x[sl.start + j] == want

@@ -222,7 +222,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_swingup(args) -> int:
-    from .swingup import swingup_command
+    from .tasks.furuta import swingup_command
 
     swingup_command(args.model, args.out, seed=args.seed, quiet=args.quiet)
     return 0

@@ -50,7 +50,7 @@ class StudySettings:
     horizon: int = 100         # k-step rollouts
     starts: int = 40           # rollout starting points per test set
     particles: int = 20        # Monte-Carlo particles per start
-    swingup_iters: int | None = None   # iLQG iterations (None: dfsb.swingup's defaults)
+    swingup_iters: int | None = None   # iLQG iterations (None: dfsb.tasks.furuta's defaults)
     swingup_gif: bool = True
 
     @classmethod
@@ -266,7 +266,7 @@ def run_swingup(model, arx, out: Path, seed: int, quick: bool, quiet: bool,
                 study: StudySettings) -> dict:
     """Figure 5 and the swing-up keys; `success: false` with the reason if control is missing."""
     try:
-        from .swingup import swingup_on_plant
+        from .tasks.furuta import swingup_on_plant
     except ImportError as exc:
         from .figures import fig5_swingup
         fig5_swingup(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), -1, 1,
@@ -274,7 +274,7 @@ def run_swingup(model, arx, out: Path, seed: int, quick: bool, quiet: bool,
         return {"keys": {"success": False, "final_theta_error": float("nan"),
                          "predicted_vs_plant_rmse": float("nan")},
                 "detail": {"note": f"iLQG swing-up not available in this build ({exc})"}}
-    from .swingup import SwingupSettings
+    from .tasks.furuta import SwingupSettings
     options = (SwingupSettings(max_iter=study.swingup_iters, starts=1)
                if study.swingup_iters is not None else None)
     return swingup_on_plant(model, arx, out, seed=seed, quick=quick, quiet=quiet,

@@ -1,21 +1,8 @@
 """Open-loop iLQG swing-up of the Furuta pendulum on a learned model (Appendix 5.1, Figure 5).
 
-The learned SP model predicts Delta theta_{k+1} from the histories x_{k-} = [alpha_{k-}, theta_{k-}]
-(eq. 5); the ARX model stored with it predicts alpha_{k+1} from past alpha and set-points.  For
-planning, the state is exactly what those two models read, newest first:
-
-    s_k = [theta_k .. theta_{k-M},  alpha_k .. alpha_{k-Ma},  u_{k-1} .. u_{k-P}]
-
-and the control is the new wrist set-point u_k.  One step is
-
-    theta_{k+1} = theta_k + m(prepare(x_{k-}))      (GP posterior mean, periodic wrap as in training)
-    alpha_{k+1} = ARX(alpha_k.., u_k, u_{k-1}..)     (linear)
-    and every history shifts by one.
-
-Its Jacobian is a constant matrix (the shifts, the ARX row, theta_k -> theta_{k+1}) plus one
-dense row, the gradient of the GP mean, which one reverse pass gives for the whole horizon
-(``PlanningDynamics.jacobians``; the paper used numerical differentiation, kept here as
-``finite_difference_jacobians`` for comparison).  The cost (``swingup_costs``) asks for theta at
+The swing-up as settings and cost terms on the generic control package: the planning
+dynamics (``dfsb.control.PlanningDynamics``: the learned SP model of theta plus its alpha ARX
+model on histories) and the box-constrained iLQG (``dfsb.control.ilqg``).  The cost (``swingup_costs``) asks for theta at
 +pi or -pi with theta_H - theta_{H-1} = 0 at the horizon end, small set-points, set-point rates
 and accelerations, a stiff hinge above 95 % of the plant's rate limit, and a hinge on the wrist
 acceleration the ARX predicts beyond what the training data contain (else the plan lives off
@@ -41,20 +28,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .control import ILQGResult, QuadraticTerminalCost, ilqg
-from .errors import DfsbError
-from .gp import CompiledMean
+from ..control import (ILQGResult, PenaltyCost, PlanningDynamics, QuadraticTerminalCost, ilqg,
+                       trajectory_costs, wrap_angle)
+from ..errors import DfsbError
 
 __all__ = [
     "SPEED_TOL",
     "SUCCESS_WINDOW_S",
     "THETA_TOL",
-    "PlanningDynamics",
-    "PenaltyCost",
     "SwingupPlan",
     "SwingupSettings",
     "evaluate_on_plant",
-    "finite_difference_jacobians",
     "initial_guesses",
     "plan_swingup",
     "swingup_command",
@@ -65,230 +49,12 @@ __all__ = [
     "with_trajectory_data",
     "pendulum_energy",
     "training_acceleration",
-    "wrap_angle",
 ]
 
 THETA_TOL = 0.3          # rad, |theta - pi| (mod 2 pi) counted as upright (DESIGN.md)
 SPEED_TOL = 1.0          # rad/s, |theta_dot| counted as "small" (as dfsb.plant.swingup)
 SUCCESS_WINDOW_S = 0.25  # s, the part of the plan's end where success is looked for
 RMSE_STEPS = 100         # predicted-vs-plant RMSE over steps 1..100 (0.71 s, the paper's claim)
-
-
-def wrap_angle(a):
-    """a mapped into [-pi, pi)."""
-    return np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2.0 * np.pi) - np.pi
-
-
-
-
-# --------------------------------------------------------------------------- dynamics
-class PlanningDynamics:
-    """x_{k+1} = f(x_k, u_k) on the history state of a forward model plus its ARX model.
-
-    ``model``: a forward ``DynamicsModel`` whose positions are its target (theta, learned by
-    the GP) and the ARX model's output (alpha); inputs, if the model reads any, must be the
-    ARX input (the set-point, i.e. the control).  Batched torch float64, as ``ilqg`` wants.
-    ``fast``: the GP mean through ``CompiledMean`` (else ``gp.mean_function()``, the reference).
-    """
-
-    def __init__(self, model, arx, fast: bool = True):
-        spec = model.spec
-        if spec.task != "forward":
-            raise DfsbError("swing-up planning needs a forward model (Delta theta_{k+1})")
-        others = [p for p in spec.positions if p != spec.target]
-        if spec.target not in spec.positions or others != [arx.output]:
-            raise DfsbError(f"swing-up planning needs a model of positions ({spec.target!r}, "
-                            f"{arx.output!r}); this one reads {', '.join(spec.positions)}")
-        if any(name != arx.input for name in spec.inputs):
-            raise DfsbError(f"the model reads inputs {', '.join(spec.inputs)}; only the ARX input "
-                            f"{arx.input!r} (the set-point) can be planned")
-        self.model, self.arx = model, arx
-        self.target, self.other, self.input = spec.target, arx.output, arx.input
-        M = spec.lags
-        nq = M + 1
-        na = max(M + 1, arx.na, 3)    # >= 3: the wrist acceleration of the cost
-        nu = max(arx.nb - 1, spec.input_lags if spec.inputs else 0, 2)  # >= 2: set-point acceleration
-        self.slices = {"theta": slice(0, nq), "alpha": slice(nq, nq + na),
-                       "u_past": slice(nq + na, nq + na + nu)}
-        self.n, self.m = nq + na + nu, 1
-        self.i_theta, self.i_alpha, self.i_u = 0, nq, nq + na
-        # window column -> state index (-1: the control u_k)
-        cols = []
-        for name in spec.positions:
-            base = self.i_theta if name == self.target else self.i_alpha
-            cols += [base + j for j in range(M + 1)]
-        for _ in spec.inputs:
-            cols += [-1] + [self.i_u + j for j in range(spec.input_lags)]
-        cols = np.asarray(cols)
-        self.window_dim = cols.size
-        self._ctrl_col = np.flatnonzero(cols < 0)
-        self._state_cols = np.flatnonzero(cols >= 0)
-        self._state_idx = cols[cols >= 0]
-        # the linear part: x_{k+1} = A x_k + B u_k (+ the GP mean on row i_theta)
-        A = np.zeros((self.n, self.n))
-        B = np.zeros((self.n, 1))
-        A[0, 0] = 1.0
-        A[1:nq, 0:nq - 1] = np.eye(nq - 1)
-        c = np.asarray(arx.coef, dtype=np.float64)
-        A[self.i_alpha, self.i_alpha:self.i_alpha + arx.na] = c[:arx.na]
-        B[self.i_alpha, 0] = c[arx.na]
-        A[self.i_alpha, self.i_u:self.i_u + arx.nb - 1] = c[arx.na + 1:arx.na + arx.nb]
-        A[self.i_alpha + 1:self.i_alpha + na, self.i_alpha:self.i_alpha + na - 1] = np.eye(na - 1)
-        B[self.i_u, 0] = 1.0
-        A[self.i_u + 1:self.i_u + nu, self.i_u:self.i_u + nu - 1] = np.eye(nu - 1)
-        self.A, self.B = A, B
-        self.offset = np.zeros(self.n)
-        self.offset[self.i_alpha] = c[-1]
-        self._AT, self._BT = torch.from_numpy(A.T.copy()), torch.from_numpy(B.T.copy())
-        self._off = torch.from_numpy(self.offset)
-        self._sidx = torch.from_numpy(self._state_idx)
-        self.fast = bool(fast)
-        self._mean = CompiledMean(model.gp) if fast else model.gp.mean_function()
-        self._params = [p for p in model.gp.parameters()]
-
-    # ---------------------------------------------------------------- pieces
-    def window(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The model's window x_{k-} (eq. 5, unwrapped) of states x (B, n) and controls u (B, 1)."""
-        W = x.new_empty((x.shape[0], self.window_dim))
-        W[:, self._state_cols] = x[:, self._sidx]
-        if self._ctrl_col.size:
-            W[:, self._ctrl_col] = u[:, :1]
-        return W
-
-    def delta_theta(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """GP posterior mean of Delta theta_{k+1}, through ``model.prepare`` (periodic wrap)."""
-        return self._mean(self.model.prepare(self.window(x, u)))
-
-    def prepare_numpy(self, W: np.ndarray) -> np.ndarray:
-        """``model.prepare`` (``wrap_periodic``) in numpy, in place: each periodic history
-        shifted by a multiple of 2 pi so that its newest sample lies in [-pi, pi)."""
-        for name in self.model.config.periodic:
-            sl = self.model.layout[name]
-            shift = (2 * math.pi) * np.floor((W[:, sl.start] + math.pi) / (2 * math.pi))
-            W[:, sl] -= shift[:, None]
-        return W
-
-    def step_numpy(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One step in numpy (the rollout path: no autograd, lower overhead)."""
-        W = np.empty((x.shape[0], self.window_dim))
-        W[:, self._state_cols] = x[:, self._state_idx]
-        if self._ctrl_col.size:
-            W[:, self._ctrl_col] = u[:, :1]
-        d = self._mean.numpy(self.prepare_numpy(W)) if self.fast else \
-            self.delta_theta(torch.from_numpy(x), torch.from_numpy(u)).detach().numpy()
-        nxt = x @ self.A.T + u @ self.B.T + self.offset
-        nxt[:, self.i_theta] += d
-        return nxt
-
-    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One step, batched: numpy under ``torch.no_grad()`` (ilqg's rollouts), else torch
-        (differentiable, e.g. by ``torch.func`` in ``control.dynamics_jacobians``)."""
-        if not torch.is_grad_enabled():
-            return torch.from_numpy(self.step_numpy(x.numpy(), u.numpy()))
-        nxt = torch.addmm(self._off, x, self._AT) + u @ self._BT
-        d = self.delta_theta(x, u)
-        return torch.cat([nxt[:, :1] + d[:, None], nxt[:, 1:]], dim=1)
-
-    def jacobians(self, X: torch.Tensor, U: torch.Tensor):
-        """Exact (f_x (H, n, n), f_u (H, n, 1)): the constant A, B plus the GP mean's
-        gradient on row theta_{k+1}, all H gradients from one reverse pass (rows independent)."""
-        X = torch.as_tensor(X, dtype=torch.float64)
-        U = torch.as_tensor(U, dtype=torch.float64).reshape(X.shape[0], 1)
-        grads = [p.requires_grad for p in self._params]
-        try:
-            for p in self._params:  # no graph through the hyperparameters
-                p.requires_grad_(False)
-            with torch.enable_grad():
-                W = self.window(X.detach(), U.detach()).requires_grad_(True)
-                d = self._mean(self.model.prepare(W))
-                (g,) = torch.autograd.grad(d.sum(), W)
-        finally:
-            for p, r in zip(self._params, grads):
-                p.requires_grad_(r)
-        g = g.numpy()
-        Hh = X.shape[0]
-        fx = np.repeat(self.A[None], Hh, axis=0)
-        fu = np.repeat(self.B[None], Hh, axis=0)
-        np.add.at(fx, (slice(None), self.i_theta, self._state_idx), g[:, self._state_cols])
-        if self._ctrl_col.size:
-            fu[:, self.i_theta, 0] += g[:, self._ctrl_col].sum(1)
-        return fx, fu
-
-    # ---------------------------------------------------------------- helpers
-    def rest_state(self, theta: float = 0.0, alpha: float = 0.0) -> np.ndarray:
-        """All histories constant: the pendulum at rest (theta = 0 hangs down), set-points 0."""
-        x = np.zeros(self.n)
-        x[self.slices["theta"]] = theta
-        x[self.slices["alpha"]] = alpha
-        return x
-
-    def simulate(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """States (B, H+1, n) of set-point sequences U (B, H) or (H,) from x0, open loop."""
-        U = np.atleast_2d(np.asarray(U, dtype=np.float64))
-        B, Hh = U.shape
-        X = np.empty((B, Hh + 1, self.n))
-        X[:, 0] = np.asarray(x0, dtype=np.float64)[None]
-        for k in range(Hh):
-            X[:, k + 1] = self.step_numpy(X[:, k], U[:, k:k + 1])
-        return X
-
-
-def finite_difference_jacobians(dynamics, X, U, eps: float = 1e-6):
-    """Central finite differences of ``dynamics`` (the paper's numerical linearisation):
-    (f_x (H, n, n), f_u (H, n, m)) from one batched call of 2 (n + m) H perturbed points."""
-    X = torch.as_tensor(X, dtype=torch.float64)
-    U = torch.as_tensor(U, dtype=torch.float64)
-    Hh, n = X.shape
-    m = U.shape[1]
-    Z = torch.cat([X, U], 1)
-    E = eps * torch.eye(n + m, dtype=torch.float64)
-    P = torch.cat([Z[:, None, :] + E[None], Z[:, None, :] - E[None]], 1).reshape(-1, n + m)
-    with torch.no_grad():
-        F = dynamics(P[:, :n], P[:, n:]).reshape(Hh, 2, n + m, n)
-    J = ((F[:, 0] - F[:, 1]) / (2 * eps)).permute(0, 2, 1).numpy()  # (H, n, n + m)
-    return J[:, :, :n], J[:, :, n:]
-
-
-# --------------------------------------------------------------------------- costs
-
-
-class PenaltyCost:
-    """Running cost sum_j 0.5 r_j g_j^2 + 0.5 w_j max(|g_j| - g_j^max, 0)^2 of linear
-    combinations g_j = c_j^T [x; u] of state and control (set-point, its rate and
-    acceleration, the wrist acceleration on the ARX history, ...); exact gradient and
-    Hessian in ``derivatives`` (the fast path of ``ilqg``, like ``QuadraticCost``).
-
-    ``terms``: (name, c (n + m,), r, w, g_max) tuples.
-    """
-
-    def __init__(self, n: int, terms):
-        self.n = n
-        self.names = [t[0] for t in terms]
-        self.C = np.array([t[1] for t in terms], dtype=np.float64)      # (J, n + m)
-        self.r = np.array([t[2] for t in terms], dtype=np.float64)
-        self.w = np.array([t[3] for t in terms], dtype=np.float64)
-        self.gmax = np.array([t[4] for t in terms], dtype=np.float64)
-        self._t = {k: torch.from_numpy(v) for k, v in
-                   (("C", self.C), ("r", self.r), ("w", self.w), ("gmax", self.gmax))}
-
-    def __call__(self, x, u, k):
-        g = torch.cat([x, u], 1) @ self._t["C"].T
-        over = torch.relu(g.abs() - self._t["gmax"])
-        return 0.5 * (g * g) @ self._t["r"] + 0.5 * (over * over) @ self._t["w"]
-
-    def values(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """g_j along a trajectory, (H, J)."""
-        return np.concatenate([X, U], 1) @ self.C.T
-
-    def derivatives(self, X: np.ndarray, U: np.ndarray):
-        n = self.n
-        g = self.values(X, U)                                            # (H, J)
-        over = np.maximum(np.abs(g) - self.gmax, 0.0)
-        d1 = self.r * g + self.w * over * np.sign(g)                     # dl/dg
-        d2 = self.r + self.w * (over > 0)                                # d2l/dg2
-        lz = d1 @ self.C                                                 # (H, n + m)
-        lzz = np.einsum("hj,ja,jb->hab", d2, self.C, self.C)
-        return lz[:, :n], lz[:, n:], lzz[:, :n, :n], lzz[:, n:, n:], lzz[:, n:, :n]
 
 
 @dataclass(frozen=True)
@@ -366,8 +132,8 @@ def initial_guesses(horizon: int, dt: float, u_max: float, rate_max: float,
     (1/period and below, since large swings are slower), constant or growing amplitude, both
     signs, faded in over 0.25 s (no rate step from rest), rate- and range-limited like the
     plant's limiter."""
-    from .plant.sim import limit_setpoints
-    from .plant.params import FurutaParams
+    from ..plant.sim import limit_setpoints
+    from ..plant.params import FurutaParams
 
     t = np.arange(horizon) * dt
     T = horizon * dt
@@ -410,8 +176,7 @@ def plan_swingup(dyn: PlanningDynamics, params=None, settings: SwingupSettings |
     """iLQG from the best ``settings.starts`` guesses towards each target; the plan with the
     lowest model cost wins.  ``guesses`` (G, H): set-point sequences to consider besides the
     resonant sinusoids (e.g. a previous plan)."""
-    from .control import _trajectory_costs
-    from .plant.params import FurutaParams
+    from ..plant.params import FurutaParams
 
     p = params or FurutaParams()
     s = settings or SwingupSettings()
@@ -425,7 +190,7 @@ def plan_swingup(dyn: PlanningDynamics, params=None, settings: SwingupSettings |
     runs, best = [], None
     for target in s.targets:
         rc, tc = swingup_costs(dyn, s, dt, p.rate_max, target)
-        gc = _trajectory_costs(rc, tc, XG, G[:, :, None])
+        gc = trajectory_costs(rc, tc, XG, G[:, :, None])
         for g in np.argsort(gc)[: s.starts]:
             t1 = time.perf_counter()
             res = ilqg(dyn, rc, tc, x0, G[g][:, None], -p.u_max, p.u_max, max_iter=s.max_iter,
@@ -453,8 +218,8 @@ def evaluate_on_plant(plan: SwingupPlan, dyn: PlanningDynamics, params=None, see
                       settings: SwingupSettings | None = None) -> dict:
     """Play the plan open loop on the MuJoCo plant from rest (plus ``tail`` steps holding the
     last set-point) and score it against DESIGN.md's swing-up metric."""
-    from .plant.params import FurutaParams
-    from .plant.sim import FurutaPlant, limit_setpoints
+    from ..plant.params import FurutaParams
+    from ..plant.sim import FurutaPlant, limit_setpoints
 
     p = params or FurutaParams()
     s = settings or SwingupSettings()
@@ -543,15 +308,15 @@ def swingup_on_plant(model, arx, out, seed: int = 0, quick: bool = False, quiet:
     """Plan on the model, play on the plant, draw ``out/fig5_swingup.png`` (and
     ``out/swingup.gif`` where headless rendering works).  Returns {"keys": {success,
     final_theta_error, predicted_vs_plant_rmse}, "detail": {...}} (the study's contract)."""
-    from .figures import fig5_swingup
-    from .plant.params import FurutaParams
+    from ..figures import fig5_swingup
+    from ..plant.params import FurutaParams
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     p = params or FurutaParams()
     s = settings or (SwingupSettings(max_iter=120, starts=1) if quick else SwingupSettings())
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # many small operations: one thread is fastest (control.py)
+    torch.set_num_threads(1)  # many small operations: one thread is fastest (dfsb.control)
     try:
         dyn = PlanningDynamics(model, arx)
         plan = plan_swingup(dyn, p, s, quiet=quiet)
@@ -586,7 +351,7 @@ def swingup_on_plant(model, arx, out, seed: int = 0, quick: bool = False, quiet:
     detail["gif"] = None
     if gif:
         try:
-            from .plant.viz import render_gif
+            from ..plant.viz import render_gif
             render_gif(p, ev["truth"], out / "swingup.gif", max_seconds=(Hh + s.tail) * p.dt)
             detail["gif"] = "swingup.gif"
         except Exception as exc:  # rendering is optional: no OpenGL, no GIF
@@ -605,8 +370,8 @@ def with_trajectory_data(model, traj):
     hyperparameters and the target normalisation stay as trained: no refit."""
     import tempfile
 
-    from .data import Trajectory
-    from .model import DynamicsModel
+    from ..data import Trajectory
+    from ..model import DynamicsModel
 
     with tempfile.TemporaryDirectory() as tmp:
         model.save(Path(tmp) / "m.pt")
@@ -629,8 +394,8 @@ def swingup_rounds(model, arx, out, rounds: int = 3, seed: int = 0, quiet: bool 
     condition the GP on the run (``with_trajectory_data``, hyperparameters fixed), replan
     warm-started from the last plan, until success or ``rounds`` extra rounds.  Writes
     ``out/fig5_round{r}.png``; returns {"rounds": [...], "success_round": r or None}."""
-    from .figures import fig5_swingup
-    from .plant.params import FurutaParams
+    from ..figures import fig5_swingup
+    from ..plant.params import FurutaParams
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -678,8 +443,8 @@ def swingup_mpc(model, arx, replan_every: int = 10, seed: int = 0, *, params=Non
     fewer than ``min_remaining`` steps are left, play the rest, and score like the open loop.
     The measurements restart the model's prediction at every replan, which removes the drift
     an open-loop plan accumulates."""
-    from .plant.params import FurutaParams
-    from .plant.sim import FurutaPlant
+    from ..plant.params import FurutaParams
+    from ..plant.sim import FurutaPlant
 
     p = params or FurutaParams()
     s = settings or SwingupSettings()
@@ -698,13 +463,7 @@ def swingup_mpc(model, arx, replan_every: int = 10, seed: int = 0, *, params=Non
         k = 0
         while k < Hh + s.tail:
             if 0 < k < Hh and (k % replan_every == 0) and Hh - k >= min_remaining:
-                x = dyn.rest_state()
-                for j in range(dyn.slices["theta"].stop - dyn.slices["theta"].start):
-                    x[dyn.i_theta + j] = theta[max(k - j, 0)]
-                for j in range(dyn.slices["alpha"].stop - dyn.slices["alpha"].start):
-                    x[dyn.i_alpha + j] = alpha[max(k - j, 0)]
-                for j in range(dyn.slices["u_past"].stop - dyn.slices["u_past"].start):
-                    x[dyn.i_u + j] = sent[k - 1 - j] if k - 1 - j >= 0 else 0.0
+                x = dyn.state_from_history(theta, alpha, sent)
                 rc, tc = swingup_costs(dyn, replace(s, horizon=Hh - k), p.dt, p.rate_max, target)
                 t1 = time.perf_counter()
                 res = ilqg(dyn, rc, tc, x, U[k:Hh, None], -p.u_max, p.u_max, max_iter=iterations,
@@ -741,7 +500,7 @@ def swingup_command(model_path, out, seed: int = 0, quiet: bool = False,
                     settings: SwingupSettings | None = None) -> dict:
     """``dfsb swingup --model MODEL --out DIR``: load the model and its stored ARX model,
     swing up on the plant, write fig5_swingup.png and swingup.json, print a summary."""
-    from .model import DynamicsModel
+    from ..model import DynamicsModel
 
     model = DynamicsModel.load(model_path)
     arxs = model.arx_predictors()

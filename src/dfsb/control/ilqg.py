@@ -9,7 +9,7 @@ through online trajectory optimization", IROS 2012, below "Tassa 2012").  The st
 the authors' reference implementation (``iLQG.m`` / ``boxQP.m``):
 
 * backward pass: quadratic model of Q (Tassa 2014, Sec. II), feedforward term from the
-  box-constrained QP solved by projected Newton (``boxqp``, Tassa 2014, Sec. III), feedback
+  box-constrained QP solved by projected Newton (``boxqp.boxqp``, Tassa 2014, Sec. III), feedback
   gain on the free subspace only, clamped directions get zero gain (Sec. III);
 * Levenberg-Marquardt schedule for the regularisation ``mu`` (Tassa 2012, Sec. II);
 * batched backtracking line search: all step sizes ``alpha`` are rolled out in one batched
@@ -17,7 +17,7 @@ the authors' reference implementation (``iLQG.m`` / ``boxQP.m``):
   actual to expected reduction exceeds ``z_min`` (Tassa 2012, Sec. II);
 * termination on relative cost change, gradient norm, or ``mu`` too large.
 
-Dynamics and costs are batched torch float64 functions; their derivatives along the
+Dynamics and costs (``costs.py``) are batched torch float64 functions; their derivatives along the
 trajectory come from ``torch.func`` in one vmapped call (no loop over time).  The backward
 pass runs in numpy, which is faster than torch for these small matrices (see
 ``bench/ilqg_speed.py``).  The work is many small operations: ``torch.set_num_threads(1)``
@@ -26,232 +26,29 @@ is usually fastest, and much faster on a machine whose cores are busy.
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import scipy.linalg
 import torch
 
-from .errors import DfsbError
+from ..errors import DfsbError
+from .boxqp import _chol_solve, boxqp
+from .costs import running_cost_derivatives, terminal_cost_derivatives, trajectory_costs
 
 __all__ = [
     "ControlError",
     "ILQGResult",
-    "BoxQPResult",
-    "QuadraticCost",
-    "QuadraticTerminalCost",
-    "boxqp",
+    "dynamics_jacobians",
     "ilqg",
     "rollout",
-    "dynamics_jacobians",
-    "running_cost_derivatives",
-    "terminal_cost_derivatives",
 ]
+
 
 class ControlError(DfsbError, ValueError):
     """Invalid input to the trajectory optimiser (shapes, bounds, non-finite start)."""
-
-
-# --------------------------------------------------------------------------- box QP
-
-
-@dataclass
-class BoxQPResult:
-    """Solution of ``min 0.5 x'Hx + g'x  s.t.  lower <= x <= upper`` by ``boxqp``.
-
-    status: -1 Hessian not positive definite, 0 no descent direction, 1 maximum iterations,
-    2 maximum line-search steps, 4 improvement below tolerance, 5 gradient norm below
-    tolerance, 6 all dimensions clamped (codes of Tassa's ``boxQP.m``).  ``chol`` is the
-    lower Cholesky factor of ``H[free][:, free]`` (None when nothing is free or on failure).
-    """
-
-    x: np.ndarray
-    status: int
-    free: np.ndarray
-    chol: np.ndarray | None
-    iterations: int
-
-
-def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return scipy.linalg.cho_solve((L, True), b, check_finite=False)
-
-
-def boxqp(
-    H: np.ndarray,
-    g: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    x0: np.ndarray | None = None,
-    *,
-    max_iter: int = 100,
-    min_grad: float = 1e-8,
-    min_rel_improve: float = 1e-8,
-    step_dec: float = 0.6,
-    min_step: float = 1e-22,
-    armijo: float = 0.1,
-) -> BoxQPResult:
-    """Projected-Newton box QP (Tassa 2014, Sec. III; the steps and defaults of ``boxQP.m``).
-
-    Each iteration splits the dimensions into clamped (at a bound with the gradient pushing
-    outwards) and free ones, takes a Newton step on the free subspace with the clamped ones
-    held, and backtracks along the projected (clamped) path with an Armijo test.  ``x0``
-    warm-starts the solver (it is clamped into the box first).
-    """
-    H = np.asarray(H, dtype=np.float64)
-    g = np.asarray(g, dtype=np.float64)
-    lower = np.asarray(lower, dtype=np.float64)
-    upper = np.asarray(upper, dtype=np.float64)
-    m = g.shape[0]
-    if m == 1:
-        return _boxqp_1d(H, g, lower, upper)
-    if x0 is None:  # mean of the finite bounds, as boxQP.m
-        flo, fhi = np.isfinite(lower), np.isfinite(upper)
-        x = np.where(flo & fhi, 0.5 * (lower + upper), np.where(flo, lower, np.where(fhi, upper, 0.0)))
-    else:
-        x = np.asarray(x0, dtype=np.float64).copy()
-    x[~np.isfinite(x)] = 0.0
-    x = np.clip(x, lower, upper)
-
-    value = x @ g + 0.5 * x @ H @ x
-    oldvalue = value
-    status = 0
-    chol = None
-    free = np.ones(m, dtype=bool)
-    clamped = np.zeros(m, dtype=bool)
-    old_clamped = clamped
-    it = 0
-    for it in range(1, max_iter + 1):
-        if status != 0:
-            break
-        if it > 1 and (oldvalue - value) < min_rel_improve * abs(oldvalue):
-            status = 4
-            break
-        oldvalue = value
-        grad = g + H @ x
-        old_clamped = clamped
-        clamped = ((x == lower) & (grad > 0)) | ((x == upper) & (grad < 0))
-        free = ~clamped
-        if clamped.all():
-            status = 6
-            break
-        if it == 1 or np.any(old_clamped != clamped):
-            try:
-                chol = np.linalg.cholesky(H[np.ix_(free, free)])
-            except np.linalg.LinAlgError:
-                chol = None
-                status = -1
-                break
-        if np.linalg.norm(grad[free]) < min_grad:
-            status = 5
-            break
-        grad_clamped = g + H @ (x * clamped)
-        search = np.zeros(m)
-        search[free] = -_chol_solve(chol, grad_clamped[free]) - x[free]
-        sdotg = search @ grad
-        if sdotg >= 0:  # no descent direction (should not happen)
-            break
-        step = 1.0
-        xc = np.clip(x + step * search, lower, upper)
-        vc = xc @ g + 0.5 * xc @ H @ xc
-        while (vc - oldvalue) / (step * sdotg) < armijo:
-            step *= step_dec
-            xc = np.clip(x + step * search, lower, upper)
-            vc = xc @ g + 0.5 * xc @ H @ xc
-            if step < min_step:
-                status = 2
-                break
-        x = xc
-        value = vc
-    else:
-        status = 1
-    if status == -1 or not free.any():
-        chol = None
-    return BoxQPResult(x=x, status=status, free=free, chol=chol, iterations=it)
-
-
-def _boxqp_1d(H, g, lower, upper) -> BoxQPResult:
-    """One dimension: the projected-Newton fixed point is the clamped Newton point, exactly."""
-    h = float(H.reshape(-1)[0])
-    if not h > 0.0:
-        return BoxQPResult(np.zeros(1), -1, np.ones(1, dtype=bool), None, 1)
-    x = min(max(-float(g[0]) / h, float(lower[0])), float(upper[0]))
-    grad = float(g[0]) + h * x
-    clamped = (x == lower[0] and grad > 0) or (x == upper[0] and grad < 0)
-    if clamped:
-        return BoxQPResult(np.array([x]), 6, np.zeros(1, dtype=bool), None, 1)
-    return BoxQPResult(np.array([x]), 5, np.ones(1, dtype=bool), np.array([[math.sqrt(h)]]), 1)
-
-
-# --------------------------------------------------------------------------- costs
-
-
-class QuadraticCost:
-    """Running cost ``0.5 dx'Q dx + 0.5 du'R du + dx'N du`` with ``dx = x - x_ref[k]``,
-    ``du = u - u_ref[k]``; exact analytic derivatives (the fast path of ``ilqg``).
-
-    ``x_ref`` is (n,) or (H, n), ``u_ref`` is (m,) or (H, m); ``N`` is (n, m).
-    """
-
-    def __init__(self, Q, R, x_ref=None, u_ref=None, N=None):
-        self.Q = np.asarray(Q, dtype=np.float64)
-        self.R = np.asarray(R, dtype=np.float64)
-        n, m = self.Q.shape[0], self.R.shape[0]
-        self.N = np.zeros((n, m)) if N is None else np.asarray(N, dtype=np.float64)
-        self.x_ref = np.zeros(n) if x_ref is None else np.asarray(x_ref, dtype=np.float64)
-        self.u_ref = np.zeros(m) if u_ref is None else np.asarray(u_ref, dtype=np.float64)
-        self._t = {k: torch.from_numpy(v) for k, v in vars(self).items() if isinstance(v, np.ndarray)}
-
-    def _ref(self, name, k):
-        r = self._t[name]
-        return r if r.ndim == 1 else r[k]
-
-    def __call__(self, x, u, k):
-        dx = x - self._ref("x_ref", k)
-        du = u - self._ref("u_ref", k)
-        t = self._t
-        return (
-            0.5 * ((dx @ t["Q"]) * dx).sum(-1)
-            + 0.5 * ((du @ t["R"]) * du).sum(-1)
-            + ((dx @ t["N"]) * du).sum(-1)
-        )
-
-    def derivatives(self, X: np.ndarray, U: np.ndarray):
-        """(lx, lu, lxx, luu, lux) at steps k = 0..H-1 for X (H, n), U (H, m)."""
-        H = X.shape[0]
-        xr = self.x_ref if self.x_ref.ndim == 1 else self.x_ref[:H]
-        ur = self.u_ref if self.u_ref.ndim == 1 else self.u_ref[:H]
-        dx, du = X - xr, U - ur
-        Qs = 0.5 * (self.Q + self.Q.T)
-        Rs = 0.5 * (self.R + self.R.T)
-        lx = dx @ Qs + du @ self.N.T
-        lu = du @ Rs + dx @ self.N
-        lxx = np.broadcast_to(Qs, (H,) + Qs.shape)
-        luu = np.broadcast_to(Rs, (H,) + Rs.shape)
-        lux = np.broadcast_to(self.N.T, (H,) + self.N.T.shape)
-        return lx, lu, lxx, luu, lux
-
-
-class QuadraticTerminalCost:
-    """Terminal cost ``0.5 (x - x_ref)' Qf (x - x_ref)`` with exact analytic derivatives."""
-
-    def __init__(self, Qf, x_ref=None):
-        self.Qf = np.asarray(Qf, dtype=np.float64)
-        self.x_ref = np.zeros(self.Qf.shape[0]) if x_ref is None else np.asarray(x_ref, dtype=np.float64)
-        self._Qf = torch.from_numpy(self.Qf)
-        self._xr = torch.from_numpy(self.x_ref)
-
-    def __call__(self, x):
-        dx = x - self._xr
-        return 0.5 * ((dx @ self._Qf) * dx).sum(-1)
-
-    def derivatives(self, x: np.ndarray):
-        """(vx, vxx) at x (n,)."""
-        Qs = 0.5 * (self.Qf + self.Qf.T)
-        return (x - self.x_ref) @ Qs, Qs
 
 
 # --------------------------------------------------------------------------- derivatives
@@ -324,35 +121,6 @@ def dynamics_jacobians(dynamics, X: torch.Tensor, U: torch.Tensor, mode: str = "
     return J[:, :, :n], J[:, :, n:]
 
 
-def _grad_hess_rows(fun, Z: torch.Tensor):
-    """Per-row gradient (B, d) and Hessian (B, d, d) of ``fun(Z) -> (B,)``, rows independent."""
-    d = Z.shape[1]
-    with torch.enable_grad():
-        grad, vjp = torch.func.vjp(torch.func.grad(lambda z: fun(z).sum()), Z)
-        (hess,) = torch.func.vmap(vjp)(torch.eye(d, dtype=Z.dtype)[:, None, :].expand(-1, Z.shape[0], -1))
-    hess = hess.permute(1, 0, 2)
-    return grad, 0.5 * (hess + hess.transpose(1, 2))
-
-
-def running_cost_derivatives(running_cost, X: torch.Tensor, U: torch.Tensor):
-    """(lx, lu, lxx, luu, lux) of ``running_cost`` at steps k = 0..H-1 (torch.func, batched)."""
-    if hasattr(running_cost, "derivatives"):
-        return running_cost.derivatives(X.numpy(), U.numpy())
-    n = X.shape[1]
-    K = torch.arange(X.shape[0])
-    grad, hess = _grad_hess_rows(lambda z: running_cost(z[:, :n], z[:, n:], K), torch.cat([X, U], 1))
-    grad, hess = grad.detach().numpy(), hess.detach().numpy()
-    return grad[:, :n], grad[:, n:], hess[:, :n, :n], hess[:, n:, n:], hess[:, n:, :n]
-
-
-def terminal_cost_derivatives(terminal_cost, x: torch.Tensor):
-    """(vx, vxx) of ``terminal_cost`` at x (n,) by torch.func."""
-    if hasattr(terminal_cost, "derivatives"):
-        return terminal_cost.derivatives(x.numpy())
-    grad, hess = _grad_hess_rows(terminal_cost, x.reshape(1, -1))
-    return grad[0].detach().numpy(), hess[0].detach().numpy()
-
-
 # --------------------------------------------------------------------------- rollout
 
 
@@ -395,18 +163,6 @@ def rollout(dynamics, x0, U_bar, X_bar=None, k_ff=None, K_fb=None, alphas=(1.0,)
     if timing is not None:
         timing["dynamics_s"] = timing.get("dynamics_s", 0.0) + t_dyn
     return X.transpose(1, 0, 2), Un.transpose(1, 0, 2)
-
-
-def _trajectory_costs(running_cost, terminal_cost, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """Total cost (A,) of trajectories X (A, H+1, n), U (A, H, m), one batched call each."""
-    A, Hh, m = U.shape
-    n = X.shape[2]
-    with torch.no_grad():
-        K = torch.arange(Hh).repeat(A)
-        lr = running_cost(torch.from_numpy(np.ascontiguousarray(X[:, :Hh]).reshape(A * Hh, n)),
-                          torch.from_numpy(np.ascontiguousarray(U).reshape(A * Hh, m)), K)
-        lf = terminal_cost(torch.from_numpy(np.ascontiguousarray(X[:, Hh])))
-    return lr.reshape(A, Hh).sum(1).numpy() + lf.numpy()
 
 
 # --------------------------------------------------------------------------- backward pass
@@ -608,7 +364,7 @@ def ilqg(
             raise ControlError("a pre-rolled x0 needs U0 within the bounds")
         Xa, Ua = X_pre[None], U[None]
     X, U = Xa[0], Ua[0]
-    cost = float(_trajectory_costs(running_cost, terminal_cost, Xa, Ua)[0])
+    cost = float(trajectory_costs(running_cost, terminal_cost, Xa, Ua)[0])
     if not (np.isfinite(cost) and np.isfinite(X).all()):
         raise ControlError("the initial rollout of U0 is not finite")
     t_init = time.perf_counter() - t_init
@@ -678,7 +434,7 @@ def ilqg(
         # ---- batched line search (all alphas in one rollout)
         t0 = time.perf_counter()
         Xc, Uc = rollout(dynamics, x0, U, X, k_ff, K_fb, alphas, lo, hi, timing)
-        costs = _trajectory_costs(running_cost, terminal_cost, Xc, Uc)
+        costs = trajectory_costs(running_cost, terminal_cost, Xc, Uc)
         dcosts = cost - costs
         dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
         w = int(np.argmax(dcosts))

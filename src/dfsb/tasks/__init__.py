@@ -1,0 +1,2 @@
+"""Control tasks as settings and cost terms on ``dfsb.control`` (one module per system, never a
+class per variant): ``furuta.py``, the Furuta pendulum's swing-up."""
