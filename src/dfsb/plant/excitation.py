@@ -17,6 +17,7 @@ comes from ``numpy.random.default_rng(seed)``.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -31,6 +32,7 @@ __all__ = [
     "EXCITATIONS",
     "excitation",
     "passes_over_top",
+    "random_sines",
     "run_excitation",
     "standard_datasets",
     "sum_of_sines",
@@ -43,6 +45,11 @@ DURATIONS = {"train": (60.0, 30.0), "D_sin": (20.0, 10.0), "D_trw": (20.0, 10.0)
 _MARGIN = 0.98  # fraction of the limits the excitations may use
 SEGMENT = 10.0  # s, length of one D_sin segment (one random sum of sinusoids)
 SIN_PEAK = (0.4, 0.95)  # peak of a D_sin segment, fraction of u_max (uniform)
+SIN_FREQ = (0.2, 2.5)  # Hz, frequencies of the D_sin sinusoids (around the pendulum's 1.35 Hz)
+#: D_whirl: D_sin's construction near the pendulum's resonance at a high peak and untamed, so
+#: that the pendulum swings up and whirls over the top (the large-angle test bed's test run).
+WHIRL_PEAK = (0.8, 0.95)
+WHIRL_FREQ = (0.9, 1.6)
 TRW_PEAK = (0.15, 0.95)  # amplitude of a D_trw segment, fraction of u_max (uniform)
 MAX_PASSES = 2  # passes over the top allowed per segment (see _tame)
 TAME_TRIES = 8  # shrink a whirling segment at most this many times
@@ -66,9 +73,11 @@ def _fit_limits(u: np.ndarray, p: FurutaParams, peak: float) -> float:
 
 
 def sum_of_sines(
-    duration: float, seed: int, params: FurutaParams | None = None, max_passes: int | None = MAX_PASSES
+    duration: float, seed: int, params: FurutaParams | None = None, max_passes: int | None = MAX_PASSES,
+    peak: tuple[float, float] = SIN_PEAK, freq: tuple[float, float] = SIN_FREQ,
 ) -> np.ndarray:
-    """D_sin set-points (rad) at the sample rate: 10 s segments, each a fresh random sum."""
+    """D_sin set-points (rad) at the sample rate: 10 s segments, each a fresh random sum of
+    sinusoids in ``freq`` (Hz) scaled to a random peak in ``peak`` (fraction of u_max)."""
     p = FurutaParams() if params is None else params
     rng = np.random.default_rng(seed)
     t = np.arange(_samples(duration, p)) * p.dt
@@ -77,14 +86,10 @@ def sum_of_sines(
     for start in np.arange(0.0, t[-1] + p.dt, SEGMENT):
         seg = np.flatnonzero((t >= start - 1e-9) & (t < start + SEGMENT - 1e-9))
         ts = t[seg] - start
-        n = int(rng.integers(3, 7))
-        freq = rng.uniform(0.2, 2.5, n)
-        amp = rng.uniform(0.2, 1.0, n)
-        phase = rng.uniform(0.0, 2.0 * np.pi, n)
-        us = (amp[:, None] * np.sin(2.0 * np.pi * freq[:, None] * ts + phase[:, None])).sum(axis=0)
+        us = random_sines(rng, ts, freq)
         us *= _fade(ts) * _fade(ts[-1] - ts)  # from and back to rest
         if np.abs(us).max() > 0:
-            u[seg] = us * _fit_limits(us, p, rng.uniform(*SIN_PEAK) * p.u_max)
+            u[seg] = us * _fit_limits(us, p, rng.uniform(*peak) * p.u_max)
         segments.append(slice(seg[0], seg[-1] + 1))
     return _tame(u, segments, p, max_passes)
 
@@ -145,16 +150,31 @@ def passes_over_top(theta: np.ndarray) -> int:
     return int(np.count_nonzero(np.diff(np.floor((np.asarray(theta) - np.pi) / (2.0 * np.pi)))))
 
 
+def random_sines(rng: np.random.Generator, t: np.ndarray, freq: tuple[float, float]) -> np.ndarray:
+    """sum_i a_i sin(2 pi f_i t + phi_i) over 3-6 sinusoids: f_i uniform in ``freq`` (Hz), a_i in
+    [0.2, 1], phi_i in [0, 2 pi) (drawn in that order from ``rng``)."""
+    n = int(rng.integers(3, 7))
+    f = rng.uniform(freq[0], freq[1], n)
+    amp = rng.uniform(0.2, 1.0, n)
+    phase = rng.uniform(0.0, 2.0 * np.pi, n)
+    return (amp[:, None] * np.sin(2.0 * np.pi * f[:, None] * t + phase[:, None])).sum(axis=0)
+
+
 def _fade(x: np.ndarray, width: float = 0.5) -> np.ndarray:
     """Raised-cosine ramp from 0 (x <= 0) to 1 (x >= width)."""
     return np.sin(0.5 * np.pi * np.clip(x / width, 0.0, 1.0)) ** 2
 
 
-EXCITATIONS = {"sin": sum_of_sines, "trw": triangle_waves}
+EXCITATIONS = {
+    "sin": sum_of_sines,
+    "trw": triangle_waves,
+    "whirl": functools.partial(sum_of_sines, max_passes=None, peak=WHIRL_PEAK, freq=WHIRL_FREQ),
+}
 
 
 def excitation(kind: str, duration: float, seed: int, params: FurutaParams | None = None) -> np.ndarray:
-    """Set-points of excitation ``kind`` (``"sin"`` = D_sin, ``"trw"`` = D_trw)."""
+    """Set-points of excitation ``kind`` (``"sin"`` = D_sin, ``"trw"`` = D_trw, ``"whirl"`` =
+    D_whirl: large angles, over the top)."""
     try:
         make = EXCITATIONS[kind]
     except KeyError:

@@ -16,7 +16,7 @@ from typing import Any
 
 from ..errors import DfsbError
 
-__all__ = ["FurutaParams", "INTEGRATORS"]
+__all__ = ["FurutaParams", "INTEGRATORS", "PlantParams"]
 
 #: MuJoCo integrators the plant accepts (``implicitfast`` treats the servo's kv, the
 #: compliance damper and the pendulum's viscous damping implicitly; ``RK4`` is for
@@ -24,8 +24,69 @@ __all__ = ["FurutaParams", "INTEGRATORS"]
 INTEGRATORS = ("implicitfast", "implicit", "Euler", "RK4")
 
 
+class PlantParams:
+    """What every plant's parameter dataclass shares (a mixin of frozen dataclasses): field
+    validation with one-line errors naming the class and field, the sampling and physics steps,
+    the encoder step, and the dict conversions. Subclasses have the fields ``sample_rate``,
+    ``substeps`` and ``counts_per_rev``. Tuple fields (one value per joint) are checked element
+    by element and come back from JSON lists as tuples (the dataclass stays hashable)."""
+
+    def _fail(self, message: str) -> None:
+        raise DfsbError(f"{type(self).__name__}: {message}")
+
+    def _check_fields(self, positive=(), nonneg=(), integers=()) -> None:
+        """Numbers (or tuples of numbers) finite and > 0 / >= 0; integers >= their minimum."""
+        for name in (*positive, *nonneg):
+            value = getattr(self, name)
+            for v in value if isinstance(value, tuple) else (value,):
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    self._fail(f"{name} must be a number, got {value!r}")
+                if not math.isfinite(v):
+                    self._fail(f"{name} must be finite, got {value!r}")
+                if name in positive and not v > 0:
+                    self._fail(f"{name} must be > 0, got {value!r}")
+                if name in nonneg and v < 0:
+                    self._fail(f"{name} must be >= 0, got {value!r}")
+        for name, low in integers:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                self._fail(f"{name} must be an integer >= {low}, got {value!r}")
+
+    @property
+    def dt(self) -> float:
+        """Sampling period (s)."""
+        return 1.0 / self.sample_rate
+
+    @property
+    def physics_dt(self) -> float:
+        """MuJoCo time step (s)."""
+        return self.dt / self.substeps
+
+    @property
+    def encoder_step(self) -> float:
+        """One encoder count (rad); 0.0 for an ideal (unquantised) encoder."""
+        return 2.0 * math.pi / self.counts_per_rev if self.counts_per_rev else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-serialisable dict of the fields."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]):
+        """Inverse of :meth:`to_dict`; unknown keys are a DfsbError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise DfsbError(f"{cls.__name__}: unknown parameter(s) {', '.join(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+    def replace(self, **changes: Any):
+        """A validated copy with some fields changed (the plant regenerates its MJCF)."""
+        return self.from_dict({**self.to_dict(), **changes})
+
+
 @dataclass(frozen=True)
-class FurutaParams:
+class FurutaParams(PlantParams):
     """Physical and interface parameters of the plant (SI units).
 
     Geometry follows Cazzolato & Prime (2011): the base arm (Arm-1) turns about the vertical
@@ -77,56 +138,28 @@ class FurutaParams:
     integrator: str = "implicitfast"  # one of INTEGRATORS
 
     def __post_init__(self) -> None:
-        positive = (
-            "L1", "m1", "l1", "J1", "m2", "L2", "l2", "J2", "J2_axial", "J_wrist",
-            "m_gripper", "J_gripper", "servo_freq", "servo_zeta", "k_c", "u_max",
-            "rate_max", "sample_rate", "gravity",
+        self._check_fields(
+            positive=("L1", "m1", "l1", "J1", "m2", "L2", "l2", "J2", "J2_axial", "J_wrist",
+                      "m_gripper", "J_gripper", "servo_freq", "servo_zeta", "k_c", "u_max",
+                      "rate_max", "sample_rate", "gravity"),
+            nonneg=("b2", "friction2", "delay", "d_c", "noise_std"),
+            integers=(("counts_per_rev", 0), ("substeps", 1)),
         )
-        nonneg = ("b2", "friction2", "delay", "d_c", "noise_std")
-        for name in positive + nonneg:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                _fail(f"{name} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                _fail(f"{name} must be finite, got {value!r}")
-            if name in positive and not value > 0:
-                _fail(f"{name} must be > 0, got {value!r}")
-            if name in nonneg and value < 0:
-                _fail(f"{name} must be >= 0, got {value!r}")
-        for name, low in (("counts_per_rev", 0), ("substeps", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                _fail(f"{name} must be an integer >= {low}, got {value!r}")
         if self.integrator not in INTEGRATORS:
-            _fail(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
+            self._fail(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if self.l2 > self.L2:
-            _fail(f"l2 = {self.l2} must not exceed the pendulum length L2 = {self.L2}")
+            self._fail(f"l2 = {self.l2} must not exceed the pendulum length L2 = {self.L2}")
         if self.J2_axial > 2.0 * self.J2:
-            _fail(f"J2_axial = {self.J2_axial} violates the triangle inequality (<= 2 J2 = {2 * self.J2})")
+            self._fail(f"J2_axial = {self.J2_axial} violates the triangle inequality (<= 2 J2 = {2 * self.J2})")
         if self.delay > 0 and self.delay_steps < 1:
-            _fail(f"delay = {self.delay} s is below one physics step ({self.physics_dt:.3g} s); use 0")
+            self._fail(f"delay = {self.delay} s is below one physics step ({self.physics_dt:.3g} s); use 0")
 
     # ------------------------------------------------------------------ derived values
-
-    @property
-    def dt(self) -> float:
-        """Sampling period (s)."""
-        return 1.0 / self.sample_rate
-
-    @property
-    def physics_dt(self) -> float:
-        """MuJoCo time step (s)."""
-        return self.dt / self.substeps
 
     @property
     def delay_steps(self) -> int:
         """Transport delay in whole physics steps (how MuJoCo applies it)."""
         return int(round(self.delay / self.physics_dt))
-
-    @property
-    def encoder_step(self) -> float:
-        """One encoder count (rad); 0.0 for an ideal (unquantised) encoder."""
-        return 2.0 * math.pi / self.counts_per_rev if self.counts_per_rev else 0.0
 
     @property
     def J_wrist_total(self) -> float:
@@ -169,24 +202,7 @@ class FurutaParams:
         j_eff = self.J0_hat - (self.m2 * self.L1 * self.l2) ** 2 / self.J2_hat
         return math.sqrt(self.k_c / j_eff) / (2.0 * math.pi)
 
-    # ------------------------------------------------------------------ conversions
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-serialisable dict of the fields."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> "FurutaParams":
-        """Inverse of :meth:`to_dict`; unknown keys are a DfsbError."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            _fail(f"unknown parameter(s) {', '.join(unknown)}")
-        return cls(**values)
-
-    def replace(self, **changes: Any) -> "FurutaParams":
-        """A validated copy with some fields changed (the plant regenerates its MJCF)."""
-        return self.from_dict({**self.to_dict(), **changes})
+    # ------------------------------------------------------------------ variants
 
     def rigid(self, stiffness: float = 1.0e3) -> "FurutaParams":
         """The idealised limit of the reference test: stiff compliance (k_c = ``stiffness``,
@@ -200,7 +216,3 @@ class FurutaParams:
             noise_std=0.0,
             counts_per_rev=0,
         )
-
-
-def _fail(message: str) -> None:
-    raise DfsbError(f"FurutaParams: {message}")

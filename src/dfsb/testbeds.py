@@ -1,0 +1,304 @@
+"""Test beds off the training region: data (reproducible from a seed) and the scoring of every
+model kind on them (issue 11, item 6).
+
+* ``arm3_bed``: inverse dynamics of one joint of the 3-joint arm (``dfsb.plant.arm3``), trained
+  on two "sin" tracking runs (working postures), tested on a "reach" run whose postures lie
+  partly outside them;
+* ``furuta_bed``: the Furuta pendulum's forward model, trained on D_sin (the study's training
+  set) and tested on D_whirl (swings over the top: angles the training data never reached);
+* ``emps_bed``: the real EMPS joint, trained on DATA_EMPS.mat, tested on DATA_EMPS_PULSES.mat.
+
+``score_bed`` fits each kind on the training files and scores it on the *same* test windows
+(the steps every kind can predict: der's longer filters do not change ``n``): nRMSE, the trivial
+reference's nRMSE (constant-velocity guess y_k = q_k - q_{k-1} for forward models, the training
+mean for inverse ones), NLPD (mean of -log N(y; mean, var + noise)) and the share of targets
+within mean +- 2 std (noise included). ``outside_share`` measures how far a test run leaves the
+training region: per position, the share of test samples outside the training range.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .data import Trajectory, WindowSpec, load_trajectory
+from .errors import DfsbError, ModelError
+from .metrics import nrmse, rmse
+from .model import DynamicsModel
+from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
+
+__all__ = [
+    "BEDS",
+    "TestBed",
+    "arm3_bed",
+    "emps_bed",
+    "furuta_bed",
+    "make_bed",
+    "reliability",
+    "outside_share",
+]
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class TestBed:
+    """One test bed: training files, a test file, the window spec and the physical model."""
+
+    name: str
+    spec: WindowSpec
+    train: list[Trajectory]
+    test: Trajectory
+    physics: PhysicalModel
+    periodic: tuple[str, ...] = ()
+    info: dict = field(default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return self.train[0].dt
+
+
+def outside_share(train: Sequence[Trajectory], test: Trajectory, columns: Sequence[str]) -> dict:
+    """Per column: the share of test samples outside [min, max] of the training samples."""
+    out = {}
+    for c in columns:
+        lo = min(float(tr.column(c).min()) for tr in train)
+        hi = max(float(tr.column(c).max()) for tr in train)
+        x = test.column(c)
+        out[c] = float(np.mean((x < lo) | (x > hi)))
+    return out
+
+
+# ----------------------------------------------------------------------------- the beds
+ARM3_DURATIONS = {"train": (60.0, 30.0), "test": (30.0, 20.0)}   # s: (full, quick)
+
+
+def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int = 10) -> TestBed:
+    """arm3 inverse dynamics of ``target``: two "sin" runs to train on, one "reach" run to test.
+
+    Three generators spawned from ``seed`` (one per run). Positions q1, q2, q3; the shipped
+    physics file of the joint."""
+    from .plant.arm3 import JOINTS, arm3_physics_text, run_arm3
+
+    i = 1 if quick else 0
+    streams = np.random.SeedSequence(int(seed)).spawn(3)
+    runs = []
+    for k, (exc, ss) in enumerate(zip(("sin", "sin", "reach"), streams)):
+        dur = ARM3_DURATIONS["test" if k == 2 else "train"][i]
+        traj, _ = run_arm3(exc, dur, int(ss.generate_state(1)[0]))
+        runs.append(traj)
+    spec = WindowSpec(task="inverse", target=target, positions=JOINTS, lags=lags)
+    physics = _physics(arm3_physics_text(target), f"dfsb/plant/arm3_{target}.toml")
+    return TestBed(f"arm3-{target}", spec, runs[:2], runs[2], physics,
+                   info={"outside": outside_share(runs[:2], runs[2], JOINTS), "seed": int(seed),
+                         "quick": bool(quick)})
+
+
+def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> TestBed:
+    """Furuta forward model of theta: the study's D_sin training set, a D_whirl test run (its
+    own stream spawned from ``seed``; 20 s, quick 10 s)."""
+    from .experiments import furuta_physics, furuta_spec
+    from .plant.excitation import passes_over_top, run_excitation, standard_datasets
+
+    train = standard_datasets(seed, quick)["train"]
+    ss = np.random.SeedSequence([int(seed), 11]).spawn(1)[0]
+    test, _ = run_excitation("whirl", 10.0 if quick else 20.0, int(ss.generate_state(1)[0]))
+
+    def above(tr):
+        return float(np.mean(np.cos(tr.column("theta")) < 0.0))
+    info = {"outside": outside_share([train], test, ("alpha", "theta")),
+            "above_horizontal": {"train": above(train), "test": above(test)},
+            "passes_over_top": {"train": passes_over_top(train.column("theta")),
+                                "test": passes_over_top(test.column("theta"))},
+            "seed": int(seed), "quick": bool(quick)}
+    return TestBed("furuta-whirl", furuta_spec(lags), [train], test, furuta_physics(),
+                   periodic=("theta",), info=info)
+
+
+def emps_data_dir(folder: str | os.PathLike | None = None) -> Path:
+    """``folder``, else $DFSB_EMPS, else ../shared/data/emps beside the repository."""
+    for cand in (folder, os.environ.get("DFSB_EMPS"), REPO.parent / "shared" / "data" / "emps"):
+        if cand and (Path(cand) / "DATA_EMPS.mat").is_file():
+            return Path(cand)
+    raise DfsbError("EMPS data not found (give the folder or set DFSB_EMPS); it holds "
+                    "DATA_EMPS.mat and DATA_EMPS_PULSES.mat")
+
+
+def emps_bed(folder: str | os.PathLike | None = None, lags: int = 10,
+             physics: str | os.PathLike | None = None) -> TestBed:
+    """EMPS inverse dynamics of vir from qm: DATA_EMPS.mat to train, DATA_EMPS_PULSES.mat to
+    test; physics examples/emps/emps.toml of the checkout unless given."""
+    d = emps_data_dir(folder)
+    train = load_trajectory(d / "DATA_EMPS.mat", required=("qm", "vir"))
+    test = load_trajectory(d / "DATA_EMPS_PULSES.mat", required=("qm", "vir"))
+    path = Path(physics) if physics else REPO / "examples" / "emps" / "emps.toml"
+    spec = WindowSpec(task="inverse", target="vir", positions=("qm",), lags=lags)
+    return TestBed("emps", spec, [train], test, PhysicalModel.load(path),
+                   info={"outside": outside_share([train], test, ("qm",))})
+
+
+#: The beds by name: name -> (function, keyword arguments); quick/seed are passed where taken.
+BEDS: dict[str, tuple[Callable[..., TestBed], dict]] = {
+    "arm3-tau1": (arm3_bed, {"target": "tau1"}),
+    "arm3-tau2": (arm3_bed, {"target": "tau2"}),
+    "arm3-tau3": (arm3_bed, {"target": "tau3"}),
+    "furuta-whirl": (furuta_bed, {}),
+    "emps": (emps_bed, {}),
+}
+
+
+def make_bed(name: str, seed: int = 0, quick: bool = False) -> TestBed:
+    try:
+        fn, kwargs = BEDS[name]
+    except KeyError:
+        raise DfsbError(f"unknown test bed {name!r} (choose from {', '.join(BEDS)})") from None
+    if fn is emps_bed:
+        return fn(**kwargs)
+    return fn(seed=seed, quick=quick, **kwargs)
+
+
+# ----------------------------------------------------------------------------- scoring
+def _physics(text: str, source: str) -> PhysicalModel:
+    """The physical model of ``text``; where this dfsb cannot read sums of positions in a
+    factor yet, their hand expansion by the angle-sum identities (each product of sines and
+    cosines of single positions a term of its own, as a user had to write it)."""
+    try:
+        return PhysicalModel.from_toml(text, source)
+    except ModelError:
+        if "var = [" not in text:
+            raise
+    doc = tomllib.loads(text)
+    lines = [f'target = "{doc["target"]}"']
+    for term in doc["term"]:
+        for factors in _expand(term.get("factors", [])):
+            inner = ", ".join("{" + ", ".join(f"{k} = {_toml(v)}" for k, v in f.items()) + "}"
+                              for f in factors)
+            lines += ["[[term]]", f"factors = [{inner}]"]
+    return PhysicalModel.from_toml("\n".join(lines) + "\n", source + " (sums expanded)")
+
+
+def _toml(v) -> str:
+    return f'"{v}"' if isinstance(v, str) else repr(v)
+
+
+def _expand(factors: list[dict]) -> list[list[dict]]:
+    """Products of single-position factors spanning the same functions (signs dropped)."""
+    out = [[]]
+    for f in factors:
+        if not isinstance(f["var"], list):
+            out = [p + [f] for p in out]
+            continue
+        scale = float(f.get("scale", 1.0))
+        angles = [(v, scale * c) for v, c in zip(f["var"], f.get("coef", [1] * len(f["var"])))]
+        alts = _angle_sum(f["fn"], angles)
+        out = [p + a for p in out for a in alts]
+    return out
+
+
+def _angle_sum(fn: str, angles: list[tuple[str, float]]) -> list[list[dict]]:
+    """fn(a + rest) by cos(a+r) = cos a cos r - sin a sin r, sin(a+r) = sin a cos r + cos a sin r."""
+    (v, s), rest = angles[0], angles[1:]
+    if not rest:
+        return [[{"var": v, "fn": fn, "scale": s}]]
+    other = "sin" if fn == "cos" else "cos"
+    return ([[{"var": v, "fn": "cos", "scale": s}] + r for r in _angle_sum(fn, rest)]
+            + [[{"var": v, "fn": "sin", "scale": s}] + r for r in _angle_sum(other, rest)])
+
+
+def reference_prediction(bed: TestBed, X: np.ndarray) -> tuple[str, np.ndarray]:
+    """The trivial answer on windows X: constant velocity (forward) or training mean (inverse)."""
+    if bed.spec.task == "forward":
+        s = bed.spec.layout[bed.spec.target].start
+        return "constant_velocity", X[:, s] - X[:, s + 1]
+    mean = float(np.mean(np.concatenate([tr.column(bed.spec.target) for tr in bed.train])))
+    return "training_mean", np.full(X.shape[0], mean)
+
+
+def gaussian_scores(y, mean, var) -> tuple[float, float]:
+    """(NLPD, coverage): mean of 1/2 log(2 pi v) + (y - m)^2 / (2 v), and the share of
+    |y - m| <= 2 sqrt(v), with v the predictive variance of an observation (noise included)."""
+    y, mean, var = (np.asarray(a, float) for a in (y, mean, var))
+    var = np.maximum(var, 1e-300)
+    nlpd = float(np.mean(0.5 * np.log(2 * math.pi * var) + 0.5 * (y - mean) ** 2 / var))
+    return nlpd, float(np.mean(np.abs(y - mean) <= 2.0 * np.sqrt(var)))
+
+
+@dataclass
+class Scores:
+    """``summary``: the JSON-ready scores of a bed; ``predictions``: per kind the test targets,
+    predictive means and standard deviations (noise included) on the common windows."""
+
+    summary: dict
+    predictions: dict[str, dict[str, np.ndarray]]
+
+
+def score_bed(bed: TestBed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
+              max_iter: int = 200, seed: int = 0,
+              progress: Callable[[str], None] | None = None) -> Scores:
+    """Fit every kind on ``bed.train`` and score it on the test windows all kinds share.
+
+    A kind whose fit or prediction raises is reported with its ``error`` (one line) and left
+    out of the common windows. Fit time ``fit_s`` is wall time on this machine."""
+    say = progress or (lambda _msg: None)
+    raw: dict[str, tuple] = {}
+    rows: dict[str, dict] = {}
+    for kind in kinds:
+        t0 = time.perf_counter()
+        try:
+            model = DynamicsModel.create(
+                kind, bed.spec, bed.dt, physics=bed.physics if kind in PHYSICS_KINDS else None,
+                periodic=bed.periodic)
+            report = model.fit(bed.train, max_points=max_points, max_iter=max_iter, seed=seed)
+            w = model.windows([bed.test], max_points=None)
+            mean, var = model.predict(w.X)
+            noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
+            raw[kind] = (w.origin[:, 1], w.y, mean.numpy(), var.numpy() + noise)
+            rows[kind] = {"fit_s": round(time.perf_counter() - t0, 2), "nll": float(report.nll),
+                          "windows": int(model.gp.X.shape[0])}
+            say(f"{bed.name} {kind}: fitted in {rows[kind]['fit_s']:.1f} s")
+        except Exception as exc:  # reported per kind: the table shows what failed and why
+            rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
+            say(f"{bed.name} {kind}: {rows[kind]['error']}")
+    w_ref = bed_windows(bed)
+    common = w_ref.origin[:, 1]
+    for steps, *_ in raw.values():
+        common = np.intersect1d(common, steps)
+    ref_kind, ref_pred = reference_prediction(bed, w_ref.X)
+    pick = np.isin(w_ref.origin[:, 1], common)
+    y = w_ref.y[pick]
+    predictions = {}
+    for kind, (steps, yk, mean, var) in raw.items():
+        sel = np.isin(steps, common)
+        assert np.allclose(yk[sel], y), "windows of two kinds disagree on their targets"
+        nlpd, cover = gaussian_scores(y, mean[sel], var[sel])
+        rows[kind].update({"nrmse": nrmse(mean[sel], y), "rmse": rmse(mean[sel], y),
+                           "nlpd": nlpd, "coverage_2sigma": cover})
+        predictions[kind] = {"y": y, "mean": mean[sel], "std": np.sqrt(var[sel])}
+    summary = {"bed": bed.name, "task": bed.spec.task, "target": bed.spec.target,
+               "n": int(pick.sum()), "n_train_files": len(bed.train),
+               "reference": {"kind": ref_kind, "nrmse": nrmse(ref_pred[pick], y)},
+               "kinds": rows, "info": bed.info}
+    return Scores(summary, predictions)
+
+
+def bed_windows(bed: TestBed):
+    """The test windows at the bed's own lags (every kind's windows include their steps)."""
+    from .data import make_windows
+    return make_windows([bed.test], bed.spec, max_points=None)
+
+
+def reliability(std: np.ndarray, abs_err: np.ndarray, bins: int = 12) -> dict[str, np.ndarray]:
+    """Binned calibration: predicted std in quantile bins against the RMS of the observed error
+    there (an honest Gaussian model lies on the line rms = std)."""
+    order = np.argsort(std)
+    groups = np.array_split(order, min(bins, max(1, len(std))))
+    return {"std": np.array([std[g].mean() for g in groups]),
+            "rms_error": np.array([np.sqrt(np.mean(abs_err[g] ** 2)) for g in groups]),
+            "count": np.array([len(g) for g in groups])}
