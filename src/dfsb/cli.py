@@ -1,12 +1,16 @@
 """The `dfsb` command line (contracts in DESIGN.md).
 
 Errors a user can fix print one line, `dfsb: error: ...`, and exit 2; `--debug` shows the traceback.
+A closed output pipe (`dfsb ... --json | head`) ends the command quietly with status 141 (128 +
+SIGPIPE, as a Unix tool killed by it). `--threads N` bounds torch's pools and, through
+threadpoolctl, every BLAS/OpenMP pool loaded (scipy's OpenBLAS included).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,6 +30,18 @@ def _names(text: str) -> tuple[str, ...]:
     if not names:
         raise argparse.ArgumentTypeError("expected COL[,COL...]")
     return names
+
+
+def _rate(text: str):
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a rate in Hz or 'auto', got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive rate in Hz, got {text!r}")
+    return v
 
 
 def _positive_int(text: str) -> int:
@@ -65,7 +81,18 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--quiet", action="store_true", help="no progress output")
     common.add_argument("--seed", type=int, default=0, help="seed of every random generator")
     common.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS,
-                        help=f"torch threads (default {DEFAULT_THREADS}: see docs/decisions.md)")
+                        help=f"threads of every pool: torch, BLAS, OpenMP (default "
+                             f"{DEFAULT_THREADS}: see docs/decisions.md)")
+
+    data = argparse.ArgumentParser(add_help=False)   # how a data file is read
+    data.add_argument("--time", default="t", metavar="COL",
+                      help="the time column, in seconds (default t)")
+    data.add_argument("--resample", type=_rate, default=None, metavar="HZ",
+                      help="put an irregular log on a uniform grid of HZ by linear "
+                           "interpolation; auto: the median rate (evaluate/predict: the model's)")
+    data.add_argument("--topic", action="append", default=[], metavar="TOPIC",
+                      help="ROS 2 bags: a sensor_msgs/JointState topic (positions by joint "
+                           "name); repeat for topics giving inputs (held to its stamps)")
 
     parser = argparse.ArgumentParser(
         prog="dfsb",
@@ -79,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", action="store_true", help="also write a PNG next to the data file")
     p.add_argument("--gif", help="also render a GIF of the run (headless rendering needed)")
 
-    p = sub.add_parser("fit", parents=[common], help="train a model on data files")
+    p = sub.add_parser("fit", parents=[common, data], help="train a model on data files")
     p.add_argument("--data", action="append", required=True, metavar="FILE",
                    help="training file (NPZ/CSV/MAT); repeat for several")
     p.add_argument("--task", choices=("forward", "inverse"), required=True)
@@ -104,14 +131,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also identify a linear ARX model of position POS driven by INPUT "
                         "(e.g. alpha:u, a servo-driven joint) and store it with the model")
     p.add_argument("--out", required=True, metavar="MODEL", help="model file to write")
+    p.add_argument("--json", action="store_true",
+                   help="print the model's summary (as `dfsb info --json`) on stdout")
 
-    p = sub.add_parser("evaluate", parents=[common], help="evaluate a model on a data file")
+    p = sub.add_parser("evaluate", parents=[common, data], help="evaluate a model on a data file")
     p.add_argument("--model", required=True)
     p.add_argument("--data", required=True, metavar="FILE")
     p.add_argument("--kstep", type=_positive_int, default=None, metavar="K",
                    help="also open-loop K-step rollouts (forward models)")
     p.add_argument("--known", type=_names, default=(), metavar="COL[,COL...]",
-                   help="positions taken from the file during rollouts")
+                   help="the positions other than the target, taken from the file during "
+                        "rollouts (--kstep needs every one of them)")
     p.add_argument("--starts", type=_positive_int, default=50, help="rollout starting points")
     p.add_argument("--online", action="store_true",
                    help="also prequential online evaluation: predict each window of the file, "
@@ -126,6 +156,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "learned samples (default: never)")
     p.add_argument("--retrain-iter", type=_positive_int, default=None, metavar="I",
                    help="--online: L-BFGS iterations of each warm-started refit (default 30)")
+    p.add_argument("--plot", metavar="P.png",
+                   help="write a figure: measurement vs mean with the 2-sigma band, residuals "
+                        "(and RMSE^k with --kstep)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    p = sub.add_parser("predict", parents=[common, data],
+                       help="one-step predictions of a model on a data file, as CSV")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True, metavar="FILE")
+    p.add_argument("--out", required=True, metavar="P.csv",
+                   help="columns t, mean, std (noise included) and the measured target where "
+                        "the file has it; forward models: the next position")
+
+    p = sub.add_parser("info", parents=[common], help="what a model file holds")
+    p.add_argument("model", metavar="MODEL")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     p = sub.add_parser("swingup", parents=[common], help="iLQG swing-up on a learned model")
@@ -139,8 +184,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ----------------------------------------------------------------------------- commands
+def _loader(args):
+    """load(path, required, resample=...) with the command's --time/--resample/--topic."""
+    from .data import load_trajectory
+
+    def note(line):
+        print(line, file=sys.stderr)
+
+    def load(path, required, resample=args.resample):
+        return load_trajectory(path, required=required, time=args.time, resample=resample,
+                               topics=args.topic, note=note)
+    return load
+
+
+def _model_rate(model, resample):
+    """--resample auto on evaluate/predict: the model's own sampling rate."""
+    return 1.0 / model.config.dt if resample == "auto" else resample
+
+
 def cmd_fit(args) -> int:
-    from .data import DEFAULT_MAX_POINTS, WindowSpec, load_trajectory
+    from .data import DEFAULT_MAX_POINTS, WindowSpec
     from .model import DynamicsModel
     from .physics import DEFAULT_DER_POLE, PhysicalModel
 
@@ -151,7 +214,10 @@ def cmd_fit(args) -> int:
     if physics is not None and physics.target != args.target:
         raise DfsbError(f"{args.physics}: target {physics.target!r} differs from --target {args.target!r}")
     needed = (*args.positions, *args.input, args.target)
-    trajs = [load_trajectory(f, required=needed) for f in args.data]
+    load = _loader(args)
+    trajs = [load(args.data[0], needed)]
+    rate = 1.0 / trajs[0].dt if args.resample == "auto" else args.resample   # one rate for all
+    trajs += [load(f, needed, resample=rate) for f in args.data[1:]]
     max_points = DEFAULT_MAX_POINTS if args.max_points is None else (args.max_points or None)
     model = DynamicsModel.create(
         args.model, spec, trajs[0].dt, physics=physics, r_kind=args.r_kind,
@@ -172,10 +238,13 @@ def cmd_fit(args) -> int:
     finally:
         progress.close()
     model.save(args.out)
-    if not args.quiet:
-        print(f"dfsb: trained {args.model} on {model.gp.X.shape[0]} windows in "
-              f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
-              f"wrote {args.out}", file=sys.stderr)
+    # the result line stays under --quiet (which silences progress only): users asked for it
+    print(f"dfsb: trained {args.model} on {model.gp.X.shape[0]} windows in "
+          f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
+          f"wrote {args.out}", file=sys.stderr)
+    if args.json:
+        from .reporting import model_info
+        print(json.dumps(model_info(model)))
     return 0
 
 
@@ -191,11 +260,27 @@ def cmd_evaluate(args) -> int:
         raise DfsbError(f"{online_only[0]} needs --online")
     if args.retrain_iter is not None and args.retrain_every is None:
         raise DfsbError("--retrain-iter needs --retrain-every")
-    result = evaluate_file(args.model, args.data, kstep=args.kstep, known=args.known,
+    from .model import DynamicsModel
+    from .rollout import check_rollout
+
+    model = DynamicsModel.load(args.model)
+    if args.known and not args.kstep:
+        raise DfsbError("--known needs --kstep (it names positions read from the file during "
+                        "rollouts)")
+    if args.kstep:   # before any computation: a bad rollout request must not cost the one-step
+        check_rollout(model, args.known)
+    spec = model.spec
+    traj = _loader(args)(args.data, (*spec.positions, *spec.inputs, spec.target),
+                         resample=_model_rate(model, args.resample))
+    result = evaluate_file(model, traj, kstep=args.kstep, known=args.known,
                            starts=args.starts, seed=args.seed, online=args.online,
                            budget=args.budget, policy=args.policy,
                            retrain_every=args.retrain_every,
                            retrain_iter=args.retrain_iter or DEFAULT_RETRAIN_ITER)
+    if args.plot:
+        from .reporting import one_step, plot_evaluation
+        plot_evaluation(one_step(model, traj), args.plot, result.get("kstep_rmse"),
+                        title=f"{model.config.kind} on {Path(args.data).name}: ")
     if args.json:
         print(json.dumps(result))
     else:
@@ -210,6 +295,34 @@ def cmd_evaluate(args) -> int:
             ks = result["kstep_rmse"]
             for k in sorted({1, 10, 50, 100, len(ks)} & set(range(1, len(ks) + 1))):
                 print(f"RMSE^{k} = {ks[k - 1]:.4g}")
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from .model import DynamicsModel
+    from .reporting import one_step, write_predictions
+
+    model = DynamicsModel.load(args.model)
+    spec = model.spec
+    traj = _loader(args)(args.data, (*spec.positions, *spec.inputs),
+                         resample=_model_rate(model, args.resample))
+    pred = one_step(model, traj)
+    quantity = (f"{spec.target} at t_(k+1) from the window at t_k" if spec.task == "forward"
+                else f"{spec.target} at t_k")
+    write_predictions(pred, args.out, meta={"model": str(args.model), "data": str(args.data),
+                                            "quantity": quantity, "std": "noise included"})
+    if not args.quiet:
+        print(f"dfsb: wrote {len(pred.t)} predictions of {quantity} to {args.out}",
+              file=sys.stderr)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .model import DynamicsModel
+    from .reporting import format_info, model_info
+
+    info = model_info(DynamicsModel.load(args.model))
+    print(json.dumps(info) if args.json else format_info(info))
     return 0
 
 
@@ -235,21 +348,30 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
-COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "simulate": cmd_simulate,
+COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "predict": cmd_predict, "info": cmd_info,
+            "simulate": cmd_simulate,
             "swingup": cmd_swingup, "reproduce": cmd_reproduce}
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    import torch
-    torch.set_num_threads(args.threads)
+    restore = bound_threads(args.threads)
     if not args.debug:   # warnings as one line each, like errors
         import warnings
         warnings.showwarning = lambda message, *_a, **_k: print(f"dfsb: warning: {message}",
                                                                 file=sys.stderr)
     try:
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
+        sys.stdout.flush()   # a closed pipe shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        # the reader (e.g. `head`) has gone: stop quietly; stdout to /dev/null so that the
+        # interpreter's final flush does not report the same error again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141
     except DfsbError as exc:
         if args.debug:
             raise
@@ -264,6 +386,40 @@ def main(argv=None) -> int:
         print(f"dfsb: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "
               "traceback)", file=sys.stderr)
         return 1
+    finally:
+        restore()
+
+
+def bound_threads(n: int):
+    """Every thread pool at n threads: torch intra-op (and inter-op where still settable), the
+    BLAS/OpenMP libraries loaded now (threadpoolctl; scipy's OpenBLAS is loaded first, as it
+    would otherwise start later with one thread per core) and, through the environment, those
+    loaded later or by child processes. Returns restore(): the previous limits and environment."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+             "VECLIB_MAXIMUM_THREADS")
+    saved = {var: os.environ.get(var) for var in names}
+    for var in names:
+        os.environ[var] = str(n)
+    import numpy  # noqa: F401  (loads numpy's BLAS)
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(n)
+    except RuntimeError:   # only settable before the first parallel work of the process
+        pass
+    limiter = threadpool_limits(limits=n)
+
+    def restore():
+        limiter.restore_original_limits()
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    return restore
 
 
 if __name__ == "__main__":

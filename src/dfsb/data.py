@@ -21,6 +21,10 @@ and the window x_{k-} stacks one such block per position, then one block per inp
   [u_k, ...], and y_k = target_k (an input such as a force, not among the positions nor
   the inputs); valid k = max(M-1, input_lags) .. T-2.
 
+Irregular logs: ``load_trajectory(..., resample=HZ or "auto")`` interpolates every column
+linearly onto a uniform grid (:func:`resample_columns`; the report goes to ``meta["resample"]``).
+ROS 2 bags (a rosbag2 folder or a ``.mcap`` file) are read by :mod:`dfsb.bags`.
+
 Windows never straddle two trajectories. :func:`make_windows` caps their number
 (``max_points``) by taking evenly spaced windows over the concatenation of all files.
 """
@@ -50,6 +54,7 @@ __all__ = [
     "Windows",
     "load_trajectory",
     "make_windows",
+    "resample_columns",
     "save_trajectory",
 ]
 
@@ -197,7 +202,8 @@ class Trajectory:
             i = int(np.argmax(off)) + 1
             raise DataError(
                 f"{src}: uneven time step: t[{i}]-t[{i - 1}]={_fmt(steps[i - 1])} differs from "
-                f"the median step {_fmt(h)} by more than {TIME_RTOL:g} relative"
+                f"the median step {_fmt(h)} by more than {TIME_RTOL:g} relative; "
+                f"resample it with --resample HZ (or auto: the median rate, {_fmt(1 / h)} Hz)"
             )
 
     @property
@@ -235,10 +241,16 @@ class Trajectory:
 # --------------------------------------------------------------------------- loading
 
 
-def load_trajectory(path: str | os.PathLike, required: Sequence[str] = ()) -> Trajectory:
-    """Read a trajectory from .npz, .csv (header row) or .mat; never writes anything.
+def load_trajectory(path: str | os.PathLike, required: Sequence[str] = (), *, time: str = "t",
+                    resample: float | str | None = None, topics: Sequence[str] = (),
+                    note: Any = None) -> Trajectory:
+    """Read a trajectory from .npz, .csv (header row), .mat or a ROS 2 bag; never writes anything.
 
-    ``required`` columns must exist and be finite (``t`` always is checked).
+    ``required`` columns must exist and be finite (``t`` always is checked). ``time`` names the
+    file's time column (seconds), which becomes ``t``. ``resample``: a rate in Hz or ``"auto"``
+    (the median rate) puts an irregular log on a uniform grid by linear interpolation
+    (:func:`resample_columns`); ``note(line)`` then receives one line saying so.
+    Bags (a rosbag2 folder or a ``.mcap`` file): ``topics`` as in :func:`dfsb.bags.read_bag`.
     MAT files: column vectors become columns, 1x1 scalars and strings go to ``meta``.
     NPZ files: key ``__meta__`` holds the JSON metadata; 0-d / size-1 arrays go to ``meta``.
     CSV files: an optional first line ``# meta: {json}``, then a header row, comma separated.
@@ -248,14 +260,25 @@ def load_trajectory(path: str | os.PathLike, required: Sequence[str] = ()) -> Tr
     p = Path(path)
     src = str(path)
     ext = p.suffix.lower()
+    if not isinstance(time, str) or not time:
+        raise DataError(f"{src}: the time column must be a column name, got {time!r}")
+    from .bags import is_bag, read_bag
+    if is_bag(p):
+        t, cols, meta = read_bag(p, topics, src)
+        return _finish(t, cols, meta, src, required, resample, note)
+    if topics:
+        raise DataError(f"{src}: --topic applies to ROS 2 bags (a rosbag2 folder or a .mcap "
+                        "file), not to this file")
     if ext not in _EXTENSIONS:
         raise DataError(
-            f"{src}: unknown file type '{p.suffix}' (expected .npz, .csv or .mat)"
+            f"{src}: unknown file type '{p.suffix}' (expected .npz, .csv, .mat, a rosbag2 "
+            "folder or .mcap)"
         )
     if not p.exists():
         raise DataError(f"{src}: file not found")
     if p.is_dir():
-        raise DataError(f"{src}: is a directory, not a file")
+        raise DataError(f"{src}: is a directory, not a file (nor a rosbag2 folder: no "
+                        "metadata.yaml)")
     try:
         size = p.stat().st_size
         with open(p, "rb"):
@@ -265,14 +288,31 @@ def load_trajectory(path: str | os.PathLike, required: Sequence[str] = ()) -> Tr
     if size == 0:
         raise DataError(f"{src}: file is empty")
     if ext == ".npz":
-        t, cols, meta = _read_npz(p, src)
+        t, cols, meta = _read_npz(p, src, time)
     elif ext == ".csv":
-        t, cols, meta = _read_csv(p, src)
+        t, cols, meta = _read_csv(p, src, time)
     else:
-        t, cols, meta = _read_mat(p, src)
+        t, cols, meta = _read_mat(p, src, time)
     if t is None:
         names = ", ".join(cols) or "none"
-        raise DataError(f"{src}: no time column 't' (columns: {names})")
+        hint = "; name it with --time COL" if time == "t" else ""
+        raise DataError(f"{src}: no time column '{time}' (columns: {names}){hint}")
+    if time != "t" and "t" in cols:
+        raise DataError(f"{src}: has a column 't' besides the time column '{time}': 't' is "
+                        "reserved for the time, rename that column")
+    return _finish(t, cols, meta, src, required, resample, note)
+
+
+def _finish(t, cols, meta, src, required, resample, note) -> Trajectory:
+    """The Trajectory of read columns: resampled if asked, required columns checked."""
+    if resample is not None:
+        t, cols, info = resample_columns(t, cols, resample, src)
+        meta = {**meta, "resample": info}
+        if note is not None:
+            note(f"dfsb: {src}: resampled by {info['method']} interpolation from "
+                 f"{info['from_hz']:.6g} Hz (median step) to {info['to_hz']:.6g} Hz, "
+                 f"{info['samples_in']} -> {info['samples_out']} samples; largest gap "
+                 f"{info['largest_gap_s']:.4g} s at t={info['largest_gap_at_s']:.6g}")
     traj = Trajectory(t=t, columns=cols, source=src, meta=meta)
     missing = [name for name in required if name != "t" and name not in traj.columns]
     if missing:
@@ -294,7 +334,54 @@ def _scalar_meta(name: str, arr: np.ndarray, src: str) -> Any:
     return value
 
 
-def _split_arrays(items: Sequence[tuple[str, np.ndarray]], src: str, what: str):
+def resample_columns(t, cols: dict, rate: float | str, src: str = "<memory>"):
+    """Columns of an irregular log on the uniform grid t_0 + j / rate, j = 0 .. floor((t_end -
+    t_0) rate): each column by linear interpolation between its neighbouring samples.
+
+    ``rate``: Hz, or ``"auto"`` for the median rate 1 / median(t_{i+1} - t_i). Returns
+    (t, cols, info), info = {method, from_hz, to_hz, samples_in, samples_out, largest_gap_s,
+    largest_gap_at_s}; the largest gap is the longest step of the log, bridged by a straight line.
+    """
+    t = _as_vector(t, "t", src)
+    if t.shape[0] < 2:
+        raise DataError(f"{src}: needs at least 2 samples to resample, got {t.shape[0]}")
+    i = _first_bad(t)
+    if i is not None:
+        raise DataError(f"{src}: time column has {'NaN' if np.isnan(t[i]) else 'Inf'} at row {i}")
+    steps = np.diff(t)
+    if not (steps > 0).all():
+        i = int(np.argmax(~(steps > 0))) + 1
+        raise DataError(f"{src}: time is not strictly increasing at row {i} (t[{i - 1}]="
+                        f"{_fmt(t[i - 1])}, t[{i}]={_fmt(t[i])}): cannot resample repeated or "
+                        "reordered stamps")
+    median = float(np.median(steps))
+    if isinstance(rate, str):
+        if rate != "auto":
+            raise DataError(f"{src}: resample rate must be a number of Hz or 'auto', got {rate!r}")
+        rate = 1.0 / median
+    rate = float(rate)
+    if not np.isfinite(rate) or rate <= 0:
+        raise DataError(f"{src}: resample rate must be a positive number of Hz, got {rate!r}")
+    span = float(t[-1] - t[0])
+    n = int(np.floor(span * rate * (1 + 1e-12))) + 1
+    if n < 2:
+        raise DataError(f"{src}: a {span:g} s log holds fewer than 2 samples at {rate:g} Hz")
+    grid = t[0] + np.arange(n) / rate
+    grid[-1] = min(grid[-1], t[-1])
+    vectors = {name: _as_vector(v, name, src) for name, v in cols.items()}
+    for name, v in vectors.items():
+        if v.shape[0] != t.shape[0]:
+            raise DataError(f"{src}: ragged columns: 't' has {t.shape[0]} samples but '{name}' "
+                            f"has {v.shape[0]}")
+    out = {name: np.interp(grid, t, v) for name, v in vectors.items()}
+    g = int(np.argmax(steps))
+    info = {"method": "linear", "from_hz": 1.0 / median, "to_hz": rate,
+            "samples_in": int(t.shape[0]), "samples_out": n,
+            "largest_gap_s": float(steps[g]), "largest_gap_at_s": float(t[g])}
+    return grid, out, info
+
+
+def _split_arrays(items: Sequence[tuple[str, np.ndarray]], src: str, what: str, time: str = "t"):
     """Sort named arrays into (t, columns, meta); shape errors name the variable."""
     t = None
     cols: dict[str, np.ndarray] = {}
@@ -314,7 +401,7 @@ def _split_arrays(items: Sequence[tuple[str, np.ndarray]], src: str, what: str):
                 kind, f"of type {arr.dtype}"
             )
             raise DataError(f"{src}: {what} '{name}' is {desc}, expected a numeric vector")
-        if name != "t" and arr.size == 1:
+        if name != time and arr.size == 1:
             meta[name] = _scalar_meta(name, arr, src)
             continue
         if arr.size == 0:
@@ -325,14 +412,14 @@ def _split_arrays(items: Sequence[tuple[str, np.ndarray]], src: str, what: str):
             raise DataError(
                 f"{src}: {what} '{name}' has shape {tuple(arr.shape)}, expected a column vector"
             )
-        if name == "t":
+        if name == time:
             t = arr
         else:
             cols[name] = arr
     return t, cols, meta
 
 
-def _read_npz(p: Path, src: str):
+def _read_npz(p: Path, src: str, time: str = "t"):
     with open(p, "rb") as fh:
         magic = fh.read(6)
     if magic.startswith(b"\x93NUMPY"):
@@ -363,12 +450,12 @@ def _read_npz(p: Path, src: str):
         raise DataError(f"{src}: not a valid npz archive ({_one_line(exc)})") from None
     if not items:
         raise DataError(f"{src}: npz archive contains no arrays")
-    t, cols, meta = _split_arrays(items, src, "array")
+    t, cols, meta = _split_arrays(items, src, "array", time)
     meta.update(meta_json)
     return t, cols, meta
 
 
-def _read_mat(p: Path, src: str):
+def _read_mat(p: Path, src: str, time: str = "t"):
     import scipy.io
 
     try:
@@ -382,22 +469,22 @@ def _read_mat(p: Path, src: str):
     items = [(k, np.asarray(v)) for k, v in data.items() if not k.startswith("__")]
     if not items:
         raise DataError(f"{src}: MAT file contains no variables")
-    return _split_arrays(items, src, "variable")
+    return _split_arrays(items, src, "variable", time)
 
 
-def _read_csv(p: Path, src: str):
+def _read_csv(p: Path, src: str, time: str = "t"):
     try:
         with open(p, newline="", encoding="utf-8-sig") as fh:
             text = fh.read()
     except UnicodeDecodeError:
         raise DataError(f"{src}: not a valid CSV file (not UTF-8 text)") from None
     try:
-        return _parse_csv(text, src)
+        return _parse_csv(text, src, time)
     except csv.Error as exc:
         raise DataError(f"{src}: not a valid CSV file ({_one_line(exc)})") from None
 
 
-def _parse_csv(text: str, src: str):
+def _parse_csv(text: str, src: str, time: str = "t"):
     meta: dict[str, Any] = {}
     offset = 0  # lines consumed before the csv reader starts
     first, sep, rest = text.partition("\n")
@@ -443,7 +530,7 @@ def _parse_csv(text: str, src: str):
         raise DataError(f"{src}: CSV file has a header but no data rows")
     table = np.array(rows, dtype=np.float64)
     cols = {name: table[:, j].copy() for j, name in enumerate(header)}
-    t = cols.pop("t", None)
+    t = cols.pop(time, None)
     return t, cols, meta
 
 

@@ -163,11 +163,13 @@ def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Seq
     """{"nrmse", "rmse", "n"} of one-step predictions, plus "kstep_rmse" (K floats) with kstep,
     plus with `online` the prequential "online_nrmse", "online_rmse" and the mean costs per
     sample "online_update_us" (predict + learn + budget), "online_step_us" (the same with
-    retraining amortised) and the options used (see `online_predictions`)."""
-    model = DynamicsModel.load(model_path)
+    retraining amortised) and the options used (see `online_predictions`). The model and the
+    data may also be given loaded (a DynamicsModel, a Trajectory)."""
+    model = model_path if isinstance(model_path, DynamicsModel) else DynamicsModel.load(model_path)
     spec = model.spec
     needed = (*spec.positions, *spec.inputs, spec.target)
-    traj = load_trajectory(data_path, required=needed)
+    traj = (data_path if isinstance(data_path, Trajectory)
+            else load_trajectory(data_path, required=needed))
     if online:
         out = online_predictions(model, traj, budget=budget, policy=policy,
                                  retrain_every=retrain_every, retrain_iter=retrain_iter).summary()

@@ -65,19 +65,35 @@ def window_at(model: DynamicsModel, buffers: Mapping[str, torch.Tensor], k: int)
     return torch.cat(parts, dim=1)
 
 
+def check_rollout(model: DynamicsModel, known: Sequence[str] = (),
+                  predictors: Mapping[str, Predictor] | None = None) -> None:
+    """DfsbError unless rollouts of `model` can run: a forward model, `known` naming positions
+    other than the target, every other position known or predicted (cheap: call it first)."""
+    spec = model.spec
+    if spec.task != "forward":
+        raise DfsbError("k-step rollouts need a forward model")
+    target, predictors = spec.target, predictors or {}
+    for name in known:
+        if name == target:
+            raise DfsbError(f"--known {name}: {name!r} is the target, which the rollout "
+                            "predicts; --known names the other positions, read from the file")
+        if name not in spec.positions:
+            raise DfsbError(f"--known {name}: not one of the model's positions "
+                            f"({', '.join(spec.positions)})")
+    for name in spec.positions:
+        if name != target and name not in known and name not in predictors:
+            raise DfsbError(f"position {name!r} is neither the target nor --known: "
+                            f"cannot roll it out (add --known {name})")
+
+
 def rollout(model: DynamicsModel, traj: Trajectory, horizon: int, *, starts: Sequence[int] | None = None,
             known: Sequence[str] = (), predictors: Mapping[str, Predictor] | None = None,
             particles: int = 0, seed: int = 0) -> RolloutResult:
     """Open-loop rollouts of the target from each start for `horizon` steps (forward models)."""
     spec = model.spec
-    if spec.task != "forward":
-        raise DfsbError("k-step rollouts need a forward model")
     predictors = dict(predictors or {})
+    check_rollout(model, known, predictors)
     target = spec.target
-    for name in spec.positions:
-        if name != target and name not in known and name not in predictors:
-            raise DfsbError(f"position {name!r} is neither the target nor --known: "
-                            "cannot roll it out")
     starts = np.asarray(default_starts(traj, model, horizon, predictors=predictors)
                         if starts is None else starts, dtype=int)
     L = history_needed(model, predictors)

@@ -1,0 +1,183 @@
+"""What a user takes away from a model: per-sample predictions, the evaluation figure, a summary.
+
+* `one_step(model, traj)`: the one-step predictions of every window of a file with the
+  predictive standard deviation of a measurement, std = sqrt(latent variance + noise variance),
+  as `dfsb predict` writes them. Forward models predict the next position,
+  target_{k+1} = target_k + Delta (at t_{k+1}); inverse models the target at t_k.
+* `plot_evaluation(...)`: measurement vs mean with the 2-sigma band, residuals, and RMSE^k.
+* `model_info(model)`: kind, windows, lags, hyperparameters, NLL, fit time, physics terms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .data import Trajectory, save_trajectory
+from .errors import DfsbError
+from .metrics import nrmse
+from .model import DynamicsModel
+
+
+@dataclass
+class OneStep:
+    """One-step predictions on one file (target units), one row per window.
+
+    t, mean, std, measured (None where the file lacks the target): the predicted quantity
+    (forward: target_{k+1}; inverse: target_k). y_mean, y: the model's own output (forward:
+    Delta = target_{k+1} - target_k), with the same std.
+    """
+
+    target: str
+    task: str
+    t: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    measured: np.ndarray | None
+    y_mean: np.ndarray
+    y: np.ndarray | None
+
+
+def one_step(model: DynamicsModel, traj: Trajectory) -> OneStep:
+    """Predictive mean and std (noise included) of every window of `traj`."""
+    spec = model.spec
+    has_target = spec.target in traj.columns
+    if not has_target:
+        if spec.task == "forward":
+            traj.column(spec.target)   # a forward target is a position: DataError naming it
+        # an inverse target is only read as y: windows need a column, the predictions do not
+        traj = Trajectory(t=traj.t, columns={**traj.columns, spec.target: np.zeros(len(traj))},
+                          source=traj.source, meta=traj.meta)
+    w = model.windows([traj], max_points=None)
+    mean, var = model.predict(w.X)
+    noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
+    y_mean = mean.numpy()
+    std = np.sqrt(var.numpy() + noise)
+    k = w.origin[:, 1]
+    if spec.task == "forward":
+        q = traj.column(spec.target)
+        t, pred, measured = traj.t[k + 1], q[k] + y_mean, q[k + 1]
+    else:
+        t, pred, measured = traj.t[k], y_mean, w.y
+    return OneStep(target=spec.target, task=spec.task, t=t, mean=pred, std=std,
+                   measured=measured if has_target else None, y_mean=y_mean,
+                   y=w.y if has_target else None)
+
+
+def write_predictions(pred: OneStep, path, meta: dict | None = None) -> None:
+    """Columns t, mean, std and (where measured) the target's own name; .csv or .npz."""
+    cols = {"mean": pred.mean, "std": pred.std}
+    if pred.measured is not None:
+        if pred.target in cols:
+            raise DfsbError(f"the target column {pred.target!r} clashes with the prediction "
+                            "columns mean/std")
+        cols[pred.target] = pred.measured
+    save_trajectory(Trajectory(t=pred.t, columns=cols, source=str(path), meta=dict(meta or {})),
+                    path)
+
+
+def plot_evaluation(pred: OneStep, path, kstep_rmse=None, title: str = "") -> None:
+    """Figure: (1) measurement vs mean +- 2 std, (2) residual with the +- 2 std band,
+    (3) with k-step rollouts, RMSE^k against k. Forward models show the one-step increment in
+    (1): next positions and their predictions coincide at plotting scale."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if pred.y is None:
+        raise DfsbError("--plot needs the measured target in the data file")
+    forward = pred.task == "forward"
+    shown, measured = (pred.y_mean, pred.y) if forward else (pred.mean, pred.measured)
+    label = (f"Δ{pred.target} per step" if forward else pred.target)
+    rows = 3 if kstep_rmse else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(9, 2.6 * rows + 0.4), constrained_layout=True)
+    t, band = pred.t, 2 * pred.std
+    ax = axes[0]
+    ax.fill_between(t, shown - band, shown + band, color="tab:blue", alpha=0.25, lw=0,
+                    label="mean ± 2 std")
+    ax.plot(t, measured, color="black", lw=0.8, label="measured")
+    ax.plot(t, shown, color="tab:blue", lw=0.8, label="predicted mean")
+    ax.set_ylabel(label)
+    ax.legend(loc="best", fontsize=8, ncol=3)
+    inside = float(np.mean(np.abs(measured - shown) <= band))
+    ax.set_title(f"{title}one-step nRMSE {nrmse(shown, measured):.4f}, "
+                 f"{100 * inside:.1f} % within 2 std", fontsize=10)
+    ax = axes[1]
+    ax.fill_between(t, -band, band, color="tab:blue", alpha=0.25, lw=0, label="± 2 std")
+    ax.plot(t, measured - shown, color="tab:red", lw=0.6, label="measured − mean")
+    ax.axhline(0.0, color="black", lw=0.5)
+    ax.set_ylabel("residual")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    if kstep_rmse:
+        ax = axes[2]
+        k = np.arange(1, len(kstep_rmse) + 1)
+        ax.plot(k, kstep_rmse, color="tab:green", marker="." if len(k) < 30 else None)
+        ax.set_xlabel("steps ahead k (open loop)")
+        ax.set_ylabel(f"RMSE$^k$ of {pred.target}")
+        ax.set_yscale("log" if min(kstep_rmse) > 0 else "linear")
+        ax.grid(True, which="both", alpha=0.3)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _value(t):
+    v = t.detach().reshape(-1).tolist()
+    return v[0] if t.dim() == 0 else v
+
+
+def model_info(model: DynamicsModel) -> dict:
+    """The summary of `dfsb info` / `fit --json`: a JSON-able dict."""
+    cfg, spec, gp = model.config, model.spec, model.gp
+    hyper = {}
+    for name, p in gp.named_parameters():
+        if name == "log_noise":
+            continue
+        key = name.replace("log_", "") if "log_" in name else name
+        value = p.detach().exp() if "log_" in name else p.detach()
+        hyper[key] = _value(value)
+    report = model.report
+    physics = None
+    if model.physics is not None:
+        physics = {"target": model.physics.target,
+                   "terms": [t.describe() for t in model.physics.terms]}
+    return {
+        "kind": cfg.kind, "task": spec.task, "target": spec.target,
+        "positions": list(spec.positions), "inputs": list(spec.inputs),
+        "lags": spec.lags, "input_lags": spec.input_lags, "dt": cfg.dt,
+        "periodic": list(cfg.periodic), "r_kind": cfg.r_kind,
+        "windows": int(gp.X.shape[0]),
+        "noise_var": gp.noise_var * float(gp.y_scale) ** 2,
+        "hyperparameters": hyper,
+        "nll": report.nll if report else None,
+        "fit_seconds": report.seconds if report else None,
+        "evaluations": report.evaluations if report else None,
+        "physics": physics,
+        "arx": sorted(cfg.extra.get("arx", {})),
+    }
+
+
+def format_info(info: dict) -> str:
+    """`dfsb info` without --json: one fact per line."""
+    lines = [f"kind        {info['kind']} ({info['task']}, target {info['target']})",
+             f"positions   {', '.join(info['positions'])}"
+             + (f"   inputs {', '.join(info['inputs'])}" if info["inputs"] else ""),
+             f"lags        {info['lags']} (input lags {info['input_lags']}), dt {info['dt']:.6g} s",
+             f"windows     {info['windows']}"]
+    if info["nll"] is not None:
+        lines.append(f"fit         NLL/n {info['nll']:.4f}, {info['fit_seconds']:.1f} s, "
+                     f"{info['evaluations']} evaluations")
+    lines.append(f"noise var   {info['noise_var']:.4g}")
+    for name, v in info["hyperparameters"].items():
+        vals = v if isinstance(v, list) else [v]
+        text = ", ".join(f"{x:.4g}" for x in vals[:8]) + (", ..." if len(vals) > 8 else "")
+        lines.append(f"  {name} = {text}")
+    if info["physics"]:
+        lines.append(f"physics     target {info['physics']['target']}: "
+                     + " + ".join(f"[{t}]" for t in info["physics"]["terms"]))
+    if info["arx"]:
+        lines.append(f"arx         {', '.join(info['arx'])}")
+    return "\n".join(lines)
