@@ -147,7 +147,8 @@ class DynamicsModel:
             return
         mean, spread = float(np.mean(y)), float(np.std(y))
         if abs(mean) > OFFSET_WARNING * spread:
-            warnings.warn(f"the training targets have mean {mean:.4g}, {abs(mean) / spread:.2g} times "
+            times = f"{abs(mean) / spread:.2g} times" if spread > 0 else "far above"
+            warnings.warn(f"the training targets have mean {mean:.4g}, {times} "
                           f"their spread, and the physical model has no constant term: add an empty "
                           f"[[term]] (factors = []) if the offset is real", stacklevel=3)
 
