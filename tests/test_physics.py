@@ -361,3 +361,21 @@ def test_sum_of_an_input_and_a_position_needs_equal_histories():
     with pytest.raises(ModelError, match=r"term 1 \(cos\(q1 \+ u\)\): a sum of variables needs "
                                          r"histories of one length \(q1 has 5, u has 1"):
         derivative_free_kernel(physics('{var = ["q1", "u"], fn = "cos"}'), LAYOUT, DT)
+
+
+def _n_terms(kernel):
+    from dfsb.kernels import Sum
+    return len(kernel.parts) if isinstance(kernel, Sum) else 1
+
+
+def test_duplicate_terms_are_merged_only_when_they_build_the_same_kernel():
+    lay = {"q1": slice(0, 2), "q2": slice(2, 4)}                     # one lag: few values
+    same = physics('{var = "q1", order = 2}, {var = "q1", fn = "cos"}',
+                   '{var = "q1", fn = "cos"}, {var = "q1", order = 2}',   # reordered
+                   '{var = "q1", order = 1}, {var = "q1", fn = "cos"}',   # plain: same history
+                   '', '')
+    assert _n_terms(derivative_free_kernel(same, lay, DT)) == 2
+    different = physics('{var = "q1", order = 1, fn = "sign"}', '{var = "q2", order = 1, fn = "sign"}',
+                        '{var = ["q1", "q2"], order = 1, fn = "sign"}', '{var = "q1", fn = "cos"}',
+                        '{var = "q1", fn = "cos", scale = 2}', '{var = "q1", power = 2}')
+    assert _n_terms(derivative_free_kernel(different, lay, DT)) == 6

@@ -222,9 +222,10 @@ def _factor_input(f: Factor, layout, dt: float) -> InputMap:
 
 
 def _probe(layout) -> torch.Tensor:
-    """A fixed random window matrix (4, D) on which two input maps are compared."""
+    """A fixed random window matrix (64, D) on which two input maps are compared: 64 rows, so
+    that even sign() features of two different maps (one bit per value) cannot agree by chance."""
     width = max(sl.stop for sl in layout.values())
-    return torch.randn(4, width, generator=torch.Generator().manual_seed(1234), dtype=torch.float64)
+    return torch.randn(64, width, generator=torch.Generator().manual_seed(1234), dtype=torch.float64)
 
 
 def _term_signature(parts: list[Poly], probe: torch.Tensor) -> tuple:
