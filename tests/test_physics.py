@@ -379,3 +379,32 @@ def test_duplicate_terms_are_merged_only_when_they_build_the_same_kernel():
                         '{var = ["q1", "q2"], order = 1, fn = "sign"}', '{var = "q1", fn = "cos"}',
                         '{var = "q1", fn = "cos", scale = 2}', '{var = "q1", power = 2}')
     assert _n_terms(derivative_free_kernel(different, lay, DT)) == 6
+
+
+def test_a_sum_factor_from_the_cli_captures_cos_of_a_sum(tmp_path, capsys):
+    """tau = 2 cos(q1 + q2) + 0.5 u: the file with the sum factor fits it; without it, it cannot."""
+    import json
+    from dfsb.cli import main
+    from dfsb.data import save_trajectory
+    rng = np.random.default_rng(4)
+    t = np.arange(400) * DT
+    q1, q2 = 1.2 * np.sin(1.7 * t + 0.4), 1.1 * np.sin(2.9 * t + 2.0)
+    u = rng.normal(size=t.size)
+    tau = 2 * np.cos(q1 + q2) + 0.5 * u + 0.01 * rng.normal(size=t.size)
+    cols = {"q1": q1, "q2": q2, "u": u, "tau": tau}
+    data = tmp_path / "two.csv"
+    save_trajectory(Trajectory(t=t, columns=cols, source="two"), data)
+    scores = {}
+    for name, extra in (("sum", '[[term]]\nfactors = [{var = ["q1", "q2"], fn = "cos"}]\n'),
+                        ("without", "")):
+        phys, out = tmp_path / f"{name}.toml", tmp_path / f"{name}.pt"
+        phys.write_text('target = "tau"\n[[term]]\nfactors = [{var = "u"}]\n[[term]]\n'
+                        'factors = [{var = "q1", fn = "cos"}]\n' + extra)
+        assert main(["fit", "--data", str(data), "--task", "inverse", "--target", "tau",
+                     "--positions", "q1,q2", "--input", "u", "--model", "pi", "--physics",
+                     str(phys), "--lags", "3", "--max-points", "150", "--max-iter", "60",
+                     "--quiet", "--out", str(out)]) == 0
+        capsys.readouterr()
+        assert main(["evaluate", "--model", str(out), "--data", str(data), "--json"]) == 0
+        scores[name] = json.loads(capsys.readouterr().out)["nrmse"]
+    assert scores["sum"] < 0.05 < 0.3 < scores["without"], scores
