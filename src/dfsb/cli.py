@@ -72,8 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Derivative-free semiparametric GP models of robot dynamics from positions.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("simulate", parents=[common], help="simulate the Furuta pendulum plant")
-    p.add_argument("--excitation", choices=("sin", "trw"), required=True)
+    p = sub.add_parser("simulate", parents=[common], help="simulate an embedded plant")
+    p.add_argument("--plant", choices=("furuta", "arm3"), default="furuta",
+                   help="furuta (default): the pendulum on a robot wrist; arm3: a 3-joint arm")
+    p.add_argument("--excitation", required=True,
+                   help="furuta: sin, trw or whirl; arm3: sin or reach (docs/plant.md)")
     p.add_argument("--duration", type=float, required=True, help="seconds")
     p.add_argument("--out", required=True, help="data file to write (.npz or .csv)")
     p.add_argument("--plot", action="store_true", help="also write a PNG next to the data file")
@@ -217,7 +220,7 @@ def cmd_simulate(args) -> int:
     from .plant import simulate_command
 
     simulate_command(args.excitation, args.duration, args.seed, args.out, plot=args.plot,
-                     gif=args.gif)
+                     gif=args.gif, plant=args.plant)
     return 0
 
 

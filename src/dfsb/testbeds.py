@@ -36,7 +36,7 @@ from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
 
 __all__ = [
     "BEDS",
-    "TestBed",
+    "Bed",
     "arm3_bed",
     "emps_bed",
     "furuta_bed",
@@ -49,7 +49,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 @dataclass
-class TestBed:
+class Bed:
     """One test bed: training files, a test file, the window spec and the physical model."""
 
     name: str
@@ -80,7 +80,7 @@ def outside_share(train: Sequence[Trajectory], test: Trajectory, columns: Sequen
 ARM3_DURATIONS = {"train": (60.0, 30.0), "test": (30.0, 20.0)}   # s: (full, quick)
 
 
-def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int = 10) -> TestBed:
+def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int = 10) -> Bed:
     """arm3 inverse dynamics of ``target``: two "sin" runs to train on, one "reach" run to test.
 
     Three generators spawned from ``seed`` (one per run). Positions q1, q2, q3; the shipped
@@ -96,20 +96,25 @@ def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int
         runs.append(traj)
     spec = WindowSpec(task="inverse", target=target, positions=JOINTS, lags=lags)
     physics = _physics(arm3_physics_text(target), f"dfsb/plant/arm3_{target}.toml")
-    return TestBed(f"arm3-{target}", spec, runs[:2], runs[2], physics,
+    return Bed(f"arm3-{target}", spec, runs[:2], runs[2], physics,
                    info={"outside": outside_share(runs[:2], runs[2], JOINTS), "seed": int(seed),
                          "quick": bool(quick)})
 
 
-def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> TestBed:
+WHIRL_S = 20.0  # s, the Furuta bed's test run
+
+
+def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> Bed:
     """Furuta forward model of theta: the study's D_sin training set, a D_whirl test run (its
-    own stream spawned from ``seed``; 20 s, quick 10 s)."""
+    own stream spawned from ``seed``, ``WHIRL_S`` long in both modes: over seeds 0-9 it passed
+    the top 2-13 times and spent 17-47 % of the time above horizontal; 10 s runs sometimes
+    never passed the top)."""
     from .experiments import furuta_physics, furuta_spec
     from .plant.excitation import passes_over_top, run_excitation, standard_datasets
 
     train = standard_datasets(seed, quick)["train"]
     ss = np.random.SeedSequence([int(seed), 11]).spawn(1)[0]
-    test, _ = run_excitation("whirl", 10.0 if quick else 20.0, int(ss.generate_state(1)[0]))
+    test, _ = run_excitation("whirl", WHIRL_S, int(ss.generate_state(1)[0]))
 
     def above(tr):
         return float(np.mean(np.cos(tr.column("theta")) < 0.0))
@@ -118,7 +123,7 @@ def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> TestBed:
             "passes_over_top": {"train": passes_over_top(train.column("theta")),
                                 "test": passes_over_top(test.column("theta"))},
             "seed": int(seed), "quick": bool(quick)}
-    return TestBed("furuta-whirl", furuta_spec(lags), [train], test, furuta_physics(),
+    return Bed("furuta-whirl", furuta_spec(lags), [train], test, furuta_physics(),
                    periodic=("theta",), info=info)
 
 
@@ -132,7 +137,7 @@ def emps_data_dir(folder: str | os.PathLike | None = None) -> Path:
 
 
 def emps_bed(folder: str | os.PathLike | None = None, lags: int = 10,
-             physics: str | os.PathLike | None = None) -> TestBed:
+             physics: str | os.PathLike | None = None) -> Bed:
     """EMPS inverse dynamics of vir from qm: DATA_EMPS.mat to train, DATA_EMPS_PULSES.mat to
     test; physics examples/emps/emps.toml of the checkout unless given."""
     d = emps_data_dir(folder)
@@ -140,12 +145,12 @@ def emps_bed(folder: str | os.PathLike | None = None, lags: int = 10,
     test = load_trajectory(d / "DATA_EMPS_PULSES.mat", required=("qm", "vir"))
     path = Path(physics) if physics else REPO / "examples" / "emps" / "emps.toml"
     spec = WindowSpec(task="inverse", target="vir", positions=("qm",), lags=lags)
-    return TestBed("emps", spec, [train], test, PhysicalModel.load(path),
+    return Bed("emps", spec, [train], test, PhysicalModel.load(path),
                    info={"outside": outside_share([train], test, ("qm",))})
 
 
 #: The beds by name: name -> (function, keyword arguments); quick/seed are passed where taken.
-BEDS: dict[str, tuple[Callable[..., TestBed], dict]] = {
+BEDS: dict[str, tuple[Callable[..., Bed], dict]] = {
     "arm3-tau1": (arm3_bed, {"target": "tau1"}),
     "arm3-tau2": (arm3_bed, {"target": "tau2"}),
     "arm3-tau3": (arm3_bed, {"target": "tau3"}),
@@ -154,7 +159,7 @@ BEDS: dict[str, tuple[Callable[..., TestBed], dict]] = {
 }
 
 
-def make_bed(name: str, seed: int = 0, quick: bool = False) -> TestBed:
+def make_bed(name: str, seed: int = 0, quick: bool = False) -> Bed:
     try:
         fn, kwargs = BEDS[name]
     except KeyError:
@@ -212,7 +217,7 @@ def _angle_sum(fn: str, angles: list[tuple[str, float]]) -> list[list[dict]]:
             + [[{"var": v, "fn": "sin", "scale": s}] + r for r in _angle_sum(other, rest)])
 
 
-def reference_prediction(bed: TestBed, X: np.ndarray) -> tuple[str, np.ndarray]:
+def reference_prediction(bed: Bed, X: np.ndarray) -> tuple[str, np.ndarray]:
     """The trivial answer on windows X: constant velocity (forward) or training mean (inverse)."""
     if bed.spec.task == "forward":
         s = bed.spec.layout[bed.spec.target].start
@@ -239,7 +244,7 @@ class Scores:
     predictions: dict[str, dict[str, np.ndarray]]
 
 
-def score_bed(bed: TestBed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
+def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
               max_iter: int = 200, seed: int = 0,
               progress: Callable[[str], None] | None = None) -> Scores:
     """Fit every kind on ``bed.train`` and score it on the test windows all kinds share.
@@ -288,7 +293,7 @@ def score_bed(bed: TestBed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: i
     return Scores(summary, predictions)
 
 
-def bed_windows(bed: TestBed):
+def bed_windows(bed: Bed):
     """The test windows at the bed's own lags (every kind's windows include their steps)."""
     from .data import make_windows
     return make_windows([bed.test], bed.spec, max_points=None)

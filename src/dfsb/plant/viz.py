@@ -18,7 +18,31 @@ from ..errors import DfsbError
 from .mjcf import build_model
 from .params import FurutaParams
 
-__all__ = ["frame_renderer", "plot_run", "render_gif"]
+__all__ = ["frame_renderer", "plot_columns", "plot_run", "render_gif"]
+
+
+def plot_columns(measured: Trajectory, panels, ylabels, path: str | Path) -> Path:
+    """PNG: one panel per group of columns against time (e.g. arm3's angles and torques)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 2.6 * len(panels)), sharex=True)
+    for ax, names, label in zip(np.atleast_1d(axes), panels, ylabels):
+        for name in names:
+            ax.plot(measured.t, measured.column(name), lw=1.0, label=name)
+        ax.set_ylabel(label)
+        ax.legend(loc="upper right", fontsize=8)
+    np.atleast_1d(axes)[-1].set_xlabel("t (s)")
+    meta = measured.meta
+    fig.suptitle(f"dfsb {meta.get('plant', 'plant')}: excitation {meta.get('excitation', '?')}, "
+                 f"seed {meta.get('excitation_seed', meta.get('seed', '?'))}")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def plot_run(measured: Trajectory, truth: dict[str, np.ndarray] | None, path: str | Path) -> Path:

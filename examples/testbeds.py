@@ -1,0 +1,125 @@
+"""The off-training-region test beds (dfsb.testbeds): every model kind on each bed, as a table.
+
+    .venv/bin/python examples/testbeds.py --out DIR [--quick] [--seed 0] [--beds a,b] [--kinds k,l]
+
+Writes DIR/testbeds.json (per bed: n, the reference, per kind nRMSE, RMSE, NLPD, 2-sigma coverage,
+fit time, and how far the test run leaves the training region), DIR/testbeds.md (the table) and
+DIR/reliability_<bed>.png (per kind: predicted std against the observed error, binned, with the
+ideal line). --quick: shorter arm3/Furuta runs and fewer training windows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "src"))          # run from a checkout without installing
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from dfsb.physics import MODEL_KINDS  # noqa: E402
+from dfsb.testbeds import BEDS, make_bed, reliability, score_bed  # noqa: E402
+
+QUICK_BEDS = ("arm3-tau2", "arm3-tau3", "furuta-whirl", "emps")
+
+
+def table(results: list[dict]) -> str:
+    """Markdown: one row per bed and kind."""
+    lines = ["| bed | n | kind | nRMSE | reference | NLPD | coverage 2σ | fit s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        ref = f"{r['reference']['nrmse']:.3f} ({r['reference']['kind'].replace('_', ' ')})"
+        for kind, row in r["kinds"].items():
+            if "error" in row:
+                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | |")
+                continue
+            lines.append(f"| {r['bed']} | {r['n']} | {kind} | {row['nrmse']:.3f} | {ref} | "
+                         f"{row['nlpd']:.3f} | {row['coverage_2sigma']:.3f} | {row['fit_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def outside_lines(results: list[dict]) -> str:
+    out = []
+    for r in results:
+        info = r["info"]
+        parts = [f"{c}: {v:.0%}" for c, v in info.get("outside", {}).items()]
+        extra = ""
+        if "above_horizontal" in info:
+            a, p = info["above_horizontal"], info["passes_over_top"]
+            extra = (f"; time above horizontal train {a['train']:.0%}, test {a['test']:.0%}; "
+                     f"passes over the top train {p['train']}, test {p['test']}")
+        out.append(f"- {r['bed']}: test samples outside the training range: {', '.join(parts)}{extra}")
+    return "\n".join(out)
+
+
+def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
+    """Per kind: binned predicted std against the RMS of the observed error, log-log."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    lo, hi = np.inf, 0.0
+    for kind, p in predictions.items():
+        rel = reliability(p["std"], np.abs(p["y"] - p["mean"]))
+        ax.plot(rel["std"], rel["rms_error"], "o-", ms=3, label=kind)
+        lo = min(lo, rel["std"].min(), rel["rms_error"].min())
+        hi = max(hi, rel["std"].max(), rel["rms_error"].max())
+    lo, hi = max(lo, hi * 1e-6) * 0.8, hi * 1.25
+    ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="ideal (rms error = std)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("predicted std (noise included), bin mean")
+    ax.set_ylabel("observed RMS error in the bin")
+    ax.set_title(f"reliability: {bed}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, metavar="DIR")
+    ap.add_argument("--quick", action="store_true", help="shorter runs, 500 training windows")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--beds", default=None, help=f"comma-separated, of {', '.join(BEDS)}")
+    ap.add_argument("--kinds", default=",".join(MODEL_KINDS))
+    ap.add_argument("--max-points", type=int, default=None, help="training windows (default 1000; quick 500)")
+    ap.add_argument("--max-iter", type=int, default=None, help="L-BFGS iterations (default 200; quick 80)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    beds = args.beds.split(",") if args.beds else list(QUICK_BEDS if args.quick else BEDS)
+    kinds = args.kinds.split(",")
+    max_points = args.max_points or (500 if args.quick else 1000)
+    max_iter = args.max_iter or (80 if args.quick else 200)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    t0 = time.perf_counter()
+    for name in beds:
+        bed = make_bed(name, seed=args.seed, quick=args.quick)
+        scores = score_bed(bed, kinds, max_points=max_points, max_iter=max_iter, seed=args.seed,
+                           progress=lambda m: print(f"[testbeds] {m}", file=sys.stderr, flush=True))
+        results.append(scores.summary)
+        if scores.predictions:
+            plot_reliability(name, scores.predictions, args.out / f"reliability_{name}.png")
+    import dfsb
+    meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
+            "max_iter": max_iter, "dfsb_version": dfsb.__version__,
+            "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
+    (args.out / "testbeds.json").write_text(json.dumps({"meta": meta, "beds": results}, indent=1))
+    md = (f"# Test beds off the training region\n\n{table(results)}\n\n"
+          f"How far each test run leaves the training region:\n\n{outside_lines(results)}\n\n"
+          f"Settings: {json.dumps(meta)}\n")
+    (args.out / "testbeds.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""The off-training-region test beds: their data leave the training region (measured), and the
+scoring puts every kind on the same windows with the right reference, NLPD and coverage."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from dfsb.data import Trajectory, WindowSpec
+from dfsb.plant.arm3 import JOINTS, TORQUES, arm3_physics_text, run_arm3
+from dfsb.testbeds import (_expand, _physics, arm3_bed, emps_data_dir, emps_bed, furuta_bed,
+                           gaussian_scores, outside_share, reliability, score_bed, Bed)
+from test_arm3 import toml_basis
+
+
+@pytest.fixture(scope="module")
+def arm_bed():
+    return arm3_bed(seed=0, quick=True, target="tau3")
+
+
+def test_arm3_bed_test_run_leaves_the_training_postures(arm_bed):
+    bed = arm_bed
+    assert len(bed.train) == 2 and bed.spec.task == "inverse" and bed.spec.positions == JOINTS
+    assert [len(t) for t in bed.train] == [7500, 7500] and len(bed.test) == 5000
+    for tr in bed.train:
+        assert tr.meta["excitation"] == "sin" and list(tr.columns) == [*JOINTS, *TORQUES]
+    assert bed.test.meta["excitation"] == "reach"
+    out = bed.info["outside"]
+    # measured for seed 0: q1 24 %, q2 64 %, q3 27 % of the test samples outside the training range
+    assert out["q2"] > 0.4 and out["q3"] > 0.15 and out["q1"] > 0.1
+    # the two training runs are different realisations in the same range of postures
+    a, b = bed.train
+    assert not np.allclose(a.column("q2")[:500], b.column("q2")[:500])
+    assert outside_share([a], b, ("q2",))["q2"] < 0.05
+
+
+def test_outside_share_counts_samples_beyond_the_training_range():
+    t = np.arange(5.0)
+    train = Trajectory(t=t, columns={"q": np.array([0.0, 1.0, 2.0, 1.0, 0.5])})
+    test = Trajectory(t=t, columns={"q": np.array([-1.0, 0.0, 2.0, 2.5, 3.0])})
+    assert outside_share([train], test, ("q",)) == {"q": pytest.approx(0.6)}
+
+
+def test_furuta_bed_swings_where_the_training_data_never_went():
+    bed = furuta_bed(seed=0, quick=True)
+    assert bed.spec.task == "forward" and bed.periodic == ("theta",)
+    assert len(bed.train[0]) == 4200 and len(bed.test) == 2800
+    info = bed.info
+    assert info["above_horizontal"]["train"] < 0.02 and info["above_horizontal"]["test"] > 0.1
+    assert info["passes_over_top"]["test"] >= 2
+
+
+def test_emps_bed_reads_the_benchmark():
+    try:
+        emps_data_dir()
+    except Exception:
+        pytest.skip("EMPS data not present")
+    bed = emps_bed()
+    assert bed.spec.target == "vir" and len(bed.test) == 24841
+
+
+def test_gaussian_scores_are_the_normal_density_and_the_two_sigma_share():
+    rng = np.random.default_rng(0)
+    y, m, v = rng.normal(size=200), rng.normal(size=200), rng.uniform(0.1, 2.0, 200)
+    nlpd, cover = gaussian_scores(y, m, v)
+    assert nlpd == pytest.approx(-np.mean(norm.logpdf(y, m, np.sqrt(v))), rel=1e-12)
+    assert cover == np.mean(np.abs(y - m) <= 2 * np.sqrt(v))
+    # an honest model covers about 95 %
+    z = rng.normal(size=20000)
+    assert gaussian_scores(z, np.zeros_like(z), np.ones_like(z))[1] == pytest.approx(0.9545, abs=0.01)
+
+
+def test_reliability_bins_follow_the_ideal_line_for_an_honest_model():
+    rng = np.random.default_rng(1)
+    std = rng.uniform(0.1, 10.0, 30000)
+    rel = reliability(std, np.abs(rng.normal(size=std.size) * std), bins=10)
+    assert rel["count"].sum() == std.size
+    np.testing.assert_allclose(rel["rms_error"], rel["std"], rtol=0.1)
+
+
+def test_score_bed_scores_every_kind_on_the_same_windows():
+    train = [run_arm3("sin", 3.0, s)[0] for s in (1, 2)]
+    test = run_arm3("reach", 2.0, 3)[0]
+    spec = WindowSpec(task="inverse", target="tau3", positions=JOINTS, lags=6)
+    bed = Bed("tiny", spec, train, test, _physics(arm3_physics_text("tau3"), "tau3"))
+    scores = score_bed(bed, ("np", "der", "pi-der"), max_points=150, max_iter=15)
+    s = scores.summary
+    # der reads longer histories than np: still one n for all, the steps every kind can predict
+    from dfsb.physics import lags_needed
+    assert lags_needed("der", 6) > 6
+    assert s["n"] == (len(test) - 2) - (lags_needed("der", 6) - 1) + 1   # inverse: k = M-1 .. T-2
+    for kind in ("np", "der", "pi-der"):
+        row = s["kinds"][kind]
+        assert set(row) >= {"nrmse", "rmse", "nlpd", "coverage_2sigma", "fit_s"}
+        assert scores.predictions[kind]["y"].shape == (s["n"],)
+        assert 0.0 <= row["coverage_2sigma"] <= 1.0 and math.isfinite(row["nlpd"])
+    np.testing.assert_array_equal(scores.predictions["np"]["y"], scores.predictions["der"]["y"])
+    # the reference of an inverse model: the training mean of the target, on the same windows
+    y = scores.predictions["np"]["y"]
+    mean = np.mean(np.concatenate([t.column("tau3") for t in train]))
+    assert s["reference"] == {"kind": "training_mean",
+                              "nrmse": pytest.approx(np.sqrt(np.mean((y - mean) ** 2)) / y.std())}
+
+
+def test_forward_reference_is_the_constant_velocity_guess():
+    bed = furuta_bed(seed=0, quick=True)
+    from dfsb.testbeds import bed_windows, reference_prediction
+    w = bed_windows(bed)
+    kind, pred = reference_prediction(bed, w.X)
+    theta = bed.test.column("theta")
+    k = w.origin[:, 1]
+    assert kind == "constant_velocity"
+    np.testing.assert_allclose(pred, theta[k] - theta[k - 1])
+    np.testing.assert_allclose(w.y, theta[k + 1] - theta[k])
+
+
+@pytest.mark.parametrize("target", TORQUES)
+def test_hand_expansion_spans_the_same_functions_as_the_sums(target):
+    """The stand-in for sums of positions (until the parser reads them) loses nothing."""
+    import tomllib
+    text = arm3_physics_text(target)
+    rng = np.random.default_rng(2)
+    q, qd, qdd = (rng.normal(size=(300, 3)) for _ in range(3))
+    full = toml_basis(text, q, qd, qdd)
+    lines = ['target = "x"']
+    for term in tomllib.loads(text)["term"]:
+        for factors in _expand(term["factors"]):
+            inner = ", ".join("{" + ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in f.items()) + "}"
+                              for f in factors)
+            lines += ["[[term]]", f"factors = [{inner}]"]
+    expanded = toml_basis("\n".join(lines), q, qd, qdd)
+    w, *_ = np.linalg.lstsq(expanded, full, rcond=None)   # every sum term is in the span
+    assert np.abs(expanded @ w - full).max() < 1e-9
