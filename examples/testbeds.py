@@ -5,7 +5,8 @@
 Writes DIR/testbeds.json (per bed: n, the reference, per kind nRMSE, RMSE, NLPD, 2-sigma coverage,
 fit time, and how far the test run leaves the training region), DIR/testbeds.md (the table) and
 DIR/reliability_<bed>.png (per kind: predicted std against the observed error, binned, with the
-ideal line). --quick: shorter arm3/Furuta runs and fewer training windows.
+ideal line) and DIR/predictions_<bed>.npz (per kind the test targets, means and stds: KIND__y,
+KIND__mean, KIND__std). --quick: shorter arm3/Furuta runs and fewer training windows.
 """
 
 from __future__ import annotations
@@ -25,24 +26,38 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dfsb.physics import MODEL_KINDS  # noqa: E402
-from dfsb.testbeds import BEDS, make_bed, reliability, score_bed  # noqa: E402
+from dfsb.testbeds import BEDS, goals, make_bed, reliability, score_bed  # noqa: E402
 
 QUICK_BEDS = ("arm3-tau2", "arm3-tau3", "furuta-whirl", "emps")
 
 
 def table(results: list[dict]) -> str:
     """Markdown: one row per bed and kind."""
-    lines = ["| bed | n | kind | nRMSE | reference | NLPD | coverage 2σ | fit s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| bed | n | kind | nRMSE | reference | NLPD | coverage 2σ | z rms | fit s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         ref = f"{r['reference']['nrmse']:.3f} ({r['reference']['kind'].replace('_', ' ')})"
         for kind, row in r["kinds"].items():
             if "error" in row:
-                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | |")
+                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | | |")
                 continue
             lines.append(f"| {r['bed']} | {r['n']} | {kind} | {row['nrmse']:.3f} | {ref} | "
-                         f"{row['nlpd']:.3f} | {row['coverage_2sigma']:.3f} | {row['fit_s']:.0f} |")
+                         f"{row['nlpd']:.3f} | {row['coverage_2sigma']:.3f} | "
+                         f"{row.get('z_rms', float('nan')):.2f} | {row['fit_s']:.0f} |")
     return "\n".join(lines)
+
+
+def goal_lines(results: list[dict]) -> str:
+    """Issue 11's goals per bed: kinds worse than the reference; PI/SP against 0.5 min(der, np)."""
+    out = []
+    for r in results:
+        g = r["goals"]
+        worse = [k for k, v in g["vs_reference"].items() if v > 1.0]
+        ratios = ", ".join(f"{k} {v:.2f}" for k, v in g["physics_vs_nonparametric"].items()
+                           if v is not None)
+        out.append(f"- {r['bed']}: worse than the reference: {', '.join(worse) or 'none'}; "
+                   f"nRMSE / min(der, np): {ratios or 'n/a'} (goal <= 0.5 for pi, sp)")
+    return "\n".join(out)
 
 
 def outside_lines(results: list[dict]) -> str:
@@ -92,7 +107,14 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default=",".join(MODEL_KINDS))
     ap.add_argument("--max-points", type=int, default=None, help="training windows (default 1000; quick 500)")
     ap.add_argument("--max-iter", type=int, default=None, help="L-BFGS iterations (default 200; quick 80)")
+    ap.add_argument("--render", action="store_true",
+                    help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)
+    if args.render:
+        saved = json.loads((args.out / "testbeds.json").read_text())
+        for r in saved["beds"]:
+            r["goals"] = goals(r["kinds"], r["reference"]["nrmse"])
+        return write(args.out, saved["beds"], saved["meta"])
     torch.set_num_threads(1)
     beds = args.beds.split(",") if args.beds else list(QUICK_BEDS if args.quick else BEDS)
     kinds = args.kinds.split(",")
@@ -108,15 +130,23 @@ def main(argv=None) -> int:
         results.append(scores.summary)
         if scores.predictions:
             plot_reliability(name, scores.predictions, args.out / f"reliability_{name}.png")
+            np.savez_compressed(args.out / f"predictions_{name}.npz",
+                                **{f"{k}__{a}": v for k, p in scores.predictions.items()
+                                   for a, v in p.items()})
     import dfsb
     meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
             "max_iter": max_iter, "dfsb_version": dfsb.__version__,
             "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
-    (args.out / "testbeds.json").write_text(json.dumps({"meta": meta, "beds": results}, indent=1))
+    return write(args.out, results, meta)
+
+
+def write(out: Path, results: list[dict], meta: dict) -> int:
+    (out / "testbeds.json").write_text(json.dumps({"meta": meta, "beds": results}, indent=1))
     md = (f"# Test beds off the training region\n\n{table(results)}\n\n"
+          f"Goals (issue 11):\n\n{goal_lines(results)}\n\n"
           f"How far each test run leaves the training region:\n\n{outside_lines(results)}\n\n"
           f"Settings: {json.dumps(meta)}\n")
-    (args.out / "testbeds.md").write_text(md)
+    (out / "testbeds.md").write_text(md)
     print(md)
     return 0
 

@@ -283,13 +283,16 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
         sel = np.isin(steps, common)
         assert np.allclose(yk[sel], y), "windows of two kinds disagree on their targets"
         nlpd, cover = gaussian_scores(y, mean[sel], var[sel])
+        z = (y - mean[sel]) / np.sqrt(var[sel])
         rows[kind].update({"nrmse": nrmse(mean[sel], y), "rmse": rmse(mean[sel], y),
-                           "nlpd": nlpd, "coverage_2sigma": cover})
+                           "nlpd": nlpd, "coverage_2sigma": cover,
+                           "z_rms": float(np.sqrt(np.mean(z**2)))})
         predictions[kind] = {"y": y, "mean": mean[sel], "std": np.sqrt(var[sel])}
+    ref = nrmse(ref_pred[pick], y)
     summary = {"bed": bed.name, "task": bed.spec.task, "target": bed.spec.target,
                "n": int(pick.sum()), "n_train_files": len(bed.train),
-               "reference": {"kind": ref_kind, "nrmse": nrmse(ref_pred[pick], y)},
-               "kinds": rows, "info": bed.info}
+               "reference": {"kind": ref_kind, "nrmse": ref},
+               "kinds": rows, "goals": goals(rows, ref), "info": bed.info}
     return Scores(summary, predictions)
 
 
@@ -307,3 +310,13 @@ def reliability(std: np.ndarray, abs_err: np.ndarray, bins: int = 12) -> dict[st
     return {"std": np.array([std[g].mean() for g in groups]),
             "rms_error": np.array([np.sqrt(np.mean(abs_err[g] ** 2)) for g in groups]),
             "count": np.array([len(g) for g in groups])}
+
+
+def goals(rows: dict[str, dict], reference: float) -> dict:
+    """Issue 11's goals on a bed: each kind's nRMSE / the reference's (<= 1 wanted), and PI's and
+    SP's nRMSE / min(der, np) (<= 0.5 wanted off the training region); None where not scored."""
+    score = {k: r["nrmse"] for k, r in rows.items() if "nrmse" in r}
+    base = min((score[k] for k in ("der", "np") if k in score), default=None)
+    return {"vs_reference": {k: v / reference for k, v in score.items()},
+            "physics_vs_nonparametric": {k: (score[k] / base if base and k in score else None)
+                                         for k in ("pi", "sp", "pi-der", "sp-der")}}
