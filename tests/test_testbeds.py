@@ -15,6 +15,11 @@ from test_arm3 import toml_basis
 
 
 @pytest.fixture(scope="module")
+def whirl_bed():
+    return furuta_bed(seed=0, quick=True)
+
+
+@pytest.fixture(scope="module")
 def arm_bed():
     return arm3_bed(seed=0, quick=True, target="tau3")
 
@@ -42,8 +47,8 @@ def test_outside_share_counts_samples_beyond_the_training_range():
     assert outside_share([train], test, ("q",)) == {"q": pytest.approx(0.6)}
 
 
-def test_furuta_bed_swings_where_the_training_data_never_went():
-    bed = furuta_bed(seed=0, quick=True)
+def test_furuta_bed_swings_where_the_training_data_never_went(whirl_bed):
+    bed = whirl_bed
     assert bed.spec.task == "forward" and bed.periodic == ("theta",)
     assert len(bed.train[0]) == 4200 and len(bed.test) == 2800
     info = bed.info
@@ -103,8 +108,8 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
                               "nrmse": pytest.approx(np.sqrt(np.mean((y - mean) ** 2)) / y.std())}
 
 
-def test_forward_reference_is_the_constant_velocity_guess():
-    bed = furuta_bed(seed=0, quick=True)
+def test_forward_reference_is_the_constant_velocity_guess(whirl_bed):
+    bed = whirl_bed
     from dfsb.testbeds import bed_windows, reference_prediction
     w = bed_windows(bed)
     kind, pred = reference_prediction(bed, w.X)
@@ -132,3 +137,32 @@ def test_hand_expansion_spans_the_same_functions_as_the_sums(target):
     expanded = toml_basis("\n".join(lines), q, qd, qdd)
     w, *_ = np.linalg.lstsq(expanded, full, rcond=None)   # every sum term is in the span
     assert np.abs(expanded @ w - full).max() < 1e-9
+
+
+def test_goals_compare_each_kind_with_the_reference_and_physics_with_the_best_gp():
+    from dfsb.testbeds import goals
+    rows = {"der": {"nrmse": 0.4}, "np": {"nrmse": 0.2}, "pi": {"nrmse": 0.05}, "sp": {"error": "x"}}
+    g = goals(rows, 0.5)
+    assert g["vs_reference"] == {"der": pytest.approx(0.8), "np": pytest.approx(0.4),
+                                 "pi": pytest.approx(0.1)}
+    assert g["physics_vs_nonparametric"]["pi"] == pytest.approx(0.25)
+    assert g["physics_vs_nonparametric"]["sp"] is None
+
+
+def test_example_script_writes_table_json_and_reliability_plot(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "examples" / "testbeds.py"
+    spec = importlib.util.spec_from_file_location("testbeds_example", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--out", str(tmp_path), "--quick", "--beds", "arm3-tau3", "--kinds", "np,pi-der",
+                     "--max-points", "60", "--max-iter", "5"]) == 0
+    saved = json.loads((tmp_path / "testbeds.json").read_text())
+    assert saved["beds"][0]["bed"] == "arm3-tau3" and set(saved["beds"][0]["kinds"]) == {"np", "pi-der"}
+    assert "| arm3-tau3 |" in (tmp_path / "testbeds.md").read_text()
+    assert (tmp_path / "reliability_arm3-tau3.png").stat().st_size > 5000
+    pred = np.load(tmp_path / "predictions_arm3-tau3.npz")
+    assert pred["np__y"].shape == pred["pi-der__std"].shape == (saved["beds"][0]["n"],)
+    assert mod.main(["--out", str(tmp_path), "--render"]) == 0
