@@ -112,7 +112,7 @@ def test_info_and_fit_json_agree(fitted, capsys, tmp_path):
     outscale = [v for k, v in info["hyperparameters"].items() if k.endswith("outputscale")]
     assert outscale == [pytest.approx(float(model.gp.kernel.parts[1].log_outputscale.exp()))]
     code, text, _ = run(capsys, "info", models["forward"])
-    assert code == 0 and "NLL/n" in text and "sign(1*q')" in text
+    assert code == 0 and "NLL/n" in text and model.physics.terms[1].describe() in text
     # fit --json prints the same object (fitting again with the same seed gives the same model)
     again = tmp_path / "again.pt"
     code, out, err = run(capsys, "fit", "--data", d / "train.csv", "--task", "forward", "--target",

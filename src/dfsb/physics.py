@@ -1,7 +1,8 @@
 """A user's physical model, and the kernels built from it (Section 2.1, eqs. 2, 7-9).
 
 The model is a TOML file: `target = "theta"` and one `[[term]]` per basis function of phi, each a
-product of factors `{var, order, power, fn, scale}` (see DESIGN.md). From one file we build
+product of factors `{var, coef, order, power, fn, scale}` (docs/physics.md: every key, and the
+kernel each factor becomes). From one file we build
 
 * `derivative_features(...)`: phi(q, qd, qdd) with causal filtered derivatives (eq. 7), for the
   derivative-based PI/SP baselines;
@@ -238,7 +239,8 @@ def _term_signature(parts: list[Poly], probe: torch.Tensor) -> tuple:
 
 
 def derivative_free_kernel(model: PhysicalModel, layout, dt: float) -> Kernel:
-    """k_PI on histories by the three guidelines of Section 2.1 (eq. 8, with DESIGN.md's erratum)."""
+    """k_PI on histories by the three guidelines of Section 2.1 (eq. 8, with the erratum in
+    docs/physics.md)."""
     model.check_variables(layout)
     terms, seen, probe = [], set(), _probe(layout)
     for i, term in enumerate(model.terms, 1):
