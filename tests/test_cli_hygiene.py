@@ -240,3 +240,34 @@ def test_time_column_and_resample_on_a_csv_log(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:   # argparse's own usage error, exit 2
         run(capsys, *fit, "--time", "time", "--resample", "-3")
     assert exc.value.code == 2 and "expected a positive rate in Hz" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- property: resample
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from dfsb.data import resample_columns  # noqa: E402
+from dfsb.errors import DataError  # noqa: E402
+
+
+@settings(max_examples=80, deadline=None)
+@given(steps=st.lists(st.floats(1e-3, 5e-2), min_size=2, max_size=60),
+       values=st.lists(st.floats(-1e3, 1e3), min_size=61, max_size=61),
+       rate=st.one_of(st.just("auto"), st.floats(10.0, 2000.0)))
+def test_resample_is_linear_interpolation_on_a_uniform_grid(steps, values, rate):
+    t = np.concatenate([[0.5], 0.5 + np.cumsum(steps)])
+    q = np.asarray(values[:len(t)])
+    hz = 1 / np.median(np.diff(t)) if rate == "auto" else rate
+    if (t[-1] - t[0]) * hz < 1 - 1e-9:
+        with pytest.raises(DataError, match="fewer than 2 samples"):
+            resample_columns(t, {"q": q}, rate)
+        return
+    grid, cols, info = resample_columns(t, {"q": q}, rate)
+    assert info["to_hz"] == pytest.approx(hz) and info["method"] == "linear"
+    assert info["largest_gap_s"] == pytest.approx(max(np.diff(t)))
+    assert grid[0] == t[0] and grid[-1] <= t[-1] and t[-1] - grid[-1] < 1 / hz + 1e-9
+    np.testing.assert_allclose(np.diff(grid), 1 / hz, rtol=1e-6, atol=1e-12)
+    # between neighbouring samples the value is their convex combination
+    j = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 2)
+    w = (grid - t[j]) / (t[j + 1] - t[j])
+    np.testing.assert_allclose(cols["q"], (1 - w) * q[j] + w * q[j + 1], atol=1e-9 * (1 + abs(q).max()))
+    Trajectory(t=grid, columns=cols)   # and it is a valid uniform trajectory
