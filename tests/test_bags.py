@@ -31,6 +31,7 @@ def write_bag(path, traj, storage, stamps_ns=None, log_jitter_ns=0, seed=0):
     if stamps_ns is None:
         stamps_ns = T0_NS + np.round(traj.t * 1e9).astype(np.int64)
     q, f = traj.column("q"), traj.column("f")
+    v = np.gradient(q, traj.t)
     with Writer(path, version=9, storage_plugin=storage) as w:
         js = w.add_connection("/joint_states", JointState.__msgtype__, typestore=TS)
         force = w.add_connection("/force", Float64.__msgtype__, typestore=TS)
@@ -38,7 +39,7 @@ def write_bag(path, traj, storage, stamps_ns=None, log_jitter_ns=0, seed=0):
             s = int(stamps_ns[k])
             stamp = Time(sec=s // 10**9, nanosec=s % 10**9)
             msg = JointState(header=Header(stamp=stamp, frame_id="base"), name=["slider"],
-                             position=np.array([q[k]]), velocity=np.array([], dtype=np.float64),
+                             position=np.array([q[k]]), velocity=np.array([v[k]]),
                              effort=np.array([f[k]]))
             w.write(force, s, TS.serialize_cdr(Float64(data=float(f[k])), Float64.__msgtype__))
             log = s + int(rng.integers(0, log_jitter_ns + 1))
@@ -57,13 +58,14 @@ def test_bag_columns_are_the_written_values(tmp_path, storage):
     traj = mass_spring(n=200, seed=0)
     bag = write_bag(tmp_path / "bag", traj, storage, log_jitter_ns=300_000)
     back = load_trajectory(bag, topics=["/joint_states", "/force"])
-    assert set(back.columns) == {"slider", "slider_effort", "force"}
+    assert set(back.columns) == {"slider", "slider_velocity", "slider_effort", "force"}
     np.testing.assert_allclose(back.t, traj.t - traj.t[0], atol=1e-9)
     np.testing.assert_array_equal(back.column("slider"), traj.column("q"))
     np.testing.assert_array_equal(back.column("slider_effort"), traj.column("f"))
+    np.testing.assert_array_equal(back.column("slider_velocity"), np.gradient(traj.column("q"), traj.t))
     np.testing.assert_array_equal(back.column("force"), traj.column("f"))
     only = load_trajectory(bag)   # the bag's only JointState topic by default
-    assert set(only.columns) == {"slider", "slider_effort"}
+    assert set(only.columns) == {"slider", "slider_velocity", "slider_effort"}
 
 
 def test_fit_on_sqlite_bag_evaluate_on_mcap_equals_the_csv_path(tmp_path, capsys):
@@ -128,3 +130,42 @@ def test_bag_errors_are_one_line(tmp_path):
         csv = tmp_path / "x.csv"
         save_trajectory(traj, csv)
         load_trajectory(csv, topics=["/joint_states"])
+
+
+def test_joints_by_name_whatever_their_order_and_command_topics_apart(tmp_path):
+    """Drivers may reorder JointState names; a JointState command topic gets its own columns."""
+    path = tmp_path / "bag"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        js = w.add_connection("/joint_states", JointState.__msgtype__, typestore=TS)
+        cmd = w.add_connection("/arm/cmd", JointState.__msgtype__, typestore=TS)
+        arr_t = TS.types["std_msgs/msg/Float64MultiArray"]
+        layout = TS.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+        arr = w.add_connection("/u", arr_t.__msgtype__, typestore=TS)
+        for k in range(6):
+            s = T0_NS + k * 5_000_000
+            names = ["shoulder", "elbow"] if k % 2 == 0 else ["elbow", "shoulder"]
+            pos = {"shoulder": 1.0 + k, "elbow": -2.0 * k}
+            stamp = Time(sec=s // 10**9, nanosec=s % 10**9)
+            if k < 5:   # the command stops early: held from then on
+                c = JointState(header=Header(stamp=stamp, frame_id=""), name=["shoulder", "elbow"],
+                               position=np.array([], dtype=np.float64),
+                               velocity=np.array([], dtype=np.float64),
+                               effort=np.array([0.1 * k, 0.2 * k]))
+                w.write(cmd, s, TS.serialize_cdr(c, JointState.__msgtype__))
+            w.write(arr, s, TS.serialize_cdr(arr_t(layout=layout, data=np.array([k, -k], float)),
+                                             arr_t.__msgtype__))
+            m = JointState(header=Header(stamp=stamp, frame_id=""), name=names,
+                           position=np.array([pos[n] for n in names]),
+                           velocity=np.array([], dtype=np.float64),
+                           effort=np.array([10.0 * pos[n] for n in names]))
+            w.write(js, s + 1000, TS.serialize_cdr(m, JointState.__msgtype__))
+    tr = load_trajectory(path, topics=["/joint_states", "/arm/cmd", "/u"])
+    assert list(tr.columns) == ["shoulder", "elbow", "shoulder_effort", "elbow_effort",
+                                "arm/cmd/shoulder_effort", "arm/cmd/elbow_effort", "u/0", "u/1"]
+    np.testing.assert_array_equal(tr.column("u/1"), -np.arange(6.0))
+    np.testing.assert_array_equal(tr.column("shoulder"), 1.0 + np.arange(6))
+    np.testing.assert_array_equal(tr.column("elbow_effort"), -20.0 * np.arange(6))
+    np.testing.assert_allclose(tr.column("arm/cmd/elbow_effort"), 0.2 * np.array([0, 1, 2, 3, 4, 4]))
+    np.testing.assert_allclose(tr.t, 0.005 * np.arange(6))
+    with pytest.raises(DataError, match="carries its own time stamps"):
+        load_trajectory(path, time="stamp")

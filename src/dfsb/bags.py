@@ -96,7 +96,7 @@ def _topic_rows(reader, connections, topic: str, src: str):
                             "messages")
         table = np.stack(values)
         cols = ({"": table[:, 0]} if np.ndim(rows[0].data) == 0 else
-                {f"/{j}": table[:, j] for j in range(table.shape[1])})
+                {str(j): table[:, j] for j in range(table.shape[1])})
     else:
         raise DataError(f"{src}: topic {topic} is a {msgtype}: dfsb reads {JOINT_STATE} and "
                         "messages with a numeric `data` field (std_msgs Float64, "
@@ -152,7 +152,7 @@ def read_bag(path, topics: Sequence[str] = (), src: str | None = None):
     out = {k: v[keep] for k, v in cols.items()}
     for prefix, c, index in held:
         for name, values in c.items():
-            column = prefix + name
+            column = f"{prefix}/{name}" if name else prefix
             if column in out:
                 raise DataError(f"{src}: column {column!r} comes from two topics")
             out[column] = values[index[keep]]

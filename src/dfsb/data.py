@@ -264,6 +264,9 @@ def load_trajectory(path: str | os.PathLike, required: Sequence[str] = (), *, ti
         raise DataError(f"{src}: the time column must be a column name, got {time!r}")
     from .bags import is_bag, read_bag
     if is_bag(p):
+        if time != "t":
+            raise DataError(f"{src}: a ROS 2 bag carries its own time stamps; --time names a "
+                            "column of a data file")
         t, cols, meta = read_bag(p, topics, src)
         return _finish(t, cols, meta, src, required, resample, note)
     if topics:
