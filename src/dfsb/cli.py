@@ -396,7 +396,7 @@ def bound_threads(n: int):
     would otherwise start later with one thread per core) and, through the environment, those
     loaded later or by child processes. Returns restore(): the previous limits and environment."""
     names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-             "VECLIB_MAXIMUM_THREADS")
+             "VECLIB_MAXIMUM_THREADS", "NUMBA_NUM_THREADS")
     saved = {var: os.environ.get(var) for var in names}
     for var in names:
         os.environ[var] = str(n)
@@ -411,6 +411,9 @@ def bound_threads(n: int):
     except RuntimeError:   # only settable before the first parallel work of the process
         pass
     limiter = threadpool_limits(limits=n)
+    if "numba" in sys.modules:   # numba's own pool, where something already imported it
+        import numba
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
 
     def restore():
         limiter.restore_original_limits()
