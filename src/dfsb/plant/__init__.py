@@ -3,8 +3,13 @@
 ``FurutaParams`` (parameters), ``FurutaPlant`` (MuJoCo simulation at 140 Hz), the analytic
 reference (``dfsb.plant.analytic``), the excitations D_sin / D_trw and ``standard_datasets``,
 ``simulate_command`` (``dfsb simulate``) and the Gymnasium environment ``dfsb/FurutaWrist-v0``
-(registered on import). See docs/plant.md.
+(registered on import, as by ``import dfsb``). Importing it first picks a headless OpenGL
+backend for MuJoCo's renderer where there is no display (``dfsb.plant.gl``). See docs/plant.md.
 """
+
+from .gl import choose_backend as _choose_gl
+
+_choose_gl()  # before any module below imports mujoco
 
 from .commands import simulate_command
 from .env import ENV_ID, FurutaWristEnv
@@ -26,12 +31,3 @@ __all__ = [
     "standard_datasets",
 ]
 
-
-def _register() -> None:
-    import gymnasium
-
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="dfsb.plant.env:FurutaWristEnv")
-
-
-_register()

@@ -9,8 +9,9 @@
   ``options={"theta_std": ...}``) and is truncated after ``max_steps`` samples (default
   420 = 3 s); it never terminates;
 * ``info`` carries the set-point sent and the true beta, theta, theta_dot (diagnostics only);
-* ``render_mode="rgb_array"`` renders in this process: on a headless machine set
-  ``MUJOCO_GL=egl`` (or ``osmesa``) before MuJoCo is imported.
+* ``render_mode="rgb_array"`` renders in this process; without a display, ``dfsb.plant`` has
+  set ``MUJOCO_GL`` to EGL or OSMesa before MuJoCo was imported (``dfsb.plant.gl``; a user's
+  ``MUJOCO_GL`` wins).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .. import envs as _envs  # noqa: F401  (registers the ids)
 from .params import FurutaParams
 from .sim import FurutaPlant
 

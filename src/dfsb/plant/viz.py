@@ -15,6 +15,7 @@ import numpy as np
 
 from ..data import Trajectory
 from ..errors import DfsbError
+from . import gl
 from .mjcf import build_model
 from .params import FurutaParams
 
@@ -62,15 +63,16 @@ def plot_run(measured: Trajectory, truth: dict[str, np.ndarray] | None, path: st
 
 def frame_renderer(model: mujoco.MjModel, width: int = 320, height: int = 240) -> mujoco.Renderer:
     """A MuJoCo offscreen renderer in this process, or a DfsbError saying why there is none
-    (MuJoCo picks its OpenGL backend, ``MUJOCO_GL``, when it is first imported)."""
+    (MuJoCo picks its OpenGL backend, ``MUJOCO_GL``, when it is first imported: ``dfsb.plant.gl``)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             return mujoco.Renderer(model, height, width)
         except Exception as exc:  # every backend fails in its own way
             raise DfsbError(
-                f"cannot render on this machine with MUJOCO_GL={os.environ.get('MUJOCO_GL') or '(default)'} "
-                f"({_one_line(exc)}); headless rendering needs MUJOCO_GL=egl or osmesa set before mujoco is imported"
+                f"cannot render on this machine with {gl.describe()} ({_one_line(exc)}); headless "
+                f"rendering needs EGL or OSMesa (e.g. apt-get install libegl1 or libosmesa6), or "
+                f"MUJOCO_GL=egl/osmesa set before mujoco is imported"
             ) from None
 
 
@@ -92,7 +94,7 @@ def render_gif(
     failing driver cannot take this process down. DfsbError when no backend works.
     """
     path = Path(path)
-    backends = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]
+    backends = [gl.USER_CHOICE] if gl.USER_CHOICE else ["egl", "osmesa"]
     errors = []
     with tempfile.TemporaryDirectory() as tmp:
         job = Path(tmp) / "job.npz"
