@@ -43,14 +43,6 @@ __all__ = ["LearnedEnv", "default_reward"]
 Reward = Callable[[np.ndarray, np.ndarray, np.ndarray], float]
 
 
-def _planning_dynamics():
-    try:  # the control package layout (dfsb.control.dynamics)
-        from .control.dynamics import PlanningDynamics
-    except ImportError:
-        from .swingup import PlanningDynamics
-    return PlanningDynamics
-
-
 def default_reward(theta_next: float, u: float, u_max: float) -> float:
     """The plant env's swing-up reward: (1 - cos theta) / 2 - 0.01 (u / u_max)^2, in [-0.01, 1]."""
     return float(0.5 * (1.0 - np.cos(theta_next)) - 0.01 * (u / u_max) ** 2)
@@ -73,7 +65,8 @@ class LearnedEnv(gym.Env):
             raise ModelError(f"dfsb/Learned-v0 needs a forward model with one ARX model of its other "
                              f"position (dfsb fit --arx POS:INPUT); this one has {len(arx)}")
         arx = next(iter(arx.values()))
-        PlanningDynamics = _planning_dynamics()
+        from .control.dynamics import PlanningDynamics
+
         self.dynamics = PlanningDynamics(model, arx, fast=True)
         if observe not in ("positions", "history"):
             raise ModelError(f"observe must be 'positions' or 'history', got {observe!r}")
