@@ -26,6 +26,7 @@ import torch
 from scipy.optimize import minimize
 from torch import nn
 
+from .errors import ModelError
 from .kernels import GramTerm, Kernel
 
 LOG_BOUND = 18.0          # |raw hyperparameter| bound for L-BFGS-B (exp(18) ~ 6.6e7)
@@ -345,8 +346,13 @@ class CompiledMean:
 
         self._K = K
         with torch.no_grad():
-            _, alpha = gp._factor()
-            X = gp.X
+            # a sparse GP (dfsb.sparse) gives its weight space: RBF centres = the inducing
+            # windows with weights w_Z, and each PI term's weights directly
+            weight_space = getattr(gp, "weight_space", None)
+            if weight_space is not None:
+                X, alpha, self._poly_w = weight_space()
+            else:
+                (_, alpha), X, self._poly_w = gp._factor(), gp.X, {}
             self.D = X.shape[1]
             self.scale = float(gp.y_scale)
             self.offset = float(gp.y_mean)
@@ -363,6 +369,8 @@ class CompiledMean:
         self.generic = sum(t[0] in ("generic", "map") for t in self.terms) + sum(
             leaf[0] == "map" for leaf in self._leaves)
         self._np = self._to_numpy() if not self.generic else None
+        if self._poly_w and any(t[0] == "generic" for t in self.terms):
+            raise ModelError("CompiledMean: a sparse model's term has no weight-space form")
 
     # ---------------------------------------------------------------- compile
     def _linear_matrix(self, imap):
@@ -439,7 +447,7 @@ class CompiledMean:
                            float((2 * r.log_outputscale).exp())))
             self.terms.append(("rbf", rb, factors, Phi.T.contiguous() if factors else None, a))
             return
-        w = Phi.T @ a                                   # (size,)
+        w = self._poly_w[id(k)] if id(k) in self._poly_w else Phi.T @ a   # (size,)
         if not factors:
             self.offset += self.scale * float(w[0])
             return

@@ -44,6 +44,8 @@ class ModelConfig:
     der_pole: float = DEFAULT_DER_POLE
     periodic: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
+    sparse: int = 0                 # inducing points of the RBF part (0: the exact GP)
+    sparse_method: str = "titsias"  # "titsias" (variational bound) or "fitc" (dfsb.sparse)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -90,7 +92,12 @@ class DynamicsModel:
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
                               cfg.dt, physics=self.physics, r_kind=cfg.r_kind,
                               lags=cfg.spec.lags, der_pole=cfg.der_pole, rank=cfg.rank)
-        self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
+        if cfg.sparse:
+            from .sparse import SparseGP
+            self.gp = SparseGP(kernel, m=cfg.sparse, center=centers_targets(cfg.kind),
+                               method=cfg.sparse_method)
+        else:
+            self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
         self.report: TrainReport | None = None
 
     @classmethod
@@ -194,8 +201,9 @@ class DynamicsModel:
         try:
             model = cls(ModelConfig.from_json(json.loads(payload["description"])))
             state = payload["state"]
-            model.gp.X = state["X"]
-            model.gp.y = state["y"]
+            for name in ("X", "y", "Z"):           # buffers whose size the data set
+                if name in state:
+                    setattr(model.gp, name, state[name])
             model.gp.load_state_dict(state)
             report = json.loads(payload.get("report") or "null")
             model.report = TrainReport(**report) if report else None

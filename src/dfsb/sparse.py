@@ -1,0 +1,539 @@
+"""Sparse SP: the PI part exact in weight space, the RBF part by m inducing points.
+
+Model (eq. 9): y = phi(x)^T w + f_RBF(x) + eps, w ~ N(0, diag(g)), f_RBF ~ GP(0, k).
+The PI kernel is a finite sum of products of homogeneous polynomials, so it is exactly
+k_PI(a, b) = phi0(a)^T diag(g) phi0(b) with explicit monomial features phi0 that do not depend
+on the hyperparameters and prior variances g(theta) (multinomial * prod sigma * c; the degree-2
+factor uses its symmetry: 869 features for the Furuta model at M = 10, DESIGN.md).
+
+The RBF part is approximated with inducing values u = f(Z) (Z: m windows chosen from the data).
+Together the "inducing" variables are [w; u] with prior P = blockdiag(diag(g), K_uu), and the
+training objective is the collapsed variational bound of Titsias (2009) (default), or FITC:
+
+    F = log N(y | 0, Q + Lambda) - tr(K_ff - Q_RBF) / (2 s^2)      (Titsias; Lambda = s^2 I)
+    F = log N(y | 0, Q + Lambda)                                    (FITC; Lambda = diag(K_ff - Q_RBF) + s^2)
+    Q = phi0 diag(g) phi0^T + K_fu K_uu^-1 K_uf     (the PI part is not approximated)
+
+By Woodbury with A = Lp^-1 [phi0 diag(g), K_fu]^T / s (Lp = chol P) and B = I + A A^T:
+    -F = n/2 log 2 pi s^2 + log|L_B| + y^T y / 2s^2 - |c|^2 / 2 + (n s_f^2 - tr(A_u A_u^T) s^2) / 2s^2,
+    c = L_B^-1 A y / s.
+For Titsias everything is a function of sums over samples: phi0^T phi0 and phi0^T y (fixed:
+computed once), K_uf K_fu, K_uf phi0, K_uf y, y^T y (the map-reduce of dfsb.distributed).
+One evaluation costs O(n m^2 + n m p + (m + p)^3); FITC's per-sample weights make phi0^T
+Lambda^-1 phi0 an O(n p^2) sum at every evaluation (docs/decisions.md has the measurements).
+
+Gradients (Titsias), in two stages: (1) torch autograd through the small (m + p)-sized algebra,
+treating the sums S = (K_uf K_fu, K_uf phi0, K_uf y) as leaves, gives dF/dS; (2) the chain rule
+to the cross kernel, dF/dK_uf = (G_psi + G_psi^T) K_uf + G_xi phi0^T + g_b y^T, and from it the
+RBF hyperparameters in closed form (kernels._RBFTerm's formulas for a cross block). FITC uses
+plain autograd (it is the measured alternative, not the default).
+
+Prediction (SGPR): mean(x) = phi0(x)^T w_PI + k(x, Z) w_Z, with v = L_B^-T c, w_PI = sqrt(g) v_p,
+w_Z = L_uu^-T v_u; var(x) = k(x, x) - |L_uu^-1 k_Z(x)|^2 + |L_B^-1 Lp^-1 k_all(x)|^2.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import warnings
+from typing import Callable
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+
+from .errors import ModelError
+from .gp import ExactGP, TrainReport
+from .kernels import RBF, Constant, Kernel, Poly, Product, Sum, _trainable
+
+METHODS = ("titsias", "fitc")
+DEFAULT_INDUCING = 500
+CHUNK = 8192            # samples per column block of K_uf
+JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
+
+
+# ----------------------------------------------------------------------------- PI features
+class PrimalFeatures:
+    """k_PI(a, b) = phi0(a)^T diag(g) phi0(b) for a sum of products of Poly and Constant kernels.
+
+    A factor (x^T S x')^p contributes the monomials x_i1 ... x_ip (i1 <= ... <= ip) with weight
+    multinomial(p; counts) prod sigma_ik; a product of factors the Kronecker product of theirs.
+    """
+
+    def __init__(self, terms: list[Kernel]):
+        self.terms = []
+        for k in terms:
+            parts = list(k.parts) if isinstance(k, Product) else [k]
+            polys, consts = [], []
+            for p in parts:
+                if isinstance(p, Poly):
+                    if _trainable(p.inputs):
+                        raise ModelError("the sparse engine needs fixed PI input maps (a trainable "
+                                         "map inside a polynomial kernel cannot go to weight space)")
+                    d, deg = p.inputs.out_dim, p.degree
+                    combos = torch.tensor(list(itertools.combinations_with_replacement(range(d), deg)),
+                                          dtype=torch.long).reshape(-1, deg)
+                    counts = torch.zeros(len(combos), d, dtype=torch.float64)
+                    counts.scatter_add_(1, combos, torch.ones(combos.shape, dtype=torch.float64))
+                    log_mult = (math.lgamma(deg + 1)
+                                - torch.lgamma(counts + 1).sum(1)).to(torch.float64)
+                    polys.append((p, combos, counts, log_mult))
+                elif isinstance(p, Constant):
+                    consts.append(p)
+                else:
+                    raise ModelError(f"the sparse engine cannot put a {type(p).__name__} kernel "
+                                     f"inside a product into weight space")
+            self.terms.append((k, polys, consts))
+        self.sizes = [int(np.prod([len(c) for _, c, _, _ in polys])) if polys else 1
+                      for _, polys, _ in self.terms]
+        self.p = int(sum(self.sizes))
+
+    def features(self, X: torch.Tensor) -> torch.Tensor:
+        """phi0(X) (n, p), independent of the hyperparameters."""
+        out = []
+        with torch.no_grad():
+            for _, polys, _ in self.terms:
+                f = torch.ones(X.shape[0], 1, dtype=X.dtype, device=X.device)
+                for p, combos, _, _ in polys:
+                    x = p.inputs(X)
+                    m = x[:, combos.to(X.device)].prod(-1)            # (n, k)
+                    f = (f[:, :, None] * m[:, None, :]).reshape(X.shape[0], -1)
+                out.append(f)
+        return torch.cat(out, 1) if out else torch.zeros(X.shape[0], 0, dtype=X.dtype)
+
+    def log_g(self) -> torch.Tensor:
+        """log prior variances of the features (differentiable in the kernels' parameters)."""
+        out = []
+        for _, polys, consts in self.terms:
+            lg = torch.zeros(1, dtype=torch.float64)
+            for p, _, counts, log_mult in polys:
+                lf = log_mult + counts @ p.log_sigma
+                lg = (lg[:, None] + lf[None, :]).reshape(-1)
+            for c in consts:
+                lg = lg + c.log_c
+            out.append(lg)
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+
+    def full_weights(self, w: torch.Tensor) -> dict[int, torch.Tensor]:
+        """Per term (by id of its kernel), w in CompiledMean's Kronecker basis of the unscaled
+        factor features (each monomial's weight on its sorted-index entry)."""
+        out, start = {}, 0
+        for (k, polys, _), size in zip(self.terms, self.sizes):
+            wt = w[start:start + size]
+            start += size
+            if not polys:
+                out[id(k)] = wt.clone()
+                continue
+            flat = torch.zeros(1, dtype=torch.long)
+            total = 1
+            for p, combos, _, _ in polys:
+                d = p.inputs.out_dim
+                idx = torch.zeros(len(combos), dtype=torch.long)
+                for t in range(combos.shape[1]):
+                    idx = idx * d + combos[:, t]
+                width = d ** combos.shape[1]
+                flat = (flat[:, None] * width + idx[None, :]).reshape(-1)
+                total *= width
+            full = torch.zeros(total, dtype=torch.float64)
+            full.index_add_(0, flat, wt.cpu())
+            out[id(k)] = full
+        return out
+
+
+def split_kernel(kernel: Kernel) -> tuple[list[Kernel], RBF | None]:
+    """(weight-space PI terms, the RBF part or None) of a pi / np / sp kernel."""
+    def flat(k):
+        return [q for part in k.parts for q in flat(part)] if isinstance(k, Sum) else [k]
+    parts = flat(kernel)
+    primal, rbfs = [], []
+    for k in parts:
+        (rbfs if isinstance(k, RBF) else primal).append(k)
+    if len(rbfs) > 1:
+        raise ModelError("the sparse engine takes at most one RBF part")
+    return primal, (rbfs[0] if rbfs else None)
+
+
+# ----------------------------------------------------------------------------- RBF cross kernel
+def _rbf_cross(a: torch.Tensor, b: torch.Tensor, log_s2: float) -> torch.Tensor:
+    """s2 exp(-|a_i - b_j|^2 / 2) for scaled features a (m, d), b (c, d)."""
+    K = a @ b.T
+    K.mul_(2.0).sub_((a * a).sum(1)[:, None]).sub_((b * b).sum(1)[None, :])
+    return K.clamp_(max=0.0).mul_(0.5).add_(log_s2).exp_()
+
+
+def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0) -> torch.Tensor:
+    """Indices of m distinct training windows by farthest-point sampling in the RBF's scaled
+    features x / l: each next point is the one farthest from all chosen (k-means++'s rule made
+    greedy; the first is drawn with the seed). O(n m d). Unlike a pivoted Cholesky at the
+    current hyperparameters it does not stop early when the start lengthscales are long
+    (EMPS: the pivoted Cholesky found the RBF numerically spanned by 113 windows at the start)."""
+    n = X.shape[0]
+    m = min(int(m), n)
+    with torch.no_grad():
+        a = kernel._scaled(X)
+        a = a - a.mean(0)
+        i = int(np.random.default_rng(seed).integers(n))
+        dist = torch.full((n,), math.inf, dtype=torch.float64, device=X.device)
+        chosen = []
+        for _ in range(m):
+            chosen.append(i)
+            torch.minimum(dist, ((a - a[i]) ** 2).sum(1), out=dist)
+            i = int(torch.argmax(dist))
+            if float(dist[i]) <= 0.0:                    # only duplicates are left
+                break
+    return torch.tensor(chosen, dtype=torch.long)
+
+
+# ----------------------------------------------------------------------------- the sparse GP
+class SparseGP(ExactGP):
+    """Sparse SP GP (see the module doc): `fit`, `predict`, `nll`, `nll_and_grad`."""
+
+    def __init__(self, kernel: Kernel, m: int = DEFAULT_INDUCING, noise_var: float = 0.01,
+                 center: bool = True, method: str = "titsias"):
+        super().__init__(kernel, noise_var=noise_var, center=center)
+        if method not in METHODS:
+            raise ModelError(f"sparse method must be one of {', '.join(METHODS)}, got {method!r}")
+        if int(m) < 1:
+            raise ModelError(f"the number of inducing points must be >= 1, got {m}")
+        self.m, self.method = int(m), method
+        primal_terms, rbf = split_kernel(kernel)
+        object.__setattr__(self, "rbf", rbf)        # a view into self.kernel, not a submodule
+        self.primal = PrimalFeatures(primal_terms)
+        self.register_buffer("Z", torch.zeros(0, 0, dtype=torch.float64))
+        self._stats = None      # data sums that do not depend on the hyperparameters
+
+    # ------------------------------------------------------------------ data
+    def set_data(self, X, y) -> None:
+        super().set_data(X, y)
+        self._stats = None
+
+    def set_inducing(self, Z) -> None:
+        self.Z = torch.as_tensor(Z, dtype=torch.float64, device=self.X.device)
+        self._cache = None
+
+    def choose_inducing(self, seed: int = 0) -> None:
+        if self.rbf is None:
+            self.Z = self.X[:0]
+            return
+        self.set_inducing(self.X[select_inducing(self.rbf, self.X, self.m, seed)])
+
+    def fixed_stats(self) -> dict:
+        """phi0 (n, p), phi0^T phi0, phi0^T y, y^T y: computed once per data set."""
+        if self._stats is None:
+            Phi = self.primal.features(self.X)
+            self._stats = {"Phi": Phi, "PtP": Phi.T @ Phi, "Pty": Phi.T @ self.y,
+                           "yy": float(self.y @ self.y), "n": self.X.shape[0]}
+        return self._stats
+
+    # ------------------------------------------------------------------ the bound
+    def _kuu(self, Z) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K_uu + jitter, its Cholesky factor), differentiable."""
+        Kuu = self.rbf(Z, Z)
+        s2f = (2 * self.rbf.log_outputscale).exp()
+        eye = torch.eye(Z.shape[0], dtype=torch.float64, device=Z.device)
+        jitter = JITTER
+        while True:
+            L, info = torch.linalg.cholesky_ex(Kuu + jitter * s2f * eye)
+            if int(info) == 0:
+                return Kuu, L
+            jitter *= 10.0
+            if jitter > 1e-2:
+                raise np.linalg.LinAlgError("K_uu is not positive definite even with jitter")
+
+    def _small_bound(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False):
+        """-F (not per point) from the sums; every argument may carry autograd."""
+        s2 = self.log_noise.exp()
+        lg = self.primal.log_g()
+        sg = (0.5 * lg).exp()
+        blocks_rhs = []
+        p = PtP.shape[0]
+        if self.rbf is not None:
+            _, Luu = self._kuu(self.Z)
+            m = Luu.shape[0]
+            Wx = torch.linalg.solve_triangular(Luu, Xi, upper=False) * sg[None, :]    # (m, p)
+            T = torch.linalg.solve_triangular(Luu, Psi, upper=False)
+            T = torch.linalg.solve_triangular(Luu, T.mT, upper=False)                 # Luu^-1 Psi Luu^-T
+            T = 0.5 * (T + T.mT)
+            bu = torch.linalg.solve_triangular(Luu, b[:, None], upper=False)[:, 0]
+        else:
+            Luu, m = None, 0
+        top = sg[:, None] * PtP * sg[None, :]
+        if m:
+            Bm = torch.cat([torch.cat([top, Wx.mT], 1), torch.cat([Wx, T], 1)], 0)
+            rhs = torch.cat([sg * Pty, bu])
+        else:
+            Bm, rhs = top, sg * Pty
+        eye = torch.eye(p + m, dtype=torch.float64, device=PtP.device)
+        LB = torch.linalg.cholesky(eye + Bm / s2)
+        c = torch.linalg.solve_triangular(LB, (rhs / s2)[:, None], upper=False)[:, 0]
+        value = (0.5 * n * torch.log(2 * math.pi * s2) + LB.diagonal().log().sum()
+                 + 0.5 * yy / s2 - 0.5 * (c @ c))
+        if m and self.method == "titsias":
+            value = value + 0.5 * (tr_kff - T.diagonal().sum()) / s2
+        if with_factors:
+            return value, (LB, Luu, sg, c)
+        return value
+
+    def _sums(self, fx, fz, log_s2f, Phi, y):
+        """K_uf (m, n) and the sums K_uf K_fu, K_uf phi0, K_uf y, column block by block."""
+        n = fx.shape[0]
+        c0 = fx.mean(0)
+        a, bx = fz - c0, fx - c0
+        Kuf = torch.empty(fz.shape[0], n, dtype=torch.float64, device=fx.device)
+        for j0 in range(0, n, CHUNK):
+            Kuf[:, j0:j0 + CHUNK] = _rbf_cross(a, bx[j0:j0 + CHUNK], log_s2f)
+        Psi = Kuf @ Kuf.T
+        Xi = Kuf @ Phi
+        b = Kuf @ y
+        return Kuf, Psi, Xi, b, a, bx
+
+    def nll_and_grad(self, buffer=None) -> torch.Tensor:
+        """-F / n with its gradient added to each parameter's `.grad` (module doc, two stages)."""
+        if self.method == "fitc" or self.rbf is None:
+            value = self.nll()
+            value.backward()
+            return value.detach()
+        st = self.fixed_stats()
+        n, Phi, y = st["n"], st["Phi"], self.y
+        r = self.rbf
+        ell = r.log_lengthscale.detach().exp()
+        log_s2f = float(2 * r.log_outputscale.detach())
+        trainable_x = _trainable(r.inputs)
+        with torch.enable_grad() if trainable_x else torch.no_grad():
+            fx_graph = r.inputs(self.X)
+        fx = fx_graph.detach() / ell
+        with torch.no_grad():
+            fz = r.inputs(self.Z) / ell
+            Kuf, Psi, Xi, b, a, bx = self._sums(fx, fz, log_s2f, Phi, y)
+        leaves = [t.clone().requires_grad_(True) for t in (Psi, Xi, b)]
+        tr_kff = n * (2 * r.log_outputscale).exp()
+        with torch.enable_grad():
+            value = self._small_bound(n, st["yy"], st["PtP"], st["Pty"], *leaves, tr_kff) / n
+            value.backward()
+        Gpsi, Gxi, gb = (t.grad for t in leaves)
+        with torch.no_grad():
+            Gs = Gpsi + Gpsi.T
+            d = fx.shape[1]
+            g_ell = torch.zeros(d, dtype=torch.float64, device=fx.device)
+            g_s = 0.0
+            dA = torch.zeros_like(a)
+            dB = torch.zeros_like(bx) if trainable_x else None
+            right = torch.cat([bx, bx * bx, torch.ones_like(bx[:, :1])], 1)
+            for j0 in range(0, n, CHUNK):
+                j1 = min(n, j0 + CHUNK)
+                K = Kuf[:, j0:j1]
+                H = Gs @ K
+                H.addmm_(Gxi, Phi[j0:j1].T).addr_(gb, y[j0:j1]).mul_(K)   # dF/dK_uf * K_uf
+                P = H @ right[j0:j1]                                         # [H b, H b^2, H 1]
+                Hb, Hb2, h1 = P[:, :d], P[:, d:2 * d], P[:, 2 * d]
+                g_ell += (a * (a * h1[:, None] - 2.0 * Hb)).sum(0) + Hb2.sum(0)
+                g_s += 2.0 * float(h1.sum())
+                dA += Hb - h1[:, None] * a
+                if dB is not None:
+                    Q = H.T @ torch.cat([a, torch.ones_like(a[:, :1])], 1)
+                    dB[j0:j1] = Q[:, :d] - Q[:, d:] * bx[j0:j1]
+        _add_grad(r.log_lengthscale, g_ell)
+        _add_grad(r.log_outputscale, torch.tensor(g_s, dtype=torch.float64))
+        # chain through the input maps: d/dfeature = d/dscaled / ell (Z and, if trainable, X)
+        if trainable_x:
+            with torch.enable_grad():
+                fzg = r.inputs(self.Z)
+                fzg.backward(dA / ell)
+                if dB is not None:
+                    fx_graph.backward(dB / ell)
+        return value.detach()
+
+    def nll(self) -> torch.Tensor:
+        """-F / n by plain autograd over the dense sums (reference for tests; FITC's route)."""
+        st = self.fixed_stats()
+        n, Phi, y = st["n"], st["Phi"], self.y
+        if self.rbf is None:
+            return self._small_bound(n, st["yy"], st["PtP"], st["Pty"], None, None, None, 0.0) / n
+        Kuf = self.rbf(self.Z, self.X)
+        if self.method == "titsias":
+            tr_kff = n * (2 * self.rbf.log_outputscale).exp()
+            return self._small_bound(n, st["yy"], st["PtP"], st["Pty"], Kuf @ Kuf.T, Kuf @ Phi,
+                                     Kuf @ y, tr_kff) / n
+        # FITC: Lambda_i = k_ii - q_ii + s^2; rows weighted by Lambda^-1/2, then the same algebra
+        _, Luu = self._kuu(self.Z)
+        V = torch.linalg.solve_triangular(Luu, Kuf, upper=False)
+        lam = (2 * self.rbf.log_outputscale).exp() - (V * V).sum(0) + self.log_noise.exp()
+        s2 = self.log_noise.exp()
+        w = (s2 / lam)                                          # rescale to reuse _small_bound
+        Kw, Pw, yw = Kuf * w.sqrt(), Phi * w.sqrt()[:, None], y * w.sqrt()
+        value = self._small_bound(n, yw @ yw, Pw.T @ Pw, Pw.T @ yw, Kw @ Kw.T, Kw @ Pw, Kw @ yw, 0.0)
+        return (value + 0.5 * torch.log(lam / s2).sum()) / n
+
+    # ------------------------------------------------------------------ training
+    def fit(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
+            init: bool = True, progress: Callable[[int, float], None] | None = None,
+            reselect: bool = True) -> TrainReport:
+        """L-BFGS-B on -F/n (module doc). Inducing windows are chosen from the data at the
+        start hyperparameters and, with `reselect`, once more at the trained ones (a short
+        warm-started second run)."""
+        self.set_data(X, y)
+        if init:
+            self.kernel.init_from_data(self.X)
+            with torch.no_grad():
+                self.log_noise.fill_(math.log(0.01))
+        t0 = time.perf_counter()
+        self.choose_inducing(seed)
+        report = self._minimise(max_iter, restarts, seed, progress)
+        if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
+            self.choose_inducing(seed)
+            second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
+            report = TrainReport(nll=second.nll, evaluations=report.evaluations + second.evaluations,
+                                 seconds=0.0, restarts=report.restarts, message=second.message)
+        report.seconds = time.perf_counter() - t0
+        return report
+
+    def _minimise(self, max_iter, restarts, seed, progress) -> TrainReport:
+        start = self._vector()
+        rng = np.random.default_rng(seed)
+        bounds = self._bounds()
+        best = {"f": math.inf, "v": start.copy()}
+        count = [0]
+
+        def objective(v):
+            self._assign(v)
+            count[0] += 1
+            self.zero_grad(set_to_none=True)
+            try:
+                f = float(self.nll_and_grad())
+            except (np.linalg.LinAlgError, RuntimeError):
+                return 1e10, np.zeros_like(v)
+            g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+                           for p in self.parameters()]).cpu().numpy()
+            if not (math.isfinite(f) and np.all(np.isfinite(g))):
+                return 1e10, np.zeros_like(v)
+            if f < best["f"]:
+                best["f"], best["v"] = f, v.copy()
+            if progress is not None:
+                progress(count[0], f)
+            return f, g.astype(np.float64)
+
+        finals, message = [], ""
+        for r in range(restarts + 1):
+            v0 = start if r == 0 else start + rng.normal(0.0, 1.0, start.shape)
+            v0 = np.clip(v0, [b[0] if b[0] is not None else -np.inf for b in bounds],
+                         [b[1] if b[1] is not None else np.inf for b in bounds])
+            res = minimize(objective, v0, jac=True, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": max_iter, "maxfun": int(max_iter * 1.5)})
+            finals.append(float(res.fun))
+            message = str(res.message)
+        if not math.isfinite(best["f"]):
+            warnings.warn("no finite bound was found; keeping the initial hyperparameters")
+            best["v"] = start
+        self._assign(best["v"])
+        return TrainReport(nll=best["f"], evaluations=count[0], seconds=0.0, restarts=finals,
+                           message=message)
+
+    def _vector(self) -> np.ndarray:
+        return torch.cat([p.detach().reshape(-1).cpu() for p in self.parameters()]).numpy().copy()
+
+    def _assign(self, v: np.ndarray) -> None:
+        i = 0
+        with torch.no_grad():
+            for p in self.parameters():
+                p.copy_(torch.from_numpy(v[i:i + p.numel()]).reshape(p.shape))
+                i += p.numel()
+        self._cache = None
+
+    # ------------------------------------------------------------------ prediction
+    @torch.no_grad()
+    def _factor(self):
+        """Cached (LB, Luu, sqrt g, w_PI, w_Z) of the trained model (module doc)."""
+        if self._cache is None:
+            st = self.fixed_stats()
+            n, Phi, y = st["n"], st["Phi"], self.y
+            if self.rbf is not None:
+                r = self.rbf
+                ell = r.log_lengthscale.exp()
+                _, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell,
+                                                 float(2 * r.log_outputscale), Phi, y)
+                tr = n * float((2 * r.log_outputscale).exp())
+            else:
+                Psi = Xi = b = None
+                tr = 0.0
+            if self.method == "fitc" and self.rbf is not None:
+                _, Luu = self._kuu(self.Z)
+                V = torch.linalg.solve_triangular(Luu, self.rbf(self.Z, self.X), upper=False)
+                lam = float((2 * self.rbf.log_outputscale).exp()) - (V * V).sum(0) + self.noise_var
+                w = (self.noise_var / lam).sqrt()
+                Kw = self.rbf(self.Z, self.X) * w
+                Pw, yw = Phi * w[:, None], y * w
+                _, (LB, Luu, sg, c) = self._small_bound(n, yw @ yw, Pw.T @ Pw, Pw.T @ yw, Kw @ Kw.T,
+                                                        Kw @ Pw, Kw @ yw, 0.0, with_factors=True)
+            else:
+                _, (LB, Luu, sg, c) = self._small_bound(n, st["yy"], st["PtP"], st["Pty"], Psi, Xi, b,
+                                                        tr, with_factors=True)
+            v = torch.linalg.solve_triangular(LB.mT, c[:, None], upper=True)[:, 0]
+            p = sg.shape[0]
+            w_pi = sg * v[:p]
+            w_z = (torch.linalg.solve_triangular(Luu.mT, v[p:, None], upper=True)[:, 0]
+                   if Luu is not None else v[p:])
+            self._cache = (LB, Luu, sg, w_pi, w_z)
+        return self._cache
+
+    def weight_space(self) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """(Z, w_Z, PI weights per term in CompiledMean's basis): mean = phi^T w_PI + k(x, Z) w_Z
+        in standardised units (CompiledMean scales and offsets)."""
+        _, _, _, w_pi, w_z = self._factor()
+        return self.Z, w_z, self.primal.full_weights(w_pi)
+
+    def predict(self, Xs, *, with_var: bool = True):
+        """Posterior mean and latent variance of f at Xs in target units (module doc)."""
+        Xs = torch.as_tensor(Xs, dtype=torch.float64, device=self.X.device)
+        means, variances = [], []
+        with torch.no_grad():
+            LB, Luu, sg, w_pi, w_z = self._factor()
+            for chunk in torch.split(Xs, CHUNK):
+                phi = self.primal.features(chunk)
+                mean = phi @ w_pi
+                if self.rbf is not None:
+                    Kzs = self.rbf(self.Z, chunk)
+                    mean = mean + Kzs.T @ w_z
+                means.append(mean * self.y_scale + self.y_mean)
+                if with_var:
+                    parts = [sg[:, None] * phi.T]
+                    var = torch.zeros(chunk.shape[0], dtype=torch.float64, device=Xs.device)
+                    if self.rbf is not None:
+                        Vu = torch.linalg.solve_triangular(Luu, Kzs, upper=False)
+                        parts.append(Vu)
+                        var = self.rbf.diag(chunk) - (Vu * Vu).sum(0)
+                    W = torch.linalg.solve_triangular(LB, torch.cat(parts, 0), upper=False)
+                    variances.append((var + (W * W).sum(0)).clamp(min=0.0) * self.y_scale ** 2)
+        mean = torch.cat(means) if means else torch.zeros(0, dtype=torch.float64)
+        return mean, (torch.cat(variances) if with_var and variances else None)
+
+    def mean_function(self):
+        _, _, _, w_pi, w_z = self._factor()
+        scale, offset = self.y_scale, self.y_mean
+
+        def mean(Xs):
+            out = self.primal_mean(Xs, w_pi)
+            if self.rbf is not None:
+                out = out + self.rbf(Xs, self.Z) @ w_z
+            return out * scale + offset
+        return mean
+
+    def primal_mean(self, Xs, w_pi):
+        """phi0(Xs)^T w_PI, differentiable in Xs."""
+        out = []
+        for _, polys, _ in self.primal.terms:
+            f = torch.ones(Xs.shape[0], 1, dtype=torch.float64)
+            for p, combos, _, _ in polys:
+                m = p.inputs(Xs)[:, combos].prod(-1)
+                f = (f[:, :, None] * m[:, None, :]).reshape(Xs.shape[0], -1)
+            out.append(f)
+        if not out:
+            return torch.zeros(Xs.shape[0], dtype=torch.float64)
+        return torch.cat(out, 1) @ w_pi
+
+
+def _add_grad(p: torch.Tensor, g: torch.Tensor) -> None:
+    if p.requires_grad:
+        g = g.detach().reshape(p.shape).to(p.dtype)
+        p.grad = g.clone() if p.grad is None else p.grad + g

@@ -1,0 +1,229 @@
+"""The sparse SP (dfsb.sparse) against the exact GP, finite differences and a hand numpy SGPR."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dfsb.data import Trajectory, WindowSpec
+from dfsb.errors import ModelError
+from dfsb.gp import CompiledMean, ExactGP
+from dfsb.kernels import RBF, Block
+from dfsb.model import DynamicsModel
+from dfsb.physics import PhysicalModel, build_kernel
+from dfsb.sparse import PrimalFeatures, SparseGP, select_inducing, split_kernel
+
+PHYSICS = PhysicalModel.from_toml("""
+target = "a"
+[[term]]
+factors = [{var = "a", order = 2}, {var = "b", fn = "cos"}]
+[[term]]
+factors = [{var = "a", order = 1, power = 2}, {var = "b", fn = "sin", scale = 2}]
+[[term]]
+factors = [{var = "b", fn = "sin"}]
+[[term]]
+factors = []
+""")
+LAYOUT = {"a": slice(0, 4), "b": slice(4, 8)}
+
+
+def data(n=60, seed=0):
+    rng = np.random.default_rng(seed)
+    X = torch.tensor(rng.normal(size=(n, 8)))
+    y = torch.sin(X[:, 0]) + X[:, 5] * X[:, 1] + 0.1 * torch.tensor(rng.normal(size=n))
+    return X, y
+
+
+def kernel(kind="sp", seed=0, X=None):
+    torch.manual_seed(seed)
+    k = build_kernel(kind, LAYOUT, ["a", "b"], [], 0.1, physics=PHYSICS, lags=3)
+    k.init_from_data(X)
+    with torch.no_grad():
+        for p in k.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return k
+
+
+def pair(kind="sp", m=None, method="titsias", noise=0.05):
+    X, y = data()
+    k = kernel(kind, X=X)
+    center = kind == "np"
+    ex = ExactGP(k, center=center)
+    ex.set_data(X, y)
+    sp = SparseGP(k, m=m or len(X), center=center, method=method)
+    sp.set_data(X, y)
+    if m is None:
+        sp.set_inducing(X)
+    else:
+        sp.choose_inducing(0)
+    with torch.no_grad():
+        ex.log_noise.fill_(math.log(noise))
+        sp.log_noise.fill_(math.log(noise))
+    return ex, sp
+
+
+def grads(gp, fn):
+    gp.zero_grad(set_to_none=True)
+    v = float(fn())
+    return v, torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+                         for p in gp.parameters()])
+
+
+def test_primal_features_reproduce_the_pi_kernel():
+    X, _ = data()
+    primal, rbf = split_kernel(kernel("sp", X=X))
+    pf = PrimalFeatures(primal)
+    Phi, g = pf.features(X), pf.log_g().exp().detach()
+    K = sum(t(X, X) for t in primal).detach()
+    assert rbf is not None
+    assert pf.p == 4 * 4 + 10 * 4 + 4 + 1          # symmetric degree-2 factor: 10 monomials
+    assert torch.allclose((Phi * g) @ Phi.T, K, rtol=1e-12, atol=1e-12 * float(K.abs().max()))
+
+
+def test_primal_pi_equals_the_exact_pi_gp():
+    ex, sp = pair("pi")
+    assert float(sp.nll().detach()) == pytest.approx(float(ex.nll().detach()), rel=1e-10)
+    Xs = data(15, seed=3)[0]
+    m1, v1 = ex.predict(Xs)
+    m2, v2 = sp.predict(Xs)
+    assert torch.allclose(m1, m2, rtol=1e-8, atol=1e-8)
+    assert torch.allclose(v1, v2, rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.parametrize("kind", ["sp", "np"])
+def test_titsias_with_all_points_as_inducing_equals_the_exact_gp(kind):
+    ex, sp = pair(kind)
+    assert float(sp.nll().detach()) == pytest.approx(float(ex.nll().detach()), rel=1e-5)
+    Xs = data(15, seed=3)[0]
+    m1, v1 = ex.predict(Xs)
+    m2, v2 = sp.predict(Xs)
+    assert torch.allclose(m1, m2, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(v1, v2, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("m", [5, 20, 40])
+def test_titsias_bound_is_below_the_log_marginal_likelihood(m):
+    ex, sp = pair("sp", m=m)
+    assert float(sp.nll().detach()) >= float(ex.nll().detach()) - 1e-9      # -F/n >= -log p(y)/n
+
+
+def test_fitc_is_not_a_bound_but_exact_at_all_points():
+    ex, sp = pair("sp", method="fitc")
+    assert float(sp.nll().detach()) == pytest.approx(float(ex.nll().detach()), rel=1e-5)
+
+
+@pytest.mark.parametrize("kind,method", [("sp", "titsias"), ("np", "titsias"), ("sp", "fitc"),
+                                         ("pi", "titsias")])
+def test_analytic_gradient_matches_autograd_and_central_differences(kind, method):
+    _, sp = pair(kind, m=12, method=method)
+    v1, g1 = grads(sp, sp.nll_and_grad)
+
+    def ref():
+        v = sp.nll()
+        v.backward()
+        return v.detach()
+    v2, g2 = grads(sp, ref)
+    assert v1 == pytest.approx(v2, rel=1e-12)
+    assert torch.allclose(g1, g2, rtol=1e-9, atol=1e-11)
+    v0, h = sp._vector(), 1e-6
+    fd = []
+    for i in range(len(v0)):
+        e = np.zeros_like(v0)
+        e[i] = h
+        sp._assign(v0 + e)
+        fp = float(sp.nll().detach())
+        sp._assign(v0 - e)
+        fm = float(sp.nll().detach())
+        fd.append((fp - fm) / (2 * h))
+    sp._assign(v0)
+    assert np.allclose(g1.numpy(), fd, rtol=1e-4, atol=1e-6)
+
+
+def test_sparse_rbf_posterior_matches_a_hand_numpy_sgpr():
+    X, y = data()
+    k = RBF(Block("x", {"x": slice(0, 8)}))
+    sp = SparseGP(k, m=10, center=True)
+    sp.set_data(X, y)
+    sp.choose_inducing(1)
+    with torch.no_grad():
+        k.log_lengthscale.fill_(0.4)
+        k.log_outputscale.fill_(0.2)
+        sp.log_noise.fill_(math.log(0.1))
+    Xs = data(7, seed=5)[0]
+    mu, var = sp.predict(Xs)
+
+    def kern(A, B):
+        ls, s2 = math.exp(0.4), math.exp(0.4)
+        d = ((A[:, None, :] - B[None, :, :]) / ls) ** 2
+        return s2 * np.exp(-0.5 * d.sum(-1))
+    Xn, Zn, Xsn = X.numpy(), sp.Z.numpy(), Xs.numpy()
+    yc = (y.numpy() - y.numpy().mean()) / y.numpy().std()
+    s2 = 0.1
+    Kuu = kern(Zn, Zn) + 1e-6 * math.exp(0.4) * np.eye(10)
+    Kuf, Kus = kern(Zn, Xn), kern(Zn, Xsn)
+    Sig = np.linalg.inv(Kuu + Kuf @ Kuf.T / s2)           # Titsias (2009), eq. 6 / 10
+    mu_ref = Kus.T @ Sig @ Kuf @ yc / s2
+    var_ref = (math.exp(0.4) - np.einsum("ij,ij->j", Kus, np.linalg.solve(Kuu, Kus))
+               + np.einsum("ij,ij->j", Kus, Sig @ Kus))
+    F = (-0.5 * len(yc) * math.log(2 * math.pi)
+         - 0.5 * np.linalg.slogdet(Kuf.T @ np.linalg.solve(Kuu, Kuf) + s2 * np.eye(len(yc)))[1]
+         - 0.5 * yc @ np.linalg.solve(Kuf.T @ np.linalg.solve(Kuu, Kuf) + s2 * np.eye(len(yc)), yc)
+         - 0.5 * (len(yc) * math.exp(0.4) - np.trace(Kuf.T @ np.linalg.solve(Kuu, Kuf))) / s2)
+    assert float(sp.nll().detach()) == pytest.approx(-F / len(yc), rel=1e-9)
+    scale = y.numpy().std()
+    assert np.allclose(mu.numpy(), mu_ref * scale + y.numpy().mean(), rtol=1e-8, atol=1e-10)
+    assert np.allclose(var.numpy(), var_ref * scale ** 2, rtol=1e-7, atol=1e-10)
+
+
+def test_compiled_mean_of_a_sparse_model_equals_its_prediction():
+    _, sp = pair("sp", m=12)
+    Xs = data(9, seed=4)[0]
+    ref, _ = sp.predict(Xs, with_var=False)
+    cm = CompiledMean(sp)
+    assert torch.allclose(cm(Xs), ref, rtol=1e-10, atol=1e-10)
+    assert np.allclose(cm.numpy(Xs.numpy()), ref.numpy(), rtol=1e-10, atol=1e-10)
+    assert torch.allclose(sp.mean_function()(Xs), ref, rtol=1e-10, atol=1e-10)
+
+
+def test_inducing_windows_are_distinct_and_seeded():
+    X, _ = data(200)
+    k = RBF(Block("x", {"x": slice(0, 8)}))
+    a, b = select_inducing(k, X, 30, seed=2), select_inducing(k, X, 30, seed=2)
+    assert torch.equal(a, b) and len(set(a.tolist())) == 30
+    dup = torch.cat([X[:5], X[:5]])
+    assert len(select_inducing(k, dup, 10)) == 5          # only distinct windows
+
+
+def test_sparse_fit_predicts_and_survives_save_and_load(tmp_path):
+    rng = np.random.default_rng(0)
+    t = np.arange(600) * 0.01
+    u = np.sin(1.3 * t) + 0.5 * np.sin(3.1 * t + 1)
+    q = np.cumsum(np.cumsum(u)) * 1e-4
+    traj = Trajectory(t=t, columns={"q": q, "u": u + 0.01 * rng.normal(size=t.size)},
+                      source="toy")
+    phys = PhysicalModel.from_toml('target = "u"\n[[term]]\nfactors = [{var = "q", order = 2}]\n'
+                                   '[[term]]\nfactors = [{var = "q", order = 1}]\n')
+    spec = WindowSpec(task="inverse", target="u", positions=("q",), lags=4)
+    model = DynamicsModel.create("sp", spec, 0.01, physics=phys, sparse=20)
+    model.fit([traj], max_points=None, max_iter=30)
+    assert isinstance(model.gp, SparseGP) and model.gp.Z.shape[0] == 20
+    w = model.windows([traj], max_points=None)
+    mean, var = model.predict(w.X)
+    assert np.sqrt(np.mean((mean.numpy() - w.y) ** 2)) < 0.2 * np.std(w.y)
+    assert torch.all(var >= 0)
+    model.save(tmp_path / "m.pt")
+    back = DynamicsModel.load(tmp_path / "m.pt")
+    assert isinstance(back.gp, SparseGP) and back.config.sparse == 20
+    assert torch.allclose(back.predict(w.X)[0], mean, rtol=1e-12, atol=1e-12)
+
+
+def test_sparse_engine_rejects_what_has_no_weight_space():
+    from dfsb.kernels import Poly, Product
+    x = Block("x", {"x": slice(0, 3)})
+    with pytest.raises(ModelError):
+        SparseGP(Product(Poly(x), RBF(x)))
+    with pytest.raises(ModelError):
+        SparseGP(RBF(x) + RBF(x))
+    with pytest.raises(ModelError):
+        SparseGP(RBF(x), m=0)
