@@ -227,3 +227,34 @@ def test_sparse_engine_rejects_what_has_no_weight_space():
         SparseGP(RBF(x) + RBF(x))
     with pytest.raises(ModelError):
         SparseGP(RBF(x), m=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_sparse_fit_on_cuda_equals_the_cpu_fit():
+    X, y = data(200)
+    fits = []
+    for device in ("cpu", "cuda"):
+        gp = SparseGP(kernel("sp", X=X), m=20, center=False)
+        gp.fit(X, y, max_iter=20, device=device)
+        fits.append(gp.predict(X[:10])[0])
+    assert torch.allclose(fits[0], fits[1], rtol=1e-6, atol=1e-8)
+
+
+def test_cli_fit_sparse_and_device_errors(tmp_path):
+    from dfsb.cli import main
+    from dfsb.data import save_trajectory
+    t = np.arange(800) * 0.01
+    u = np.sin(1.3 * t) + 0.5 * np.sin(3.1 * t + 1)
+    traj = Trajectory(t=t, columns={"q": np.cumsum(np.cumsum(u)) * 1e-4, "u": u}, source="toy")
+    save_trajectory(traj, tmp_path / "d.npz")
+    base = ["fit", "--data", str(tmp_path / "d.npz"), "--task", "inverse", "--target", "u",
+            "--positions", "q", "--model", "np", "--lags", "4", "--max-iter", "5", "--quiet",
+            "--out", str(tmp_path / "m.pt")]
+    assert main(base + ["--sparse", "16"]) == 0
+    model = DynamicsModel.load(tmp_path / "m.pt")
+    assert model.config.sparse == 16 and model.gp.X.shape[0] == 800 - 1 - 3   # every window
+    assert main(base + ["--sparse", "16", "--max-points", "100"]) == 0
+    assert DynamicsModel.load(tmp_path / "m.pt").gp.X.shape[0] == 100
+    assert main(base + ["--max-points", "-1"]) == 2
+    if not torch.cuda.is_available():
+        assert main(base + ["--sparse", "16", "--device", "cuda"]) == 2

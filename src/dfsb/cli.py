@@ -19,6 +19,11 @@ R_CHOICES = ("identity", "diagonal", "lowrank", "structured")
 # Measured, quick study on 2 cores: alone 51 s with 2 threads; two at once 475 s each with 2
 # threads, 33 s each with 1 (docs/decisions.md).
 DEFAULT_THREADS = 1
+# Above this many training windows `fit` goes sparse unless --sparse says otherwise: the exact
+# GP's O(n^3) passes a minute per fit there, the sparse one fits all of EMPS in seconds
+# (docs/decisions.md, ## sparse).
+AUTO_SPARSE_ABOVE = 4000
+AUTO_INDUCING = 256
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -98,6 +103,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pole of the filtered differences of the derivative baselines")
     p.add_argument("--max-points", type=int, default=None,
                    help="cap on training windows, spread evenly over the files (default 2000; 0: none)")
+    p.add_argument("--sparse", type=_positive_int, default=None, metavar="M",
+                   help="the RBF part by M inducing windows, the PI part exact in weight space "
+                        "(keeps every window unless --max-points; default: exact up to "
+                        f"{AUTO_SPARSE_ABOVE} windows, sparse with {AUTO_INDUCING} above)")
+    p.add_argument("--sparse-method", choices=("titsias", "fitc"), default="titsias",
+                   help="--sparse objective: Titsias' variational bound (default) or FITC")
+    p.add_argument("--device", default="cpu", metavar="DEV",
+                   help="torch device of the sparse GP engine: cpu (default) or cuda")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -152,11 +165,28 @@ def cmd_fit(args) -> int:
         raise DfsbError(f"{args.physics}: target {physics.target!r} differs from --target {args.target!r}")
     needed = (*args.positions, *args.input, args.target)
     trajs = [load_trajectory(f, required=needed) for f in args.data]
-    max_points = DEFAULT_MAX_POINTS if args.max_points is None else (args.max_points or None)
+    if args.max_points is not None and args.max_points < 0:
+        raise DfsbError(f"--max-points must be >= 0 (0: every window), got {args.max_points}")
+    if args.max_points is None:      # the exact GP keeps the cap, the sparse one every window
+        max_points = None if args.sparse else DEFAULT_MAX_POINTS
+    else:
+        max_points = args.max_points or None
+    sparse = args.sparse
+    if sparse is None and args.model != "der" and "-der" not in args.model:
+        windows = sum(max(0, len(tr) - 1 - spec.first_step) for tr in trajs)
+        if min(windows, max_points or windows) > AUTO_SPARSE_ABOVE:
+            sparse = AUTO_INDUCING
+    if args.device != "cpu":
+        import torch
+        if not args.device.startswith("cuda") or not torch.cuda.is_available():
+            raise DfsbError(f"--device {args.device}: no such device here (torch "
+                            f"{torch.__version__}, CUDA available: {torch.cuda.is_available()})")
+        if not sparse:
+            raise DfsbError("--device cuda runs the sparse engine only: add --sparse M")
     model = DynamicsModel.create(
         args.model, spec, trajs[0].dt, physics=physics, r_kind=args.r_kind,
         der_pole=DEFAULT_DER_POLE if args.der_pole is None else args.der_pole,
-        periodic=args.periodic)
+        periodic=args.periodic, sparse=sparse or 0, sparse_method=args.sparse_method)
     for item in args.arx:
         from .arx import ARXModel
         pos, _, inp = item.partition(":")
@@ -168,12 +198,14 @@ def cmd_fit(args) -> int:
     progress = Progress(f"fit {args.model}", args.quiet)
     try:
         report = model.fit(trajs, max_points=max_points, max_iter=args.max_iter,
-                           restarts=args.restarts, seed=args.seed, progress=progress)
+                           restarts=args.restarts, seed=args.seed, progress=progress,
+                           device=args.device)
     finally:
         progress.close()
     model.save(args.out)
     if not args.quiet:
-        print(f"dfsb: trained {args.model} on {model.gp.X.shape[0]} windows in "
+        how = f" ({sparse} inducing windows, {args.sparse_method})" if sparse else ""
+        print(f"dfsb: trained {args.model}{how} on {model.gp.X.shape[0]} windows in "
               f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
               f"wrote {args.out}", file=sys.stderr)
     return 0

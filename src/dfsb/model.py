@@ -139,12 +139,18 @@ class DynamicsModel:
     # ------------------------------------------------------------------ training and prediction
     def fit(self, trajs: Sequence[Trajectory], *, max_points: int | None = DEFAULT_MAX_POINTS,
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
-            progress: Callable[[int, float], None] | None = None) -> TrainReport:
+            progress: Callable[[int, float], None] | None = None,
+            device: str = "cpu") -> TrainReport:
+        """Train on the windows of `trajs`; a sparse model may train on another torch `device`
+        (the trained model comes back to the CPU)."""
         w = self.windows(trajs, max_points=max_points)
         self._check_offset(w.y)
         torch.manual_seed(seed)
+        options = {"device": device} if device != "cpu" else {}
+        if options and not self.config.sparse:
+            raise ModelError("only the sparse engine runs on another device (use sparse=M)")
         self.report = self.gp.fit(self.prepare(w.X), w.y, max_iter=max_iter, restarts=restarts,
-                                  seed=seed, progress=progress)
+                                  seed=seed, progress=progress, **options)
         return self.report
 
     def _check_offset(self, y: np.ndarray) -> None:

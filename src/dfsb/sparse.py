@@ -101,20 +101,28 @@ class PrimalFeatures:
                     m = x[:, combos.to(X.device)].prod(-1)            # (n, k)
                     f = (f[:, :, None] * m[:, None, :]).reshape(X.shape[0], -1)
                 out.append(f)
-        return torch.cat(out, 1) if out else torch.zeros(X.shape[0], 0, dtype=X.dtype)
+        return torch.cat(out, 1) if out else torch.zeros(X.shape[0], 0, dtype=X.dtype,
+                                                         device=X.device)
 
     def log_g(self) -> torch.Tensor:
         """log prior variances of the features (differentiable in the kernels' parameters)."""
         out = []
         for _, polys, consts in self.terms:
-            lg = torch.zeros(1, dtype=torch.float64)
+            lg = torch.zeros(1, dtype=torch.float64, device=self.device)
             for p, _, counts, log_mult in polys:
-                lf = log_mult + counts @ p.log_sigma
+                lf = log_mult.to(p.log_sigma.device) + counts.to(p.log_sigma.device) @ p.log_sigma
                 lg = (lg[:, None] + lf[None, :]).reshape(-1)
             for c in consts:
                 lg = lg + c.log_c
             out.append(lg)
-        return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64, device=self.device)
+
+    @property
+    def device(self):
+        for k, _, _ in self.terms:
+            for p in k.parameters():
+                return p.device
+        return torch.device("cpu")
 
     def full_weights(self, w: torch.Tensor) -> dict[int, torch.Tensor]:
         """Per term (by id of its kernel), w in CompiledMean's Kronecker basis of the unscaled
@@ -206,7 +214,9 @@ class SparseGP(ExactGP):
 
     # ------------------------------------------------------------------ data
     def set_data(self, X, y) -> None:
-        super().set_data(X, y)
+        device = self.log_noise.device
+        super().set_data(torch.as_tensor(X, dtype=torch.float64).to(device),
+                         torch.as_tensor(y, dtype=torch.float64).to(device))
         self._stats = None
 
     def set_inducing(self, Z) -> None:
@@ -335,7 +345,7 @@ class SparseGP(ExactGP):
                     Q = H.T @ torch.cat([a, torch.ones_like(a[:, :1])], 1)
                     dB[j0:j1] = Q[:, :d] - Q[:, d:] * bx[j0:j1]
         _add_grad(r.log_lengthscale, g_ell)
-        _add_grad(r.log_outputscale, torch.tensor(g_s, dtype=torch.float64))
+        _add_grad(r.log_outputscale, torch.tensor(g_s, dtype=torch.float64, device=fx.device))
         # chain through the input maps: d/dfeature = d/dscaled / ell (Z and, if trainable, X)
         if trainable_x:
             with torch.enable_grad():
@@ -369,10 +379,19 @@ class SparseGP(ExactGP):
     # ------------------------------------------------------------------ training
     def fit(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
             init: bool = True, progress: Callable[[int, float], None] | None = None,
-            reselect: bool = True) -> TrainReport:
+            reselect: bool = True, device: str = "cpu") -> TrainReport:
         """L-BFGS-B on -F/n (module doc). Inducing windows are chosen from the data at the
         start hyperparameters and, with `reselect`, once more at the trained ones (a short
-        warm-started second run)."""
+        warm-started second run). `device`: train there (e.g. "cuda"), then return to the CPU."""
+        if device != "cpu":
+            self.to(device)
+            try:
+                return self.fit(X, y, max_iter=max_iter,
+                                restarts=restarts, seed=seed, init=init, progress=progress,
+                                reselect=reselect, device="cpu")
+            finally:
+                self.to("cpu")
+                self._stats = self._cache = None
         self.set_data(X, y)
         if init:
             self.kernel.init_from_data(self.X)
@@ -523,9 +542,9 @@ class SparseGP(ExactGP):
         """phi0(Xs)^T w_PI, differentiable in Xs."""
         out = []
         for _, polys, _ in self.primal.terms:
-            f = torch.ones(Xs.shape[0], 1, dtype=torch.float64)
+            f = torch.ones(Xs.shape[0], 1, dtype=torch.float64, device=Xs.device)
             for p, combos, _, _ in polys:
-                m = p.inputs(Xs)[:, combos].prod(-1)
+                m = p.inputs(Xs)[:, combos.to(Xs.device)].prod(-1)
                 f = (f[:, :, None] * m[:, None, :]).reshape(Xs.shape[0], -1)
             out.append(f)
         if not out:
