@@ -1,0 +1,244 @@
+"""Sparse GP speed and accuracy against GPyTorch's SGPR (issue 14).
+
+Data: the synthetic Furuta-like windows of bench/gp_speed.py (random-walk alpha/theta histories,
+M = 10, 22 inputs), n training windows and 2000 test windows. Two models, m inducing windows
+chosen by farthest-point sampling (dfsb.sparse.select_inducing), the same for both engines:
+
+  RBF    an ARD RBF on all 22 inputs: dfsb.sparse.SparseGP (Titsias bound, analytic gradient)
+         and GPyTorch SGPR (gpytorch.kernels.InducingPointKernel over ScaleKernel(RBFKernel)),
+         the same hyperparameters and inducing points. Timed: one bound + gradient each (median
+         of --reps interleaved calls); checked: the two bounds agree. Then each is trained its
+         from the same start (dfsb: scipy L-BFGS-B, inducing windows fixed; GPyTorch: torch's
+         L-BFGS with strong-Wolfe line search and the same iteration cap, inducing points
+         trained as GPyTorch does by default; `--gpytorch-optimizer adam` for its tutorial's
+         Adam) and scored by the test RMSE of the posterior mean.
+  SP     the Furuta SP (PI of src/dfsb/furuta.toml exact in weight space, 869 features, + RBF on
+         structured-R features): one bound + gradient of dfsb's sparse engine only (GPyTorch
+         has no weight-space PI part), and its dense-algebra bound.
+
+bound_s: the dense algebra any implementation of the bound and its gradient must do: K_uf (one
+exp of m x n), K_uf K_uf^T, the m x n product (dF/dK_uf = 2 G K_uf) of the gradient, and one
+Cholesky of the (m + p) x (m + p) matrix B (for the SP also K_uf phi0 and its gradient product
+G_xi phi0^T). One thread. The last stdout line
+is one JSON object: {"n", "m", "dfsb_s", "gpytorch_sgpr_s", "dfsb_test_rmse",
+"gpytorch_test_rmse", ...}.
+
+    .venv/bin/python bench/sparse_speed.py --n 20000 [--m 256] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from gp_speed import DT, LAYOUT, M, history_data  # noqa: E402
+
+from dfsb.kernels import RBF, Block  # noqa: E402
+from dfsb.physics import PhysicalModel, build_kernel  # noqa: E402
+from dfsb.sparse import SparseGP, _rbf_cross, select_inducing  # noqa: E402
+
+
+def timed(fn, reps):
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bound_ops(gp: SparseGP):
+    """The dense algebra of one bound + gradient (module doc)."""
+    r = gp.rbf
+    with torch.no_grad():
+        a = r.inputs(gp.Z) / r.log_lengthscale.exp()
+        b = r.inputs(gp.X) / r.log_lengthscale.exp()
+        st = gp.fixed_stats()
+        Phi = st["Phi"]
+        G = torch.randn(a.shape[0], a.shape[0], dtype=torch.float64)
+        Gx = torch.randn(a.shape[0], Phi.shape[1], dtype=torch.float64)
+        q = a.shape[0] + Phi.shape[1]
+        R = torch.randn(q, q, dtype=torch.float64)
+        B = R @ R.T + q * torch.eye(q, dtype=torch.float64)
+
+    def run():
+        with torch.no_grad():
+            K = torch.cat([_rbf_cross(a, b[j:j + 8192], 0.0) for j in range(0, b.shape[0], 8192)], 1)
+            K @ K.T
+            G @ K
+            if Phi.shape[1]:
+                K @ Phi
+                Gx @ Phi.T
+            torch.linalg.cholesky(B)
+    return run
+
+
+def gpytorch_sgpr(X, y, Z, gp: SparseGP):
+    import gpytorch
+
+    class SGPR(gpytorch.models.ExactGP):
+        def __init__(self, x, t, likelihood):
+            super().__init__(x, t, likelihood)
+            self.mean = gpytorch.means.ZeroMean()
+            base = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=X.shape[1]))
+            base.outputscale = (2 * gp.rbf.log_outputscale).detach().exp()
+            base.base_kernel.lengthscale = gp.rbf.log_lengthscale.detach().exp()[None, :]
+            self.covar = gpytorch.kernels.InducingPointKernel(base, inducing_points=Z.clone(),
+                                                              likelihood=likelihood)
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean(x), self.covar(x))
+
+    likelihood = gpytorch.likelihoods.GaussianLikelihood()
+    likelihood.noise = gp.log_noise.detach().exp()
+    model = SGPR(X, y, likelihood).double()
+    likelihood.double()
+    return model, likelihood, gpytorch
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=20000)
+    ap.add_argument("--m", type=int, default=256)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--max-iter", type=int, default=100, help="dfsb L-BFGS iterations")
+    ap.add_argument("--gpytorch-optimizer", choices=("lbfgs", "adam"), default="lbfgs",
+                    help="GPyTorch training: torch L-BFGS (strong Wolfe, --max-iter) or Adam")
+    ap.add_argument("--adam-steps", type=int, default=100, help="GPyTorch Adam steps (lr 0.1)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    X, y, Xt = history_data(args.n, seed=args.seed, test=2000)
+    _, yt_all, _ = history_data(args.n + 2000, seed=args.seed, test=0)
+    yt = yt_all[args.n:]
+    X, y, Xt = torch.tensor(X), torch.tensor(y), torch.tensor(Xt)
+    load = os.getloadavg()[0]
+
+    # ---- RBF: dfsb sparse vs GPyTorch SGPR at the same hyperparameters and inducing points
+    k = RBF(Block("x", {"x": slice(0, X.shape[1])}))
+    gp = SparseGP(k, m=args.m, center=True)
+    gp.set_data(X, y)
+    k.init_from_data(gp.X)
+    gp.choose_inducing(args.seed)
+    with torch.no_grad():
+        gp.log_noise.fill_(math.log(0.01))
+    model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, gp.Z, gp)
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
+
+    def ours():
+        gp.zero_grad(set_to_none=True)
+        return float(gp.nll_and_grad())
+
+    def theirs():
+        model.zero_grad(set_to_none=True)
+        model.train(), lik.train()
+        loss = -mll(model(gp.X), gp.y)
+        loss.backward()
+        return float(loss)
+
+    ours(), theirs()                                       # warm-up
+    t_ours, t_theirs, t_bound = [], [], []
+    ops = bound_ops(gp)
+    for _ in range(args.reps):                             # interleaved: the same load for all
+        t_ours += timed(ours, 1)
+        t_theirs += timed(theirs, 1)
+        t_bound += timed(ops, 1)
+    f_ours, f_theirs = ours(), theirs()
+
+    # ---- train each its usual way, score on the test windows
+    t0 = time.perf_counter()
+    rep = gp._minimise(args.max_iter, 0, args.seed, None)
+    dfsb_fit_s = time.perf_counter() - t0
+    mean, _ = gp.predict(Xt, with_var=False)
+    dfsb_rmse = float(np.sqrt(np.mean((mean.numpy() - yt) ** 2)))
+    k.init_from_data(gp.X)                                 # GPyTorch from the same start
+    model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, gp.Z.clone(), _start(gp))
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
+    t0 = time.perf_counter()
+    model.train(), lik.train()
+    if args.gpytorch_optimizer == "adam":
+        opt = torch.optim.Adam(model.parameters(), lr=0.1)
+        for _ in range(args.adam_steps):
+            opt.zero_grad()
+            loss = -mll(model(gp.X), gp.y)
+            loss.backward()
+            opt.step()
+    else:                     # the same optimiser as dfsb: L-BFGS, as many iterations
+        opt = torch.optim.LBFGS(model.parameters(), max_iter=args.max_iter,
+                                line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            loss = -mll(model(gp.X), gp.y)
+            loss.backward()
+            return loss
+        opt.step(closure)
+    gpy_fit_s = time.perf_counter() - t0
+    model.eval(), lik.eval()
+    with torch.no_grad():
+        pm = model(Xt).mean.numpy() * float(gp.y_scale) + float(gp.y_mean)
+    gpy_rmse = float(np.sqrt(np.mean((pm - yt) ** 2)))
+
+    # ---- SP: the sparse engine with the Furuta PI part exact in weight space
+    physics = PhysicalModel.from_toml(resources.files("dfsb").joinpath("furuta.toml").read_text())
+    ksp = build_kernel("sp", LAYOUT, ["alpha", "theta"], [], DT, physics=physics, lags=M)
+    sp = SparseGP(ksp, m=args.m, center=False)
+    sp.set_data(X, y)
+    ksp.init_from_data(sp.X)
+    sp.choose_inducing(args.seed)
+    t0 = time.perf_counter()
+    sp.fixed_stats()
+    sp_setup_s = time.perf_counter() - t0
+
+    def ours_sp():
+        sp.zero_grad(set_to_none=True)
+        return float(sp.nll_and_grad())
+    ours_sp()
+    ops_sp = bound_ops(sp)
+    t_sp, t_sp_bound = [], []
+    for _ in range(args.reps):
+        t_sp += timed(ours_sp, 1)
+        t_sp_bound += timed(ops_sp, 1)
+
+    med = statistics.median
+    row = {"n": args.n, "m": args.m, "dfsb_s": med(t_ours), "gpytorch_sgpr_s": med(t_theirs),
+           "dfsb_test_rmse": dfsb_rmse, "gpytorch_test_rmse": gpy_rmse,
+           "gpytorch_over_dfsb": med(t_theirs) / med(t_ours), "bound_s": med(t_bound),
+           "dfsb_over_bound": med(t_ours) / med(t_bound), "bound_agree": abs(f_ours - f_theirs),
+           "dfsb_fit_s": dfsb_fit_s, "dfsb_fit_evaluations": rep.evaluations,
+           "gpytorch_fit_s": gpy_fit_s, "gpytorch_optimizer": args.gpytorch_optimizer,
+           "sp_features": sp.primal.p, "dfsb_sp_s": med(t_sp), "sp_bound_s": med(t_sp_bound),
+           "sp_over_bound": med(t_sp) / med(t_sp_bound), "sp_setup_s": sp_setup_s,
+           "threads": 1, "load": load, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
+    print(f"n={args.n} m={args.m}: one bound+grad dfsb {row['dfsb_s']:.3f} s, GPyTorch SGPR "
+          f"{row['gpytorch_sgpr_s']:.3f} s ({row['gpytorch_over_dfsb']:.1f}x), bound "
+          f"{row['bound_s']:.3f} s (dfsb/bound {row['dfsb_over_bound']:.2f}); bounds differ by "
+          f"{row['bound_agree']:.1e}; test RMSE dfsb {dfsb_rmse:.5f} ({dfsb_fit_s:.1f} s fit), "
+          f"GPyTorch {gpy_rmse:.5f} ({gpy_fit_s:.1f} s fit); SP ({sp.primal.p} PI features) "
+          f"{row['dfsb_sp_s']:.3f} s, its bound {row['sp_bound_s']:.3f} s; load {load:.1f}")
+    if args.json:
+        print(json.dumps(row))
+
+
+def _start(gp):
+    """gp's RBF at the data-based start again (GPyTorch trains from the same start as dfsb)."""
+    with torch.no_grad():
+        gp.log_noise.fill_(math.log(0.01))
+    return gp
+
+
+if __name__ == "__main__":
+    main()
