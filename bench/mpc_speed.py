@@ -1,0 +1,164 @@
+"""Time of one warm-started MPC replan on a learned model, against the 7.14 ms of a 140 Hz plant.
+
+The replan that closed-loop MPC does at every control step: shift the previous plan by one step
+(the last set-point repeated), rebuild the history state from the *measured* angles and the
+set-points sent, run one iLQG iteration from there (``max_iter=1``, ``mu_init=1e-6``).  The
+problems are real: the plant (MuJoCo, encoder noise on) runs in closed loop on the baseline's
+plans from rest, after an initial swing-up plan; at every step each implementation solves the
+same problem (same measured state, same warm start):
+
+  baseline   today's implementation: ``dfsb.control.ilqg`` with ``PlanningDynamics.jacobians``
+             and 4 step sizes (1, 0.5, 0.25, 0.1), as ``bench/ilqg_speed.py`` times it;
+  same       ``CompiledPlanner.plan`` with the baseline's settings (its plan must equal the
+             baseline's to rounding: the cost difference is printed);
+  fast       ``CompiledPlanner.plan`` with ``--alphas`` (default 1, 0.5: a warm-started replan
+             rarely needs a shorter step), the configuration the JSON line reports.
+
+Prints the profile of each (initial rollout + Jacobians, backward pass, line search, the rest)
+and, with ``--json``, one JSON object as the last line:
+{"replan_ms_median", "replan_ms_p99", "budget_ms", "horizon", "n_train", "rbf_centres",
+"threads", "baseline_ms_median", ...}.
+
+    python bench/mpc_speed.py --model OUT/models/sp.pt [--horizon 150] [--replans 150] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+
+BUDGET_MS = 1e3 / 140.0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True, metavar="PATH",
+                    help="a trained forward model with its alpha ARX (dfsb reproduce: OUT/models/sp.pt)")
+    ap.add_argument("--horizon", type=int, default=150)
+    ap.add_argument("--replans", type=int, default=150, help="closed-loop steps timed")
+    ap.add_argument("--alphas", default="1,0.5", help="step sizes of the fast replan")
+    ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("NUMBA_NUM_THREADS", str(args.threads))
+    torch.set_num_threads(args.threads)
+
+    from dfsb.control import PlanningDynamics, ilqg
+    from dfsb.control.compiled import CompiledPlanner
+    from dfsb.model import DynamicsModel
+    from dfsb.plant.params import FurutaParams
+    from dfsb.plant.sim import FurutaPlant
+    from dfsb.tasks.furuta import SwingupSettings, initial_guesses, swingup_costs
+
+    p = FurutaParams()
+    model = DynamicsModel.load(args.model)
+    arx = model.arx_predictors().get("alpha")
+    if arx is None:
+        raise SystemExit(f"{args.model}: no alpha ARX model stored with the model")
+    Hh = args.horizon
+    dyn = PlanningDynamics(model, arx)
+    rc, tc = swingup_costs(dyn, SwingupSettings(horizon=Hh), p.dt, p.rate_max, math.pi)
+    cp = CompiledPlanner(dyn, rc, tc)
+    base_alphas = [1.0, 0.5, 0.25, 0.1]
+    fast_alphas = [float(a) for a in args.alphas.split(",")]
+    lo, hi = -p.u_max, p.u_max
+
+    def baseline(x, U):
+        return ilqg(dyn, rc, tc, x, U[:, None], lo, hi, max_iter=1, mu_init=1e-6,
+                    alphas=base_alphas, dynamics_jac=dyn.jacobians)
+
+    def same(x, U):
+        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas)
+
+    def fast(x, U):
+        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas)
+
+    # the initial plan (the swing-up from rest; compiles the kernels on the way)
+    t0 = time.perf_counter()
+    G = initial_guesses(Hh, p.dt, p.u_max, p.rate_max, p.pendulum_period)
+    x0 = dyn.rest_state()
+    g = int(np.argmin(cp.costs(dyn.simulate(x0, G), G)))
+    plan = cp.plan(x0, G[g], lo, hi, max_iter=60, tol=1e-7)
+    print(f"model {args.model}: {model.gp.X.shape[0]} training windows, {cp.centres} RBF centres, "
+          f"state n = {dyn.n}, H = {Hh}; initial plan cost {plan.cost:.4g} in {plan.iterations} "
+          f"iterations ({time.perf_counter() - t0:.1f} s including numba compilation)")
+
+    plant = FurutaPlant(p, seed=args.seed)
+    m0 = plant.reset(0.0)
+    theta, alpha, sent = [m0[1]], [m0[0]], []
+    U = plan.U[:, 0].copy()
+    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": []} for name in ("baseline", "same", "fast")}
+    load0 = os.getloadavg()[0]
+    for k in range(args.replans):
+        x = dyn.state_from_history(theta, alpha, sent)
+        Us = np.concatenate([U[1:], U[-1:]]) if k > 0 else U
+        res = {}
+        for name, fn in (("baseline", baseline), ("same", same), ("fast", fast)):
+            t1, c1 = time.perf_counter(), time.thread_time()
+            r = fn(x, Us)
+            ms = 1e3 * (time.perf_counter() - t1)
+            res[name] = r
+            rec[name]["ms"].append(ms)
+            rec[name]["cpu_ms"].append(1e3 * (time.thread_time() - c1))
+            rec[name]["cost"].append(r.cost)
+            tm = r.history[0]["time"]
+            rec[name]["split"].append([1e3 * tm.get("initial_rollout_s", 0.0) + 1e3 * tm["jacobians_s"],
+                                       1e3 * tm["backward_s"], 1e3 * (tm["dynamics_s"] + tm["forward_s"]), ms])
+        U = res["baseline"].U[:, 0].copy()          # the loop follows today's plans
+        meas = plant.step(U[0])
+        sent.append(plant.last_u)
+        alpha.append(meas[0])
+        theta.append(meas[1])
+    load1 = os.getloadavg()[0]
+
+    out = {}
+    for name, r in rec.items():
+        ms = np.asarray(r["ms"])
+        sp = np.median(np.asarray(r["split"]), axis=0)
+        cpu = np.asarray(r["cpu_ms"])
+        out[name] = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
+                     "min": float(ms.min()), "cpu_median": float(np.median(cpu)),
+                     "cpu_p99": float(np.percentile(cpu, 99)), "rollout_jacobians_ms": float(sp[0]),
+                     "backward_ms": float(sp[1]), "line_search_ms": float(sp[2]),
+                     "rest_ms": float(sp[3] - sp[0] - sp[1] - sp[2])}
+    cb, cs, cf = (np.asarray(rec[n]["cost"]) for n in ("baseline", "same", "fast"))
+    rel_same = np.abs(cs - cb) / np.abs(cb)
+    rel_fast = (cf - cb) / np.abs(cb)
+    print(f"{args.replans} closed-loop replans (1 iteration, warm start = shifted plan, measured "
+          f"history), one thread, load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} CPUs")
+    print(f"{'':9s} {'median':>8s} {'p99':>8s} {'min':>8s} {'cpu med':>8s} {'cpu p99':>8s}   rollout+Jac  "
+          "backward  line search  rest   [ms; wall clock unless 'cpu': this thread's CPU time]")
+    for name in ("baseline", "same", "fast"):
+        o = out[name]
+        print(f"{name:9s} {o['median']:8.2f} {o['p99']:8.2f} {o['min']:8.2f} {o['cpu_median']:8.2f} "
+              f"{o['cpu_p99']:8.2f}   {o['rollout_jacobians_ms']:10.2f}"
+              f" {o['backward_ms']:9.2f} {o['line_search_ms']:12.2f} {o['rest_ms']:6.2f}")
+    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast ({len(fast_alphas)} "
+          f"step sizes) vs baseline: cost (fast - baseline) / baseline median {np.median(rel_fast):+.2e}, "
+          f"max {rel_fast.max():+.2e}; speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
+          f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'}")
+    if args.json:
+        print(json.dumps({
+            "replan_ms_median": out["fast"]["median"], "replan_ms_p99": out["fast"]["p99"],
+            "budget_ms": round(BUDGET_MS, 2), "horizon": Hh, "n_train": int(model.gp.X.shape[0]),
+            "rbf_centres": cp.centres, "threads": args.threads,
+            "baseline_ms_median": out["baseline"]["median"], "baseline_ms_p99": out["baseline"]["p99"],
+            "replan_cpu_ms_median": out["fast"]["cpu_median"], "replan_cpu_ms_p99": out["fast"]["cpu_p99"],
+            "baseline_cpu_ms_median": out["baseline"]["cpu_median"],
+            "speedup_median": out["baseline"]["median"] / out["fast"]["median"],
+            "same_ms_median": out["same"]["median"], "same_cost_rel_diff_max": float(rel_same.max()),
+            "fast_cost_rel_diff_median": float(np.median(rel_fast)),
+            "fast_cost_rel_diff_max": float(rel_fast.max()), "fast_alphas": fast_alphas,
+            "replans": args.replans, "profile_ms": out, "loadavg_1min": [load0, load1],
+            "cpus": os.cpu_count(), "model": str(args.model)}))
+
+
+if __name__ == "__main__":
+    main()

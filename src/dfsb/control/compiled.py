@@ -1,0 +1,731 @@
+"""Compiled planning: the warm-started iLQG replan of real-time MPC in a few numba kernels.
+
+The same algorithm as ``dfsb.control.ilqg`` (Tassa 2014 / 2012: backward pass with the clamped
+Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) specialised to
+``PlanningDynamics`` (history state, one control), a ``PenaltyCost`` running cost and a
+``QuadraticTerminalCost``, with every per-step operation compiled:
+
+* one fused step: window, periodic wrap, the compiled GP mean (``CompiledMean``'s numpy form:
+  features W P and their transforms, polynomial terms in weight space, RBF cross kernels), the
+  ARX row and the shifts; optionally the mean's gradient in the window by hand-written reverse
+  mode, so the rollout from the measured state and the Jacobians along it are one pass;
+* the Jacobian kept in structured form F_k = S + e_theta g_k^T (S = [A B] the constant shift and
+  ARX matrix, g_k the GP mean's gradient), so F'VF costs O(nnz(S) n + n^2) instead of O(n^3);
+* the backward pass and the line-search rollouts (all step sizes) and costs.
+
+Why numba (bench/mpc_speed.py, seed-0 full SP model, 2000 RBF centres, H = 150, one thread):
+numpy's per-operation overhead (~1-2 us x ~25 operations per step) dominated the numpy step
+(127 us per call, batch 1) while its arithmetic is ~15 us; a compiled loop pays the arithmetic
+only.  ``torch.jit``/``torch.compile`` keep a per-call dispatch cost of the same order as numpy's
+and need a C++ toolchain at run time for inductor; CasADi code generation needs a C compiler too
+(bench/mpc_casadi.py uses CasADi's virtual machine instead).  Measured figures: docs/swingup.md.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .costs import PenaltyCost, QuadraticTerminalCost
+from .dynamics import PlanningDynamics
+from .ilqg import ControlError, ILQGResult
+
+try:  # numba is a runtime dependency (pyproject); the import error is one clear line
+    import numba as nb
+except ImportError:  # pragma: no cover
+    nb = None
+
+__all__ = ["CompiledPlanner"]
+
+_FN_CODE = {None: 0, "sin": 1, "cos": 2, "tanh": 3, "abs": 4, "sign": 5}
+
+
+def _njit(f=None, *, fastmath=False):
+    if f is None:
+        return lambda g: _njit(g, fastmath=fastmath)
+    return nb.njit(cache=True, fastmath=fastmath, nogil=True)(f) if nb is not None else f
+
+
+# reassociation lets LLVM vectorise the sums over centres and weights (rounding-level change)
+_REASSOC = {"reassoc", "contract"}
+
+
+# --------------------------------------------------------------------------- the GP mean
+
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_ROUND = 6755399441055744.0          # 1.5 * 2^52: x + _ROUND rounds x to an integer in the low bits
+
+
+@_njit
+def _vexp(x, n, tb):
+    """x[:n] = exp(x[:n]) in place, vectorisable (libm's exp is not): 2^k p(r), k = round(x /
+    ln 2), r = x - k ln 2 (Cody-Waite), p the degree-13 Taylor polynomial (|r| <= ln 2 / 2:
+    relative error < 5e-16, a test), 2^k from the integer in the low bits of x / ln 2 + 1.5 2^52;
+    exp(x) = 0 below -708 (libm: < 3e-308).  tb: scratch of length >= n."""
+    ti = tb.view(np.int64)
+    for i in range(n):
+        x0 = x[i]
+        xi = max(x0, -708.0)
+        t = xi * _LOG2E + _ROUND
+        k = t - _ROUND
+        r = (xi - k * _LN2_HI) - k * _LN2_LO
+        p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6 + r * (1.0 / 24 + r * (1.0 / 120 + r * (
+            1.0 / 720 + r * (1.0 / 5040 + r * (1.0 / 40320 + r * (1.0 / 362880 + r * (
+                1.0 / 3628800 + r * (1.0 / 39916800 + r * (1.0 / 479001600))))))))))))
+        x[i] = 0.0 if x0 < -708.0 else p
+        tb[i] = t
+    for i in range(n):
+        ti[i] = (ti[i] - 0x4338000000000000 + 1023) << 52
+    for i in range(n):
+        x[i] *= tb[i]
+
+
+@_njit(fastmath=_REASSOC)
+def _mean(W, G, want_grad, M, work):
+    """m(W) of one prepared window W (D,) = CompiledMean.numpy; dm/dW into G (D,) if want_grad."""
+    (P, fcode, fscale, wlin, scale, offset,
+     pnf, pfs, pfl, pfoff, pwoff, pw,
+     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, raoff, ra) = M
+    F, dF, gF, ubuf, pbuf, gacc, qv, mv, cv, tb = work
+    D, ncol = P.shape
+    for c in range(ncol):
+        z = 0.0
+        for d in range(D):
+            z += W[d] * P[d, c]
+        s = fscale[c]
+        code = fcode[c]
+        if code == 0:
+            F[c], dF[c] = z, 1.0
+        elif code == 1:
+            F[c], dF[c] = math.sin(s * z), s * math.cos(s * z)
+        elif code == 2:
+            F[c], dF[c] = math.cos(s * z), -s * math.sin(s * z)
+        elif code == 3:
+            t = math.tanh(s * z)
+            F[c], dF[c] = t, s * (1.0 - t * t)
+        elif code == 4:
+            F[c], dF[c] = abs(s * z), s * (1.0 if s * z > 0 else (-1.0 if s * z < 0 else 0.0))
+        else:
+            F[c], dF[c] = (1.0 if s * z > 0 else (-1.0 if s * z < 0 else 0.0)), 0.0
+        gF[c] = 0.0
+    out = 0.0
+    for d in range(D):
+        out += W[d] * wlin[d]
+    # polynomial terms: sum_i w_i prod_j f_j[i_j] (Kronecker order: the last factor fastest);
+    # suffix contractions u_j (w contracted with factors after j), prefix products p_j
+    for t in range(pnf.shape[0]):
+        K = pnf[t]
+        f0 = pfoff[t]
+        size = pwoff[t + 1] - pwoff[t]
+        # ubuf holds u_K = w, then u_{K-1}, ... stacked: offsets uo[j]
+        w0 = pwoff[t]
+        for i in range(size):
+            ubuf[i] = pw[w0 + i]
+        uo_j = 0
+        sz = size
+        for j in range(K - 1, -1, -1):
+            dj = pfl[f0 + j]
+            sj = pfs[f0 + j]
+            nsz = sz // dj
+            no = uo_j + sz
+            for a in range(nsz):
+                acc = 0.0
+                for b in range(dj):
+                    acc += ubuf[uo_j + a * dj + b] * F[sj + b]
+                ubuf[no + a] = acc
+            uo_j = no
+            sz = nsz
+        out += ubuf[uo_j]
+        if want_grad:
+            # walk forward: p_0 = [1]; grad_j[b] = sum_a p_{j-1}[a] u_j[a dj + b]
+            pbuf[0] = 1.0
+            psz = 1
+            # offsets of u_j in ubuf: u_K at 0 (size S), u_{K-1} at S, ...
+            # find offset of u_1 (size d_1): walk the stack from the top
+            offs = 0
+            szs = size
+            for j in range(K - 1, 0, -1):
+                offs += szs
+                szs //= pfl[f0 + j]
+            # offs is u_1's offset; go j = 1..K with u_j offsets decreasing
+            cur_off = offs
+            cur_sz = szs
+            for j in range(K):
+                dj = pfl[f0 + j]
+                sj = pfs[f0 + j]
+                for b in range(dj):
+                    acc = 0.0
+                    for a in range(psz):
+                        acc += pbuf[a] * ubuf[cur_off + a * dj + b]
+                    gF[sj + b] += acc
+                if j < K - 1:
+                    # prefix p_j (size psz * dj), into the tail of pbuf
+                    for a in range(psz - 1, -1, -1):
+                        pa = pbuf[a]
+                        for b in range(dj - 1, -1, -1):
+                            pbuf[a * dj + b] = pa * F[sj + b]
+                    psz *= dj
+                    dn = pfl[f0 + j + 1]
+                    nsz = cur_sz * dn
+                    cur_off -= nsz
+                    cur_sz = nsz
+    # RBF terms: sum_i a_i prod_r exp(min(a_r.b_ri + cb_ri - |a_r|^2 / 2, log s2_r)), a_r the
+    # factor's features divided by its lengthscales (gacc: a_r, then its gradient sums); loops
+    # over the centres are elementwise so that LLVM vectorises them (B stored (d, N))
+    for t in range(rnf.shape[0]):
+        N = rnoff[t + 1] - rnoff[t]
+        f0 = rfoff[t]
+        a0 = raoff[t]
+        for i in range(N):
+            cv[i] = ra[a0 + i]
+        for r in range(rnf[t]):
+            fr = f0 + r
+            ds = rfl[fr]
+            g0 = 2 * rioff[fr]
+            aa = 0.0
+            for j in range(ds):
+                v = F[rfs[fr] + j] * rinv[rioff[fr] + j]
+                gacc[g0 + j] = v
+                aa += v * v
+            half = 0.5 * aa
+            c0 = rcoff[fr]
+            bo = rboff[fr]
+            q = qv[r]
+            mk = mv[r]
+            for i in range(N):
+                q[i] = rcb[c0 + i] - half
+            for j in range(ds):
+                aj = gacc[g0 + j]
+                for i in range(N):
+                    q[i] += aj * rB[bo + j * N + i]
+            ls2 = rlogs2[fr]
+            for i in range(N):
+                qi = q[i]
+                mk[i] = 1.0 if qi < ls2 else 0.0
+                q[i] = qi if qi < ls2 else ls2
+            _vexp(q, N, tb)
+            for i in range(N):
+                cv[i] *= q[i]
+        acc = 0.0
+        for i in range(N):
+            acc += cv[i]
+        out += acc
+        if want_grad:
+            for r in range(rnf[t]):
+                fr = f0 + r
+                ds = rfl[fr]
+                g0 = 2 * rioff[fr]
+                bo = rboff[fr]
+                mk = mv[r]
+                csum = 0.0
+                for i in range(N):
+                    tb[i] = cv[i] * mk[i]
+                    csum += tb[i]
+                for j in range(ds):
+                    acc = 0.0
+                    for i in range(N):
+                        acc += tb[i] * rB[bo + j * N + i]
+                    gF[rfs[fr] + j] += (acc - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+    if want_grad:
+        for d in range(D):
+            g = wlin[d]
+            for c in range(ncol):
+                g += P[d, c] * gF[c] * dF[c]
+            G[d] = g * scale
+    return out * scale + offset
+
+
+# --------------------------------------------------------------------------- one step
+
+
+@_njit
+def _step(x, u, out, Gz, want_grad, S, M, work):
+    """x_{k+1} = A x + B u + offset, theta row + m(prepare(window(x, u))); Gz (n + 1) = the
+    gradient of the GP mean in z = (x, u) if want_grad (the wrap shift is piecewise constant)."""
+    (state_cols, state_idx, ctrl_cols, per_start, per_stop, Ar, Ac, Av, Bv, off, i_theta, W, Gw) = S
+    n = x.shape[0]
+    for c in range(state_cols.shape[0]):
+        W[state_cols[c]] = x[state_idx[c]]
+    for c in range(ctrl_cols.shape[0]):
+        W[ctrl_cols[c]] = u
+    for p in range(per_start.shape[0]):
+        s0 = per_start[p]
+        shift = (2.0 * math.pi) * math.floor((W[s0] + math.pi) / (2.0 * math.pi))
+        for j in range(s0, per_stop[p]):
+            W[j] -= shift
+    d = _mean(W, Gw, want_grad, M, work)
+    for i in range(n):
+        out[i] = off[i] + Bv[i] * u
+    for e in range(Ar.shape[0]):
+        out[Ar[e]] += Av[e] * x[Ac[e]]
+    out[i_theta] += d
+    if want_grad:
+        for i in range(n + 1):
+            Gz[i] = 0.0
+        for c in range(state_cols.shape[0]):
+            Gz[state_idx[c]] += Gw[state_cols[c]]
+        for c in range(ctrl_cols.shape[0]):
+            Gz[n] += Gw[ctrl_cols[c]]
+
+
+@_njit
+def _rollout(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, feedback, X, Uo, Gz, want_grad, S, M, work):
+    """Closed-loop rollouts u_k = clamp(U_k + alpha k_k + K_k (x_k - Xbar_k)) for every alpha
+    (``ilqg.rollout``); with want_grad (one alpha) also the GP mean's gradients along it."""
+    H = Ubar.shape[0]
+    n = x0.shape[0]
+    for a in range(alphas.shape[0]):
+        for j in range(n):
+            X[a, 0, j] = x0[j]
+        for k in range(H):
+            u = Ubar[k]
+            if feedback:
+                u += alphas[a] * kff[k]
+                for j in range(n):
+                    u += Kfb[k, j] * (X[a, k, j] - Xbar[k, j])
+            u = min(max(u, lo[k]), hi[k])
+            Uo[a, k] = u
+            _step(X[a, k], u, X[a, k + 1], Gz[k], want_grad, S, M, work)
+
+
+@_njit
+def _gradients(X, U, Gz, S, M, work, tmp):
+    """The GP mean's gradients (H, n + 1) at given points (X[k], U[k])."""
+    for k in range(U.shape[0]):
+        _step(X[k], U[k], tmp, Gz[k], True, S, M, work)
+
+
+# --------------------------------------------------------------------------- costs
+
+
+@_njit
+def _costs(X, U, C, r, w, gmax, Qf, xref, out):
+    """PenaltyCost summed over the horizon + QuadraticTerminalCost, per trajectory (A,)."""
+    A, H, n = X.shape[0], U.shape[1], X.shape[2]
+    J = C.shape[0]
+    for a in range(A):
+        tot = 0.0
+        for k in range(H):
+            for j in range(J):
+                g = C[j, n] * U[a, k]
+                for c in range(n):
+                    g += C[j, c] * X[a, k, c]
+                over = abs(g) - gmax[j]
+                tot += 0.5 * r[j] * g * g
+                if over > 0.0:
+                    tot += 0.5 * w[j] * over * over
+        term = 0.0
+        for i in range(n):
+            di = X[a, H, i] - xref[i]
+            acc = 0.0
+            for j in range(n):
+                acc += Qf[i, j] * (X[a, H, j] - xref[j])
+            term += di * acc
+        out[a] = tot + 0.5 * term
+
+
+# --------------------------------------------------------------------------- backward pass
+
+
+@_njit
+def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu, state_reg,
+              kff, Kfb, Vxx, Qzz, VF, lz, Qz, Fu, res):
+    """Backward pass of ``ilqg._backward_pass`` for one control (the clamped Newton step),
+    F_k = S + e_theta Gz_k' in structured form.  res = (ok, dV1, dV2, n_free)."""
+    H, n = U.shape[0], X.shape[1]
+    nz = n + 1
+    J = C.shape[0]
+    Vx = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += (X[H, j] - xref[j]) * Qs[j, i]
+            Vxx[i, j] = Qs[i, j]
+        Vx[i] = acc
+    dV1 = 0.0
+    dV2 = 0.0
+    n_free = 0
+    for k in range(H - 1, -1, -1):
+        g = Gz[k]
+        # running-cost derivatives of PenaltyCost (C is sparse: skip zeros)
+        for a in range(nz):
+            lz[a] = 0.0
+            for b in range(nz):
+                Qzz[a, b] = 0.0
+        for j in range(J):
+            gj = C[j, n] * U[k]
+            for c in range(n):
+                gj += C[j, c] * X[k, c]
+            over = abs(gj) - gmax[j]
+            d1 = r[j] * gj
+            d2 = r[j]
+            if over > 0.0:
+                d1 += w[j] * over * (1.0 if gj > 0 else -1.0)
+                d2 += w[j]
+            for a in range(nz):
+                ca = C[j, a]
+                if ca != 0.0:
+                    lz[a] += d1 * ca
+                    for b in range(nz):
+                        if C[j, b] != 0.0:
+                            Qzz[a, b] += d2 * ca * C[j, b]
+        # Qz = lz + F' Vx,  VF = Vxx F,  Qzz = lzz + F' VF
+        vt = Vx[i_theta]
+        for a in range(nz):
+            Qz[a] = lz[a] + g[a] * vt
+        for e in range(Sr.shape[0]):
+            Qz[Sc[e]] += Sv[e] * Vx[Sr[e]]
+        for i in range(n):
+            vi = Vxx[i, i_theta]
+            for a in range(nz):
+                VF[i, a] = vi * g[a]
+        for e in range(Sr.shape[0]):
+            ce, re_, ve = Sc[e], Sr[e], Sv[e]
+            for i in range(n):
+                VF[i, ce] += ve * Vxx[i, re_]
+        for a in range(nz):
+            ga = g[a]
+            if ga != 0.0:
+                for b in range(nz):
+                    Qzz[a, b] += ga * VF[i_theta, b]
+        for e in range(Sr.shape[0]):
+            ce, re_, ve = Sc[e], Sr[e], Sv[e]
+            for b in range(nz):
+                Qzz[ce, b] += ve * VF[re_, b]
+        q = Qz[n]
+        quu = Qzz[n, n]
+        if state_reg:  # V_xx + mu I inside Q_uu and Q_ux (Tassa 2012)
+            for i in range(n):
+                Fu[i] = 0.0
+            Fu[i_theta] = g[n]
+            for e in range(Sr.shape[0]):
+                if Sc[e] == n:
+                    Fu[Sr[e]] += Sv[e]
+            fuf = 0.0
+            for i in range(n):
+                fuf += Fu[i] * Fu[i]
+            h = quu + mu * fuf
+        else:
+            h = quu + mu
+        if not h > 0.0:
+            res[0] = 0.0
+            return
+        a_lo, a_hi = lo[k] - U[k], hi[k] - U[k]
+        xs = min(max(-q / h, a_lo), a_hi)
+        gr = q + h * xs
+        kff[k] = xs
+        dV1 += xs * q
+        dV2 += 0.5 * xs * xs * quu
+        clamped = (xs == a_lo and gr > 0.0) or (xs == a_hi and gr < 0.0)
+        if clamped:
+            for i in range(n):
+                Kfb[k, i] = 0.0
+                Vx[i] = Qz[i] + Qzz[n, i] * xs
+                for j in range(n):
+                    Vxx[i, j] = Qzz[i, j]
+        else:
+            n_free += 1
+            for i in range(n):
+                quxf = Qzz[n, i]
+                if state_reg:
+                    extra = Fu[i_theta] * g[i]
+                    for e in range(Sr.shape[0]):
+                        if Sc[e] == i:
+                            extra += Fu[Sr[e]] * Sv[e]
+                    quxf += mu * extra
+                Kfb[k, i] = -quxf / h
+            for i in range(n):
+                kv = Kfb[k, i]
+                Vx[i] = Qz[i] + kv * (quu * xs + q) + Qzz[n, i] * xs
+                for j in range(n):
+                    Vxx[i, j] = Qzz[i, j] + kv * (2.0 * Qzz[n, j] + quu * Kfb[k, j])
+        for i in range(n):
+            for j in range(i + 1, n):
+                v = 0.5 * (Vxx[i, j] + Vxx[j, i])
+                Vxx[i, j] = v
+                Vxx[j, i] = v
+    res[0] = 1.0
+    res[1] = dV1
+    res[2] = dV2
+    res[3] = n_free
+
+
+# --------------------------------------------------------------------------- packing
+
+
+def _pack_mean(cm) -> tuple:
+    """CompiledMean's numpy form as flat arrays for ``_mean`` (ControlError if a part has no
+    compiled form: generic kernels, non-linear input maps, polynomial factors on an RBF)."""
+    d = cm._np
+    if d is None or any(leaf[0] != "cols" for leaf in cm._leaves):
+        raise ControlError("the compiled planner needs a GP mean without generic kernel parts "
+                           "(CompiledMean.generic > 0); use dfsb.control.ilqg")
+    ncol = d["P"].shape[1]
+    fcode = np.zeros(ncol, dtype=np.int64)
+    fscale = np.ones(ncol)
+    for _, sl, fn, sc in cm._leaves:
+        fcode[sl] = _FN_CODE[fn]
+        fscale[sl] = sc
+    pnf, pfs, pfl, pfoff, pwoff, pw = [], [], [], [0], [0], []
+    rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, ra = \
+        [], [0], [], [], [0], [], [0], [], [0], [], [], [0], []
+    for t in d["terms"]:
+        if t[0] == "poly":
+            fac = [cm._leaves[leaf][1] for leaf, power in t[1] for _ in range(power)]
+            pnf.append(len(fac))
+            pfs += [sl.start for sl in fac]
+            pfl += [sl.stop - sl.start for sl in fac]
+            pfoff.append(len(pfs))
+            pw.append(np.asarray(t[2], dtype=np.float64).ravel())
+            pwoff.append(pwoff[-1] + pw[-1].size)
+        else:
+            if t[2]:
+                raise ControlError("the compiled planner has no RBF x polynomial product terms; "
+                                   "use dfsb.control.ilqg")
+            rnf.append(len(t[1]))
+            a = np.asarray(t[4], dtype=np.float64).ravel()
+            for lf, inv_ls, Bt, cb, logs2 in t[1]:
+                sl = cm._leaves[lf][1]
+                rfs.append(sl.start)
+                rfl.append(sl.stop - sl.start)
+                rinv.append(np.asarray(inv_ls, dtype=np.float64).ravel())
+                rioff.append(rioff[-1] + rfl[-1])
+                rB.append(np.ascontiguousarray(np.asarray(Bt, dtype=np.float64)).ravel())   # (d, N)
+                rboff.append(rboff[-1] + rB[-1].size)
+                rcb.append(np.asarray(cb, dtype=np.float64).ravel())
+                rcoff.append(rcoff[-1] + a.size)
+                rlogs2.append(float(logs2))
+            rfoff.append(len(rfs))
+            ra.append(a)
+            rnoff.append(rnoff[-1] + a.size)
+
+    def i(v):
+        return np.asarray(v, dtype=np.int64)
+
+    def f(v):
+        return np.concatenate(v) if v else np.zeros(0)
+    M = (np.ascontiguousarray(d["P"], dtype=np.float64), fcode, fscale,
+         np.asarray(d["w_lin"], dtype=np.float64), float(cm.scale), float(cm.offset),
+         i(pnf), i(pfs), i(pfl), i(pfoff), i(pwoff), f(pw),
+         i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
+         f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra))
+    max_size = max([pwoff[j + 1] - pwoff[j] for j in range(len(pnf))], default=1)
+    max_n = max([rnoff[j + 1] - rnoff[j] for j in range(len(rnf))], default=1)
+    max_f = max(rnf, default=1)
+    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(2 * max_size + 2),
+            np.zeros(max_size + 1), np.zeros(2 * max(rioff[-1], 1)), np.zeros((max_f, max_n)),
+            np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n))
+    centres = int(rnoff[-1])
+    return M, work, centres
+
+
+# --------------------------------------------------------------------------- the planner
+
+
+class CompiledPlanner:
+    """iLQG on ``PlanningDynamics`` with a ``PenaltyCost`` and a ``QuadraticTerminalCost``, every
+    per-step operation compiled (module docstring).  ``plan`` is ``ilqg`` (the same iterations,
+    regularisation schedule, line search and stopping tests; results equal to rounding, a test);
+    ``rollout``, ``jacobians`` and ``costs`` are its parts.  u_min, u_max: scalars or (H,).
+    The numba kernels compile on first use (cached on disk afterwards)."""
+
+    def __init__(self, dyn: PlanningDynamics, running: PenaltyCost, terminal: QuadraticTerminalCost):
+        if nb is None:  # pragma: no cover
+            raise ControlError("the compiled planner needs numba (pip install numba)")
+        if not isinstance(dyn, PlanningDynamics) or not dyn.fast or dyn.m != 1:
+            raise ControlError("the compiled planner needs a PlanningDynamics(model, arx, fast=True)")
+        self.dyn = dyn
+        self.n = n = dyn.n
+        self._M, self._work, self.centres = _pack_mean(dyn._mean)
+        per = [dyn.model.layout[name] for name in dyn.model.config.periodic]
+        SAB = np.concatenate([dyn.A, dyn.B], 1)               # S = [A B], (n, n + 1)
+        Ar, Ac = np.nonzero(dyn.A)
+        self._S = (np.asarray(dyn._state_cols, dtype=np.int64), np.asarray(dyn._state_idx, dtype=np.int64),
+                   np.asarray(dyn._ctrl_col, dtype=np.int64),
+                   np.asarray([sl.start for sl in per], dtype=np.int64),
+                   np.asarray([sl.stop for sl in per], dtype=np.int64),
+                   Ar.astype(np.int64), Ac.astype(np.int64), dyn.A[Ar, Ac].copy(),
+                   dyn.B[:, 0].copy(), dyn.offset.copy(), int(dyn.i_theta),
+                   np.zeros(dyn.window_dim), np.zeros(dyn.window_dim))
+        Sr, Sc = np.nonzero(SAB)
+        self._Sjac = (Sr.astype(np.int64), Sc.astype(np.int64), SAB[Sr, Sc].copy())
+        self._bw = (np.zeros((n, n)), np.zeros((n + 1, n + 1)), np.zeros((n, n + 1)), np.zeros(n + 1),
+                    np.zeros(n + 1), np.zeros(n), np.zeros(4))
+        self.set_costs(running, terminal)
+
+    def set_costs(self, running: PenaltyCost, terminal: QuadraticTerminalCost) -> None:
+        """Swap the costs (e.g. another target), keeping the compiled dynamics."""
+        if not isinstance(running, PenaltyCost) or not isinstance(terminal, QuadraticTerminalCost):
+            raise ControlError("the compiled planner needs a PenaltyCost and a QuadraticTerminalCost")
+        if running.C.shape[1] != self.n + 1 or terminal.Qf.shape != (self.n, self.n):
+            raise ControlError("the costs' dimensions do not match the planning dynamics")
+        self._C = (np.ascontiguousarray(running.C), running.r.copy(), running.w.copy(), running.gmax.copy())
+        Qf = np.ascontiguousarray(terminal.Qf)
+        self._T = (Qf, 0.5 * (Qf + Qf.T), terminal.x_ref.copy())
+
+    # ---------------------------------------------------------------- parts
+    def _box(self, b, H):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(b, dtype=np.float64).reshape(-1), (H,)))
+
+    def rollout(self, x0, U, Xbar=None, k=None, K=None, alphas=(1.0,), u_min=-np.inf, u_max=np.inf,
+                gradients: bool = False):
+        """X (A, H+1, n), U (A, H) of clamp(U + alpha k + K (x - Xbar)) for every alpha (without
+        gains: clamp(U)); with ``gradients`` (one alpha) also Gz (H, n + 1), the GP mean's
+        gradient in (x, u) along it (the theta row of [f_x f_u] minus the constant part)."""
+        x0 = np.ascontiguousarray(x0, dtype=np.float64).reshape(-1)
+        U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
+        H, n = U.shape[0], self.n
+        alphas = np.ascontiguousarray(alphas, dtype=np.float64).reshape(-1)
+        feedback = K is not None
+        if not feedback:
+            Xbar, k, K = np.zeros((1, n)), np.zeros(1), np.zeros((1, n))
+        X = np.empty((alphas.size, H + 1, n))
+        Uo = np.empty((alphas.size, H))
+        Gz = np.empty((H if gradients else 1, n + 1))
+        _rollout(x0, U, np.ascontiguousarray(Xbar, dtype=np.float64),
+                 np.ascontiguousarray(k, dtype=np.float64).reshape(-1), np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n),
+                 alphas, self._box(u_min, H), self._box(u_max, H), feedback, X, Uo, Gz, gradients,
+                 self._S, self._M, self._work)
+        return (X, Uo, Gz) if gradients else (X, Uo)
+
+    def gradients(self, X, U) -> np.ndarray:
+        """Gz (H, n + 1): the GP mean's gradient at the points (X[k], U[k])."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
+        Gz = np.empty((U.shape[0], self.n + 1))
+        _gradients(X, U, Gz, self._S, self._M, self._work, np.empty(self.n))
+        return Gz
+
+    def jacobians(self, X, U):
+        """(f_x (H, n, n), f_u (H, n, 1)) at (X[k], U[k]), dense (for checks; ``plan`` keeps
+        them structured)."""
+        Gz = self.gradients(X, U)
+        H, n = Gz.shape[0], self.n
+        fx = np.repeat(self.dyn.A[None], H, axis=0)
+        fu = np.repeat(self.dyn.B[None], H, axis=0)
+        fx[:, self.dyn.i_theta, :] += Gz[:, :n]
+        fu[:, self.dyn.i_theta, 0] += Gz[:, n]
+        return fx, fu
+
+    def costs(self, X, U) -> np.ndarray:
+        """Total cost (A,) of X (A, H+1, n), U (A, H)."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        U = np.ascontiguousarray(U, dtype=np.float64)
+        if X.ndim == 2:
+            X, U = X[None], U.reshape(1, -1)
+        out = np.empty(X.shape[0])
+        _costs(X, U, *self._C, self._T[0], self._T[2], out)
+        return out
+
+    def backward(self, X, U, Gz, u_min, u_max, mu: float, reg: str = "control"):
+        """(k (H,), K (H, n), dV (2,), n_free) or None when Q_uu + regularisation is not
+        positive (``ilqg._backward_pass``)."""
+        H = U.shape[0]
+        kff, Kfb = np.zeros(H), np.zeros((H, self.n))
+        bw = self._bw
+        _backward(np.ascontiguousarray(X), np.ascontiguousarray(U).reshape(-1), Gz, *self._C,
+                  self._T[1], self._T[2], *self._Sjac, self.dyn.i_theta, self._box(u_min, H),
+                  self._box(u_max, H), float(mu), reg == "state", kff, Kfb, *bw)
+        res = bw[-1]
+        if res[0] == 0.0:
+            return None
+        return kff, Kfb, res[1:3].copy(), int(res[3])
+
+    # ---------------------------------------------------------------- iLQG
+    def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
+             mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
+             mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
+             z_min: float = 0.0, reg: str = "control") -> ILQGResult:
+        """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
+        compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
+        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``."""
+        if reg not in ("control", "state"):
+            raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
+        x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
+        U0 = np.asarray(U0, dtype=np.float64).reshape(-1)
+        H = U0.shape[0]
+        lo, hi = self._box(u_min, H), self._box(u_max, H)
+        if np.any(lo > hi) or np.isnan(lo).any() or np.isnan(hi).any():
+            raise ControlError("u_min must be <= u_max everywhere")
+        alphas = np.asarray(alphas, dtype=np.float64).reshape(-1)
+        t0 = time.perf_counter()
+        Xa, Ua, Gz = self.rollout(x0, np.clip(U0, lo, hi), u_min=lo, u_max=hi, gradients=True)
+        X, U = Xa[0], Ua[0]
+        cost = float(self.costs(Xa, Ua)[0])
+        if not (np.isfinite(cost) and np.isfinite(X).all()):
+            raise ControlError("the initial rollout of U0 is not finite")
+        t_init = time.perf_counter() - t0
+        mu, dmu = float(mu_init), 1.0
+        k_ff = K_fb = None
+        history: list[dict] = []
+        converged, message = False, "maximum iterations reached"
+        it = 0
+        for it in range(1, max_iter + 1):
+            timing = {"dynamics_s": 0.0, "jacobians_s": 0.0, "backward_s": 0.0, "forward_s": 0.0}
+            if it == 1:
+                timing["initial_rollout_s"] = t_init   # includes the fused Jacobians
+            if Gz is None:
+                t0 = time.perf_counter()
+                Gz = self.gradients(X[:-1], U)
+                timing["jacobians_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            while True:
+                bp = self.backward(X, U, Gz, lo, hi, mu, reg)
+                if bp is not None:
+                    break
+                dmu = max(dmu * mu_factor, mu_factor)
+                mu = max(mu * dmu, mu_min)
+                if mu > mu_max:
+                    break
+            timing["backward_s"] = time.perf_counter() - t0
+            entry = {"iteration": it, "cost": cost, "mu": mu, "alpha": None, "expected": 0.0,
+                     "actual": 0.0, "ratio": None, "accepted": False, "g_norm": None, "time": timing}
+            if bp is None:
+                history.append(entry)
+                message = "mu exceeded mu_max in the backward pass"
+                break
+            k_ff, K_fb, dV, n_free = bp
+            g_norm = float(np.mean(np.abs(k_ff) / (np.abs(U) + 1.0)))
+            entry["g_norm"] = g_norm
+            if g_norm < tol_grad and (mu < 1e-5 or n_free == 0):
+                dmu = min(dmu / mu_factor, 1.0 / mu_factor)
+                mu = mu * dmu * (mu > mu_min)
+                history.append(entry)
+                converged, message = True, "gradient norm below tol_grad"
+                break
+            t0 = time.perf_counter()
+            Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
+            costs = self.costs(Xc, Uc)
+            dcosts = cost - costs
+            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
+            w = int(np.argmax(dcosts))
+            dcost, alpha = float(dcosts[w]), float(alphas[w])
+            expected = -alpha * (dV[0] + alpha * dV[1])
+            z = dcost / expected if expected > 0 else float(np.sign(dcost))
+            timing["dynamics_s"] = time.perf_counter() - t0   # rollouts and costs, fused
+            accepted = bool(np.isfinite(dcost) and z > z_min)
+            entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
+                         accepted=accepted, mu=mu)
+            if accepted:
+                X, U, old_cost, cost = Xc[w], Uc[w], cost, float(costs[w])
+                entry["cost"] = cost
+                Gz = None
+                dmu = min(dmu / mu_factor, 1.0 / mu_factor)
+                mu = mu * dmu * (mu > mu_min)
+            else:
+                dmu = max(dmu * mu_factor, mu_factor)
+                mu = max(mu * dmu, mu_min)
+            history.append(entry)
+            if accepted and dcost < tol * abs(old_cost):
+                converged, message = True, "relative cost change below tol"
+                break
+            if not accepted and mu > mu_max:
+                message = "mu exceeded mu_max in the line search"
+                break
+        return ILQGResult(X=X, U=U[:, None].copy(), cost=cost, iterations=it, converged=converged,
+                          history=history, message=message, k=None if k_ff is None else k_ff[:, None],
+                          K=None if K_fb is None else K_fb[:, None, :])
