@@ -132,6 +132,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True)
     p.add_argument("--out", required=True, metavar="DIR")
 
+    p = sub.add_parser("learn", parents=[common],
+                       help="model-based RL on the plant: explore, fit, MPC, until it swings up and balances")
+    p.add_argument("--kind", choices=("der", "np", "pi", "sp", "pi-der", "sp-der"), default="sp")
+    p.add_argument("--physics", metavar="FILE.toml", help="physical model (default: the Furuta model)")
+    p.add_argument("--episodes", type=_positive_int, default=None, help="learning episodes (default 6)")
+    p.add_argument("--excitation", choices=("chirp", "sin", "trw"), default=None,
+                   help="episode 0 (default chirp: a resonance sweep)")
+    p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
+    p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
+                   help="near upright: LQR on the model linearised there (default) or the MPC's cost")
+    p.add_argument("--risk", type=float, default=None, metavar="W",
+                   help="weight of the GP-variance risk term in planning (default 0: off)")
+    p.add_argument("--budget-ms", type=float, default=None,
+                   help="control budget per step (default 7.14 = 1/140 s; 0: compute counted as instant)")
+    p.add_argument("--kicks", type=int, default=None, help="kicks after the success (default 5)")
+    p.add_argument("--out", required=True, metavar="DIR")
+
     p = sub.add_parser("reproduce", parents=[common], help="the whole study on the plant")
     p.add_argument("--quick", action="store_true", help="smaller study, under 10 minutes")
     p.add_argument("--out", required=True, metavar="DIR")
@@ -228,6 +245,23 @@ def cmd_swingup(args) -> int:
     return 0
 
 
+def cmd_learn(args) -> int:
+    from dataclasses import replace
+
+    from .learn import LearnSettings, learn_command
+
+    s = LearnSettings()
+    mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk)) if v is not None}
+    if args.budget_ms is not None:
+        mpc["budget_ms"] = args.budget_ms or None
+    top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
+                             ("kicks", args.kicks)) if v is not None}
+    s = replace(s, mpc=replace(s.mpc, **mpc), **top)
+    res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
+                        seed=args.seed, quiet=args.quiet, settings=s)
+    return 0 if res["limit_violations"] == 0 else 1
+
+
 def cmd_reproduce(args) -> int:
     from .experiments import reproduce
 
@@ -236,7 +270,7 @@ def cmd_reproduce(args) -> int:
 
 
 COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "simulate": cmd_simulate,
-            "swingup": cmd_swingup, "reproduce": cmd_reproduce}
+            "swingup": cmd_swingup, "learn": cmd_learn, "reproduce": cmd_reproduce}
 
 
 def main(argv=None) -> int:

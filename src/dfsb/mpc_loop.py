@@ -1,0 +1,365 @@
+"""Receding-horizon MPC at the plant's rate, in simulated real time (issue 12, items 2-4).
+
+At every control step k the controller receives the measured positions, rebuilds the
+planning state s_k (the histories a ``PlanningDynamics`` reads, newest first) and replans
+with ``ilqg`` warm-started from the previous plan shifted by the steps that passed.
+
+Simulated real time: each replan's compute is timed (thread CPU time, i.e. what one
+dedicated core would need; wall time is recorded too).  A replan that takes c > budget
+(1/140 s = 7.14 ms) is late: the set-points of the steps it occupies, j = ceil(c / dt) - 1,
+come from the previous plan (its next set-points, with its iLQG feedback gains when
+``feedback``), each such replan counts one deadline miss, and the new plan takes over at
+step k + j at its own index j, as an asynchronous real controller would.
+
+Cost (``TaskCost``): the swing-up costs of ``dfsb.swingup`` (set-point effort, rate and
+acceleration, the rate hinge, the wrist-acceleration hinge; terminal angle and speed), plus
+balance stage terms on the steps at or after the planned arrival ``k_up``,
+    q_bal (theta - target)^2 + q_bal_speed ((theta_k - theta_{k-1}) / dt)^2 + q_alpha alpha^2,
+so one cost covers swing-up (a horizon that shrinks to k_up) and balance (a receding
+horizon of ``horizon`` steps).  With ``risk > 0`` each stage also pays
+    risk * log(1 + var_k / s_n^2),
+var_k the GP's latent predictive variance of Delta theta at that stage's window and s_n^2 its
+noise variance: plans through regions without data cost more (Gauss-Newton Hessian).
+
+Balance alternative (``balance="lqr"``): near upright, u = -K (s - s*) with K from the
+discrete Riccati equation of the same model linearised at the upright rest state s*.
+
+Limits: every set-point leaves through ``SetpointLimits.clamp`` (the box +-u_max after the rate
+limit from the previous set-point), whatever the measurements (non-finite ones hold the last
+good measurement): set-points never leave the box or the rate limit (a property test).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from .control import ilqg
+from .errors import DfsbError
+from .swingup import PenaltyCost, SwingupSettings, swingup_costs, wrap_angle
+
+__all__ = ["MPCController", "MPCSettings", "SetpointLimits", "TaskCost", "lqr_upright",
+           "nearest_upright", "state_from_history"]
+
+
+@dataclass(frozen=True)
+class SetpointLimits:
+    """The set-point box +-u_max (rad) and rate limit rate_max (rad/s) at step dt (s)."""
+
+    u_max: float
+    rate_max: float
+    dt: float
+
+    @classmethod
+    def from_params(cls, p) -> "SetpointLimits":
+        return cls(float(p.u_max), float(p.rate_max), float(p.dt))
+
+    def clamp(self, u: float, previous: float) -> float:
+        """u rate-limited from ``previous`` and then clipped to the box; a non-finite u holds
+        ``previous`` (itself clipped)."""
+        prev = min(max(float(previous), -self.u_max), self.u_max)
+        if not math.isfinite(u):
+            return prev
+        step = self.rate_max * self.dt
+        return min(max(prev + min(max(u - prev, -step), step), -self.u_max), self.u_max)
+
+    def violates(self, u: float, previous: float, tol: float = 1e-9) -> bool:
+        """True when u is outside the box or more than one rate step from ``previous``."""
+        return (not math.isfinite(u) or abs(u) > self.u_max + tol
+                or abs(u - previous) > self.rate_max * self.dt * (1 + 1e-9) + tol)
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Replanning, balance and risk settings of ``MPCController`` (docs/learn.md)."""
+
+    horizon: int = 40             # receding horizon in the balance phase (steps of dt)
+    iterations: int = 1           # iLQG iterations per replan (real-time iteration)
+    alphas: tuple = (1.0, 0.5, 0.2)
+    budget_ms: float | None = 1e3 / 140.0   # None: compute counted as instant (no misses)
+    feedback: bool = True         # late steps: previous plan + its iLQG feedback gains
+    balance: str = "lqr"          # "lqr" (switch near upright) or "mpc" (the same cost)
+    switch_tol: float = 0.35      # rad, |wrap(theta - pi)| below which "lqr" takes over
+    q_bal: float = 20.0           # balance stage weights (per step)
+    q_bal_speed: float = 0.02
+    q_alpha: float = 1.0
+    risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
+    lqr_q_theta: float = 50.0
+    lqr_q_speed: float = 0.5
+    lqr_q_alpha: float = 2.0
+    lqr_r_rate: float = 1e-4
+
+    def __post_init__(self):
+        if self.balance not in ("mpc", "lqr"):
+            raise DfsbError(f"balance must be 'mpc' or 'lqr', not {self.balance!r}")
+        if not self.risk >= 0:
+            raise DfsbError(f"the risk weight must be >= 0, got {self.risk!r}")
+        if self.horizon < 2 or self.iterations < 1:
+            raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
+
+
+def nearest_upright(theta: float) -> float:
+    """The upright angle pi + 2 pi n nearest to theta."""
+    return float(theta - wrap_angle(theta - math.pi))
+
+
+def state_from_history(dyn, theta, alpha, sent) -> np.ndarray:
+    """Planning state s_k (newest first) from measured histories theta[..k], alpha[..k] and
+    the set-points sent before k (sent[..k-1]); before the first sample the rest values."""
+    x = np.empty(dyn.n)
+    for name, seq, base in (("theta", theta, dyn.i_theta), ("alpha", alpha, dyn.i_alpha)):
+        sl = dyn.slices[name]
+        for j in range(sl.stop - sl.start):
+            x[base + j] = seq[max(len(seq) - 1 - j, 0)]
+    sl = dyn.slices["u_past"]
+    for j in range(sl.stop - sl.start):
+        x[dyn.i_u + j] = sent[len(sent) - 1 - j] if len(sent) - 1 - j >= 0 else 0.0
+    return x
+
+
+# --------------------------------------------------------------------------- cost
+
+
+class _Variance:
+    """Latent GP variance of Delta theta at the planning states' windows, differentiable:
+    var(w) = (k(w, w) - |L^-1 k(X, w)|^2) y_scale^2 (R&W eq. 2.26), in units of the noise."""
+
+    def __init__(self, dyn):
+        gp = dyn.model.gp
+        self.dyn, self.gp = dyn, gp
+        self.L, _ = gp._factor()
+        self.noise = float(gp.noise_var)     # standardised units: var / y_scale^2 / noise_var
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        Z = self.dyn.model.prepare(self.dyn.window(x, u))
+        Ks = self.gp.kernel(Z, self.gp.X)
+        v = torch.linalg.solve_triangular(self.L, Ks.T, upper=False)
+        var = (self.gp.kernel.diag(Z) - (v * v).sum(0)).clamp(min=0.0)
+        return var / self.noise
+
+
+class TaskCost:
+    """Running cost of one replan: the swing-up ``PenaltyCost`` terms, balance stage terms on
+    the stages at or after ``k_up - k0`` (weights ``w_bal`` (H,)), and the risk term."""
+
+    def __init__(self, dyn, penalty: PenaltyCost, H: int, first_balance: int, target: float,
+                 s: MPCSettings, dt: float):
+        self.dyn, self.pen, self.n = dyn, penalty, dyn.n
+        self.target = float(target)
+        w = np.zeros(H)
+        w[max(first_balance, 0):] = 1.0
+        self.w = w
+        n = dyn.n
+        it, ia = dyn.i_theta, dyn.i_alpha
+        C = np.zeros((3, n + 1))
+        C[0, it] = 1.0                                   # theta - target
+        C[1, it], C[1, it + 1] = 1.0 / dt, -1.0 / dt     # theta rate
+        C[2, ia] = 1.0                                   # alpha
+        self.C = C
+        self.r = np.array([s.q_bal, s.q_bal_speed, s.q_alpha])
+        self.off = np.array([self.target, 0.0, 0.0])
+        self.risk = float(s.risk)
+        self.var = _Variance(dyn) if self.risk > 0 else None
+        self._C, self._r, self._off = (torch.from_numpy(a) for a in (C, self.r, self.off))
+        self._w = torch.from_numpy(w)
+
+    def __call__(self, x, u, k):
+        out = self.pen(x, u, k)
+        g = torch.cat([x, u], 1) @ self._C.T - self._off
+        out = out + self._w[k] * (0.5 * (g * g) @ self._r)
+        if self.var is not None:
+            out = out + self.risk * torch.log1p(self.var(x, u))
+        return out
+
+    def derivatives(self, X: np.ndarray, U: np.ndarray):
+        lx, lu, lxx, luu, lux = (np.array(a) for a in self.pen.derivatives(X, U))
+        n = self.n
+        Hh = X.shape[0]
+        w = self.w[:Hh]
+        g = np.concatenate([X, U], 1) @ self.C.T - self.off           # (H, 3)
+        lz = (w[:, None] * g * self.r) @ self.C                        # (H, n + 1)
+        Hz = self.C.T @ (self.r[:, None] * self.C)                     # (n + 1, n + 1)
+        lzz = w[:, None, None] * Hz[None]
+        if self.var is not None:
+            Xt = torch.from_numpy(X).requires_grad_(True)
+            Ut = torch.from_numpy(U).requires_grad_(True)
+            with torch.enable_grad():
+                c = self.risk * torch.log1p(self.var(Xt, Ut))
+                gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut))
+            gz = torch.cat([gx, gu], 1).numpy()
+            cv = np.maximum(c.detach().numpy(), 1e-12)
+            lz = lz + gz
+            lzz = lzz + gz[:, :, None] * gz[:, None, :] / (2.0 * cv[:, None, None])  # Gauss-Newton
+        lx = lx + lz[:, :n]
+        lu = lu + lz[:, n:]
+        lxx = lxx + lzz[:, :n, :n]
+        luu = luu + lzz[:, n:, n:]
+        lux = lux + lzz[:, n:, :n]
+        return lx, lu, lxx, luu, lux
+
+
+def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K (1, n), s* (n,)): infinite-horizon LQR of the model linearised at the upright rest
+    state s* (theta histories at ``target``, alpha and set-points 0), u = -K (s - s*);
+    stage cost q_theta (theta - target)^2 + q_speed theta_rate^2 + q_alpha alpha^2 +
+    r_rate ((u_k - u_{k-1}) / dt)^2 (a cross term in the Riccati equation)."""
+    xs = dyn.rest_state(theta=target)
+    fx, fu = dyn.jacobians(torch.from_numpy(xs[None]), torch.zeros(1, 1, dtype=torch.float64))
+    A, B = fx[0], fu[0]
+    n = dyn.n
+    e = np.eye(n)
+    th, th1, al, up = e[dyn.i_theta], e[dyn.i_theta + 1], e[dyn.i_alpha], e[dyn.i_u]
+    Q = (s.lqr_q_theta * np.outer(th, th) + s.lqr_q_speed / dt ** 2 * np.outer(th - th1, th - th1)
+         + s.lqr_q_alpha * np.outer(al, al) + 1e-6 * e)
+    rr = s.lqr_r_rate / dt ** 2
+    Q = Q + rr * np.outer(up, up)
+    R = np.array([[rr + 1e-3]])
+    N = -rr * up[:, None]
+    try:
+        P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=N)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DfsbError(f"no LQR solution on the model at upright ({exc})") from None
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+    return K, xs
+
+
+# --------------------------------------------------------------------------- controller
+
+
+class MPCController:
+    """Receding-horizon iLQG on a ``PlanningDynamics`` at every step, in simulated real time.
+
+    ``start(U, X, target, k_up)``: the initial plan (set-points U (H,), states X (H+1, n),
+    from rest), its upright target and arrival step.  ``act(theta, alpha)`` with the
+    measurements of step k (appended to the histories) returns the set-point u_k, always
+    within ``limits``.  Per replan: CPU and wall milliseconds, deadline misses.
+    """
+
+    def __init__(self, dyn, limits: SetpointLimits, settings: MPCSettings | None = None,
+                 swing: SwingupSettings | None = None):
+        self.dyn, self.lim = dyn, limits
+        self.s = settings or MPCSettings()
+        self.sw = swing or SwingupSettings()
+        self.penalty, self.terminal = None, None
+
+    # ---------------------------------------------------------------- episode
+    def start(self, U, X, target: float, k_up: int) -> None:
+        self.U = np.asarray(U, dtype=np.float64).reshape(-1).copy()
+        self.X = np.asarray(X, dtype=np.float64).copy()
+        self.Kfb = None
+        self.plan_k = 0                 # absolute step of U[0]
+        self.target, self.k_up = float(target), int(k_up)
+        self.theta, self.alpha, self.sent = [], [], []
+        self.busy_until = 0             # a late replan occupies steps < busy_until
+        self.pending = None             # (plan_k, U, X, K) taking over at busy_until
+        self.replan_ms, self.replan_wall_ms, self.misses, self.stale_steps = [], [], 0, 0
+        self.violations = 0
+        self.mode = "mpc"
+        self.K_lqr = self.x_lqr = None
+        self.phases = []                # per step: "mpc", "stale" or "lqr"
+        self._costs_for(self.target)
+
+    def _costs_for(self, target):
+        rc, tc = swingup_costs(self.dyn, replace(self.sw, horizon=self.s.horizon), self.lim.dt,
+                               self.lim.rate_max, target)
+        self.penalty, self.terminal, self._cost_target = rc, tc, target
+
+    def _measure(self, theta, alpha):
+        ok = math.isfinite(theta) and math.isfinite(alpha)
+        if not ok and self.theta:          # a broken reading: hold the last good one
+            theta, alpha = self.theta[-1], self.alpha[-1]
+        elif not ok:
+            theta, alpha = 0.0, 0.0
+        self.theta.append(float(theta))
+        self.alpha.append(float(alpha))
+
+    def _planned(self, k: int, x: np.ndarray | None) -> float:
+        """Set-point of the current plan at step k (held past its end), with feedback."""
+        j = k - self.plan_k
+        if j >= len(self.U):
+            return float(self.U[-1])
+        u = float(self.U[max(j, 0)])
+        if self.s.feedback and self.Kfb is not None and x is not None and 0 <= j < len(self.Kfb):
+            u += float(self.Kfb[j, 0] @ (x - self.X[j]))
+        return u
+
+    def act(self, theta: float, alpha: float) -> float:
+        k = len(self.sent)
+        self._measure(theta, alpha)
+        prev = self.sent[-1] if self.sent else 0.0
+        x = state_from_history(self.dyn, self.theta, self.alpha, self.sent)
+        if self.pending is not None and k >= self.busy_until:
+            self.plan_k, self.U, self.X, self.Kfb = self.pending
+            self.pending = None
+        err = wrap_angle(self.theta[-1] - math.pi)
+        if (self.s.balance == "lqr" and k >= self.k_up // 2 and abs(err) < self.s.switch_tol):
+            self.mode = "lqr"
+        if self.mode == "lqr":
+            if abs(err) > 1.0:          # fell: back to MPC on the balance cost
+                self.mode = "mpc"
+            else:
+                if self.K_lqr is None:
+                    self.K_lqr, self.x_lqr = lqr_upright(self.dyn, nearest_upright(self.theta[-1]),
+                                                         self.s, self.lim.dt)
+                xs = self.x_lqr.copy()
+                xs[self.dyn.slices["theta"]] = nearest_upright(self.theta[-1])
+                u = float(-(self.K_lqr @ (x - xs))[0])
+                self.phases.append("lqr")
+                return self._send(u, prev)
+        if k < self.busy_until:
+            self.phases.append("stale")
+            self.stale_steps += 1
+            return self._send(self._planned(k, x), prev)
+        self._replan(k, x)
+        if self.pending is not None:      # late: this step from the previous plan
+            self.phases.append("stale")
+            self.stale_steps += 1
+            return self._send(self._planned(k, x), prev)
+        self.phases.append("mpc")
+        return self._send(self._planned(k, x), prev)
+
+    def _send(self, u: float, prev: float) -> float:
+        out = self.lim.clamp(u, prev)
+        if self.lim.violates(out, prev):
+            self.violations += 1          # cannot happen (clamp); counted, not assumed
+        self.sent.append(out)
+        return out
+
+    # ---------------------------------------------------------------- replanning
+    def _replan(self, k: int, x: np.ndarray) -> None:
+        s, dt = self.s, self.lim.dt
+        if k >= self.k_up:                # balance: aim at the nearest upright
+            tgt = nearest_upright(self.theta[-1])
+            if tgt != self._cost_target:
+                self._costs_for(tgt)
+        Hh = max(self.k_up - k, s.horizon)
+        j0 = k - self.plan_k
+        U0 = self.U[min(j0, len(self.U) - 1):]
+        U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
+        U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
+        rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
+        c0, w0 = time.thread_time(), time.perf_counter()
+        try:
+            res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max, self.lim.u_max,
+                       max_iter=s.iterations, dynamics_jac=self.dyn.jacobians, tol=1e-7,
+                       alphas=s.alphas)
+            plan = (k, res.U[:, 0].copy(), res.X, res.K)
+        except DfsbError:                 # a non-finite rollout: keep the previous plan
+            plan = None
+        c = time.thread_time() - c0
+        self.replan_ms.append(1e3 * c)
+        self.replan_wall_ms.append(1e3 * (time.perf_counter() - w0))
+        if plan is None:
+            return
+        late = s.budget_ms is not None and 1e3 * c > s.budget_ms
+        if late:
+            self.misses += 1
+            self.busy_until = k + max(1, math.ceil(c / dt) - 1) if c > dt else k + 1
+            self.pending = plan
+        else:
+            self.plan_k, self.U, self.X, self.Kfb = plan
