@@ -188,10 +188,18 @@ class TaskCost:
         if self.var is not None:
             Xt = torch.from_numpy(X).requires_grad_(True)
             Ut = torch.from_numpy(U).requires_grad_(True)
-            with torch.enable_grad():
-                c = self.risk * torch.log1p(self.var(Xt, Ut))
-                gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut))
-            gz = torch.cat([gx, gu], 1).numpy()
+            params = [q for q in self.var.gp.parameters() if q.requires_grad]
+            try:                          # no graph through the hyperparameters
+                for q in params:
+                    q.requires_grad_(False)
+                with torch.enable_grad():
+                    c = self.risk * torch.log1p(self.var(Xt, Ut))
+                    gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut), allow_unused=True)
+            finally:
+                for q in params:
+                    q.requires_grad_(True)
+            gu = torch.zeros_like(Ut) if gu is None else gu
+            gz = torch.cat([gx, gu], 1).detach().numpy()
             cv = np.maximum(c.detach().numpy(), 1e-12)
             lz = lz + gz
             lzz = lzz + gz[:, :, None] * gz[:, None, :] / (2.0 * cv[:, None, None])  # Gauss-Newton
@@ -345,9 +353,10 @@ class MPCController:
         rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
         c0, w0 = time.thread_time(), time.perf_counter()
         try:
-            res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max, self.lim.u_max,
-                       max_iter=s.iterations, dynamics_jac=self.dyn.jacobians, tol=1e-7,
-                       alphas=s.alphas)
+            with np.errstate(all="ignore"):   # garbage measurements: non-finite rollouts
+                res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max,
+                           self.lim.u_max, max_iter=s.iterations, dynamics_jac=self.dyn.jacobians,
+                           tol=1e-7, alphas=s.alphas)
             plan = (k, res.U[:, 0].copy(), res.X, res.K)
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None

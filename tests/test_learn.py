@@ -1,0 +1,250 @@
+"""dfsb learn (dfsb.learn) and its receding-horizon MPC (dfsb.mpc_loop) on tiny budgets.
+
+Outside facts: torch autograd for the MPC cost's derivatives, the closed-loop spectral radius
+for the LQR, MuJoCo's own joint velocity for the kick, the plant's limiter and the limits'
+definition (hypothesis) for the set-points.
+"""
+
+import json
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import dfsb.plant  # noqa: F401  (registers the env)
+from dfsb.arx import ARXModel
+from dfsb.cli import main
+from dfsb.control import _grad_hess_rows
+from dfsb.experiments import make_model
+from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
+from dfsb.mpc_loop import (MPCController, MPCSettings, SetpointLimits, TaskCost, lqr_upright,
+                           nearest_upright, state_from_history)
+from dfsb.plant.excitation import run_excitation
+from dfsb.plant.params import FurutaParams
+from dfsb.swingup import PlanningDynamics, SwingupSettings, swingup_costs
+
+P = FurutaParams()
+LIM = SetpointLimits.from_params(P)
+TINY_SWING = SwingupSettings(horizon=30, tail=5, max_iter=3, starts=1)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    tr, _ = run_excitation("sin", 6.0, 3)
+    model = make_model("sp", 4, tr.dt)
+    model.fit([tr], max_points=250, max_iter=12, seed=0)
+    arx = ARXModel.fit([tr], "alpha", "u", na=2, nb=3)
+    return PlanningDynamics(model, arx)
+
+
+def _controller(dyn, **kw):
+    ms = MPCSettings(**{"horizon": 8, "alphas": (1.0, 0.5), **kw})
+    ctrl = MPCController(dyn, LIM, ms, TINY_SWING)
+    H = 20
+    U = 0.3 * np.sin(np.arange(H) * 0.2)
+    X = dyn.simulate(dyn.rest_state(), U)[0]
+    ctrl.start(U, X, math.pi, H)
+    return ctrl
+
+
+# ------------------------------------------------------------------ limits
+
+
+@settings(max_examples=300, deadline=None)
+@given(u=st.floats(allow_nan=True, allow_infinity=True, width=64),
+       prev=st.floats(-P.u_max, P.u_max))
+def test_clamp_stays_in_box_and_rate(u, prev):
+    out = LIM.clamp(u, prev)
+    assert abs(out) <= P.u_max
+    assert abs(out - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+    assert not LIM.violates(out, prev)
+
+
+def test_clamp_matches_the_plant_limiter():
+    from dfsb.plant.sim import limit_setpoints
+    rng = np.random.default_rng(0)
+    req = rng.normal(0, 1.5, 200)
+    ours, prev = [], 0.0
+    for r in req:
+        prev = LIM.clamp(r, prev)
+        ours.append(prev)
+    np.testing.assert_allclose(ours, limit_setpoints(req, P), atol=1e-15)
+
+
+measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                        st.floats(-50, 50), st.just(math.pi))
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
+       stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
+       balance=st.sampled_from(["mpc", "lqr"]))
+def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
+    """Whatever the measurements (noise, garbage, NaN, dropouts that repeat a stale reading
+    for a few steps), every set-point is in the box and within one rate step of the last."""
+    ctrl = _controller(tiny, balance=balance, budget_ms=None)
+    prev, last = 0.0, (0.0, 0.0)
+    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
+        for _ in range(rep + 1):        # a dropout: the same reading again
+            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
+            assert abs(u) <= P.u_max
+            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+            prev = u
+        last = (th, al)
+    assert ctrl.violations == 0
+
+
+# ------------------------------------------------------------------ MPC pieces
+
+
+def test_state_from_history_newest_first(tiny):
+    dyn = tiny
+    th = list(np.arange(10.0))
+    al = list(-np.arange(10.0))
+    x = state_from_history(dyn, th, al, [0.1, 0.2, 0.3])
+    assert x[dyn.i_theta] == 9.0 and x[dyn.i_theta + 1] == 8.0
+    assert x[dyn.i_alpha] == -9.0
+    assert x[dyn.i_u] == 0.3 and x[dyn.i_u + 1] == 0.2
+    x0 = state_from_history(dyn, [0.5], [0.1], [])
+    np.testing.assert_array_equal(x0[dyn.slices["theta"]], 0.5)
+    np.testing.assert_array_equal(x0[dyn.slices["u_past"]], 0.0)
+
+
+@pytest.mark.parametrize("risk", [0.0, 0.05])
+def test_task_cost_derivatives_match_autograd(tiny, risk):
+    dyn = tiny
+    s = MPCSettings(risk=risk)
+    rc, _ = swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, math.pi)
+    H = 12
+    cost = TaskCost(dyn, rc, H, 5, math.pi, s, P.dt)
+    rng = np.random.default_rng(1)
+    U = rng.normal(0, 0.4, (H, 1))
+    X = dyn.simulate(dyn.rest_state(theta=2.5), U[:, 0])[0][:H] + rng.normal(0, 0.01, (H, dyn.n))
+    lx, lu, lxx, luu, lux = cost.derivatives(X, U)
+    n = dyn.n
+    K = torch.arange(H)
+    grad, hess = _grad_hess_rows(lambda z: cost(z[:, :n], z[:, n:], K),
+                                 torch.from_numpy(np.concatenate([X, U], 1)))
+    grad, hess = grad.detach().numpy(), hess.detach().numpy()
+    np.testing.assert_allclose(lx, grad[:, :n], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(lu, grad[:, n:], rtol=1e-6, atol=1e-8)
+    if risk == 0:   # exact Hessian; with the risk term it is Gauss-Newton (PSD), not exact
+        np.testing.assert_allclose(lxx, hess[:, :n, :n], rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(luu, hess[:, n:, n:], rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(lux, hess[:, n:, :n], rtol=1e-6, atol=1e-8)
+    else:
+        extra = lxx - TaskCost(dyn, rc, H, 5, math.pi, MPCSettings(), P.dt).derivatives(X, U)[2]
+        assert np.linalg.eigvalsh(extra).min() > -1e-9
+
+
+def test_risk_term_is_larger_off_the_data(tiny):
+    """The variance term is small on training windows and large far from them."""
+    dyn = tiny
+    cost = TaskCost(dyn, PenaltyFree(dyn.n), 1, 1, math.pi, MPCSettings(risk=1.0), P.dt)
+    on = dyn.rest_state(theta=0.0)[None]          # at rest hanging: in the data
+    off = dyn.rest_state(theta=math.pi)[None]     # upright at rest: never in 6 s of D_sin
+    off[0, dyn.slices["alpha"]] = 1.1
+    u = torch.zeros(1, 1, dtype=torch.float64)
+    with torch.no_grad():
+        v_on = float(cost.var(torch.from_numpy(on), u))
+        v_off = float(cost.var(torch.from_numpy(off), u))
+    assert v_off > 10 * v_on
+
+
+class PenaltyFree:
+    """A zero running cost with PenaltyCost's interface."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def __call__(self, x, u, k):
+        return x[:, 0] * 0.0
+
+    def derivatives(self, X, U):
+        H, n = X.shape
+        return (np.zeros((H, n)), np.zeros((H, 1)), np.zeros((H, n, n)), np.zeros((H, 1, 1)),
+                np.zeros((H, 1, n)))
+
+
+def test_lqr_stabilises_the_linearised_model(tiny):
+    dyn = tiny
+    K, xs = lqr_upright(dyn, math.pi, MPCSettings(), P.dt)
+    fx, fu = dyn.jacobians(torch.from_numpy(xs[None]), torch.zeros(1, 1, dtype=torch.float64))
+    rho = np.abs(np.linalg.eigvals(fx[0] - fu[0] @ K)).max()
+    assert rho < 1.0
+    assert nearest_upright(0.1 + 3 * math.pi) == pytest.approx(3 * math.pi)
+    assert nearest_upright(-2.9) == pytest.approx(-math.pi)
+
+
+def test_late_replan_plays_the_previous_plan(tiny):
+    """A replan over budget is a deadline miss; that step sends the previous plan's set-point."""
+    ctrl = _controller(tiny, budget_ms=1e-9, feedback=False)
+    u0 = ctrl.act(0.0, 0.0)
+    assert ctrl.misses == 1 and ctrl.phases == ["stale"]
+    assert u0 == pytest.approx(LIM.clamp(ctrl.U[0] if ctrl.pending is None else 0.3 * np.sin(0.0), 0.0))
+    ctrl2 = _controller(tiny, budget_ms=None)
+    ctrl2.act(0.0, 0.0)
+    assert ctrl2.misses == 0 and ctrl2.phases == ["mpc"]
+
+
+# ------------------------------------------------------------------ env, kicks, loop
+
+
+def test_kick_changes_the_pendulum_velocity():
+    env = gym.make("dfsb/FurutaWrist-v0")
+    env.reset(seed=0)
+    plant = env.unwrapped.plant
+    before = plant.true_state()[5]
+    after = kick(env, 2.0)
+    assert after == pytest.approx(before + 2.0)
+    assert plant.true_state()[5] == pytest.approx(before + 2.0)
+    env.step(np.zeros(1))
+    assert plant.true_state()[5] > 1.0       # the impulse moved the pendulum
+    env2 = gym.make("dfsb/FurutaWrist-v0")
+    env2.reset(seed=0)
+    env2.step(np.zeros(1))
+    assert abs(env2.unwrapped.plant.true_state()[5]) < 0.1
+
+
+@pytest.mark.parametrize("kind", ["chirp", "sin", "trw"])
+def test_excitations_respect_the_limits(kind):
+    u = excitation_setpoints(kind, 3.0, 0, P)
+    assert len(u) == 420
+    assert np.abs(u).max() <= P.u_max
+    assert np.abs(np.diff(u, prepend=0.0)).max() <= P.rate_max * P.dt * (1 + 1e-9)
+
+
+CONTRACT = {"success", "interaction_s", "episodes", "kicks", "limit_violations"}
+EPISODE_KEYS = {"seconds", "success", "balance_s", "replan_ms_median", "replan_ms_p99",
+                "deadline_misses"}
+
+
+def test_learn_end_to_end_tiny(tmp_path):
+    s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=2, lags=4, max_points=150,
+                      fit_iter=8, refit_iter=4, swing=TINY_SWING,
+                      mpc=MPCSettings(horizon=6, alphas=(1.0,)), kicks=0, gif=False)
+    env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
+    res = learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
+    on_disk = json.loads((tmp_path / "learn.json").read_text())
+    assert CONTRACT <= set(on_disk)
+    assert on_disk["limit_violations"] == 0
+    assert isinstance(on_disk["success"], bool)
+    assert on_disk["interaction_s"] is None or on_disk["interaction_s"] > 0
+    assert set(on_disk["kicks"]) == {"tried", "recovered"}
+    eps = on_disk["episodes"]
+    assert len(eps) == 3 and all(EPISODE_KEYS <= set(e) for e in eps)
+    assert eps[1]["replan_ms_median"] > 0 and eps[1]["replan_ms_p99"] >= eps[1]["replan_ms_median"]
+    assert [e["seconds"] for e in eps] == sorted(e["seconds"] for e in eps)
+    assert eps[-1]["seconds"] == pytest.approx(2.0 + 2 * 0.6, abs=0.05) or res["success"]
+    assert (tmp_path / "fig_learning.png").stat().st_size > 0
+    assert (tmp_path / "report.md").read_text().startswith("# dfsb learn")
+
+
+def test_learn_cli_errors(tmp_path, capsys):
+    assert main(["learn", "--kind", "sp", "--seed", "-1", "--out", str(tmp_path)]) == 2
+    assert "seed" in capsys.readouterr().err
+    assert main(["learn", "--kind", "sp", "--risk", "-1", "--out", str(tmp_path)]) == 2
+    assert "risk" in capsys.readouterr().err
