@@ -1,4 +1,4 @@
-"""dfsb learn (dfsb.learn) and its receding-horizon MPC (dfsb.mpc_loop) on tiny budgets.
+"""dfsb learn (dfsb.learn) and its receding-horizon MPC (dfsb.control.mpc) on tiny budgets.
 
 Outside facts: torch autograd for the MPC cost's derivatives, the closed-loop spectral radius
 for the LQR, MuJoCo's own joint velocity for the kick, the plant's limiter and the limits'
@@ -17,14 +17,15 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 import dfsb.plant  # noqa: F401  (registers the env)
 from dfsb.arx import ARXModel
 from dfsb.cli import main
-from dfsb.control import _grad_hess_rows
+from dfsb.control.costs import _grad_hess_rows
 from dfsb.experiments import make_model
 from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
-from dfsb.mpc_loop import (MPCController, MPCSettings, SetpointLimits, TaskCost, lqr_upright,
-                           nearest_upright, state_from_history)
+from dfsb.control import PlanningDynamics
+from dfsb.control.mpc import (MPCController, MPCSettings, SetpointLimits, TaskCost, lqr_upright,
+                              nearest_upright)
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
-from dfsb.swingup import PlanningDynamics, SwingupSettings, swingup_costs
+from dfsb.tasks.furuta import SwingupSettings, swingup_costs
 
 P = FurutaParams()
 LIM = SetpointLimits.from_params(P)
@@ -42,7 +43,7 @@ def tiny():
 
 def _controller(dyn, **kw):
     ms = MPCSettings(**{"horizon": 8, "alphas": (1.0, 0.5), **kw})
-    ctrl = MPCController(dyn, LIM, ms, TINY_SWING)
+    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt), ms)
     H = 20
     U = 0.3 * np.sin(np.arange(H) * 0.2)
     X = dyn.simulate(dyn.rest_state(), U)[0]
@@ -98,19 +99,6 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
 
 
 # ------------------------------------------------------------------ MPC pieces
-
-
-def test_state_from_history_newest_first(tiny):
-    dyn = tiny
-    th = list(np.arange(10.0))
-    al = list(-np.arange(10.0))
-    x = state_from_history(dyn, th, al, [0.1, 0.2, 0.3])
-    assert x[dyn.i_theta] == 9.0 and x[dyn.i_theta + 1] == 8.0
-    assert x[dyn.i_alpha] == -9.0
-    assert x[dyn.i_u] == 0.3 and x[dyn.i_u + 1] == 0.2
-    x0 = state_from_history(dyn, [0.5], [0.1], [])
-    np.testing.assert_array_equal(x0[dyn.slices["theta"]], 0.5)
-    np.testing.assert_array_equal(x0[dyn.slices["u_past"]], 0.0)
 
 
 @pytest.mark.parametrize("risk", [0.0, 0.05])

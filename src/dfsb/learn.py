@@ -33,8 +33,9 @@ import torch
 from .arx import ARXModel
 from .data import Trajectory, WindowSpec
 from .errors import DfsbError
-from .mpc_loop import MPCController, MPCSettings, SetpointLimits, TaskCost
-from .swingup import PlanningDynamics, SwingupSettings, plan_swingup, wrap_angle
+from .control import PlanningDynamics, ilqg, wrap_angle
+from .control.mpc import MPCController, MPCSettings, SetpointLimits, TaskCost
+from .tasks.furuta import SwingupSettings, plan_swingup, swingup_costs
 
 __all__ = ["KINDS", "LearnSettings", "excitation_setpoints", "kick", "learn", "learn_command"]
 
@@ -236,6 +237,13 @@ def _run_episode(env, ctrl, lim, s: LearnSettings, seed: int, kicks: bool):
     }
 
 
+def _task_costs(dyn, swing, p):
+    """costs_for(target) of the MPC: the swing-up's running and terminal costs."""
+    def costs_for(target):
+        return swingup_costs(dyn, swing, p.dt, p.rate_max, target)
+    return costs_for
+
+
 def _episode_cost(theta, n):
     """Mean of (1 + cos theta) / 2 over the first n steps: 0 upright, 1 hanging at rest."""
     th = np.asarray(theta[1:n + 1])
@@ -316,17 +324,14 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             plan = plan_swingup(dyn, p, s.swing, guesses=prev_plan)
             U, X = plan.U, plan.X
             if s.mpc.risk > 0 and s.risk_plan_iter > 0:   # the initial plan with the risk term too
-                from .control import ilqg
-                from .swingup import swingup_costs
-                _, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)
-                rc0, _ = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)
+                rc0, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)
                 rc = TaskCost(dyn, rc0, len(U), len(U), plan.target, s.mpc, p.dt)
                 res = ilqg(dyn, rc, tc, dyn.rest_state(), U[:, None], -p.u_max, p.u_max,
                            max_iter=s.risk_plan_iter, dynamics_jac=dyn.jacobians, tol=1e-7)
                 U, X = res.U[:, 0].copy(), res.X
             plan_s = time.perf_counter() - t0
             prev_plan = U[None]
-            ctrl = MPCController(dyn, lim, s.mpc, s.swing)
+            ctrl = MPCController(dyn, lim, _task_costs(dyn, s.swing, p), s.mpc)
             ctrl.start(U, X, plan.target, len(U))
             log, applied, summ = _run_episode(env, ctrl, lim, s, ep_seed[e], kicks=True)
             violations += _violations(log.sent, applied, lim) + ctrl.violations

@@ -11,8 +11,9 @@ come from the previous plan (its next set-points, with its iLQG feedback gains w
 ``feedback``), each such replan counts one deadline miss, and the new plan takes over at
 step k + j at its own index j, as an asynchronous real controller would.
 
-Cost (``TaskCost``): the swing-up costs of ``dfsb.swingup`` (set-point effort, rate and
-acceleration, the rate hinge, the wrist-acceleration hinge; terminal angle and speed), plus
+Cost (``TaskCost``): the task's running ``PenaltyCost`` and terminal cost (``costs_for(target)``,
+e.g. the swing-up costs of ``dfsb.tasks.furuta``: set-point effort, rate and acceleration, the
+rate hinge, the wrist-acceleration hinge; terminal angle and speed), plus
 balance stage terms on the steps at or after the planned arrival ``k_up``,
     q_bal (theta - target)^2 + q_bal_speed ((theta_k - theta_{k-1}) / dt)^2 + q_alpha alpha^2,
 so one cost covers swing-up (a horizon that shrinks to k_up) and balance (a receding
@@ -33,18 +34,19 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 import torch
 
-from .control import ilqg
-from .errors import DfsbError
-from .swingup import PenaltyCost, SwingupSettings, swingup_costs, wrap_angle
+from ..errors import DfsbError
+from .costs import PenaltyCost
+from .dynamics import wrap_angle
+from .ilqg import ilqg
 
 __all__ = ["MPCController", "MPCSettings", "SetpointLimits", "TaskCost", "lqr_upright",
-           "nearest_upright", "state_from_history"]
+           "nearest_upright"]
 
 
 @dataclass(frozen=True)
@@ -106,20 +108,6 @@ class MPCSettings:
 def nearest_upright(theta: float) -> float:
     """The upright angle pi + 2 pi n nearest to theta."""
     return float(theta - wrap_angle(theta - math.pi))
-
-
-def state_from_history(dyn, theta, alpha, sent) -> np.ndarray:
-    """Planning state s_k (newest first) from measured histories theta[..k], alpha[..k] and
-    the set-points sent before k (sent[..k-1]); before the first sample the rest values."""
-    x = np.empty(dyn.n)
-    for name, seq, base in (("theta", theta, dyn.i_theta), ("alpha", alpha, dyn.i_alpha)):
-        sl = dyn.slices[name]
-        for j in range(sl.stop - sl.start):
-            x[base + j] = seq[max(len(seq) - 1 - j, 0)]
-    sl = dyn.slices["u_past"]
-    for j in range(sl.stop - sl.start):
-        x[dyn.i_u + j] = sent[len(sent) - 1 - j] if len(sent) - 1 - j >= 0 else 0.0
-    return x
 
 
 # --------------------------------------------------------------------------- cost
@@ -242,17 +230,16 @@ def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarr
 class MPCController:
     """Receding-horizon iLQG on a ``PlanningDynamics`` at every step, in simulated real time.
 
-    ``start(U, X, target, k_up)``: the initial plan (set-points U (H,), states X (H+1, n),
+    ``costs_for(target) -> (running PenaltyCost, terminal cost)``: the task's costs towards an
+    upright ``target``.  ``start(U, X, target, k_up)``: the initial plan (set-points U (H,), states X (H+1, n),
     from rest), its upright target and arrival step.  ``act(theta, alpha)`` with the
     measurements of step k (appended to the histories) returns the set-point u_k, always
     within ``limits``.  Per replan: CPU and wall milliseconds, deadline misses.
     """
 
-    def __init__(self, dyn, limits: SetpointLimits, settings: MPCSettings | None = None,
-                 swing: SwingupSettings | None = None):
-        self.dyn, self.lim = dyn, limits
+    def __init__(self, dyn, limits: SetpointLimits, costs_for, settings: MPCSettings | None = None):
+        self.dyn, self.lim, self.costs_for = dyn, limits, costs_for
         self.s = settings or MPCSettings()
-        self.sw = swing or SwingupSettings()
         self.penalty, self.terminal = None, None
 
     # ---------------------------------------------------------------- episode
@@ -273,8 +260,7 @@ class MPCController:
         self._costs_for(self.target)
 
     def _costs_for(self, target):
-        rc, tc = swingup_costs(self.dyn, replace(self.sw, horizon=self.s.horizon), self.lim.dt,
-                               self.lim.rate_max, target)
+        rc, tc = self.costs_for(target)
         self.penalty, self.terminal, self._cost_target = rc, tc, target
 
     def _measure(self, theta, alpha):
@@ -300,7 +286,7 @@ class MPCController:
         k = len(self.sent)
         self._measure(theta, alpha)
         prev = self.sent[-1] if self.sent else 0.0
-        x = state_from_history(self.dyn, self.theta, self.alpha, self.sent)
+        x = self.dyn.state_from_history(self.theta, self.alpha, self.sent)
         if self.pending is not None and k >= self.busy_until:
             self.plan_k, self.U, self.X, self.Kfb = self.pending
             self.pending = None
