@@ -23,6 +23,11 @@ R_CHOICES = ("identity", "diagonal", "lowrank", "structured")
 # Measured, quick study on 2 cores: alone 51 s with 2 threads; two at once 475 s each with 2
 # threads, 33 s each with 1 (docs/decisions.md).
 DEFAULT_THREADS = 1
+# Above this many training windows `fit` goes sparse unless --sparse says otherwise: the exact
+# GP's O(n^3) passes a minute per fit there, the sparse one fits all of EMPS in seconds
+# (docs/decisions.md, ## sparse).
+AUTO_SPARSE_ABOVE = 4000
+AUTO_INDUCING = 256
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -99,8 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Derivative-free semiparametric GP models of robot dynamics from positions.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("simulate", parents=[common], help="simulate the Furuta pendulum plant")
-    p.add_argument("--excitation", choices=("sin", "trw"), required=True)
+    p = sub.add_parser("simulate", parents=[common], help="simulate an embedded plant")
+    p.add_argument("--plant", choices=("furuta", "arm3"), default="furuta",
+                   help="furuta (default): the pendulum on a robot wrist; arm3: a 3-joint arm")
+    p.add_argument("--excitation", required=True,
+                   help="furuta: sin, trw or whirl; arm3: sin or reach (docs/plant.md)")
     p.add_argument("--duration", type=float, required=True, help="seconds")
     p.add_argument("--out", required=True, help="data file to write (.npz or .csv)")
     p.add_argument("--plot", action="store_true", help="also write a PNG next to the data file")
@@ -125,6 +133,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pole of the filtered differences of the derivative baselines")
     p.add_argument("--max-points", type=int, default=None,
                    help="cap on training windows, spread evenly over the files (default 2000; 0: none)")
+    p.add_argument("--sparse", type=_positive_int, default=None, metavar="M",
+                   help="the RBF part by M inducing windows, the PI part exact in weight space "
+                        "(keeps every window unless --max-points; default: exact up to "
+                        f"{AUTO_SPARSE_ABOVE} windows, sparse with {AUTO_INDUCING} above)")
+    p.add_argument("--sparse-method", choices=("titsias", "fitc"), default="titsias",
+                   help="--sparse objective: Titsias' variational bound (default) or FITC")
+    p.add_argument("--device", default="cpu", metavar="DEV",
+                   help="torch device of the sparse GP engine: cpu (default) or cuda")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -177,6 +193,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True)
     p.add_argument("--out", required=True, metavar="DIR")
 
+    p = sub.add_parser("learn", parents=[common],
+                       help="model-based RL on the plant: explore, fit, MPC, until it swings up and balances")
+    p.add_argument("--kind", choices=("der", "np", "pi", "sp", "pi-der", "sp-der"), default="sp")
+    p.add_argument("--physics", metavar="FILE.toml", help="physical model (default: the Furuta model)")
+    p.add_argument("--episodes", type=_positive_int, default=None, help="learning episodes (default 6)")
+    p.add_argument("--excitation", choices=("chirp", "sin", "trw"), default=None,
+                   help="episode 0 (default chirp: a resonance sweep)")
+    p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
+    p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
+                   help="near upright: LQR on the model linearised there (default) or the MPC's cost")
+    p.add_argument("--risk", type=float, default=None, metavar="W",
+                   help="weight of the GP-variance risk term in planning (default 0: off)")
+    p.add_argument("--budget-ms", type=float, default=None,
+                   help="control budget per step (default 7.14 = 1/140 s; 0: compute counted as instant)")
+    p.add_argument("--kicks", type=int, default=None, help="kicks after the success (default 5)")
+    p.add_argument("--out", required=True, metavar="DIR")
+
     p = sub.add_parser("reproduce", parents=[common], help="the whole study on the plant")
     p.add_argument("--quick", action="store_true", help="smaller study, under 10 minutes")
     p.add_argument("--out", required=True, metavar="DIR")
@@ -218,11 +251,28 @@ def cmd_fit(args) -> int:
     trajs = [load(args.data[0], needed)]
     rate = 1.0 / trajs[0].dt if args.resample == "auto" else args.resample   # one rate for all
     trajs += [load(f, needed, resample=rate) for f in args.data[1:]]
-    max_points = DEFAULT_MAX_POINTS if args.max_points is None else (args.max_points or None)
+    if args.max_points is not None and args.max_points < 0:
+        raise DfsbError(f"--max-points must be >= 0 (0: every window), got {args.max_points}")
+    if args.max_points is None:      # the exact GP keeps the cap, the sparse one every window
+        max_points = None if args.sparse else DEFAULT_MAX_POINTS
+    else:
+        max_points = args.max_points or None
+    sparse = args.sparse
+    if sparse is None and args.model != "der" and "-der" not in args.model:
+        windows = sum(max(0, len(tr) - 1 - spec.first_step) for tr in trajs)
+        if min(windows, max_points or windows) > AUTO_SPARSE_ABOVE:
+            sparse = AUTO_INDUCING
+    if args.device != "cpu":
+        import torch
+        if not args.device.startswith("cuda") or not torch.cuda.is_available():
+            raise DfsbError(f"--device {args.device}: no such device here (torch "
+                            f"{torch.__version__}, CUDA available: {torch.cuda.is_available()})")
+        if not sparse:
+            raise DfsbError("--device cuda runs the sparse engine only: add --sparse M")
     model = DynamicsModel.create(
         args.model, spec, trajs[0].dt, physics=physics, r_kind=args.r_kind,
         der_pole=DEFAULT_DER_POLE if args.der_pole is None else args.der_pole,
-        periodic=args.periodic)
+        periodic=args.periodic, sparse=sparse or 0, sparse_method=args.sparse_method)
     for item in args.arx:
         from .arx import ARXModel
         pos, _, inp = item.partition(":")
@@ -234,12 +284,14 @@ def cmd_fit(args) -> int:
     progress = Progress(f"fit {args.model}", args.quiet)
     try:
         report = model.fit(trajs, max_points=max_points, max_iter=args.max_iter,
-                           restarts=args.restarts, seed=args.seed, progress=progress)
+                           restarts=args.restarts, seed=args.seed, progress=progress,
+                           device=args.device)
     finally:
         progress.close()
     model.save(args.out)
     # the result line stays under --quiet (which silences progress only): users asked for it
-    print(f"dfsb: trained {args.model} on {model.gp.X.shape[0]} windows in "
+    how = f" ({sparse} inducing windows, {args.sparse_method})" if sparse else ""
+    print(f"dfsb: trained {args.model}{how} on {model.gp.X.shape[0]} windows in "
           f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
           f"wrote {args.out}", file=sys.stderr)
     if args.json:
@@ -334,7 +386,7 @@ def cmd_simulate(args) -> int:
     from .plant import simulate_command
 
     simulate_command(args.excitation, args.duration, args.seed, args.out, plot=args.plot,
-                     gif=args.gif)
+                     gif=args.gif, plant=args.plant)
     return 0
 
 
@@ -343,6 +395,23 @@ def cmd_swingup(args) -> int:
 
     swingup_command(args.model, args.out, seed=args.seed, quiet=args.quiet)
     return 0
+
+
+def cmd_learn(args) -> int:
+    from dataclasses import replace
+
+    from .learn import LearnSettings, learn_command
+
+    s = LearnSettings()
+    mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk)) if v is not None}
+    if args.budget_ms is not None:
+        mpc["budget_ms"] = args.budget_ms or None
+    top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
+                             ("kicks", args.kicks)) if v is not None}
+    s = replace(s, mpc=replace(s.mpc, **mpc), **top)
+    res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
+                        seed=args.seed, quiet=args.quiet, settings=s)
+    return 0 if res["limit_violations"] == 0 else 1
 
 
 def cmd_reproduce(args) -> int:
@@ -354,7 +423,7 @@ def cmd_reproduce(args) -> int:
 
 COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "predict": cmd_predict, "info": cmd_info,
             "simulate": cmd_simulate,
-            "swingup": cmd_swingup, "reproduce": cmd_reproduce}
+            "swingup": cmd_swingup, "learn": cmd_learn, "reproduce": cmd_reproduce}
 
 
 def main(argv=None) -> int:
@@ -400,7 +469,7 @@ def bound_threads(n: int):
     would otherwise start later with one thread per core) and, through the environment, those
     loaded later or by child processes. Returns restore(): the previous limits and environment."""
     names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-             "VECLIB_MAXIMUM_THREADS")
+             "VECLIB_MAXIMUM_THREADS", "NUMBA_NUM_THREADS")
     saved = {var: os.environ.get(var) for var in names}
     for var in names:
         os.environ[var] = str(n)
@@ -415,6 +484,9 @@ def bound_threads(n: int):
     except RuntimeError:   # only settable before the first parallel work of the process
         pass
     limiter = threadpool_limits(limits=n)
+    if "numba" in sys.modules:   # numba's own pool, where something already imported it
+        import numba
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
 
     def restore():
         limiter.restore_original_limits()

@@ -44,6 +44,8 @@ class ModelConfig:
     der_pole: float = DEFAULT_DER_POLE
     periodic: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
+    sparse: int = 0                 # inducing points of the RBF part (0: the exact GP)
+    sparse_method: str = "titsias"  # "titsias" (variational bound) or "fitc" (dfsb.sparse)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -97,7 +99,12 @@ class DynamicsModel:
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
                               cfg.dt, physics=self.physics, r_kind=cfg.r_kind,
                               lags=cfg.spec.lags, der_pole=cfg.der_pole, rank=cfg.rank)
-        self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
+        if cfg.sparse:
+            from .sparse import SparseGP
+            self.gp = SparseGP(kernel, m=cfg.sparse, center=centers_targets(cfg.kind),
+                               method=cfg.sparse_method)
+        else:
+            self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
         self.report: TrainReport | None = None
 
     @classmethod
@@ -140,13 +147,19 @@ class DynamicsModel:
     # ------------------------------------------------------------------ training and prediction
     def fit(self, trajs: Sequence[Trajectory], *, max_points: int | None = DEFAULT_MAX_POINTS,
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
-            progress: Callable[[int, float], None] | None = None) -> TrainReport:
+            progress: Callable[[int, float], None] | None = None,
+            device: str = "cpu") -> TrainReport:
+        """Train on the windows of `trajs`; a sparse model may train on another torch `device`
+        (the trained model comes back to the CPU)."""
         w = self.windows(trajs, max_points=max_points)
         self._check_offset(w.y)
         self.config.extra["target_mean"] = float(np.mean(w.y))   # the inverse models' reference
         torch.manual_seed(seed)
+        options = {"device": device} if device != "cpu" else {}
+        if options and not self.config.sparse:
+            raise ModelError("only the sparse engine runs on another device (use sparse=M)")
         self.report = self.gp.fit(self.prepare(w.X), w.y, max_iter=max_iter, restarts=restarts,
-                                  seed=seed, progress=progress)
+                                  seed=seed, progress=progress, **options)
         return self.report
 
     def _check_offset(self, y: np.ndarray) -> None:
@@ -232,6 +245,8 @@ class DynamicsModel:
                              f"({written}): {_brief(exc)}") from None
         try:
             model.gp.X, model.gp.y = X, y
+            if "Z" in state:                      # a sparse model's inducing windows
+                model.gp.Z = state["Z"]
             model.gp.load_state_dict(state)
         except Exception as exc:
             raise ModelError(f"{path}: its stored hyperparameters do not fit the {config.kind} "
