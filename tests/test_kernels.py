@@ -71,26 +71,64 @@ factors = [{var = "alpha", order = 1, power = 2}]
 """)
     k = randomise(derivative_free_kernel(physics, LAYOUT, 0.01))
     X = random_windows(30)
-    # Feature map by hand: term 1 -> alpha_i * cos(theta_j) with weight s1_i * s2_j;
-    # term 2 -> alpha_i * alpha_j (i <= j) with weight s_i s_j (times 2 off the diagonal).
+    # Feature map by hand (docs/decisions.md): an order-r factor reads the r-th backward
+    # differences of the history / dt^r, a transform g(q) the newest sample only:
+    # term 1 -> d2_i * cos(theta_k) with weight s1_i * s2; term 2 -> d1_i * d1_j (i <= j) with
+    # weight s_i s_j (times 2 off the diagonal).
     t1, t2 = k.parts
     s_a, s_c = t1.parts[0].log_sigma.exp().detach(), t1.parts[1].log_sigma.exp().detach()
     s_q = t2.log_sigma.exp().detach()
-    # Factors without a transform read the history in its difference basis (docs/decisions.md):
-    # a_0 = alpha_k, a_i = alpha_{k-i+1} - alpha_{k-i}.
+    assert s_a.shape == (M - 1,) and s_c.shape == (1,) and s_q.shape == (M,)
     raw, th = X[:, LAYOUT["alpha"]], X[:, LAYOUT["theta"]]
-    a = torch.cat([raw[:, :1], raw[:, :-1] - raw[:, 1:]], dim=1)
+    d1 = (raw[:, :-1] - raw[:, 1:]) / 0.01
+    d2 = (raw[:, :-2] - 2 * raw[:, 1:-1] + raw[:, 2:]) / 0.01**2
     feats, weights = [], []
-    for i, j in itertools.product(range(M + 1), range(M + 1)):
-        feats.append(a[:, i] * torch.cos(th[:, j]))
-        weights.append(s_a[i] * s_c[j])
-    for i, j in itertools.combinations_with_replacement(range(M + 1), 2):
-        feats.append(a[:, i] * a[:, j])
+    for i in range(M - 1):
+        feats.append(d2[:, i] * torch.cos(th[:, 0]))
+        weights.append(s_a[i] * s_c[0])
+    for i, j in itertools.combinations_with_replacement(range(M), 2):
+        feats.append(d1[:, i] * d1[:, j])
         weights.append(s_q[i] * s_q[j] * (1 if i == j else 2))
     Phi, W = torch.stack(feats, 1), torch.stack(weights)
-    assert Phi.shape[1] == (M + 1) ** 2 + (M + 1) * (M + 2) // 2
     K_blr = Phi @ torch.diag(W) @ Phi.T
     assert torch.allclose(k(X, X).detach(), K_blr, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_derivative_factor_annihilates_polynomials_below_its_order(order):
+    """A factor of order r reads nothing of a polynomial of degree < r added to the history:
+    a velocity term cannot see the position level, an acceleration term neither level nor ramp."""
+    physics = PhysicalModel.from_toml(f"""
+target = "theta"
+[[term]]
+factors = [{{var = "alpha", order = {order}}}]
+""")
+    k = randomise(derivative_free_kernel(physics, LAYOUT, 0.01))
+    X = random_windows(12)
+    shifted = X.clone()
+    lag = torch.arange(M + 1, dtype=torch.float64)
+    shifted[:, LAYOUT["alpha"]] += 3.0 + (-2.0 * lag if order == 2 else 0.0)
+    assert torch.allclose(k(shifted, X), k(X, X), rtol=1e-9, atol=1e-9)
+    if order == 1:       # ...but it does see a ramp (a velocity)
+        ramp = X.clone()
+        ramp[:, LAYOUT["alpha"]] += -2.0 * lag
+        assert not torch.allclose(k(ramp, X), k(X, X), rtol=1e-6)
+
+
+def test_transformed_position_reads_the_newest_sample_only():
+    physics = PhysicalModel.from_toml("""
+target = "theta"
+[[term]]
+factors = [{var = "theta", fn = "sin"}]
+""")
+    k = randomise(derivative_free_kernel(physics, LAYOUT, 0.01))
+    X = random_windows(10)
+    older = X.clone()
+    older[:, LAYOUT["theta"].start + 1:LAYOUT["theta"].stop] += 0.7
+    assert torch.allclose(k(older, X), k(X, X), rtol=1e-12)
+    newest = X.clone()
+    newest[:, LAYOUT["theta"].start] += 0.7
+    assert not torch.allclose(k(newest, X), k(X, X), rtol=1e-6)
 
 
 def test_structured_R_reproduces_filtered_backward_differences_of_a_polynomial():
@@ -172,7 +210,10 @@ def test_physics_errors_name_the_term():
 
 
 def test_furuta_pi_kernel_has_the_feature_count_of_design():
-    """869 explicit features at M = 10 (121 + 11 + 11 + 66 x 11), DESIGN.md."""
+    """Explicit features at M = 10: 9 + 55 + 10 + 1 = 75 (second differences of alpha x cos(theta_k),
+    squared first differences x sin(2 theta_k), first differences of theta, sin(theta_k)).
+    DESIGN.md's 869 (121 + 11 + 11 + 66 x 11) counts the whole history in every factor; the
+    factor rules of docs/decisions.md cut it."""
     physics = PhysicalModel.from_toml(FURUTA)
     m = 10
     layout = {"alpha": slice(0, m + 1), "theta": slice(m + 1, 2 * m + 2)}
@@ -185,4 +226,4 @@ def test_furuta_pi_kernel_has_the_feature_count_of_design():
             d = f.inputs.out_dim
             n *= d if f.degree == 1 else math.comb(d + f.degree - 1, f.degree)
         count += n
-    assert count == 869
+    assert count == 75

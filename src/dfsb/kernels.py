@@ -286,6 +286,27 @@ class Sum(Kernel):
             k.init_from_data(X)
 
 
+class Semiparametric(Sum):
+    """k_SP = k_PI + k_NP (eq. 9): a physics kernel plus a nonparametric one.
+
+    Trained physics first (`ExactGP.fit`): the physics part alone by the marginal likelihood,
+    then the nonparametric part and the noise on what it leaves, the physics hyperparameters held
+    (docs/decisions.md: trained jointly, the RBF took over part of the physics and SP
+    extrapolated worse than PI).
+    """
+
+    def __init__(self, physics: Kernel, nonparametric: Kernel):
+        super().__init__(physics, nonparametric)
+
+    @property
+    def physics(self) -> Kernel:
+        return self.parts[0]
+
+    @property
+    def nonparametric(self) -> Kernel:
+        return self.parts[1]
+
+
 class Product(Kernel):
     """k = prod_i k_i (guideline 1: a product of factors becomes a product of kernels)."""
 

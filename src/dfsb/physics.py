@@ -7,13 +7,14 @@ product of factors `{var, order, power, fn, scale}` (see DESIGN.md). From one fi
   derivative-based PI/SP baselines;
 * `derivative_free_kernel(...)`: the PI kernel by the paper's three guidelines (eq. 8):
     1. a position/velocity/acceleration factor of degree p becomes k_poly^p on that variable's
-       history (the history holds all its derivatives: a linear map of it is any causal FIR);
+       history; a factor of derivative order r reads the history's r-th backward differences
+       (the causal FIRs that annihilate polynomials of degree < r), order 0 the whole history;
     2. the kernel reads the history of the factor's own variable;
-    3. a factor g(q) becomes k_poly^p on g applied to the history, g(q_{k-}).
+    3. a factor g(q) becomes k_poly^p on g of the newest sample, g(q_k).
   A factor g(qd) of a *derivative* (e.g. Coulomb friction sign(qd)) is neither a polynomial nor a
   transform of the position; we apply g to the history of order-th backward differences,
   g((q_k - q_{k-1})/dt, ...), which keeps the kernel derivative-free in the sense of the paper
-  (no filter to design) and is the discrete analogue of guideline 3. docs/decisions.md has why.
+  (no filter to design). docs/decisions.md has why, with the figures that decided each rule.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from .errors import ModelError
 from .features import (FixedR, filtered_derivative_rows, fir_lags_for, increments_matrix,
                        make_feature_map)
 from .kernels import (RBF, TRANSFORMS, Block, Concat, Constant, Difference, InputMap, Kernel,
-                      Poly, Product, Projected, Sum, Transform)
+                      Poly, Product, Projected, Semiparametric, Sum,
+                      Transform)
 
 MODEL_KINDS = ("der", "np", "pi", "sp", "pi-der", "sp-der")
 DEFAULT_DER_POLE = 0.6
@@ -135,13 +137,23 @@ def _parse_term(raw, index: int, source: str) -> Term:
 
 # ----------------------------------------------------------------------------- derivative-free
 def _factor_input(f: Factor, layout, dt: float) -> InputMap:
-    """Guidelines 2-3: the history of the factor's variable, transformed by its fn if any."""
+    """What the polynomial kernel of one factor reads (guidelines 1-3; docs/decisions.md):
+
+    q (order 0)     the history in its difference basis [q_k, q_k - q_{k-1}, ...] (level kept);
+    q^(r), r > 0    r-th backward differences of the history, Delta^r q_{k-j} / dt^r: exactly the
+                    causal FIRs that annihilate polynomials of degree < r (still learned, still
+                    derivative-free), so a velocity term cannot use the position level, nor an
+                    acceleration term a ramp, as a stand-in for a position term;
+    g(q)            g of the newest sample, g(q_k): a static function of the position (a FIR on
+                    g(q_{k-j}) mixed sin(q) with velocity-like differences of sin(q));
+    g(q^(r))        g applied to the history of r-th differences (e.g. sign(qd)).
+    """
     h: InputMap = Block(f.var, layout)
     if f.fn is None:
-        return Projected(h, FixedR(increments_matrix(h.out_dim - 1)))
-    if f.order > 0:
-        h = Difference(h, f.order, dt)
-    return Transform(h, f.fn, f.scale)
+        if f.order == 0:
+            return Projected(h, FixedR(increments_matrix(h.out_dim - 1)))
+        return Difference(h, f.order, dt)
+    return Transform(Difference(h, f.order, dt) if f.order else _Head(h, 0), f.fn, f.scale)
 
 
 def derivative_free_kernel(model: PhysicalModel, layout, dt: float) -> Kernel:
@@ -149,10 +161,10 @@ def derivative_free_kernel(model: PhysicalModel, layout, dt: float) -> Kernel:
     model.check_variables(layout)
     terms, seen = [], set()
     for term in model.terms:
-        # Terms that map to the same kernel (e.g. qd and qdd both become k_poly^1(q_{k-})) span
-        # the same functions: keep one, as a sum of identical-form kernels only adds redundancy.
-        signature = tuple(sorted((f.var, f.power, f.fn, f.scale if f.fn else None,
-                                  f.order if f.fn else None) for f in term.factors))
+        # Terms that map to the same kernel span the same functions: keep one, as a sum of
+        # identical kernels only adds redundancy (qd and qdd now read different differences).
+        signature = tuple(sorted((f.var, f.order, f.power, f.fn or "", f.scale if f.fn else 1.0)
+                                 for f in term.factors))
         if signature in seen:
             continue
         seen.add(signature)
@@ -261,9 +273,9 @@ def build_kernel(kind: str, layout: dict[str, slice], positions, inputs, dt: flo
     if kind == "pi":
         return derivative_free_kernel(physics, layout, dt)
     if kind == "sp":
-        return Sum(derivative_free_kernel(physics, layout, dt), rbf_np())
+        return Semiparametric(derivative_free_kernel(physics, layout, dt), rbf_np())
     phi = Poly(PhiFeatures(physics, layout, dt, der_lags(der_pole), der_pole), degree=1)
-    return phi if kind == "pi-der" else Sum(phi, rbf_der())
+    return phi if kind == "pi-der" else Semiparametric(phi, rbf_der())
 
 
 PHYSICS_KINDS = ("pi", "sp", "pi-der", "sp-der")
