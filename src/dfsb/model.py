@@ -44,6 +44,8 @@ class ModelConfig:
     der_pole: float = DEFAULT_DER_POLE
     periodic: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
+    sparse: int = 0                 # inducing points of the RBF part (0: the exact GP)
+    sparse_method: str = "titsias"  # "titsias" (variational bound) or "fitc" (dfsb.sparse)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -75,29 +77,42 @@ def wrap_periodic(X: torch.Tensor, layout: dict[str, slice], periodic: Sequence[
     return X
 
 
+def _brief(exc: Exception, limit: int = 300) -> str:
+    """An exception as one line: its type and message, whitespace collapsed, cut at `limit`."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 class DynamicsModel:
     """A GP model of y_k (forward: target_{k+1} - target_k; inverse: target_k) on history windows."""
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, physics_source: str = "physical model"):
+        """physics_source: the name the physical model's errors carry (its file, when known)."""
         self.config = config
         cfg = config
         for name in cfg.periodic:
             if name not in cfg.spec.positions:
                 raise ModelError(f"periodic column {name!r} is not one of the positions")
-        self.physics = (PhysicalModel.from_toml(cfg.physics_text, "physical model")
+        self.physics = (PhysicalModel.from_toml(cfg.physics_text, physics_source)
                         if cfg.physics_text else None)
         self.spec = replace(cfg.spec, lags=lags_needed(cfg.kind, cfg.spec.lags, cfg.der_pole))
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
                               cfg.dt, physics=self.physics, r_kind=cfg.r_kind,
                               lags=cfg.spec.lags, der_pole=cfg.der_pole, rank=cfg.rank)
-        self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
+        if cfg.sparse:
+            from .sparse import SparseGP
+            self.gp = SparseGP(kernel, m=cfg.sparse, center=centers_targets(cfg.kind),
+                               method=cfg.sparse_method)
+        else:
+            self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
         self.report: TrainReport | None = None
 
     @classmethod
     def create(cls, kind: str, spec: WindowSpec, dt: float, *, physics: PhysicalModel | None = None,
                **options) -> "DynamicsModel":
         return cls(ModelConfig(kind=kind, spec=spec, dt=dt,
-                               physics_text=physics.text if physics else None, **options))
+                               physics_text=physics.text if physics else None, **options),
+                   physics_source=physics.source if physics else "physical model")
 
     @property
     def layout(self) -> dict[str, slice]:
@@ -132,12 +147,19 @@ class DynamicsModel:
     # ------------------------------------------------------------------ training and prediction
     def fit(self, trajs: Sequence[Trajectory], *, max_points: int | None = DEFAULT_MAX_POINTS,
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
-            progress: Callable[[int, float], None] | None = None) -> TrainReport:
+            progress: Callable[[int, float], None] | None = None,
+            device: str = "cpu") -> TrainReport:
+        """Train on the windows of `trajs`; a sparse model may train on another torch `device`
+        (the trained model comes back to the CPU)."""
         w = self.windows(trajs, max_points=max_points)
         self._check_offset(w.y)
+        self.config.extra["target_mean"] = float(np.mean(w.y))   # the inverse models' reference
         torch.manual_seed(seed)
+        options = {"device": device} if device != "cpu" else {}
+        if options and not self.config.sparse:
+            raise ModelError("only the sparse engine runs on another device (use sparse=M)")
         self.report = self.gp.fit(self.prepare(w.X), w.y, max_iter=max_iter, restarts=restarts,
-                                  seed=seed, progress=progress)
+                                  seed=seed, progress=progress, **options)
         return self.report
 
     def _check_offset(self, y: np.ndarray) -> None:
@@ -147,9 +169,20 @@ class DynamicsModel:
             return
         mean, spread = float(np.mean(y)), float(np.std(y))
         if abs(mean) > OFFSET_WARNING * spread:
-            warnings.warn(f"the training targets have mean {mean:.4g}, {abs(mean) / spread:.2g} times "
+            times = f"{abs(mean) / spread:.2g} times" if spread > 0 else "far above"
+            warnings.warn(f"the training targets have mean {mean:.4g}, {times} "
                           f"their spread, and the physical model has no constant term: add an empty "
                           f"[[term]] (factors = []) if the offset is real", stacklevel=3)
+
+    def training_target_mean(self) -> float | None:
+        """Mean of the training targets: stored at fit; for files written before that, the mean
+        of the training windows the GP keeps (the same windows for an exact GP); None if none."""
+        if "target_mean" in self.config.extra:
+            return float(self.config.extra["target_mean"])
+        y = self.gp.y
+        if y.numel() == 0:
+            return None
+        return float(self.gp.y_mean + self.gp.y_scale * y.mean())
 
     def predict(self, X, *, with_var: bool = True):
         """Mean and latent variance of y at windows X (numpy in, torch out)."""
@@ -191,16 +224,33 @@ class DynamicsModel:
             raise ModelError(f"{path}: model format {payload.get('format_version')} was written by "
                              f"dfsb {payload.get('dfsb_version')}; this dfsb {__version__} reads "
                              f"format {FORMAT_VERSION} only: refit the model")
+        written = f"written by dfsb {payload.get('dfsb_version')}, read by dfsb {__version__}"
         try:
-            model = cls(ModelConfig.from_json(json.loads(payload["description"])))
+            config = ModelConfig.from_json(json.loads(payload["description"]))
             state = payload["state"]
-            model.gp.X = state["X"]
-            model.gp.y = state["y"]
-            model.gp.load_state_dict(state)
+            X, y = state["X"], state["y"]
             report = json.loads(payload.get("report") or "null")
-            model.report = TrainReport(**report) if report else None
-        except ModelError:
-            raise
+            report = TrainReport(**report) if report else None
         except Exception as exc:
-            raise ModelError(f"{path}: the model file is damaged ({type(exc).__name__}: {exc})") from None
+            raise ModelError(f"{path}: its description or training data cannot be read ({written}: "
+                             f"{_brief(exc)}); the file is damaged or from an incompatible "
+                             f"dfsb") from None
+        try:   # the file reads; what fails now is rebuilding its kernel from the description
+            model = cls(config)
+        except ModelError as exc:
+            raise ModelError(f"{path}: cannot rebuild the {config.kind} model it describes "
+                             f"({written}): {exc}") from None
+        except Exception as exc:
+            raise ModelError(f"{path}: cannot rebuild the {config.kind} model it describes "
+                             f"({written}): {_brief(exc)}") from None
+        try:
+            model.gp.X, model.gp.y = X, y
+            if "Z" in state:                      # a sparse model's inducing windows
+                model.gp.Z = state["Z"]
+            model.gp.load_state_dict(state)
+        except Exception as exc:
+            raise ModelError(f"{path}: its stored hyperparameters do not fit the {config.kind} "
+                             f"kernel that this dfsb builds from its description ({written}: "
+                             f"{_brief(exc)}); refit the model") from None
+        model.report = report
         return model
