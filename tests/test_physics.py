@@ -289,7 +289,8 @@ def test_cos_of_a_sum_equals_the_explicit_features():
     k = randomise(derivative_free_kernel(physics('{var = ["q1", "q2"], fn = "cos"}'), LAYOUT, DT))
     X = windows(25)
     s = k.log_sigma.exp().detach()
-    phi = torch.cos(X[:, LAYOUT["q1"]] + X[:, LAYOUT["q2"]])
+    # a transformed position reads its newest sample (docs/decisions.md, physics that extrapolates)
+    phi = torch.cos(X[:, LAYOUT["q1"]] + X[:, LAYOUT["q2"]])[:, :1]
     assert torch.allclose(k(X, X).detach(), (phi * s) @ phi.T, rtol=1e-12, atol=1e-12)
     # signed, with a transform of the difference history: sin(2 (q1 - 2 q2)'), order 1
     k = randomise(derivative_free_kernel(
@@ -369,12 +370,15 @@ def _n_terms(kernel):
 
 
 def test_duplicate_terms_are_merged_only_when_they_build_the_same_kernel():
-    lay = {"q1": slice(0, 2), "q2": slice(2, 4)}                     # one lag: few values
+    lay = {"q1": slice(0, 3), "q2": slice(3, 6)}                     # two lags: few values
     same = physics('{var = "q1", order = 2}, {var = "q1", fn = "cos"}',
                    '{var = "q1", fn = "cos"}, {var = "q1", order = 2}',   # reordered
-                   '{var = "q1", order = 1}, {var = "q1", fn = "cos"}',   # plain: same history
                    '', '')
     assert _n_terms(derivative_free_kernel(same, lay, DT)) == 2
+    # first and second differences are different kernels (docs/decisions.md): both kept
+    orders = physics('{var = "q1", order = 1}, {var = "q1", fn = "cos"}',
+                     '{var = "q1", order = 2}, {var = "q1", fn = "cos"}')
+    assert _n_terms(derivative_free_kernel(orders, lay, DT)) == 2
     different = physics('{var = "q1", order = 1, fn = "sign"}', '{var = "q2", order = 1, fn = "sign"}',
                         '{var = ["q1", "q2"], order = 1, fn = "sign"}', '{var = "q1", fn = "cos"}',
                         '{var = "q1", fn = "cos", scale = 2}', '{var = "q1", power = 2}')
