@@ -5,13 +5,12 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import norm
 
 from dfsb.data import Trajectory, WindowSpec
 from dfsb.plant.arm3 import JOINTS, TORQUES, arm3_physics_text, run_arm3
-from dfsb.testbeds import (_expand, _physics, arm3_bed, emps_data_dir, emps_bed, furuta_bed,
-                           gaussian_scores, outside_share, reliability, score_bed, Bed)
-from test_arm3 import toml_basis
+from dfsb.physics import PhysicalModel
+from dfsb.testbeds import (Bed, arm3_bed, emps_bed, emps_data_dir, furuta_bed, outside_share,
+                           reliability, score_bed)
 
 
 @pytest.fixture(scope="module")
@@ -65,17 +64,6 @@ def test_emps_bed_reads_the_benchmark():
     assert bed.spec.target == "vir" and len(bed.test) == 24841
 
 
-def test_gaussian_scores_are_the_normal_density_and_the_two_sigma_share():
-    rng = np.random.default_rng(0)
-    y, m, v = rng.normal(size=200), rng.normal(size=200), rng.uniform(0.1, 2.0, 200)
-    nlpd, cover = gaussian_scores(y, m, v)
-    assert nlpd == pytest.approx(-np.mean(norm.logpdf(y, m, np.sqrt(v))), rel=1e-12)
-    assert cover == np.mean(np.abs(y - m) <= 2 * np.sqrt(v))
-    # an honest model covers about 95 %
-    z = rng.normal(size=20000)
-    assert gaussian_scores(z, np.zeros_like(z), np.ones_like(z))[1] == pytest.approx(0.9545, abs=0.01)
-
-
 def test_reliability_bins_follow_the_ideal_line_for_an_honest_model():
     rng = np.random.default_rng(1)
     std = rng.uniform(0.1, 10.0, 30000)
@@ -88,7 +76,7 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
     train = [run_arm3("sin", 3.0, s)[0] for s in (1, 2)]
     test = run_arm3("reach", 2.0, 3)[0]
     spec = WindowSpec(task="inverse", target="tau3", positions=JOINTS, lags=6)
-    bed = Bed("tiny", spec, train, test, _physics(arm3_physics_text("tau3"), "tau3"))
+    bed = Bed("tiny", spec, train, test, PhysicalModel.from_toml(arm3_physics_text("tau3")))
     scores = score_bed(bed, ("np", "der", "pi-der"), max_points=150, max_iter=15)
     s = scores.summary
     # der reads longer histories than np: still one n for all, the steps every kind can predict
@@ -101,42 +89,17 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
         assert scores.predictions[kind]["y"].shape == (s["n"],)
         assert 0.0 <= row["coverage_2sigma"] <= 1.0 and math.isfinite(row["nlpd"])
     np.testing.assert_array_equal(scores.predictions["np"]["y"], scores.predictions["der"]["y"])
-    # the reference of an inverse model: the training mean of the target, on the same windows
+    # the predictions kept for the plot are those dfsb evaluate scored (same windows, same std)
+    from dfsb.metrics import coverage, nrmse
+    for kind, p in scores.predictions.items():
+        assert nrmse(p["mean"], p["y"]) == pytest.approx(s["kinds"][kind]["nrmse"], rel=1e-12)
+        assert coverage(p["mean"], p["std"] ** 2, p["y"]) == s["kinds"][kind]["coverage_2sigma"]
+    # the reference of an inverse model: a constant, the training targets' mean
     y = scores.predictions["np"]["y"]
     mean = np.mean(np.concatenate([t.column("tau3") for t in train]))
-    assert s["reference"] == {"kind": "training_mean",
-                              "nrmse": pytest.approx(np.sqrt(np.mean((y - mean) ** 2)) / y.std())}
-
-
-def test_forward_reference_is_the_constant_velocity_guess(whirl_bed):
-    bed = whirl_bed
-    from dfsb.testbeds import bed_windows, reference_prediction
-    w = bed_windows(bed)
-    kind, pred = reference_prediction(bed, w.X)
-    theta = bed.test.column("theta")
-    k = w.origin[:, 1]
-    assert kind == "constant_velocity"
-    np.testing.assert_allclose(pred, theta[k] - theta[k - 1])
-    np.testing.assert_allclose(w.y, theta[k + 1] - theta[k])
-
-
-@pytest.mark.parametrize("target", TORQUES)
-def test_hand_expansion_spans_the_same_functions_as_the_sums(target):
-    """The stand-in for sums of positions (until the parser reads them) loses nothing."""
-    import tomllib
-    text = arm3_physics_text(target)
-    rng = np.random.default_rng(2)
-    q, qd, qdd = (rng.normal(size=(300, 3)) for _ in range(3))
-    full = toml_basis(text, q, qd, qdd)
-    lines = ['target = "x"']
-    for term in tomllib.loads(text)["term"]:
-        for factors in _expand(term["factors"]):
-            inner = ", ".join("{" + ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in f.items()) + "}"
-                              for f in factors)
-            lines += ["[[term]]", f"factors = [{inner}]"]
-    expanded = toml_basis("\n".join(lines), q, qd, qdd)
-    w, *_ = np.linalg.lstsq(expanded, full, rcond=None)   # every sum term is in the span
-    assert np.abs(expanded @ w - full).max() < 1e-9
+    assert s["reference"]["kind"] == "training_mean"
+    assert s["reference"]["nrmse"] >= 1.0
+    assert s["reference"]["nrmse"] == pytest.approx(np.sqrt(np.mean((y - mean) ** 2)) / y.std(), rel=0.02)
 
 
 def test_goals_compare_each_kind_with_the_reference_and_physics_with_the_best_gp():

@@ -8,20 +8,20 @@ model kind on them (issue 11, item 6).
   set) and tested on D_whirl (swings over the top: angles the training data never reached);
 * ``emps_bed``: the real EMPS joint, trained on DATA_EMPS.mat, tested on DATA_EMPS_PULSES.mat.
 
-``score_bed`` fits each kind on the training files and scores it on the *same* test windows
-(the steps every kind can predict: der's longer filters do not change ``n``): nRMSE, the trivial
-reference's nRMSE (constant-velocity guess y_k = q_k - q_{k-1} for forward models, the training
-mean for inverse ones), NLPD (mean of -log N(y; mean, var + noise)) and the share of targets
-within mean +- 2 std (noise included). ``outside_share`` measures how far a test run leaves the
-training region: per position, the share of test samples outside the training range.
+``score_bed`` fits each kind on the training files and scores it on the test file exactly as
+``dfsb evaluate --json`` does (``dfsb.evaluation.one_step_scores``: the same windows for every
+kind, der's longer filters do not change ``n``): nRMSE, the trivial reference's nRMSE
+(constant-velocity guess for forward models, the training mean for inverse ones), NLPD (noise
+included) and the share of targets within mean +- 2 std; plus z_rms = RMS of (y - mean) / std
+(1 for an honest Gaussian; 10: errors ten times the predicted std). ``outside_share`` measures
+how far a test run leaves the training region: per position, the share of test samples outside the training range.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import time
-import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -29,8 +29,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .data import Trajectory, WindowSpec, load_trajectory
-from .errors import DfsbError, ModelError
-from .metrics import nrmse, rmse
+from .errors import DfsbError
+from .evaluation import one_step_scores, scoring_first_step
 from .model import DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
 
@@ -95,7 +95,7 @@ def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int
         traj, _ = run_arm3(exc, dur, int(ss.generate_state(1)[0]))
         runs.append(traj)
     spec = WindowSpec(task="inverse", target=target, positions=JOINTS, lags=lags)
-    physics = _physics(arm3_physics_text(target), f"dfsb/plant/arm3_{target}.toml")
+    physics = PhysicalModel.from_toml(arm3_physics_text(target), f"dfsb/plant/arm3_{target}.toml")
     return Bed(f"arm3-{target}", spec, runs[:2], runs[2], physics,
                    info={"outside": outside_share(runs[:2], runs[2], JOINTS), "seed": int(seed),
                          "quick": bool(quick)})
@@ -170,71 +170,6 @@ def make_bed(name: str, seed: int = 0, quick: bool = False) -> Bed:
 
 
 # ----------------------------------------------------------------------------- scoring
-def _physics(text: str, source: str) -> PhysicalModel:
-    """The physical model of ``text``; where this dfsb cannot read sums of positions in a
-    factor yet, their hand expansion by the angle-sum identities (each product of sines and
-    cosines of single positions a term of its own, as a user had to write it)."""
-    try:
-        return PhysicalModel.from_toml(text, source)
-    except ModelError:
-        if "var = [" not in text:
-            raise
-    doc = tomllib.loads(text)
-    lines = [f'target = "{doc["target"]}"']
-    for term in doc["term"]:
-        for factors in _expand(term.get("factors", [])):
-            inner = ", ".join("{" + ", ".join(f"{k} = {_toml(v)}" for k, v in f.items()) + "}"
-                              for f in factors)
-            lines += ["[[term]]", f"factors = [{inner}]"]
-    return PhysicalModel.from_toml("\n".join(lines) + "\n", source + " (sums expanded)")
-
-
-def _toml(v) -> str:
-    return f'"{v}"' if isinstance(v, str) else repr(v)
-
-
-def _expand(factors: list[dict]) -> list[list[dict]]:
-    """Products of single-position factors spanning the same functions (signs dropped)."""
-    out = [[]]
-    for f in factors:
-        if not isinstance(f["var"], list):
-            out = [p + [f] for p in out]
-            continue
-        scale = float(f.get("scale", 1.0))
-        angles = [(v, scale * c) for v, c in zip(f["var"], f.get("coef", [1] * len(f["var"])))]
-        alts = _angle_sum(f["fn"], angles)
-        out = [p + a for p in out for a in alts]
-    return out
-
-
-def _angle_sum(fn: str, angles: list[tuple[str, float]]) -> list[list[dict]]:
-    """fn(a + rest) by cos(a+r) = cos a cos r - sin a sin r, sin(a+r) = sin a cos r + cos a sin r."""
-    (v, s), rest = angles[0], angles[1:]
-    if not rest:
-        return [[{"var": v, "fn": fn, "scale": s}]]
-    other = "sin" if fn == "cos" else "cos"
-    return ([[{"var": v, "fn": "cos", "scale": s}] + r for r in _angle_sum(fn, rest)]
-            + [[{"var": v, "fn": "sin", "scale": s}] + r for r in _angle_sum(other, rest)])
-
-
-def reference_prediction(bed: Bed, X: np.ndarray) -> tuple[str, np.ndarray]:
-    """The trivial answer on windows X: constant velocity (forward) or training mean (inverse)."""
-    if bed.spec.task == "forward":
-        s = bed.spec.layout[bed.spec.target].start
-        return "constant_velocity", X[:, s] - X[:, s + 1]
-    mean = float(np.mean(np.concatenate([tr.column(bed.spec.target) for tr in bed.train])))
-    return "training_mean", np.full(X.shape[0], mean)
-
-
-def gaussian_scores(y, mean, var) -> tuple[float, float]:
-    """(NLPD, coverage): mean of 1/2 log(2 pi v) + (y - m)^2 / (2 v), and the share of
-    |y - m| <= 2 sqrt(v), with v the predictive variance of an observation (noise included)."""
-    y, mean, var = (np.asarray(a, float) for a in (y, mean, var))
-    var = np.maximum(var, 1e-300)
-    nlpd = float(np.mean(0.5 * np.log(2 * math.pi * var) + 0.5 * (y - mean) ** 2 / var))
-    return nlpd, float(np.mean(np.abs(y - mean) <= 2.0 * np.sqrt(var)))
-
-
 @dataclass
 class Scores:
     """``summary``: the JSON-ready scores of a bed; ``predictions``: per kind the test targets,
@@ -247,13 +182,16 @@ class Scores:
 def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
               max_iter: int = 200, seed: int = 0,
               progress: Callable[[str], None] | None = None) -> Scores:
-    """Fit every kind on ``bed.train`` and score it on the test windows all kinds share.
+    """Fit every kind on ``bed.train`` and score it on the test file as ``dfsb evaluate --json``
+    does (``evaluation.one_step_scores``: the same windows for every kind, the reference, NLPD
+    and 2-sigma coverage with the noise), plus z_rms and the predictions for the reliability plot.
 
-    A kind whose fit or prediction raises is reported with its ``error`` (one line) and left
-    out of the common windows. Fit time ``fit_s`` is wall time on this machine."""
+    A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
+    ``fit_s`` is wall time on this machine."""
     say = progress or (lambda _msg: None)
-    raw: dict[str, tuple] = {}
     rows: dict[str, dict] = {}
+    predictions: dict[str, dict[str, np.ndarray]] = {}
+    n, reference = None, None
     for kind in kinds:
         t0 = time.perf_counter()
         try:
@@ -261,45 +199,36 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 kind, bed.spec, bed.dt, physics=bed.physics if kind in PHYSICS_KINDS else None,
                 periodic=bed.periodic)
             report = model.fit(bed.train, max_points=max_points, max_iter=max_iter, seed=seed)
+            fit_s = time.perf_counter() - t0
+            with warnings.catch_warnings():   # "worse than the reference": the table says it
+                warnings.simplefilter("ignore")
+                scores = one_step_scores(model, bed.test)
             w = model.windows([bed.test], max_points=None)
-            mean, var = model.predict(w.X)
-            noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
-            raw[kind] = (w.origin[:, 1], w.y, mean.numpy(), var.numpy() + noise)
-            rows[kind] = {"fit_s": round(time.perf_counter() - t0, 2), "nll": float(report.nll),
-                          "windows": int(model.gp.X.shape[0])}
-            say(f"{bed.name} {kind}: fitted in {rows[kind]['fit_s']:.1f} s")
+            keep = w.origin[:, 1] >= scoring_first_step(model)
+            mean, latent = model.predict(w.X[keep])
+            std = np.sqrt(latent.numpy() + model.gp.noise_var * float(model.gp.y_scale) ** 2)
+            y, mean = w.y[keep], mean.numpy()
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
-    w_ref = bed_windows(bed)
-    common = w_ref.origin[:, 1]
-    for steps, *_ in raw.values():
-        common = np.intersect1d(common, steps)
-    ref_kind, ref_pred = reference_prediction(bed, w_ref.X)
-    pick = np.isin(w_ref.origin[:, 1], common)
-    y = w_ref.y[pick]
-    predictions = {}
-    for kind, (steps, yk, mean, var) in raw.items():
-        sel = np.isin(steps, common)
-        assert np.allclose(yk[sel], y), "windows of two kinds disagree on their targets"
-        nlpd, cover = gaussian_scores(y, mean[sel], var[sel])
-        z = (y - mean[sel]) / np.sqrt(var[sel])
-        rows[kind].update({"nrmse": nrmse(mean[sel], y), "rmse": rmse(mean[sel], y),
-                           "nlpd": nlpd, "coverage_2sigma": cover,
-                           "z_rms": float(np.sqrt(np.mean(z**2)))})
-        predictions[kind] = {"y": y, "mean": mean[sel], "std": np.sqrt(var[sel])}
-    ref = nrmse(ref_pred[pick], y)
+            continue
+        if n is None:
+            n, reference = scores["n"], scores["reference"]
+        if scores["n"] != n:
+            raise AssertionError(f"{bed.name}: {kind} was scored on {scores['n']} windows, not {n}")
+        rows[kind] = {"nrmse": scores["nrmse"], "rmse": scores["rmse"], "nlpd": scores["nlpd"],
+                      "coverage_2sigma": scores["coverage_2sigma"],
+                      "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2))),
+                      "fit_s": round(fit_s, 2), "nll": float(report.nll),
+                      "windows": int(model.gp.X.shape[0])}
+        predictions[kind] = {"y": y, "mean": mean, "std": std}
+        say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
+    if reference is None:
+        raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
     summary = {"bed": bed.name, "task": bed.spec.task, "target": bed.spec.target,
-               "n": int(pick.sum()), "n_train_files": len(bed.train),
-               "reference": {"kind": ref_kind, "nrmse": ref},
-               "kinds": rows, "goals": goals(rows, ref), "info": bed.info}
+               "n": int(n), "n_train_files": len(bed.train), "reference": reference,
+               "kinds": rows, "goals": goals(rows, reference["nrmse"]), "info": bed.info}
     return Scores(summary, predictions)
-
-
-def bed_windows(bed: Bed):
-    """The test windows at the bed's own lags (every kind's windows include their steps)."""
-    from .data import make_windows
-    return make_windows([bed.test], bed.spec, max_points=None)
 
 
 def reliability(std: np.ndarray, abs_err: np.ndarray, bins: int = 12) -> dict[str, np.ndarray]:
