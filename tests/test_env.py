@@ -176,3 +176,16 @@ def test_action_outside_the_limits_is_clipped(action):
     env.reset(seed=0)
     env.step(np.array(action))
     assert abs(env.plant.last_u) <= FurutaParams().rate_max * FurutaParams().dt + 1e-12
+
+
+def test_no_loadable_backend_is_one_clear_line():
+    """PYOPENGL_PLATFORM=osmesa limits the choice to OSMesa: without libOSMesa the render
+    fails with one line naming what was tried (with it, the render works through OSMesa)."""
+    proc = fresh_python(RENDER, PYOPENGL_PLATFORM="osmesa")
+    if _loads("libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"):
+        assert proc.returncode == 0, proc.stderr[-1500:]
+        assert json.loads(proc.stdout.strip().splitlines()[-1])["gl"] == "osmesa"
+    else:
+        last = proc.stderr.strip().splitlines()[-1]
+        assert last.startswith("dfsb.errors.DfsbError: cannot render on this machine with MUJOCO_GL=(default): "
+                               "no display, and osmesa (libOSMesa.so.8) does not load"), last

@@ -24,6 +24,7 @@ _LIBRARIES = {"egl": ("libEGL.so.1", "libEGL.so"),
               "osmesa": ("libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so")}
 _chosen: str | None = None
 _too_late = False
+_tried: list[str] = []
 
 
 def loadable(backend: str) -> bool:
@@ -50,6 +51,7 @@ def choose_backend() -> str | None:
         return None
     wanted = os.environ.get("PYOPENGL_PLATFORM", "").lower()
     for backend in ([wanted] if wanted in _LIBRARIES else ["egl", "osmesa"]):
+        _tried.append(backend)
         if loadable(backend):
             os.environ["MUJOCO_GL"] = _chosen = backend
             return backend
@@ -69,4 +71,8 @@ def describe() -> str:
         return "MUJOCO_GL=(default): mujoco was imported before dfsb.plant could choose a headless backend"
     if "DISPLAY" in os.environ or "WAYLAND_DISPLAY" in os.environ:
         return "MUJOCO_GL=(default, GLFW on the display)"
-    return "MUJOCO_GL=(default): no display and neither EGL (libEGL.so.1) nor OSMesa (libOSMesa) loads"
+    if _tried:
+        libs = " nor ".join(f"{b} ({_LIBRARIES[b][0]})" for b in _tried)
+        return f"MUJOCO_GL=(default): no display, and neither {libs} loads" if len(_tried) > 1 else \
+            f"MUJOCO_GL=(default): no display, and {libs} does not load"
+    return "MUJOCO_GL=(default)"
