@@ -1,7 +1,8 @@
 """A user's physical model, and the kernels built from it (Section 2.1, eqs. 2, 7-9).
 
 The model is a TOML file: `target = "theta"` and one `[[term]]` per basis function of phi, each a
-product of factors `{var, order, power, fn, scale}` (see DESIGN.md). From one file we build
+product of factors `{var, coef, order, power, fn, scale}` (docs/physics.md: every key, and the
+kernel each factor becomes). From one file we build
 
 * `derivative_features(...)`: phi(q, qd, qdd) with causal filtered derivatives (eq. 7), for the
   derivative-based PI/SP baselines;
@@ -222,9 +223,10 @@ def _factor_input(f: Factor, layout, dt: float) -> InputMap:
 
 
 def _probe(layout) -> torch.Tensor:
-    """A fixed random window matrix (4, D) on which two input maps are compared."""
+    """A fixed random window matrix (64, D) on which two input maps are compared: 64 rows, so
+    that even sign() features of two different maps (one bit per value) cannot agree by chance."""
     width = max(sl.stop for sl in layout.values())
-    return torch.randn(4, width, generator=torch.Generator().manual_seed(1234), dtype=torch.float64)
+    return torch.randn(64, width, generator=torch.Generator().manual_seed(1234), dtype=torch.float64)
 
 
 def _term_signature(parts: list[Poly], probe: torch.Tensor) -> tuple:
@@ -238,7 +240,8 @@ def _term_signature(parts: list[Poly], probe: torch.Tensor) -> tuple:
 
 
 def derivative_free_kernel(model: PhysicalModel, layout, dt: float) -> Kernel:
-    """k_PI on histories by the three guidelines of Section 2.1 (eq. 8, with DESIGN.md's erratum)."""
+    """k_PI on histories by the three guidelines of Section 2.1 (eq. 8, with the erratum in
+    docs/physics.md)."""
     model.check_variables(layout)
     terms, seen, probe = [], set(), _probe(layout)
     for i, term in enumerate(model.terms, 1):
