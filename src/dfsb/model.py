@@ -152,13 +152,22 @@ class DynamicsModel:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU)."""
         w = self.windows(trajs, max_points=max_points)
-        self._check_offset(w.y)
-        self.config.extra["target_mean"] = float(np.mean(w.y))   # the inverse models' reference
+        return self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
+                                progress=progress, device=device)
+
+    def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
+                    progress: Callable[[int, float], None] | None = None,
+                    device: str = "cpu") -> TrainReport:
+        """Train on history windows X (eq. 5, in this model's layout) and targets y
+        (``fit`` on trajectories, ``dfsb.sklearn.DFSBRegressor`` on window arrays)."""
+        y = np.asarray(y, dtype=np.float64)
+        self._check_offset(y)
+        self.config.extra["target_mean"] = float(np.mean(y))   # the inverse models' reference
         torch.manual_seed(seed)
         options = {"device": device} if device != "cpu" else {}
         if options and not self.config.sparse:
             raise ModelError("only the sparse engine runs on another device (use sparse=M)")
-        self.report = self.gp.fit(self.prepare(w.X), w.y, max_iter=max_iter, restarts=restarts,
+        self.report = self.gp.fit(self.prepare(X), y, max_iter=max_iter, restarts=restarts,
                                   seed=seed, progress=progress, **options)
         return self.report
 

@@ -26,7 +26,6 @@ latent variance plus the learned noise variance (the band that ``dfsb evaluate``
 from __future__ import annotations
 
 import numbers
-import warnings
 from typing import Sequence
 
 import numpy as np
@@ -181,22 +180,13 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
     # ------------------------------------------------------------------ estimator API
     def fit(self, X, y):
         """Maximise the marginal likelihood on windows X (n, D) and targets y (n,); returns self."""
-        import torch
-
         X, y = validate_data(self, X, y, dtype=np.float64, y_numeric=True)
         model, cols, window_lags = self._build(X.shape[1])
         if self.max_points is not None and X.shape[0] > self.max_points:
             keep = _even_indices(X.shape[0], int(self.max_points))
             X, y = X[keep], y[keep]
-        torch.manual_seed(self.seed)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # torch: read-only numpy arrays
-            Xw = model.prepare(np.ascontiguousarray(X[:, cols]))
-        model._check_offset(y)
-        report = model.gp.fit(Xw, torch.as_tensor(np.array(y, dtype=np.float64)),
-                              max_iter=int(self.max_iter), restarts=int(self.restarts),
-                              seed=int(self.seed))
-        model.report = report
+        report = model.fit_windows(np.array(X[:, cols]), np.array(y), max_iter=int(self.max_iter),
+                                   restarts=int(self.restarts), seed=int(self.seed))
         self.model_ = model
         self.columns_ = cols
         self.window_lags_ = window_lags
