@@ -33,7 +33,8 @@ from sklearn.utils.estimator_checks import check_estimator
 from dfsb.sklearn import DFSBRegressor
 physics = sys.argv[1]
 out = []
-for est in (DFSBRegressor(max_iter=5), DFSBRegressor(kind="sp", physics=physics, max_iter=5)):
+for est in (DFSBRegressor(max_iter=5), DFSBRegressor(kind="sp", physics=physics, max_iter=5),
+            DFSBRegressor(sparse=32, r="identity", max_iter=30)):
     def record(estimator, check_name, exception, status, expected_to_fail, expected_to_fail_reason):
         out.append({"estimator": repr(estimator), "check": check_name, "status": status,
                     "error": None if exception is None else repr(exception)[:300]})
@@ -55,7 +56,7 @@ def test_check_estimator_passes_every_check():
                  "check_methods_subset_invariance", "check_array_api_input",
                  "check_regressor_data_not_an_array", "check_n_features_in_after_fitting"):
         assert must in names
-    assert len({r["estimator"] for r in results}) == 2 and len(results) >= 100
+    assert len({r["estimator"] for r in results}) == 3 and len(results) >= 150
 
 
 def ar_data(n=400, seed=0):

@@ -88,6 +88,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
     der_pole    pole of the filtered differences of the derivative baselines
     max_iter    L-BFGS iterations of the marginal-likelihood fit; ``restarts`` extra random starts
     max_points  cap on training windows, evenly spaced (None: all); exact GP cost is O(n^3)
+    sparse      inducing points of the RBF part (0: the exact GP; ``dfsb fit --sparse M``)
     seed        seed of every random generator of the fit
     """
 
@@ -95,7 +96,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
                  rank: int = 3, physics=None, positions=("q",), inputs=(), input_lags: int = 0,
                  target: str | None = None, task: str = "forward", periodic=(), dt: float = 1.0,
                  der_pole: float = DEFAULT_DER_POLE, max_iter: int = 200, restarts: int = 0,
-                 max_points: int | None = DEFAULT_MAX_POINTS, seed: int = 0):
+                 max_points: int | None = DEFAULT_MAX_POINTS, sparse: int = 0, seed: int = 0):
         self.kind = kind
         self.lags = lags
         self.r = r
@@ -112,6 +113,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         self.max_iter = max_iter
         self.restarts = restarts
         self.max_points = max_points
+        self.sparse = sparse
         self.seed = seed
 
     # ------------------------------------------------------------------ parameters -> model
@@ -136,7 +138,8 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         if not positions:
             raise ValueError("positions must name at least one position block")
         for what, v, low in (("input_lags", self.input_lags, 0), ("max_iter", self.max_iter, 1),
-                             ("restarts", self.restarts, 0), ("rank", self.rank, 1)):
+                             ("restarts", self.restarts, 0), ("rank", self.rank, 1),
+                             ("sparse", self.sparse, 0)):
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
                 raise ValueError(f"{what} must be an integer >= {low}, got {v!r}")
         if self.max_points is not None and (isinstance(self.max_points, bool) or
@@ -166,7 +169,8 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
             model = DynamicsModel.create(self.kind, spec, float(self.dt), physics=physics,
                                          r_kind=self.r, rank=int(self.rank),
                                          der_pole=float(self.der_pole),
-                                         periodic=_names(self.periodic, "periodic"))
+                                         periodic=_names(self.periodic, "periodic"),
+                                         sparse=int(self.sparse))
         except DfsbError as exc:
             raise ValueError(str(exc)) from None
         used = model.spec.lags  # the derivative baselines may need more than `lags`
