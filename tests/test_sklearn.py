@@ -121,6 +121,8 @@ def test_windows_of_a_trajectory_match_the_dynamics_model():
     ({"kind": "pi"}, 5, "needs a physical model"),
     ({"kind": "der"}, 5, "needs windows of 14 lags"),
     ({"kind": "nope"}, 5, "kind must be"),
+    ({"kind": "pi", "physics": "/nonexistent/physics.toml"}, 5, "physics.toml"),
+    ({"kind": "pi", "physics": PENDULUM, "target": "p"}, 5, "differs from target='p'"),
 ])
 def test_bad_parameters_fail_at_fit_with_one_line(kwargs, n_features, match):
     est = DFSBRegressor(**kwargs)                       # __init__ never fails

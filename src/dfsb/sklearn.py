@@ -160,10 +160,13 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         if isinstance(lags, bool) or not isinstance(lags, numbers.Integral) or not 1 <= lags <= window_lags:
             raise ValueError(f"lags must be an integer in [1, {window_lags}] (the windows of X hold "
                              f"{window_lags} lags), got {self.lags!r}")
-        physics = self._physical_model()
-        target = self.target or (physics.target if physics is not None else
-                                 positions[0] if self.task == "forward" else "y")
         try:
+            physics = self._physical_model()
+            target = self.target or (physics.target if physics is not None else
+                                     positions[0] if self.task == "forward" else "y")
+            if physics is not None and physics.target != target:
+                raise ValueError(f"the physical model's target {physics.target!r} differs from "
+                                 f"target={target!r}")
             spec = WindowSpec(task=self.task, target=target, positions=positions, inputs=inputs,
                               lags=int(lags), input_lags=int(self.input_lags))
             model = DynamicsModel.create(self.kind, spec, float(self.dt), physics=physics,
