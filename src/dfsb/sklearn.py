@@ -26,7 +26,6 @@ latent variance plus the learned noise variance (the band that ``dfsb evaluate``
 from __future__ import annotations
 
 import numbers
-import warnings
 from typing import Sequence
 
 import numpy as np
@@ -89,6 +88,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
     der_pole    pole of the filtered differences of the derivative baselines
     max_iter    L-BFGS iterations of the marginal-likelihood fit; ``restarts`` extra random starts
     max_points  cap on training windows, evenly spaced (None: all); exact GP cost is O(n^3)
+    sparse      inducing points of the RBF part (0: the exact GP; ``dfsb fit --sparse M``)
     seed        seed of every random generator of the fit
     """
 
@@ -96,7 +96,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
                  rank: int = 3, physics=None, positions=("q",), inputs=(), input_lags: int = 0,
                  target: str | None = None, task: str = "forward", periodic=(), dt: float = 1.0,
                  der_pole: float = DEFAULT_DER_POLE, max_iter: int = 200, restarts: int = 0,
-                 max_points: int | None = DEFAULT_MAX_POINTS, seed: int = 0):
+                 max_points: int | None = DEFAULT_MAX_POINTS, sparse: int = 0, seed: int = 0):
         self.kind = kind
         self.lags = lags
         self.r = r
@@ -113,6 +113,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         self.max_iter = max_iter
         self.restarts = restarts
         self.max_points = max_points
+        self.sparse = sparse
         self.seed = seed
 
     # ------------------------------------------------------------------ parameters -> model
@@ -137,7 +138,8 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         if not positions:
             raise ValueError("positions must name at least one position block")
         for what, v, low in (("input_lags", self.input_lags, 0), ("max_iter", self.max_iter, 1),
-                             ("restarts", self.restarts, 0), ("rank", self.rank, 1)):
+                             ("restarts", self.restarts, 0), ("rank", self.rank, 1),
+                             ("sparse", self.sparse, 0)):
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
                 raise ValueError(f"{what} must be an integer >= {low}, got {v!r}")
         if self.max_points is not None and (isinstance(self.max_points, bool) or
@@ -158,16 +160,20 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         if isinstance(lags, bool) or not isinstance(lags, numbers.Integral) or not 1 <= lags <= window_lags:
             raise ValueError(f"lags must be an integer in [1, {window_lags}] (the windows of X hold "
                              f"{window_lags} lags), got {self.lags!r}")
-        physics = self._physical_model()
-        target = self.target or (physics.target if physics is not None else
-                                 positions[0] if self.task == "forward" else "y")
         try:
+            physics = self._physical_model()
+            target = self.target or (physics.target if physics is not None else
+                                     positions[0] if self.task == "forward" else "y")
+            if physics is not None and physics.target != target:
+                raise ValueError(f"the physical model's target {physics.target!r} differs from "
+                                 f"target={target!r}")
             spec = WindowSpec(task=self.task, target=target, positions=positions, inputs=inputs,
                               lags=int(lags), input_lags=int(self.input_lags))
             model = DynamicsModel.create(self.kind, spec, float(self.dt), physics=physics,
                                          r_kind=self.r, rank=int(self.rank),
                                          der_pole=float(self.der_pole),
-                                         periodic=_names(self.periodic, "periodic"))
+                                         periodic=_names(self.periodic, "periodic"),
+                                         sparse=int(self.sparse))
         except DfsbError as exc:
             raise ValueError(str(exc)) from None
         used = model.spec.lags  # the derivative baselines may need more than `lags`
@@ -181,22 +187,13 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
     # ------------------------------------------------------------------ estimator API
     def fit(self, X, y):
         """Maximise the marginal likelihood on windows X (n, D) and targets y (n,); returns self."""
-        import torch
-
         X, y = validate_data(self, X, y, dtype=np.float64, y_numeric=True)
         model, cols, window_lags = self._build(X.shape[1])
         if self.max_points is not None and X.shape[0] > self.max_points:
             keep = _even_indices(X.shape[0], int(self.max_points))
             X, y = X[keep], y[keep]
-        torch.manual_seed(self.seed)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # torch: read-only numpy arrays
-            Xw = model.prepare(np.ascontiguousarray(X[:, cols]))
-        model._check_offset(y)
-        report = model.gp.fit(Xw, torch.as_tensor(np.array(y, dtype=np.float64)),
-                              max_iter=int(self.max_iter), restarts=int(self.restarts),
-                              seed=int(self.seed))
-        model.report = report
+        report = model.fit_windows(np.array(X[:, cols]), np.array(y), max_iter=int(self.max_iter),
+                                   restarts=int(self.restarts), seed=int(self.seed))
         self.model_ = model
         self.columns_ = cols
         self.window_lags_ = window_lags
