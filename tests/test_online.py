@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from dfsb.errors import ModelError
 from dfsb.online import ROWS, OnlineGP, cholupdate
 
 NOISE = 0.05
@@ -258,3 +259,54 @@ def test_retrain_may_reset_the_standardisation():
                    retrain_every=1)
     with pytest.raises(ValueError, match="retrain must return"):
         bad.add(X[5], y[5])
+
+
+# ----------------------------------------------------------------------------- sparse online form
+def _sparse_gp(n=120, m=15, seed=0):
+    from dfsb.kernels import RBF, Block, Poly
+    from dfsb.sparse import SparseGP
+    rng = np.random.default_rng(seed)
+    X = torch.tensor(rng.normal(size=(n, 3)))
+    y = torch.sin(X[:, 0]) + 0.5 * X[:, 2] + 0.05 * torch.tensor(rng.normal(size=n))
+    x = Block("x", {"x": slice(0, 3)})
+    gp = SparseGP(Poly(x) + RBF(x), m=m, center=False)
+    gp.fit(X, y, max_iter=15)
+    return gp, X, y
+
+
+def test_sparse_online_window_equals_the_sparse_posterior_of_the_window():
+    from dfsb.online import SparseOnlineGP
+    from dfsb.sparse import SparseGP
+    gp, X, y = _sparse_gp()
+    rng = np.random.default_rng(1)
+    Xn = torch.tensor(rng.normal(size=(30, 3)))
+    yn = torch.sin(Xn[:, 0]) + 0.5 * Xn[:, 2]
+    online = SparseOnlineGP(gp, budget=50, refresh=7)
+    first, _ = online.update(Xn[:1], yn[:1])
+    assert torch.allclose(first, SparseOnlineGP(gp, budget=50).predict(Xn[:1])[0], rtol=1e-12)
+    for i in range(1, 30):
+        online.update(Xn[i:i + 1], yn[i:i + 1])
+    # the same hyperparameters, inducing windows and standardisation on the last 50 samples
+    keep_X = torch.cat([X, Xn])[-50:]
+    keep_y = torch.cat([y, yn])[-50:]
+    ref = SparseGP(gp.kernel, m=gp.m, center=False)
+    ref.log_noise.data.copy_(gp.log_noise.data)              # the kernel is shared
+    ref.set_data(keep_X, keep_y)
+    ref.set_inducing(gp.Z)
+    ref.y_mean, ref.y_scale = gp.y_mean, gp.y_scale
+    ref.y = (keep_y - gp.y_mean) / gp.y_scale
+    ref._stats = None
+    Xs = torch.tensor(rng.normal(size=(9, 3)))
+    m1, v1 = online.predict(Xs)
+    m2, v2 = ref.predict(Xs)
+    assert torch.allclose(m1, m2, rtol=1e-7, atol=1e-8)
+    assert torch.allclose(v1, v2, rtol=1e-8, atol=1e-10)
+
+
+def test_sparse_online_refuses_what_it_cannot_do():
+    from dfsb.online import SparseOnlineGP
+    gp, _, _ = _sparse_gp(n=60, m=8)
+    with pytest.raises(ModelError):
+        SparseOnlineGP.from_gp(gp, budget=10, policy="information")
+    with pytest.raises(ModelError):
+        SparseOnlineGP.from_gp(gp, budget=10, retrain=lambda X, y: None, retrain_every=5)

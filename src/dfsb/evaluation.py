@@ -116,7 +116,7 @@ def online_predictions(model: DynamicsModel, traj: Trajectory, *, budget: int | 
 
 def _online_predictions(model, traj, budget, policy, retrain_every, retrain_iter, fit_threads,
                         max_samples, progress) -> OnlineResult:
-    from .online import OnlineGP
+    from .online import OnlineGP, SparseOnlineGP
 
     gp = model.gp
     n_train = int(gp.X.shape[0])
@@ -135,7 +135,9 @@ def _online_predictions(model, traj, budget, policy, retrain_every, retrain_iter
     if retrain_every:
         options = {"retrain": _retrainer(model, retrain_iter, timer, fit_threads),
                    "retrain_every": int(retrain_every)}
-    ogp = OnlineGP.from_gp(gp, budget=budget, policy=policy, **options)
+    from .sparse import SparseGP
+    online_class = SparseOnlineGP if isinstance(gp, SparseGP) else OnlineGP
+    ogp = online_class.from_gp(gp, budget=budget, policy=policy, **options)
     n = len(y)
     mean, var = np.empty(n), np.empty(n)
     update_s = np.empty(n)

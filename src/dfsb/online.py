@@ -16,6 +16,7 @@ from __future__ import annotations
 import warnings
 from typing import Callable
 
+import numpy as np
 import torch
 
 from .errors import ModelError
@@ -363,3 +364,150 @@ class OnlineGP:
         if len(y) != len(X):
             raise ValueError(f"{len(X)} inputs but {len(y)} targets")
         return X, y
+
+
+# ----------------------------------------------------------------------------- sparse online GP
+class SparseOnlineGP:
+    """Online form of a trained sparse SP (dfsb.sparse.SparseGP): hyperparameters and inducing
+    windows fixed, the data of a sliding window enter only through sums.
+
+    Each sample x becomes a(x) = [sqrt(g) phi0(x), L_uu^-1 k_Z(x)] (q = p + m values), and the
+    posterior over the whitened weights is N(P^-1 r, P^-1) with
+        P = I + sum_i a_i a_i^T / s^2,   r = sum_i a_i y_i / s^2     (Titsias / SGPR, module doc
+    of dfsb.sparse), so mean(x) = a(x)^T P^-1 r and var(x) = k(x, x) - |L_uu^-1 k_Z(x)|^2 +
+    a(x)^T P^-1 a(x), the same as SparseGP.predict on the same samples. Adding a sample and
+    dropping the oldest are two Sherman-Morrison updates of P^-1, O(q^2) whatever the budget;
+    every `refresh` samples P^-1 is rebuilt from the window's stored a_i (O(budget q^2)) so
+    that rounding cannot accumulate. Only the window policy (the oldest leaves) is offered.
+    """
+
+    def __init__(self, gp, *, budget: int | None = None, refresh: int = 1000):
+        from .sparse import SparseGP
+        if not isinstance(gp, SparseGP):
+            raise ModelError("SparseOnlineGP needs a sparse model (fit --sparse M)")
+        if budget is not None and int(budget) < 1:
+            raise ValueError(f"budget must be a positive integer or None, got {budget!r}")
+        self.gp = gp
+        self.budget = None if budget is None else int(budget)
+        self.refresh = int(refresh)
+        self.noise_var, self.jitter = float(gp.noise_var), 0.0
+        self.y_mean, self.y_scale = float(gp.y_mean), float(gp.y_scale)
+        self.retrains = 0
+        with torch.no_grad():
+            _, self._Luu, self._sg, _, _ = gp._factor()
+        from .sparse import NumpyFeatures
+        self._numpy = NumpyFeatures.build(gp, self._Luu, self._sg) if gp.rbf is None or \
+            self._Luu is not None else None
+        X, y = gp.X, gp.y
+        if self.budget is not None:
+            X, y = X[-self.budget:], y[-self.budget:]
+        A, _ = self._features(X)
+        cap = max(len(A), 1) if self.budget is None else self.budget
+        self._A = np.zeros((cap, A.shape[1]))
+        self._y = np.zeros(cap)
+        self._A[:len(A)], self._y[:len(A)] = A, y.cpu().numpy()
+        self._n, self._head = len(A), 0          # samples kept; ring-buffer slot of the oldest
+        self._since = 0
+        self._rebuild()
+
+    @classmethod
+    def from_gp(cls, gp, *, budget=None, policy="window", retrain=None, retrain_every=None,
+                **kwargs) -> "SparseOnlineGP":
+        if policy != "window":
+            raise ModelError(f"online updates of a sparse model keep a window (policy "
+                             f"{policy!r} is for exact models)")
+        if retrain is not None or retrain_every is not None:
+            raise ModelError("online retraining is for exact models; a sparse model keeps its "
+                             "hyperparameters and inducing windows online")
+        return cls(gp, budget=budget, **kwargs)
+
+    def __len__(self) -> int:
+        return self._n
+
+    # ------------------------------------------------------------------ algebra
+    @torch.no_grad()
+    def _features(self, X: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """(a(X) (k, q), k(x, x) - |L_uu^-1 k_Z(x)|^2 (k,)) in standardised units."""
+        gp = self.gp
+        X = torch.as_tensor(X, dtype=torch.float64)
+        X = X[None] if X.ndim == 1 else X
+        if self._numpy is not None:
+            return self._numpy(X.numpy())
+        parts = [gp.primal.features(X) * self._sg]
+        resid = torch.zeros(X.shape[0], dtype=torch.float64)
+        if gp.rbf is not None:
+            V = torch.linalg.solve_triangular(self._Luu, gp.rbf(gp.Z, X), upper=False)
+            parts.append(V.T)
+            resid = (gp.rbf.diag(X) - (V * V).sum(0)).clamp(min=0.0)
+        return torch.cat(parts, 1).numpy(), resid.numpy()
+
+    def _rows(self) -> np.ndarray:
+        cap = self._A.shape[0]
+        idx = (self._head + np.arange(self._n)) % cap
+        return idx
+
+    def _rebuild(self) -> None:
+        idx = self._rows()
+        A, y = self._A[idx], self._y[idx]
+        s2 = self.noise_var
+        P = np.eye(A.shape[1]) + A.T @ A / s2
+        L = np.linalg.cholesky(P)
+        Linv = np.linalg.inv(L)
+        self._Pinv = Linv.T @ Linv
+        self._r = A.T @ y / s2
+        self._since = 0
+
+    def _rank_one(self, a: np.ndarray, sign: float) -> None:
+        """P += sign a a^T / s^2 by Sherman-Morrison on P^-1."""
+        u = self._Pinv @ a
+        self._Pinv -= np.outer(u, u) * (sign / (self.noise_var + sign * (a @ u)))
+
+    # ------------------------------------------------------------------ public operations
+    def predict(self, Xs) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior mean and latent variance at Xs, target units."""
+        A, resid = self._features(Xs)
+        mean = A @ (self._Pinv @ self._r)
+        var = resid + np.einsum("ij,ij->i", A @ self._Pinv, A)
+        return (torch.from_numpy(mean * self.y_scale + self.y_mean),
+                torch.from_numpy(np.maximum(var, 0.0) * self.y_scale ** 2))
+
+    def update(self, X, y) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prequential step: predict X, then learn (X, y) (dropping the oldest beyond the budget)."""
+        A, resid = self._features(X)
+        yv = (np.asarray(torch.as_tensor(y, dtype=torch.float64).reshape(-1)) - self.y_mean) / self.y_scale
+        mean, var = np.empty(len(A)), np.empty(len(A))
+        for i, a in enumerate(A):
+            w = self._Pinv @ a
+            mean[i], var[i] = a @ (self._Pinv @ self._r), resid[i] + a @ w
+            self._learn(a, yv[i])
+        return (torch.from_numpy(mean * self.y_scale + self.y_mean),
+                torch.from_numpy(np.maximum(var, 0.0) * self.y_scale ** 2))
+
+    def add(self, X, y) -> None:
+        A, _ = self._features(X)
+        yv = (np.asarray(torch.as_tensor(y, dtype=torch.float64).reshape(-1)) - self.y_mean) / self.y_scale
+        for a, t in zip(A, yv):
+            self._learn(a, t)
+
+    def _learn(self, a: np.ndarray, t: float) -> None:
+        s2 = self.noise_var
+        cap = self._A.shape[0]
+        if self.budget is not None and self._n == self.budget:     # drop the oldest
+            old = self._head
+            self._rank_one(self._A[old], -1.0)
+            self._r -= self._A[old] * (self._y[old] / s2)
+            self._A[old], self._y[old] = a, t                         # its slot takes the new one
+            self._head = (self._head + 1) % cap
+        else:
+            if self._n == cap:                                        # unbounded: grow
+                self._A = np.concatenate([self._A, np.zeros_like(self._A)])
+                self._y = np.concatenate([self._y, np.zeros_like(self._y)])
+                cap = self._A.shape[0]
+            slot = (self._head + self._n) % cap
+            self._A[slot], self._y[slot] = a, t
+            self._n += 1
+        self._rank_one(a, 1.0)
+        self._r += a * (t / s2)
+        self._since += 1
+        if self._since >= self.refresh:
+            self._rebuild()

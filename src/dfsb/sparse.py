@@ -150,6 +150,87 @@ class PrimalFeatures:
         return out
 
 
+def numpy_map(imap, D: int):
+    """(P, fn, scale) with imap(W) = fn(scale * W @ P) for a linear input map or a transform of
+    one (numpy evaluation without torch's per-call overhead), else None."""
+    from .gp import _NUMPY_FN
+    from .kernels import Block, Concat, Difference, Projected, Transform
+    from .physics import _Head
+
+    def linear(m):
+        if isinstance(m, Block):
+            return True
+        if isinstance(m, Concat):
+            return all(linear(c) for c in m.parts)
+        return isinstance(m, (Difference, Projected, _Head)) and linear(m.inner)
+    eye = torch.eye(D, dtype=torch.float64)
+    with torch.no_grad():
+        if linear(imap):
+            return imap(eye).numpy().copy(), None, 1.0
+        if isinstance(imap, Transform) and imap.fn in _NUMPY_FN and linear(imap.inner):
+            return imap.inner(eye).numpy().copy(), _NUMPY_FN[imap.fn], imap.scale
+    return None
+
+
+class NumpyFeatures:
+    """a(W) = [sqrt(g) phi0(W), L_uu^-1 k_Z(W)] and k(W, W) - |L_uu^-1 k_Z(W)|^2 of a trained
+    SparseGP in numpy (the per-sample features of the online form), when every input map is
+    linear or a transform of a linear map; `None` from `build` otherwise."""
+
+    @classmethod
+    def build(cls, gp, Luu, sg):
+        D = gp.X.shape[1]
+        self = cls()
+        self.terms = []
+        for _, polys, _ in gp.primal.terms:
+            factors = []
+            for p, combos, _, _ in polys:
+                m = numpy_map(p.inputs, D)
+                if m is None:
+                    return None
+                factors.append((m, combos.numpy()))
+            self.terms.append(factors)
+        self.sg = sg.cpu().numpy()
+        self.rbf = None
+        if gp.rbf is not None:
+            m = numpy_map(gp.rbf.inputs, D)
+            if m is None or m[1] is not None:
+                return None
+            with torch.no_grad():
+                inv_ls = (1.0 / gp.rbf.log_lengthscale.exp()).numpy()
+                b = gp.rbf.inputs(gp.Z).numpy() * inv_ls
+                s2f = float((2 * gp.rbf.log_outputscale).exp())
+            self.rbf = (m[0] * inv_ls, b, (b * b).sum(1), math.log(s2f), s2f,
+                        np.linalg.inv(Luu.cpu().numpy()))
+        return self
+
+    def __call__(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = W.shape[0]
+        parts = []
+        for factors in self.terms:
+            f = np.ones((k, 1))
+            for (P, fn, scale), combos in factors:
+                x = W @ P
+                if fn is not None:
+                    x = fn(scale * x)
+                mono = x[:, combos].prod(-1)
+                f = (f[:, :, None] * mono[:, None, :]).reshape(k, -1)
+            parts.append(f)
+        out = [np.concatenate(parts, 1) * self.sg] if parts else [np.zeros((k, 0))]
+        resid = np.zeros(k)
+        if self.rbf is not None:
+            Pr, b, bb, log_s2f, s2f, Luu_inv = self.rbf
+            a = W @ Pr
+            e = a @ b.T
+            e -= 0.5 * (a * a).sum(1)[:, None]
+            e -= 0.5 * bb[None, :]
+            np.minimum(e, 0.0, out=e)
+            V = np.exp(e + log_s2f) @ Luu_inv.T
+            out.append(V)
+            resid = np.maximum(s2f - (V * V).sum(1), 0.0)
+        return np.concatenate(out, 1), resid
+
+
 def split_kernel(kernel: Kernel) -> tuple[list[Kernel], RBF | None]:
     """(weight-space PI terms, the RBF part or None) of a pi / np / sp kernel."""
     def flat(k):
