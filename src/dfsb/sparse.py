@@ -556,10 +556,8 @@ class SparseGP(ExactGP):
                 ell = r.log_lengthscale.exp()
                 _, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell,
                                                  float(2 * r.log_outputscale), Phi, y)
-                tr = n * float((2 * r.log_outputscale).exp())
             else:
                 Psi = Xi = b = None
-                tr = 0.0
             if self.method == "fitc" and self.rbf is not None:
                 _, Luu = self._kuu(self.Z)
                 V = torch.linalg.solve_triangular(Luu, self.rbf(self.Z, self.X), upper=False)
@@ -569,16 +567,29 @@ class SparseGP(ExactGP):
                 Pw, yw = Phi * w[:, None], y * w
                 _, (LB, Luu, sg, c) = self._small_bound(n, yw @ yw, Pw.T @ Pw, Pw.T @ yw, Kw @ Kw.T,
                                                         Kw @ Pw, Kw @ yw, 0.0, with_factors=True)
+                self._cache = self._weights(LB, Luu, sg, c)
             else:
-                _, (LB, Luu, sg, c) = self._small_bound(n, st["yy"], st["PtP"], st["Pty"], Psi, Xi, b,
-                                                        tr, with_factors=True)
-            v = torch.linalg.solve_triangular(LB.mT, c[:, None], upper=True)[:, 0]
-            p = sg.shape[0]
-            w_pi = sg * v[:p]
-            w_z = (torch.linalg.solve_triangular(Luu.mT, v[p:, None], upper=True)[:, 0]
-                   if Luu is not None else v[p:])
-            self._cache = (LB, Luu, sg, w_pi, w_z)
+                self._cache = self.posterior({"n": n, "yy": st["yy"], "PtP": st["PtP"],
+                                              "Pty": st["Pty"], "Psi": Psi, "Xi": Xi, "b": b})
         return self._cache
+
+    @torch.no_grad()
+    def posterior(self, sums: dict):
+        """(LB, Luu, sqrt g, w_PI, w_Z) from the sums over samples (Titsias; dfsb.distributed)."""
+        tr = sums["n"] * float((2 * self.rbf.log_outputscale).exp()) if self.rbf is not None else 0.0
+        _, (LB, Luu, sg, c) = self._small_bound(sums["n"], sums["yy"], sums["PtP"], sums["Pty"],
+                                                sums.get("Psi"), sums.get("Xi"), sums.get("b"), tr,
+                                                with_factors=True)
+        return self._weights(LB, Luu, sg, c)
+
+    @staticmethod
+    def _weights(LB, Luu, sg, c):
+        v = torch.linalg.solve_triangular(LB.mT, c[:, None], upper=True)[:, 0]
+        p = sg.shape[0]
+        w_pi = sg * v[:p]
+        w_z = (torch.linalg.solve_triangular(Luu.mT, v[p:, None], upper=True)[:, 0]
+               if Luu is not None else v[p:])
+        return (LB, Luu, sg, w_pi, w_z)
 
     def weight_space(self) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """(Z, w_Z, PI weights per term in CompiledMean's basis): mean = phi^T w_PI + k(x, Z) w_Z
