@@ -42,7 +42,10 @@ def main(argv=None):
                     help="a trained forward model with its alpha ARX (dfsb reproduce: OUT/models/sp.pt)")
     ap.add_argument("--horizon", type=int, default=150)
     ap.add_argument("--replans", type=int, default=150, help="closed-loop steps timed")
-    ap.add_argument("--alphas", default="1,0.5", help="step sizes of the fast replan")
+    ap.add_argument("--alphas", default="1,0.5,0.25,0.1", help="step sizes of the fast replan")
+    ap.add_argument("--stage", type=int, default=2,
+                    help="fast replan: roll the step sizes out this many at a time, stopping when a "
+                         "longer step is best (0: all at once)")
     ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -78,7 +81,8 @@ def main(argv=None):
         return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas)
 
     def fast(x, U):
-        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas)
+        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas,
+                       alpha_stage=args.stage or None)
 
     # the initial plan (the swing-up from rest; compiles the kernels on the way)
     t0 = time.perf_counter()
@@ -140,9 +144,10 @@ def main(argv=None):
         print(f"{name:9s} {o['median']:8.2f} {o['p99']:8.2f} {o['min']:8.2f} {o['cpu_median']:8.2f} "
               f"{o['cpu_p99']:8.2f}   {o['rollout_jacobians_ms']:10.2f}"
               f" {o['backward_ms']:9.2f} {o['line_search_ms']:12.2f} {o['rest_ms']:6.2f}")
-    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast ({len(fast_alphas)} "
-          f"step sizes) vs baseline: cost (fast - baseline) / baseline median {np.median(rel_fast):+.2e}, "
-          f"max {rel_fast.max():+.2e}; speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
+    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast (step sizes "
+          f"{fast_alphas}, {args.stage or len(fast_alphas)} at a time) vs baseline: cost (fast - baseline) / "
+          f"baseline median {np.median(rel_fast):+.2e}, max {rel_fast.max():+.2e}, above +1 % in "
+          f"{int((rel_fast > 0.01).sum())} of {rel_fast.size}; speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
           f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'}")
     if args.json:
         print(json.dumps({
@@ -156,6 +161,7 @@ def main(argv=None):
             "same_ms_median": out["same"]["median"], "same_cost_rel_diff_max": float(rel_same.max()),
             "fast_cost_rel_diff_median": float(np.median(rel_fast)),
             "fast_cost_rel_diff_max": float(rel_fast.max()), "fast_alphas": fast_alphas,
+            "fast_alpha_stage": args.stage, "fast_cost_above_1pct": int((rel_fast > 0.01).sum()),
             "replans": args.replans, "profile_ms": out, "loadavg_1min": [load0, load1],
             "cpus": os.cpu_count(), "model": str(args.model)}))
 

@@ -87,7 +87,7 @@ def _vexp(x, n, tb):
 @_njit(fastmath=_REASSOC)
 def _mean(W, G, want_grad, M, work):
     """m(W) of one prepared window W (D,) = CompiledMean.numpy; dm/dW into G (D,) if want_grad."""
-    (P, fcode, fscale, wlin, scale, offset,
+    (P, PT, fcode, fscale, wlin, scale, offset,
      pnf, pfs, pfl, pfoff, pwoff, pw,
      rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, raoff, ra) = M
     F, dF, gF, ubuf, pbuf, gacc, qv, mv, cv, tb = work
@@ -95,23 +95,30 @@ def _mean(W, G, want_grad, M, work):
     for c in range(ncol):
         z = 0.0
         for d in range(D):
-            z += W[d] * P[d, c]
+            z += W[d] * PT[c, d]
         s = fscale[c]
         code = fcode[c]
-        if code == 0:
-            F[c], dF[c] = z, 1.0
-        elif code == 1:
-            F[c], dF[c] = math.sin(s * z), s * math.cos(s * z)
-        elif code == 2:
-            F[c], dF[c] = math.cos(s * z), -s * math.sin(s * z)
-        elif code == 3:
-            t = math.tanh(s * z)
-            F[c], dF[c] = t, s * (1.0 - t * t)
-        elif code == 4:
-            F[c], dF[c] = abs(s * z), s * (1.0 if s * z > 0 else (-1.0 if s * z < 0 else 0.0))
-        else:
-            F[c], dF[c] = (1.0 if s * z > 0 else (-1.0 if s * z < 0 else 0.0)), 0.0
         gF[c] = 0.0
+        if code == 0:
+            F[c] = z
+            dF[c] = 1.0
+        elif code == 1:
+            F[c] = math.sin(s * z)
+            if want_grad:
+                dF[c] = s * math.cos(s * z)
+        elif code == 2:
+            F[c] = math.cos(s * z)
+            if want_grad:
+                dF[c] = -s * math.sin(s * z)
+        elif code == 3:
+            F[c] = math.tanh(s * z)
+            dF[c] = s * (1.0 - F[c] * F[c])
+        elif code == 4:
+            F[c] = abs(s * z)
+            dF[c] = s * (1.0 if s * z > 0 else (-1.0 if s * z < 0 else 0.0))
+        else:
+            F[c] = 1.0 if s * z > 0 else (-1.0 if s * z < 0 else 0.0)
+            dF[c] = 0.0
     out = 0.0
     for d in range(D):
         out += W[d] * wlin[d]
@@ -179,10 +186,9 @@ def _mean(W, G, want_grad, M, work):
     for t in range(rnf.shape[0]):
         N = rnoff[t + 1] - rnoff[t]
         f0 = rfoff[t]
-        a0 = raoff[t]
-        for i in range(N):
-            cv[i] = ra[a0 + i]
-        for r in range(rnf[t]):
+        nf = rnf[t]
+        av = ra[raoff[t]:raoff[t] + N]
+        for r in range(nf):
             fr = f0 + r
             ds = rfl[fr]
             g0 = 2 * rioff[fr]
@@ -192,43 +198,62 @@ def _mean(W, G, want_grad, M, work):
                 gacc[g0 + j] = v
                 aa += v * v
             half = 0.5 * aa
-            c0 = rcoff[fr]
             bo = rboff[fr]
             q = qv[r]
             mk = mv[r]
+            cbv = rcb[rcoff[fr]:rcoff[fr] + N]
             for i in range(N):
-                q[i] = rcb[c0 + i] - half
+                q[i] = cbv[i] - half
             for j in range(ds):
                 aj = gacc[g0 + j]
+                Bj = rB[bo + j * N:bo + (j + 1) * N]
                 for i in range(N):
-                    q[i] += aj * rB[bo + j * N + i]
+                    q[i] += aj * Bj[i]
             ls2 = rlogs2[fr]
             for i in range(N):
                 qi = q[i]
                 mk[i] = 1.0 if qi < ls2 else 0.0
                 q[i] = qi if qi < ls2 else ls2
             _vexp(q, N, tb)
+        # c_i = a_i prod_r k_r(x, centre i): one factor needs no product pass
+        if nf == 1:
+            cw = qv[0]
+            acc = 0.0
             for i in range(N):
-                cv[i] *= q[i]
-        acc = 0.0
-        for i in range(N):
-            acc += cv[i]
+                acc += av[i] * cw[i]
+        else:
+            for i in range(N):
+                cv[i] = av[i]
+            for r in range(nf):
+                q = qv[r]
+                for i in range(N):
+                    cv[i] *= q[i]
+            acc = 0.0
+            for i in range(N):
+                acc += cv[i]
         out += acc
         if want_grad:
-            for r in range(rnf[t]):
+            for r in range(nf):
                 fr = f0 + r
                 ds = rfl[fr]
                 g0 = 2 * rioff[fr]
                 bo = rboff[fr]
                 mk = mv[r]
                 csum = 0.0
-                for i in range(N):
-                    tb[i] = cv[i] * mk[i]
-                    csum += tb[i]
+                if nf == 1:
+                    cw = qv[0]
+                    for i in range(N):
+                        tb[i] = av[i] * cw[i] * mk[i]
+                        csum += tb[i]
+                else:
+                    for i in range(N):
+                        tb[i] = cv[i] * mk[i]
+                        csum += tb[i]
                 for j in range(ds):
+                    Bj = rB[bo + j * N:bo + (j + 1) * N]
                     acc = 0.0
                     for i in range(N):
-                        acc += tb[i] * rB[bo + j * N + i]
+                        acc += tb[i] * Bj[i]
                     gF[rfs[fr] + j] += (acc - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
     if want_grad:
         for d in range(D):
@@ -508,7 +533,8 @@ def _pack_mean(cm) -> tuple:
 
     def f(v):
         return np.concatenate(v) if v else np.zeros(0)
-    M = (np.ascontiguousarray(d["P"], dtype=np.float64), fcode, fscale,
+    M = (np.ascontiguousarray(d["P"], dtype=np.float64), np.ascontiguousarray(np.asarray(d["P"]).T, dtype=np.float64),
+         fcode, fscale,
          np.asarray(d["w_lin"], dtype=np.float64), float(cm.scale), float(cm.offset),
          i(pnf), i(pfs), i(pfl), i(pfoff), i(pwoff), f(pw),
          i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
@@ -639,10 +665,15 @@ class CompiledPlanner:
     def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
-             z_min: float = 0.0, reg: str = "control") -> ILQGResult:
+             z_min: float = 0.0, reg: str = "control", alpha_stage: int | None = None) -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
-        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``."""
+        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``.
+
+        ``alpha_stage`` s: roll out the step sizes s at a time (largest first) and go on to the
+        next s only while the best so far is the smallest one tried or none reduced the cost;
+        the same choice as all at once (``ilqg``) whenever the cost is unimodal in alpha, at
+        s / len(alphas) of the line-search cost when a long step is best (warm starts)."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
         x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
@@ -698,10 +729,19 @@ class CompiledPlanner:
                 converged, message = True, "gradient norm below tol_grad"
                 break
             t0 = time.perf_counter()
-            Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
-            costs = self.costs(Xc, Uc)
-            dcosts = cost - costs
-            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
+            step = alphas.size if alpha_stage is None else max(1, int(alpha_stage))
+            Xs, Us_, cs = [], [], []
+            for j in range(0, alphas.size, step):
+                Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas[j:j + step], lo, hi)
+                c = cost - self.costs(Xc, Uc)
+                c[~np.isfinite(c) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
+                Xs.append(Xc), Us_.append(Uc), cs.append(c)
+                dc = np.concatenate(cs)
+                best = int(np.argmax(dc))
+                if dc[best] > 0 and best < dc.size - 1:
+                    break
+            Xc, Uc, dcosts = np.concatenate(Xs), np.concatenate(Us_), np.concatenate(cs)
+            costs = cost - dcosts
             w = int(np.argmax(dcosts))
             dcost, alpha = float(dcosts[w]), float(alphas[w])
             expected = -alpha * (dV[0] + alpha * dV[1])
