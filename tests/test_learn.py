@@ -210,10 +210,11 @@ EPISODE_KEYS = {"seconds", "success", "balance_s", "replan_ms_median", "replan_m
                 "deadline_misses"}
 
 
-def test_learn_end_to_end_tiny(tmp_path):
+@pytest.mark.parametrize("risk", [0.0, 0.01])
+def test_learn_end_to_end_tiny(tmp_path, risk):
     s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=2, lags=4, max_points=150,
-                      fit_iter=8, refit_iter=4, swing=TINY_SWING,
-                      mpc=MPCSettings(horizon=6, alphas=(1.0,)), kicks=0, gif=False)
+                      fit_iter=8, refit_iter=4, swing=TINY_SWING, risk_plan_iter=2,
+                      mpc=MPCSettings(horizon=6, alphas=(1.0,), risk=risk), kicks=0, gif=False)
     env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
     res = learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
     on_disk = json.loads((tmp_path / "learn.json").read_text())

@@ -192,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget-ms", type=float, default=None,
                    help="control budget per step (default 7.14 = 1/140 s; 0: compute counted as instant)")
     p.add_argument("--kicks", type=int, default=None, help="kicks after the success (default 5)")
+    p.add_argument("--no-gif", action="store_true", help="no GIF of the final episode")
     p.add_argument("--out", required=True, metavar="DIR")
 
     p = sub.add_parser("reproduce", parents=[common], help="the whole study on the plant")
@@ -369,7 +370,7 @@ def cmd_learn(args) -> int:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
                              ("kicks", args.kicks)) if v is not None}
-    s = replace(s, mpc=replace(s.mpc, **mpc), **top)
+    s = replace(s, mpc=replace(s.mpc, **mpc), gif=not args.no_gif, **top)
     res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
                         seed=args.seed, quiet=args.quiet, settings=s)
     return 0 if res["limit_violations"] == 0 else 1
