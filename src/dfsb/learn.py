@@ -357,6 +357,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "kicks_tried": summ["kicks_tried"], "kicks_recovered": summ["kicks_recovered"],
                 "kicks": summ["kicks"],
             })
+            log.plan_theta = X[:, 0].copy()
             logs.append(log)
             # keep the data (up to the success; the kick phase is not training data)
             n_keep = summ["counted_steps"] if ok else summ["steps"]
@@ -384,6 +385,13 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                        "replan_wall_ms_median",
     }
     _write_json(out / "learn.json", result)
+    arrays = {}
+    for i, lg in enumerate(logs):
+        arrays[f"ep{i}_theta"], arrays[f"ep{i}_alpha"] = np.asarray(lg.theta), np.asarray(lg.alpha)
+        arrays[f"ep{i}_u"] = np.asarray(lg.sent)
+        if getattr(lg, "plan_theta", None) is not None:
+            arrays[f"ep{i}_plan_theta"] = lg.plan_theta
+    np.savez_compressed(out / "episodes.npz", **arrays)
     _figure(episodes, logs, p.dt, s, out / "fig_learning.png", kind, seed)
     result_gif = None
     if s.gif and logs and len(logs[-1].truth) > 1:
@@ -416,31 +424,37 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _figure(episodes, logs, dt, s, path, kind, seed) -> None:
+    """Top: per episode, the cost (mean (1 + cos theta) / 2) and the longest balance; bottom:
+    |wrap(theta - pi)| of every episode (0 = upright, pi = hanging), the success band shaded."""
     from .figures import _plt
 
     plt = _plt()
     fig, axes = plt.subplots(2, 1, figsize=(8, 6.4))
     ax = axes[0]
     ep = [e["episode"] for e in episodes]
-    ax.plot(ep, [e["cost"] for e in episodes], "o-", color="C3", label="cost: mean (1 + cos theta)/2")
-    ax.plot(ep, [e["balance_s"] for e in episodes], "s--", color="C0", label="longest balance (s)")
+    ax.plot(ep, [e["cost"] for e in episodes], "o-", color="C3", label="cost: mean (1 + cos theta) / 2")
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("episode (0 = excitation)")
+    ax.set_ylabel("cost (0 upright, 1 hanging)", color="C3")
+    ax2 = ax.twinx()
+    ax2.plot(ep, [e["balance_s"] for e in episodes], "s--", color="C0", label="longest balance")
+    ax2.set_ylabel("longest balance (s)", color="C0")
     for e in episodes:
         if e["success"]:
             ax.axvline(e["episode"], color="C2", lw=1.0)
-    ax.set_xlabel("episode (0 = excitation)")
-    ax.set_ylabel("cost / seconds")
-    ax.set_title(f"dfsb learn: {kind}, seed {seed}")
-    ax.legend(fontsize=8)
+    ax.set_title(f"dfsb learn: {kind}, seed {seed}"
+                 + (" (success: green line)" if any(e["success"] for e in episodes) else ""))
     ax.grid(alpha=0.3)
     ax = axes[1]
     cmap = plt.get_cmap("viridis")
     for i, log in enumerate(logs):
         th = np.asarray(log.theta)
-        ax.plot(np.arange(len(th)) * dt, wrap_angle(th - math.pi), lw=0.8,
+        ax.plot(np.arange(len(th)) * dt, np.abs(wrap_angle(th - math.pi)), lw=0.8,
                 color="0.6" if i == 0 else cmap(i / max(len(logs) - 1, 1)), label=f"episode {i}")
-    ax.axhspan(-s.success_tol, s.success_tol, color="C2", alpha=0.15)
+    ax.axhspan(0, s.success_tol, color="C2", alpha=0.2)
+    ax.set_ylim(0, math.pi)
     ax.set_xlabel("t (s)")
-    ax.set_ylabel("wrap(theta - pi) (rad)")
+    ax.set_ylabel("|wrap(theta - pi)| (rad)")
     ax.legend(fontsize=7, ncol=4)
     ax.grid(alpha=0.3)
     fig.tight_layout()
