@@ -196,6 +196,21 @@ def test_one_thread_fit_uses_one_thread(tmp_path):
 
 
 # ----------------------------------------------------------------------------- --time, --resample
+# The forward model of the toy mass: Delta q_{k+1} from q, q', the force and Coulomb friction
+# (an order-r factor reads r-th differences, so the velocity must be a term of its own).
+FORWARD_PHYSICS = """
+target = "q"
+[[term]]
+factors = [{var = "q", order = 1}]
+[[term]]
+factors = [{var = "q"}]
+[[term]]
+factors = [{var = "f"}]
+[[term]]
+factors = [{var = "q", order = 1, fn = "sign"}]
+"""
+
+
 def _irregular_csv(path, seed=0, n=900):
     fine = mass_spring(n=4 * n, seed=seed, dt=0.0025)
     rng = np.random.default_rng(seed + 10)
@@ -212,7 +227,7 @@ def test_time_column_and_resample_on_a_csv_log(tmp_path, capsys):
     log = tmp_path / "log.csv"
     t = _irregular_csv(log)
     phys = tmp_path / "m.toml"
-    phys.write_text(PHYSICS)
+    phys.write_text(FORWARD_PHYSICS)
     fit = ["fit", "--data", log, "--task", "forward", "--target", "q", "--positions", "q",
            "--input", "f", "--model", "pi", "--physics", phys, "--lags", 5, "--max-points", 150,
            "--max-iter", 10, "--quiet", "--out", tmp_path / "m.pt"]
