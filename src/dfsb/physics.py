@@ -8,13 +8,14 @@ kernel each factor becomes). From one file we build
   derivative-based PI/SP baselines;
 * `derivative_free_kernel(...)`: the PI kernel by the paper's three guidelines (eq. 8):
     1. a position/velocity/acceleration factor of degree p becomes k_poly^p on that variable's
-       history (the history holds all its derivatives: a linear map of it is any causal FIR);
+       history; a factor of derivative order r reads the history's r-th backward differences
+       (the causal FIRs that annihilate polynomials of degree < r), order 0 the whole history;
     2. the kernel reads the history of the factor's own variable;
-    3. a factor g(q) becomes k_poly^p on g applied to the history, g(q_{k-}).
+    3. a factor g(q) becomes k_poly^p on g of the newest sample, g(q_k).
   A factor g(qd) of a *derivative* (e.g. Coulomb friction sign(qd)) is neither a polynomial nor a
   transform of the position; we apply g to the history of order-th backward differences,
   g((q_k - q_{k-1})/dt, ...), which keeps the kernel derivative-free in the sense of the paper
-  (no filter to design) and is the discrete analogue of guideline 3. docs/decisions.md has why.
+  (no filter to design). docs/decisions.md has why, with the figures that decided each rule.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from .errors import ModelError
 from .features import (FixedR, filtered_derivative_rows, fir_lags_for, increments_matrix,
                        make_feature_map)
 from .kernels import (RBF, TRANSFORMS, Block, Concat, Constant, Difference, InputMap, Kernel,
-                      LinearCombination, Poly, Product, Projected, Sum, Transform)
+                      LinearCombination, Poly, Product, Projected, Semiparametric, Sum,
+                      Transform)
 
 MODEL_KINDS = ("der", "np", "pi", "sp", "pi-der", "sp-der")
 DEFAULT_DER_POLE = 0.6
@@ -213,13 +215,23 @@ def _history(f: Factor, layout) -> InputMap:
 
 
 def _factor_input(f: Factor, layout, dt: float) -> InputMap:
-    """Guidelines 2-3: the history of the factor's variable, transformed by its fn if any."""
+    """What the polynomial kernel of one factor reads (guidelines 1-3; docs/decisions.md):
+
+    q (order 0)     the history in its difference basis [q_k, q_k - q_{k-1}, ...] (level kept);
+    q^(r), r > 0    r-th backward differences of the history, Delta^r q_{k-j} / dt^r: exactly the
+                    causal FIRs that annihilate polynomials of degree < r (still learned, still
+                    derivative-free), so a velocity term cannot use the position level, nor an
+                    acceleration term a ramp, as a stand-in for a position term;
+    g(q)            g of the newest sample, g(q_k): a static function of the position (a FIR on
+                    g(q_{k-j}) mixed sin(q) with velocity-like differences of sin(q));
+    g(q^(r))        g applied to the history of r-th differences (e.g. sign(qd)).
+    """
     h: InputMap = _history(f, layout)
     if f.fn is None:
-        return Projected(h, FixedR(increments_matrix(h.out_dim - 1)))
-    if f.order > 0:
-        h = Difference(h, f.order, dt)
-    return Transform(h, f.fn, f.scale)
+        if f.order == 0:
+            return Projected(h, FixedR(increments_matrix(h.out_dim - 1)))
+        return Difference(h, f.order, dt)
+    return Transform(Difference(h, f.order, dt) if f.order else _Head(h, 0), f.fn, f.scale)
 
 
 def _probe(layout) -> torch.Tensor:
@@ -249,9 +261,8 @@ def derivative_free_kernel(model: PhysicalModel, layout, dt: float) -> Kernel:
             parts = [Poly(_factor_input(f, layout, dt), degree=f.power) for f in term.factors]
         except ModelError as exc:
             raise ModelError(f"{model.source}: term {i} ({term.describe()}): {exc}") from None
-        # Terms that map to the same kernel (e.g. qd and qdd both become k_poly^1 of the
-        # history's increments) span the same functions: keep one, as a sum of identical
-        # kernels only adds redundancy.
+        # Terms that map to the same kernel span the same functions: keep one, as a sum of
+        # identical kernels only adds redundancy (qd and qdd read different differences).
         signature = _term_signature(parts, probe)
         if signature in seen:
             continue
@@ -367,9 +378,9 @@ def build_kernel(kind: str, layout: dict[str, slice], positions, inputs, dt: flo
     if kind == "pi":
         return derivative_free_kernel(physics, layout, dt)
     if kind == "sp":
-        return Sum(derivative_free_kernel(physics, layout, dt), rbf_np())
+        return Semiparametric(derivative_free_kernel(physics, layout, dt), rbf_np())
     phi = Poly(PhiFeatures(physics, layout, dt, der_lags(der_pole), der_pole), degree=1)
-    return phi if kind == "pi-der" else Sum(phi, rbf_der())
+    return phi if kind == "pi-der" else Semiparametric(phi, rbf_der())
 
 
 PHYSICS_KINDS = ("pi", "sp", "pi-der", "sp-der")
