@@ -13,7 +13,21 @@ from dfsb.data import Trajectory, WindowSpec, save_trajectory
 from dfsb.evaluation import one_step_scores, reference_prediction, scoring_first_step
 from dfsb.metrics import coverage, nlpd
 from dfsb.model import DynamicsModel
-from test_cli import PHYSICS, mass_spring
+from test_cli import mass_spring
+
+# The forward model of the toy mass: Delta q_{k+1} from q, q', the force and Coulomb friction (an
+# order-r factor reads r-th differences, so the velocity is a term of its own).
+FORWARD_PHYSICS = """
+target = "q"
+[[term]]
+factors = [{var = "q", order = 1}]
+[[term]]
+factors = [{var = "q"}]
+[[term]]
+factors = [{var = "f"}]
+[[term]]
+factors = [{var = "q", order = 1, fn = "sign"}]
+"""
 
 
 def test_nlpd_is_the_mean_negative_gaussian_log_density():
@@ -89,7 +103,7 @@ def fitted(tmp_path_factory):
     train, test, phys = tmp / "train.csv", tmp / "test.csv", tmp / "model.toml"
     save_trajectory(mass_spring(seed=0), train)
     save_trajectory(mass_spring(seed=1), test)
-    phys.write_text(PHYSICS)
+    phys.write_text(FORWARD_PHYSICS)
     models = {}
     for kind in ("der", "np", "pi", "sp", "pi-der"):
         models[kind] = tmp / f"{kind}.pt"
