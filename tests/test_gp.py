@@ -173,3 +173,50 @@ def test_physics_model_without_constant_warns_about_an_offset():
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         DynamicsModel.create("pi", spec, 0.01, physics=offset).fit([tr], max_iter=5)
+
+
+def _sp_toy(n=120, seed=4, missing=0.0):
+    """y = 0.8 sin(b_k) + 0.3 (a_k - a_{k-1}) (+ `missing` * cos(3 a_k), an effect the physics lacks)."""
+    physics = PhysicalModel.from_toml("""
+target = "a"
+[[term]]
+factors = [{var = "b", fn = "sin"}]
+[[term]]
+factors = [{var = "a", order = 1}]
+""")
+    layout = {"a": slice(0, 4), "b": slice(4, 8)}
+    rng = np.random.default_rng(seed)
+    X = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(n, 8)))
+    y = (0.8 * torch.sin(X[:, 4]) + 0.3 * (X[:, 0] - X[:, 1]) + missing * torch.cos(3 * X[:, 0])
+         + 0.02 * torch.as_tensor(rng.normal(size=n)))
+    make = lambda kind: build_kernel(kind, layout, ["a", "b"], [], 1.0, physics=physics, lags=3)
+    return make, X, y
+
+
+def test_semiparametric_fit_trains_the_physics_first_and_holds_it():
+    """SP's physics hyperparameters are those of PI fitted alone on the same data; with complete
+    physics SP predicts as PI does and its marginal likelihood is no worse."""
+    make, X, y = _sp_toy()
+    pi, sp = ExactGP(make("pi"), center=False), ExactGP(make("sp"), center=False)
+    r_pi = pi.fit(X, y, max_iter=60)
+    r_sp = sp.fit(X, y, max_iter=60)
+    for (n1, p1), (n2, p2) in zip(pi.kernel.named_parameters(), sp.kernel.physics.named_parameters()):
+        assert n1 == n2 and torch.allclose(p1, p2)
+    assert r_sp.nll <= r_pi.nll + 1e-6
+    Xs = X + 0.05
+    m_pi, _ = pi.predict(Xs, with_var=False)
+    m_sp, _ = sp.predict(Xs, with_var=False)
+    spread = float(y.std())
+    assert float((m_sp - m_pi).abs().max()) < 0.05 * spread
+
+
+def test_semiparametric_fit_learns_what_the_physics_misses():
+    """With an effect the physics file lacks, SP's RBF part picks it up: its training error is
+    well below PI's."""
+    make, X, y = _sp_toy(missing=0.4)
+    pi, sp = ExactGP(make("pi"), center=False), ExactGP(make("sp"), center=False)
+    pi.fit(X, y, max_iter=60)
+    sp.fit(X, y, max_iter=60)
+    e_pi = float((pi.predict(X, with_var=False)[0] - y).square().mean().sqrt())
+    e_sp = float((sp.predict(X, with_var=False)[0] - y).square().mean().sqrt())
+    assert e_sp < 0.5 * e_pi

@@ -249,7 +249,7 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
         "fits": fit_info,
         "settings": {**settings.__dict__, "quick": quick, "seed": seed, "lags": lags, "r_kind": r_kind},
         "timings_s": st.times,
-        "claims": claims(table, kstep["D_trw"]),
+        "claims": claims(table, kstep["D_trw"], kstep),
         "environment": {"dfsb": __version__, "python": platform.python_version(),
                         "torch": torch.__version__, "threads": torch.get_num_threads()},
     }
@@ -295,8 +295,12 @@ def signal_floor(traj: Trajectory) -> dict:
     return {"std_delta_theta": std, "encoder_noise_rmse": noise, "nrmse_floor": noise / std}
 
 
-def claims(table: dict, kstep_trw: dict) -> dict:
-    """The study's claims (issue 4), each true or false, with the numbers behind it."""
+def claims(table: dict, kstep_trw: dict, kstep: dict | None = None) -> dict:
+    """The study's claims (issues 4 and 11), each true or false, with the numbers behind it.
+
+    `kstep`: RMSE^k by test set and model, for issue 11's "SP never worse than its parts":
+    SP <= 1.02 min(PI, NP) one step on both test sets, and at every k of the rollouts.
+    """
     s, t = table["D_sin"], table["D_trw"]
     r100 = {k: float(v[-1]) for k, v in kstep_trw.items()}
 
@@ -306,15 +310,26 @@ def claims(table: dict, kstep_trw: dict) -> dict:
 
     ratio = {"D_sin": sp_over_best_other(s), "D_trw": sp_over_best_other(t),
              "rmse_100": sp_over_best_other(r100)}
-    return {
+    parts_one = {name: float(table[name]["sp"] / min(table[name]["pi"], table[name]["np"]))
+                 for name in ("D_sin", "D_trw")}
+    out = {
         "sp_lowest_nrmse_D_sin": bool(ratio["D_sin"] <= 1.0),
         "sp_lowest_nrmse_D_trw": bool(ratio["D_trw"] <= 1.0),
         "sp_trw_within_30pct_of_sin": bool(t["sp"] <= 1.3 * s["sp"]),
         "der_30pct_worse_than_sp_on_D_trw": bool(t["der"] >= 1.3 * t["sp"]),
         "sp_lowest_rmse_at_100_steps": bool(ratio["rmse_100"] <= 1.0),
+        "sp_within_2pct_of_its_parts_one_step": bool(max(parts_one.values()) <= 1.02),
         "rmse_100": r100,
         "sp_over_best_other": ratio,   # how close each comparison is
+        "sp_over_best_part_one_step": parts_one,
     }
+    if kstep is not None:
+        worst = {name: float(np.max(np.asarray(by["sp"]) / np.minimum(np.asarray(by["pi"]),
+                                                                      np.asarray(by["np"]))))
+                 for name, by in kstep.items()}
+        out["sp_within_2pct_of_its_parts_every_k"] = bool(max(worst.values()) <= 1.02)
+        out["sp_over_best_part_worst_k"] = worst
+    return out
 
 
 def _write_json(path: Path, obj) -> None:
@@ -369,7 +384,7 @@ def report_markdown(r: dict) -> str:
     lines += ["", "![Figure 2](fig2_kstep.png)", "", "![one rollout with particles](fig_rollout_sp.png)", "",
               "## Claims of the paper, checked on this plant", ""]
     for key, val in r["claims"].items():
-        if key not in ("rmse_100", "sp_over_best_other"):
+        if not isinstance(val, dict):
             lines.append(f"- {key.replace('_', ' ')}: **{'holds' if val else 'does not hold'}**")
     m = r["claims"]["sp_over_best_other"]
     lines += ["", f"SP over the best other model (< 1: SP ahead): nRMSE D_sin {m['D_sin']:.3f}, "

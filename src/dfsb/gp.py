@@ -27,7 +27,7 @@ from scipy.optimize import minimize
 from torch import nn
 
 from .errors import ModelError
-from .kernels import GramTerm, Kernel
+from .kernels import GramTerm, Kernel, Semiparametric
 
 LOG_BOUND = 18.0          # |raw hyperparameter| bound for L-BFGS-B (exp(18) ~ 6.6e7)
 MIN_LOG_NOISE = math.log(1e-6)   # noise variance floor, in standardised units
@@ -117,6 +117,11 @@ class TrainReport:
 
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
+
+    physics_first = True
+    """A semiparametric kernel (kernels.Semiparametric) is trained physics first: the physics part
+    alone, then the nonparametric part and the noise with the physics hyperparameters held
+    (docs/decisions.md). False: all hyperparameters jointly from the start (eq. 9 as written)."""
 
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
@@ -231,17 +236,28 @@ class ExactGP(nn.Module):
 
     def fit(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
             init: bool = True, progress: Callable[[int, float], None] | None = None) -> TrainReport:
-        """Maximise the marginal likelihood from the data-based start and `restarts` perturbed ones."""
+        """Maximise the marginal likelihood from the data-based start and `restarts` perturbed ones.
+
+        A Semiparametric kernel is trained in two stages when `physics_first` (the default):
+        `_fit_physics_first`, then the rest with the physics hyperparameters held (L-BFGS-B
+        boxes of zero width)."""
         self.set_data(X, y)
+        held, first = (), None
         if init:
             self.kernel.init_from_data(self.X)
             with torch.no_grad():
                 self.log_noise.fill_(math.log(0.01))
+            if isinstance(self.kernel, Semiparametric) and self.physics_first:
+                first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress)
+                held = tuple(f"kernel.parts.0.{n}" for n, _ in self.kernel.physics.named_parameters())
         start = self._vector()
         rng = np.random.default_rng(seed)
         bounds = self._bounds()
+        if held:
+            names = [n for n, p in self.named_parameters() for _ in range(p.numel())]
+            bounds = [(float(v), float(v)) if n in held else b for n, v, b in zip(names, start, bounds)]
         best = {"f": math.inf, "v": start.copy()}
-        count = [0]
+        count = [first.evaluations if first else 0]
         n = self.X.shape[0]
         buffer = torch.empty(n, n, dtype=torch.float64)   # K / L / K^-1, reused by every call
         t0 = time.perf_counter()
@@ -277,8 +293,23 @@ class ExactGP(nn.Module):
             warnings.warn("no finite marginal likelihood was found; keeping the initial hyperparameters")
             best["v"] = start
         self._assign(best["v"])
-        return TrainReport(nll=best["f"], evaluations=count[0], seconds=time.perf_counter() - t0,
+        seconds = time.perf_counter() - t0 + (first.seconds if first else 0.0)
+        return TrainReport(nll=best["f"], evaluations=count[0], seconds=seconds,
                            restarts=finals, message=message)
+
+    def _fit_physics_first(self, X, y, max_iter, restarts, seed, progress) -> TrainReport:
+        """Stage 1 of a semiparametric fit: the physics kernel alone (same data, same scaling);
+        the nonparametric part then starts at the size of what it leaves (output scale = the
+        residual noise std, standardised units)."""
+        physics = ExactGP(self.kernel.physics, center=self.center)
+        report = physics.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, progress=progress)
+        with torch.no_grad():
+            self.log_noise.copy_(physics.log_noise)
+            rbfs = [m for m in self.kernel.nonparametric.modules() if hasattr(m, "log_outputscale")]
+            for k in rbfs:
+                k.log_outputscale.fill_(0.5 * float(physics.log_noise))
+        self._cache = None
+        return report
 
     # ------------------------------------------------------------------ prediction
     @torch.no_grad()
