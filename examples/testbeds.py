@@ -20,7 +20,6 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "src"))          # run from a checkout without installing
-os.environ.setdefault("MPLBACKEND", "Agg")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -76,6 +75,9 @@ def outside_lines(results: list[dict]) -> str:
 
 def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
     """Per kind: binned predicted std against the RMS of the observed error, log-log."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)   # files only (no environment change: tests run notebooks)
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 4.5))

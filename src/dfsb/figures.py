@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
-
-os.environ.setdefault("MPLBACKEND", "Agg")
 
 COLOURS = {"der": "#7f7f7f", "np": "#1f77b4", "pi": "#2ca02c", "sp": "#d62728",
            "pi-der": "#98df8a", "sp-der": "#ff9896"}
