@@ -54,3 +54,36 @@ def test_quoted_files_are_quoted_verbatim(index, path):
     body = [line for line in (ROOT / path).read_text().splitlines()
             if line.strip() and not line.startswith("#")]
     assert body == [line for line in EXAMPLES[index].splitlines() if line.strip()]
+
+
+def _one_factor_kernel(factor: str):
+    model = PhysicalModel.from_toml(f'target = "y"\n[[term]]\nfactors = [{factor}]\n')
+    spec = WindowSpec(task="inverse", target="y", positions=["q"], lags=5)
+    return dfsb.physics.derivative_free_kernel(model, spec.layout, 0.01), spec
+
+
+@pytest.mark.parametrize("factor, change, invariant", [
+    # what the page says each factor reads: velocity kernels ignore the level, acceleration
+    # kernels a ramp, a transformed position everything but q_k; a position kernel sees all
+    ('{var = "q", order = 1}', "level", True),
+    ('{var = "q", order = 2}', "ramp", True),
+    ('{var = "q", order = 1}', "ramp", False),
+    ('{var = "q", fn = "cos"}', "older", True),
+    ('{var = "q"}', "level", False),
+    ('{var = "q", order = 1, fn = "sign"}', "level", True),
+])
+def test_the_page_says_what_each_factor_reads(factor, change, invariant):
+    kernel, spec = _one_factor_kernel(factor)
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(6, spec.dim, generator=g, dtype=torch.float64)
+    B = A.clone()
+    j = torch.arange(spec.dim, dtype=torch.float64)   # newest first: column 0 is q_k
+    if change == "level":
+        B += 0.7
+    elif change == "ramp":
+        B += 0.7 - 0.3 * j
+    else:
+        B[:, 1:] += torch.randn(6, spec.dim - 1, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        same = torch.allclose(kernel(A, A), kernel(B, B), rtol=1e-9, atol=1e-9)
+    assert same == invariant
