@@ -1,6 +1,10 @@
-"""Test-session setup shared by every test module."""
+"""Test-session set-up.
 
-# dfsb.plant picks a headless OpenGL backend for MuJoCo (dfsb.plant.gl) only if it is imported
-# before mujoco; some test modules import mujoco directly, and pytest imports them all at
-# collection, so import dfsb.plant first (as a user of the renderer would).
-import dfsb.plant  # noqa: F401
+MuJoCo fixes its OpenGL backend when it is first imported, and some test modules import
+``mujoco`` directly at collection time; choosing the headless backend here, before any of them,
+gives every test the same order a user's ``import dfsb.plant`` gives (``dfsb.plant.gl``).
+"""
+
+from dfsb.plant import gl
+
+gl.choose_backend()
