@@ -153,15 +153,15 @@ class DynamicsModel:
         (the trained model comes back to the CPU)."""
         w = self.windows(trajs, max_points=max_points)
         return self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
-                                progress=progress, device=device)
+                                progress=progress, device=device, _caller_depth=2)
 
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,
-                    device: str = "cpu") -> TrainReport:
+                    device: str = "cpu", _caller_depth: int = 1) -> TrainReport:
         """Train on history windows X (eq. 5, in this model's layout) and targets y
         (``fit`` on trajectories, ``dfsb.sklearn.DFSBRegressor`` on window arrays)."""
         y = np.asarray(y, dtype=np.float64)
-        self._check_offset(y)
+        self._check_offset(y, stacklevel=2 + _caller_depth)  # the warning names the user's line
         self.config.extra["target_mean"] = float(np.mean(y))   # the inverse models' reference
         torch.manual_seed(seed)
         options = {"device": device} if device != "cpu" else {}
@@ -171,7 +171,7 @@ class DynamicsModel:
                                   seed=seed, progress=progress, **options)
         return self.report
 
-    def _check_offset(self, y: np.ndarray) -> None:
+    def _check_offset(self, y: np.ndarray, stacklevel: int = 3) -> None:
         """Warn when a physics model without a constant term meets targets with a clear offset:
         its targets are not centred (docs/decisions.md), so the offset must be a [[term]]."""
         if self.gp.center or self.physics is None or any(not t.factors for t in self.physics.terms):
@@ -181,7 +181,7 @@ class DynamicsModel:
             times = f"{abs(mean) / spread:.2g} times" if spread > 0 else "far above"
             warnings.warn(f"the training targets have mean {mean:.4g}, {times} "
                           f"their spread, and the physical model has no constant term: add an empty "
-                          f"[[term]] (factors = []) if the offset is real", stacklevel=3)
+                          f"[[term]] (factors = []) if the offset is real", stacklevel=stacklevel)
 
     def training_target_mean(self) -> float | None:
         """Mean of the training targets: stored at fit; for files written before that, the mean

@@ -193,7 +193,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
             keep = _even_indices(X.shape[0], int(self.max_points))
             X, y = X[keep], y[keep]
         report = model.fit_windows(np.array(X[:, cols]), np.array(y), max_iter=int(self.max_iter),
-                                   restarts=int(self.restarts), seed=int(self.seed))
+                                   restarts=int(self.restarts), seed=int(self.seed), _caller_depth=2)
         self.model_ = model
         self.columns_ = cols
         self.window_lags_ = window_lags
