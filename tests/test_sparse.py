@@ -258,3 +258,23 @@ def test_cli_fit_sparse_and_device_errors(tmp_path):
     assert main(base + ["--max-points", "-1"]) == 2
     if not torch.cuda.is_available():
         assert main(base + ["--sparse", "16", "--device", "cuda"]) == 2
+
+
+def test_hyper_points_trains_on_a_subset_and_predicts_from_every_window():
+    from dfsb.distributed import posterior_from_sums  # noqa: F401  (the same sums route)
+    X, y = data(300, seed=2)
+    gp = SparseGP(kernel("sp", X=X), m=15, center=False)
+    gp.fit(X, y, max_iter=10, hyper_points=100)
+    assert gp.X.shape[0] == 300
+    mean, _ = gp.predict(X[:20], with_var=False)
+    # the same hyperparameters, Z and standardisation: the posterior of all 300 windows
+    ref = SparseGP(gp.kernel, m=15, center=False)
+    ref.log_noise.data.copy_(gp.log_noise.data)
+    ref.X, ref.y, ref.y_scale, ref.y_mean = gp.X, gp.y, gp.y_scale, gp.y_mean
+    ref.set_inducing(gp.Z)
+    assert torch.allclose(ref.predict(X[:20], with_var=False)[0], mean, rtol=1e-12, atol=1e-12)
+    sub = SparseGP(gp.kernel, m=15, center=False)
+    sub.log_noise.data.copy_(gp.log_noise.data)
+    sub.X, sub.y, sub.y_scale, sub.y_mean = gp.X[::3], gp.y[::3], gp.y_scale, gp.y_mean
+    sub.set_inducing(gp.Z)
+    assert not torch.allclose(sub.predict(X[:20], with_var=False)[0], mean, rtol=1e-6)

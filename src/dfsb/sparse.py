@@ -50,6 +50,9 @@ from .kernels import RBF, Constant, Kernel, Poly, Product, Sum, _trainable
 
 METHODS = ("titsias", "fitc")
 DEFAULT_INDUCING = 500
+# windows the hyperparameters are trained on at most (the posterior uses all): EMPS (24,841)
+# trains on all of them; at 10^5 plant windows the L-BFGS runs on 30,000 (docs/decisions.md)
+HYPER_POINTS = 30_000
 CHUNK = 8192            # samples per column block of K_uf
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 
@@ -253,25 +256,33 @@ def _rbf_cross(a: torch.Tensor, b: torch.Tensor, log_s2: float) -> torch.Tensor:
 
 
 def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0) -> torch.Tensor:
-    """Indices of m distinct training windows by farthest-point sampling in the RBF's scaled
-    features x / l: each next point is the one farthest from all chosen (k-means++'s rule made
-    greedy; the first is drawn with the seed). O(n m d). Unlike a pivoted Cholesky at the
-    current hyperparameters it does not stop early when the start lengthscales are long
-    (EMPS: the pivoted Cholesky found the RBF numerically spanned by 113 windows at the start)."""
+    """Indices of m distinct training windows by k-means++ seeding (D^2 sampling) in the RBF's
+    scaled features x / l: each next window is drawn with probability proportional to its
+    squared distance from the nearest chosen one (seeded). O(n m d). Measured against the
+    alternatives (docs/decisions.md, ## sparse): a pivoted Cholesky at the start hyperparameters
+    stopped at 113 windows on EMPS (the long start lengthscales make the RBF numerically
+    low-rank), and farthest-point sampling picks the periphery of the data cloud (22-input
+    synthetic Furuta windows, n = 10^4, m = 256: the fit ended at noise variance 1, test RMSE
+    0.39 against GPyTorch's 0.041)."""
     n = X.shape[0]
     m = min(int(m), n)
+    rng = np.random.default_rng(seed)
     with torch.no_grad():
         a = kernel._scaled(X)
-        a = a - a.mean(0)
-        i = int(np.random.default_rng(seed).integers(n))
-        dist = torch.full((n,), math.inf, dtype=torch.float64, device=X.device)
+        a = (a - a.mean(0)).cpu()
+        i = int(rng.integers(n))
+        dist = torch.full((n,), math.inf, dtype=torch.float64)
         chosen = []
         for _ in range(m):
             chosen.append(i)
             torch.minimum(dist, ((a - a[i]) ** 2).sum(1), out=dist)
-            i = int(torch.argmax(dist))
-            if float(dist[i]) <= 0.0:                    # only duplicates are left
+            total = float(dist.sum())
+            if total <= 0.0:                             # only duplicates are left
                 break
+            i = int(np.searchsorted(np.cumsum(dist.numpy()), rng.uniform(0.0, total)))
+            i = min(i, n - 1)
+            if dist[i] <= 0.0:
+                i = int(torch.argmax(dist))
     return torch.tensor(chosen, dtype=torch.long)
 
 
@@ -463,20 +474,32 @@ class SparseGP(ExactGP):
     # ------------------------------------------------------------------ training
     def fit(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
             init: bool = True, progress: Callable[[int, float], None] | None = None,
-            reselect: bool = True, device: str = "cpu") -> TrainReport:
+            reselect: bool = True, device: str = "cpu",
+            hyper_points: int | None = HYPER_POINTS) -> TrainReport:
         """L-BFGS-B on -F/n (module doc). Inducing windows are chosen from the data at the
         start hyperparameters and, with `reselect`, once more at the trained ones (a short
-        warm-started second run). `device`: train there (e.g. "cuda"), then return to the CPU."""
+        warm-started second run). `device`: train there (e.g. "cuda"), then return to the CPU.
+        `hyper_points`: above this many windows the hyperparameters and inducing windows are
+        trained on that many evenly spread ones, and the posterior is then computed from every
+        window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed)."""
         if device != "cpu":
             self.to(device)
             try:
-                return self.fit(X, y, max_iter=max_iter,
-                                restarts=restarts, seed=seed, init=init, progress=progress,
-                                reselect=reselect, device="cpu")
+                return self.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, init=init,
+                                progress=progress, reselect=reselect, device="cpu",
+                                hyper_points=hyper_points)
             finally:
                 self.to("cpu")
                 self._stats = self._cache = None
-        self.set_data(X, y)
+        X = torch.as_tensor(X, dtype=torch.float64)
+        y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
+        subset = hyper_points is not None and X.shape[0] > int(hyper_points)
+        if subset:
+            from .data import _even_indices
+            idx = torch.from_numpy(_even_indices(X.shape[0], int(hyper_points)))
+            self.set_data(X[idx], y[idx])
+        else:
+            self.set_data(X, y)
         if init:
             self.kernel.init_from_data(self.X)
             with torch.no_grad():
@@ -489,6 +512,12 @@ class SparseGP(ExactGP):
             second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
             report = TrainReport(nll=second.nll, evaluations=report.evaluations + second.evaluations,
                                  seconds=0.0, restarts=report.restarts, message=second.message)
+        if subset:        # every window, with the subset's standardisation and hyperparameters
+            device = self.log_noise.device
+            self.X = X.to(device)
+            self.y = ((y.to(device) - self.y_mean) / self.y_scale)
+            self._stats = self._cache = None
+            self._factor()
         report.seconds = time.perf_counter() - t0
         return report
 
