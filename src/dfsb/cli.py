@@ -172,7 +172,7 @@ def cmd_fit(args) -> int:
     else:
         max_points = args.max_points or None
     sparse = args.sparse
-    if sparse is None and args.model != "der" and "-der" not in args.model:
+    if sparse is None:
         windows = sum(max(0, len(tr) - 1 - spec.first_step) for tr in trajs)
         if min(windows, max_points or windows) > AUTO_SPARSE_ABOVE:
             sparse = AUTO_INDUCING
