@@ -1,12 +1,16 @@
 """The `dfsb` command line (contracts in DESIGN.md).
 
 Errors a user can fix print one line, `dfsb: error: ...`, and exit 2; `--debug` shows the traceback.
+A closed output pipe (`dfsb ... --json | head`) ends the command quietly with status 141 (128 +
+SIGPIPE, as a Unix tool killed by it). `--threads N` bounds torch's pools and, through
+threadpoolctl, every BLAS/OpenMP pool loaded (scipy's OpenBLAS included).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +35,18 @@ def _names(text: str) -> tuple[str, ...]:
     if not names:
         raise argparse.ArgumentTypeError("expected COL[,COL...]")
     return names
+
+
+def _rate(text: str):
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a rate in Hz or 'auto', got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive rate in Hz, got {text!r}")
+    return v
 
 
 def _positive_int(text: str) -> int:
@@ -70,21 +86,35 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--quiet", action="store_true", help="no progress output")
     common.add_argument("--seed", type=int, default=0, help="seed of every random generator")
     common.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS,
-                        help=f"torch threads (default {DEFAULT_THREADS}: see docs/decisions.md)")
+                        help=f"threads of every pool: torch, BLAS, OpenMP (default "
+                             f"{DEFAULT_THREADS}: see docs/decisions.md)")
+
+    data = argparse.ArgumentParser(add_help=False)   # how a data file is read
+    data.add_argument("--time", default="t", metavar="COL",
+                      help="the time column, in seconds (default t)")
+    data.add_argument("--resample", type=_rate, default=None, metavar="HZ",
+                      help="put an irregular log on a uniform grid of HZ by linear "
+                           "interpolation; auto: the median rate (evaluate/predict: the model's)")
+    data.add_argument("--topic", action="append", default=[], metavar="TOPIC",
+                      help="ROS 2 bags: a sensor_msgs/JointState topic (positions by joint "
+                           "name); repeat for topics giving inputs (held to its stamps)")
 
     parser = argparse.ArgumentParser(
         prog="dfsb",
         description="Derivative-free semiparametric GP models of robot dynamics from positions.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("simulate", parents=[common], help="simulate the Furuta pendulum plant")
-    p.add_argument("--excitation", choices=("sin", "trw"), required=True)
+    p = sub.add_parser("simulate", parents=[common], help="simulate an embedded plant")
+    p.add_argument("--plant", choices=("furuta", "arm3"), default="furuta",
+                   help="furuta (default): the pendulum on a robot wrist; arm3: a 3-joint arm")
+    p.add_argument("--excitation", required=True,
+                   help="furuta: sin, trw or whirl; arm3: sin or reach (docs/plant.md)")
     p.add_argument("--duration", type=float, required=True, help="seconds")
     p.add_argument("--out", required=True, help="data file to write (.npz or .csv)")
     p.add_argument("--plot", action="store_true", help="also write a PNG next to the data file")
     p.add_argument("--gif", help="also render a GIF of the run (headless rendering needed)")
 
-    p = sub.add_parser("fit", parents=[common], help="train a model on data files")
+    p = sub.add_parser("fit", parents=[common, data], help="train a model on data files")
     p.add_argument("--data", action="append", required=True, metavar="FILE",
                    help="training file (NPZ/CSV/MAT); repeat for several")
     p.add_argument("--task", choices=("forward", "inverse"), required=True)
@@ -117,14 +147,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also identify a linear ARX model of position POS driven by INPUT "
                         "(e.g. alpha:u, a servo-driven joint) and store it with the model")
     p.add_argument("--out", required=True, metavar="MODEL", help="model file to write")
+    p.add_argument("--json", action="store_true",
+                   help="print the model's summary (as `dfsb info --json`) on stdout")
 
-    p = sub.add_parser("evaluate", parents=[common], help="evaluate a model on a data file")
+    p = sub.add_parser("evaluate", parents=[common, data], help="evaluate a model on a data file")
     p.add_argument("--model", required=True)
     p.add_argument("--data", required=True, metavar="FILE")
     p.add_argument("--kstep", type=_positive_int, default=None, metavar="K",
                    help="also open-loop K-step rollouts (forward models)")
     p.add_argument("--known", type=_names, default=(), metavar="COL[,COL...]",
-                   help="positions taken from the file during rollouts")
+                   help="the positions other than the target, taken from the file during "
+                        "rollouts (--kstep needs every one of them)")
     p.add_argument("--starts", type=_positive_int, default=50, help="rollout starting points")
     p.add_argument("--online", action="store_true",
                    help="also prequential online evaluation: predict each window of the file, "
@@ -139,10 +172,43 @@ def build_parser() -> argparse.ArgumentParser:
                         "learned samples (default: never)")
     p.add_argument("--retrain-iter", type=_positive_int, default=None, metavar="I",
                    help="--online: L-BFGS iterations of each warm-started refit (default 30)")
+    p.add_argument("--plot", metavar="P.png",
+                   help="write a figure: measurement vs mean with the 2-sigma band, residuals "
+                        "(and RMSE^k with --kstep)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    p = sub.add_parser("predict", parents=[common, data],
+                       help="one-step predictions of a model on a data file, as CSV")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True, metavar="FILE")
+    p.add_argument("--out", required=True, metavar="P.csv",
+                   help="columns t, mean, std (noise included) and the measured target where "
+                        "the file has it; forward models: the next position")
+
+    p = sub.add_parser("info", parents=[common], help="what a model file holds")
+    p.add_argument("model", metavar="MODEL")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     p = sub.add_parser("swingup", parents=[common], help="iLQG swing-up on a learned model")
     p.add_argument("--model", required=True)
+    p.add_argument("--out", required=True, metavar="DIR")
+
+    p = sub.add_parser("learn", parents=[common],
+                       help="model-based RL on the plant: explore, fit, MPC, until it swings up and balances")
+    p.add_argument("--kind", choices=("der", "np", "pi", "sp", "pi-der", "sp-der"), default="sp")
+    p.add_argument("--physics", metavar="FILE.toml", help="physical model (default: the Furuta model)")
+    p.add_argument("--episodes", type=_positive_int, default=None, help="learning episodes (default 6)")
+    p.add_argument("--excitation", choices=("chirp", "sin", "trw"), default=None,
+                   help="episode 0 (default chirp: a resonance sweep)")
+    p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
+    p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
+                   help="near upright: LQR on the model linearised there (default) or the MPC's cost")
+    p.add_argument("--risk", type=float, default=None, metavar="W",
+                   help="weight of the GP-variance risk term in planning (default 0: off)")
+    p.add_argument("--budget-ms", type=float, default=None,
+                   help="control budget per step (default 7.14 = 1/140 s; 0: compute counted as instant)")
+    p.add_argument("--kicks", type=int, default=None, help="kicks after the success (default 5)")
+    p.add_argument("--no-gif", action="store_true", help="no GIF of the final episode")
     p.add_argument("--out", required=True, metavar="DIR")
 
     p = sub.add_parser("reproduce", parents=[common], help="the whole study on the plant")
@@ -152,8 +218,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ----------------------------------------------------------------------------- commands
+def _loader(args):
+    """load(path, required, resample=...) with the command's --time/--resample/--topic."""
+    from .data import load_trajectory
+
+    def note(line):
+        print(line, file=sys.stderr)
+
+    def load(path, required, resample=args.resample):
+        return load_trajectory(path, required=required, time=args.time, resample=resample,
+                               topics=args.topic, note=note)
+    return load
+
+
+def _model_rate(model, resample):
+    """--resample auto on evaluate/predict: the model's own sampling rate."""
+    return 1.0 / model.config.dt if resample == "auto" else resample
+
+
 def cmd_fit(args) -> int:
-    from .data import DEFAULT_MAX_POINTS, WindowSpec, load_trajectory
+    from .data import DEFAULT_MAX_POINTS, WindowSpec
     from .model import DynamicsModel
     from .physics import DEFAULT_DER_POLE, PhysicalModel
 
@@ -164,7 +248,10 @@ def cmd_fit(args) -> int:
     if physics is not None and physics.target != args.target:
         raise DfsbError(f"{args.physics}: target {physics.target!r} differs from --target {args.target!r}")
     needed = (*args.positions, *args.input, args.target)
-    trajs = [load_trajectory(f, required=needed) for f in args.data]
+    load = _loader(args)
+    trajs = [load(args.data[0], needed)]
+    rate = 1.0 / trajs[0].dt if args.resample == "auto" else args.resample   # one rate for all
+    trajs += [load(f, needed, resample=rate) for f in args.data[1:]]
     if args.max_points is not None and args.max_points < 0:
         raise DfsbError(f"--max-points must be >= 0 (0: every window), got {args.max_points}")
     if args.max_points is None:      # the exact GP keeps the cap, the sparse one every window
@@ -203,11 +290,14 @@ def cmd_fit(args) -> int:
     finally:
         progress.close()
     model.save(args.out)
-    if not args.quiet:
-        how = f" ({sparse} inducing windows, {args.sparse_method})" if sparse else ""
-        print(f"dfsb: trained {args.model}{how} on {model.gp.X.shape[0]} windows in "
-              f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
-              f"wrote {args.out}", file=sys.stderr)
+    # the result line stays under --quiet (which silences progress only): users asked for it
+    how = f" ({sparse} inducing windows, {args.sparse_method})" if sparse else ""
+    print(f"dfsb: trained {args.model}{how} on {model.gp.X.shape[0]} windows in "
+          f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
+          f"wrote {args.out}", file=sys.stderr)
+    if args.json:
+        from .reporting import model_info
+        print(json.dumps(model_info(model)))
     return 0
 
 
@@ -223,15 +313,35 @@ def cmd_evaluate(args) -> int:
         raise DfsbError(f"{online_only[0]} needs --online")
     if args.retrain_iter is not None and args.retrain_every is None:
         raise DfsbError("--retrain-iter needs --retrain-every")
-    result = evaluate_file(args.model, args.data, kstep=args.kstep, known=args.known,
+    from .model import DynamicsModel
+    from .rollout import check_rollout
+
+    model = DynamicsModel.load(args.model)
+    if args.known and not args.kstep:
+        raise DfsbError("--known needs --kstep (it names positions read from the file during "
+                        "rollouts)")
+    if args.kstep:   # before any computation: a bad rollout request must not cost the one-step
+        check_rollout(model, args.known)
+    spec = model.spec
+    traj = _loader(args)(args.data, (*spec.positions, *spec.inputs, spec.target),
+                         resample=_model_rate(model, args.resample))
+    result = evaluate_file(model, traj, kstep=args.kstep, known=args.known,
                            starts=args.starts, seed=args.seed, online=args.online,
                            budget=args.budget, policy=args.policy,
                            retrain_every=args.retrain_every,
                            retrain_iter=args.retrain_iter or DEFAULT_RETRAIN_ITER)
+    if args.plot:
+        from .reporting import one_step, plot_evaluation
+        plot_evaluation(one_step(model, traj), args.plot, result.get("kstep_rmse"),
+                        title=f"{model.config.kind} on {Path(args.data).name}: ")
     if args.json:
         print(json.dumps(result))
     else:
         print(f"n = {result['n']}  nRMSE = {result['nrmse']:.4f}  RMSE = {result['rmse']:.4g}")
+        ref = result["reference"]
+        print(f"NLPD = {result['nlpd']:.4g}  2-sigma coverage = {result['coverage_2sigma']:.3f}  "
+              f"reference ({ref['kind']}) nRMSE = "
+              + ("n/a" if ref["nrmse"] is None else f"{ref['nrmse']:.4f}"))
         if "online_nrmse" in result:
             print(f"online ({result['online_policy']}, budget {result['online_budget']}, "
                   f"{result['online_retrains']} retrainings): nRMSE = "
@@ -245,19 +355,64 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_predict(args) -> int:
+    from .model import DynamicsModel
+    from .reporting import one_step, write_predictions
+
+    model = DynamicsModel.load(args.model)
+    spec = model.spec
+    traj = _loader(args)(args.data, (*spec.positions, *spec.inputs),
+                         resample=_model_rate(model, args.resample))
+    pred = one_step(model, traj)
+    quantity = (f"{spec.target} at t_(k+1) from the window at t_k" if spec.task == "forward"
+                else f"{spec.target} at t_k")
+    write_predictions(pred, args.out, meta={"model": str(args.model), "data": str(args.data),
+                                            "quantity": quantity, "std": "noise included"})
+    if not args.quiet:
+        print(f"dfsb: wrote {len(pred.t)} predictions of {quantity} to {args.out}",
+              file=sys.stderr)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .model import DynamicsModel
+    from .reporting import format_info, model_info
+
+    info = model_info(DynamicsModel.load(args.model))
+    print(json.dumps(info) if args.json else format_info(info))
+    return 0
+
+
 def cmd_simulate(args) -> int:
     from .plant import simulate_command
 
     simulate_command(args.excitation, args.duration, args.seed, args.out, plot=args.plot,
-                     gif=args.gif)
+                     gif=args.gif, plant=args.plant)
     return 0
 
 
 def cmd_swingup(args) -> int:
-    from .swingup import swingup_command
+    from .tasks.furuta import swingup_command
 
     swingup_command(args.model, args.out, seed=args.seed, quiet=args.quiet)
     return 0
+
+
+def cmd_learn(args) -> int:
+    from dataclasses import replace
+
+    from .learn import LearnSettings, learn_command
+
+    s = LearnSettings()
+    mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk)) if v is not None}
+    if args.budget_ms is not None:
+        mpc["budget_ms"] = args.budget_ms or None
+    top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
+                             ("kicks", args.kicks)) if v is not None}
+    s = replace(s, mpc=replace(s.mpc, **mpc), gif=not args.no_gif, **top)
+    res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
+                        seed=args.seed, quiet=args.quiet, settings=s)
+    return 0 if res["limit_violations"] == 0 else 1
 
 
 def cmd_reproduce(args) -> int:
@@ -267,21 +422,30 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
-COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "simulate": cmd_simulate,
-            "swingup": cmd_swingup, "reproduce": cmd_reproduce}
+COMMANDS = {"fit": cmd_fit, "evaluate": cmd_evaluate, "predict": cmd_predict, "info": cmd_info,
+            "simulate": cmd_simulate,
+            "swingup": cmd_swingup, "learn": cmd_learn, "reproduce": cmd_reproduce}
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    import torch
-    torch.set_num_threads(args.threads)
+    restore = bound_threads(args.threads)
     if not args.debug:   # warnings as one line each, like errors
         import warnings
         warnings.showwarning = lambda message, *_a, **_k: print(f"dfsb: warning: {message}",
                                                                 file=sys.stderr)
     try:
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
+        sys.stdout.flush()   # a closed pipe shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        # the reader (e.g. `head`) has gone: stop quietly; stdout to /dev/null so that the
+        # interpreter's final flush does not report the same error again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141
     except DfsbError as exc:
         if args.debug:
             raise
@@ -296,6 +460,43 @@ def main(argv=None) -> int:
         print(f"dfsb: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "
               "traceback)", file=sys.stderr)
         return 1
+    finally:
+        restore()
+
+
+def bound_threads(n: int):
+    """Every thread pool at n threads: torch intra-op (and inter-op where still settable), the
+    BLAS/OpenMP libraries loaded now (threadpoolctl; scipy's OpenBLAS is loaded first, as it
+    would otherwise start later with one thread per core) and, through the environment, those
+    loaded later or by child processes. Returns restore(): the previous limits and environment."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+             "VECLIB_MAXIMUM_THREADS", "NUMBA_NUM_THREADS")
+    saved = {var: os.environ.get(var) for var in names}
+    for var in names:
+        os.environ[var] = str(n)
+    import numpy  # noqa: F401  (loads numpy's BLAS)
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(n)
+    except RuntimeError:   # only settable before the first parallel work of the process
+        pass
+    limiter = threadpool_limits(limits=n)
+    if "numba" in sys.modules:   # numba's own pool, where something already imported it
+        import numba
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+
+    def restore():
+        limiter.restore_original_limits()
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    return restore
 
 
 if __name__ == "__main__":

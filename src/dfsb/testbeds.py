@@ -1,0 +1,251 @@
+"""Test beds off the training region: data (reproducible from a seed) and the scoring of every
+model kind on them (issue 11, item 6).
+
+* ``arm3_bed``: inverse dynamics of one joint of the 3-joint arm (``dfsb.plant.arm3``), trained
+  on two "sin" tracking runs (working postures), tested on a "reach" run whose postures lie
+  partly outside them;
+* ``furuta_bed``: the Furuta pendulum's forward model, trained on D_sin (the study's training
+  set) and tested on D_whirl (swings over the top: angles the training data never reached);
+* ``emps_bed``: the real EMPS joint, trained on DATA_EMPS.mat, tested on DATA_EMPS_PULSES.mat.
+
+``score_bed`` fits each kind on the training files and scores it on the test file exactly as
+``dfsb evaluate --json`` does (``dfsb.evaluation.one_step_scores``: the same windows for every
+kind, der's longer filters do not change ``n``): nRMSE, the trivial reference's nRMSE
+(constant-velocity guess for forward models, the training mean for inverse ones), NLPD (noise
+included) and the share of targets within mean +- 2 std; plus z_rms = RMS of (y - mean) / std
+(1 for an honest Gaussian; 10: errors ten times the predicted std). ``outside_share`` measures
+how far a test run leaves the training region: per position, the share of test samples outside the training range.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .data import Trajectory, WindowSpec, load_trajectory
+from .errors import DfsbError
+from .evaluation import one_step_scores, scoring_first_step
+from .model import DynamicsModel
+from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
+
+__all__ = [
+    "BEDS",
+    "Bed",
+    "arm3_bed",
+    "emps_bed",
+    "furuta_bed",
+    "make_bed",
+    "reliability",
+    "outside_share",
+]
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class Bed:
+    """One test bed: training files, a test file, the window spec and the physical model."""
+
+    name: str
+    spec: WindowSpec
+    train: list[Trajectory]
+    test: Trajectory
+    physics: PhysicalModel
+    periodic: tuple[str, ...] = ()
+    info: dict = field(default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return self.train[0].dt
+
+
+def outside_share(train: Sequence[Trajectory], test: Trajectory, columns: Sequence[str]) -> dict:
+    """Per column: the share of test samples outside [min, max] of the training samples."""
+    out = {}
+    for c in columns:
+        lo = min(float(tr.column(c).min()) for tr in train)
+        hi = max(float(tr.column(c).max()) for tr in train)
+        x = test.column(c)
+        out[c] = float(np.mean((x < lo) | (x > hi)))
+    return out
+
+
+# ----------------------------------------------------------------------------- the beds
+ARM3_DURATIONS = {"train": (60.0, 30.0), "test": (30.0, 20.0)}   # s: (full, quick)
+
+
+def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int = 10) -> Bed:
+    """arm3 inverse dynamics of ``target``: two "sin" runs to train on, one "reach" run to test.
+
+    Three generators spawned from ``seed`` (one per run). Positions q1, q2, q3; the shipped
+    physics file of the joint."""
+    from .plant.arm3 import JOINTS, arm3_physics_text, run_arm3
+
+    i = 1 if quick else 0
+    streams = np.random.SeedSequence(int(seed)).spawn(3)
+    runs = []
+    for k, (exc, ss) in enumerate(zip(("sin", "sin", "reach"), streams)):
+        dur = ARM3_DURATIONS["test" if k == 2 else "train"][i]
+        traj, _ = run_arm3(exc, dur, int(ss.generate_state(1)[0]))
+        runs.append(traj)
+    spec = WindowSpec(task="inverse", target=target, positions=JOINTS, lags=lags)
+    physics = PhysicalModel.from_toml(arm3_physics_text(target), f"dfsb/plant/arm3_{target}.toml")
+    return Bed(f"arm3-{target}", spec, runs[:2], runs[2], physics,
+                   info={"outside": outside_share(runs[:2], runs[2], JOINTS), "seed": int(seed),
+                         "quick": bool(quick)})
+
+
+WHIRL_S = 20.0  # s, the Furuta bed's test run
+
+
+def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> Bed:
+    """Furuta forward model of theta: the study's D_sin training set, a D_whirl test run (its
+    own stream spawned from ``seed``, ``WHIRL_S`` long in both modes: over seeds 0-9 it passed
+    the top 2-13 times and spent 17-47 % of the time above horizontal; 10 s runs sometimes
+    never passed the top)."""
+    from .experiments import furuta_physics, furuta_spec
+    from .plant.excitation import passes_over_top, run_excitation, standard_datasets
+
+    train = standard_datasets(seed, quick)["train"]
+    ss = np.random.SeedSequence([int(seed), 11]).spawn(1)[0]
+    test, _ = run_excitation("whirl", WHIRL_S, int(ss.generate_state(1)[0]))
+
+    def above(tr):
+        return float(np.mean(np.cos(tr.column("theta")) < 0.0))
+    info = {"outside": outside_share([train], test, ("alpha", "theta")),
+            "above_horizontal": {"train": above(train), "test": above(test)},
+            "passes_over_top": {"train": passes_over_top(train.column("theta")),
+                                "test": passes_over_top(test.column("theta"))},
+            "seed": int(seed), "quick": bool(quick)}
+    return Bed("furuta-whirl", furuta_spec(lags), [train], test, furuta_physics(),
+                   periodic=("theta",), info=info)
+
+
+def emps_data_dir(folder: str | os.PathLike | None = None) -> Path:
+    """``folder``, else $DFSB_EMPS, else ../shared/data/emps beside the repository."""
+    for cand in (folder, os.environ.get("DFSB_EMPS"), REPO.parent / "shared" / "data" / "emps"):
+        if cand and (Path(cand) / "DATA_EMPS.mat").is_file():
+            return Path(cand)
+    raise DfsbError("EMPS data not found (give the folder or set DFSB_EMPS); it holds "
+                    "DATA_EMPS.mat and DATA_EMPS_PULSES.mat")
+
+
+def emps_bed(folder: str | os.PathLike | None = None, lags: int = 10,
+             physics: str | os.PathLike | None = None) -> Bed:
+    """EMPS inverse dynamics of vir from qm: DATA_EMPS.mat to train, DATA_EMPS_PULSES.mat to
+    test; physics examples/emps/emps.toml of the checkout unless given."""
+    d = emps_data_dir(folder)
+    train = load_trajectory(d / "DATA_EMPS.mat", required=("qm", "vir"))
+    test = load_trajectory(d / "DATA_EMPS_PULSES.mat", required=("qm", "vir"))
+    path = Path(physics) if physics else REPO / "examples" / "emps" / "emps.toml"
+    spec = WindowSpec(task="inverse", target="vir", positions=("qm",), lags=lags)
+    return Bed("emps", spec, [train], test, PhysicalModel.load(path),
+                   info={"outside": outside_share([train], test, ("qm",))})
+
+
+#: The beds by name: name -> (function, keyword arguments); quick/seed are passed where taken.
+BEDS: dict[str, tuple[Callable[..., Bed], dict]] = {
+    "arm3-tau1": (arm3_bed, {"target": "tau1"}),
+    "arm3-tau2": (arm3_bed, {"target": "tau2"}),
+    "arm3-tau3": (arm3_bed, {"target": "tau3"}),
+    "furuta-whirl": (furuta_bed, {}),
+    "emps": (emps_bed, {}),
+}
+
+
+def make_bed(name: str, seed: int = 0, quick: bool = False) -> Bed:
+    try:
+        fn, kwargs = BEDS[name]
+    except KeyError:
+        raise DfsbError(f"unknown test bed {name!r} (choose from {', '.join(BEDS)})") from None
+    if fn is emps_bed:
+        return fn(**kwargs)
+    return fn(seed=seed, quick=quick, **kwargs)
+
+
+# ----------------------------------------------------------------------------- scoring
+@dataclass
+class Scores:
+    """``summary``: the JSON-ready scores of a bed; ``predictions``: per kind the test targets,
+    predictive means and standard deviations (noise included) on the common windows."""
+
+    summary: dict
+    predictions: dict[str, dict[str, np.ndarray]]
+
+
+def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
+              max_iter: int = 200, seed: int = 0,
+              progress: Callable[[str], None] | None = None) -> Scores:
+    """Fit every kind on ``bed.train`` and score it on the test file as ``dfsb evaluate --json``
+    does (``evaluation.one_step_scores``: the same windows for every kind, the reference, NLPD
+    and 2-sigma coverage with the noise), plus z_rms and the predictions for the reliability plot.
+
+    A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
+    ``fit_s`` is wall time on this machine."""
+    say = progress or (lambda _msg: None)
+    rows: dict[str, dict] = {}
+    predictions: dict[str, dict[str, np.ndarray]] = {}
+    n, reference = None, None
+    for kind in kinds:
+        t0 = time.perf_counter()
+        try:
+            model = DynamicsModel.create(
+                kind, bed.spec, bed.dt, physics=bed.physics if kind in PHYSICS_KINDS else None,
+                periodic=bed.periodic)
+            report = model.fit(bed.train, max_points=max_points, max_iter=max_iter, seed=seed)
+            fit_s = time.perf_counter() - t0
+            with warnings.catch_warnings():   # "worse than the reference": the table says it
+                warnings.simplefilter("ignore")
+                scores = one_step_scores(model, bed.test)
+            w = model.windows([bed.test], max_points=None)
+            keep = w.origin[:, 1] >= scoring_first_step(model)
+            mean, latent = model.predict(w.X[keep])
+            std = np.sqrt(latent.numpy() + model.gp.noise_var * float(model.gp.y_scale) ** 2)
+            y, mean = w.y[keep], mean.numpy()
+        except Exception as exc:  # reported per kind: the table shows what failed and why
+            rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
+            say(f"{bed.name} {kind}: {rows[kind]['error']}")
+            continue
+        if n is None:
+            n, reference = scores["n"], scores["reference"]
+        if scores["n"] != n:
+            raise AssertionError(f"{bed.name}: {kind} was scored on {scores['n']} windows, not {n}")
+        rows[kind] = {"nrmse": scores["nrmse"], "rmse": scores["rmse"], "nlpd": scores["nlpd"],
+                      "coverage_2sigma": scores["coverage_2sigma"],
+                      "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2))),
+                      "fit_s": round(fit_s, 2), "nll": float(report.nll),
+                      "windows": int(model.gp.X.shape[0])}
+        predictions[kind] = {"y": y, "mean": mean, "std": std}
+        say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
+    if reference is None:
+        raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
+    summary = {"bed": bed.name, "task": bed.spec.task, "target": bed.spec.target,
+               "n": int(n), "n_train_files": len(bed.train), "reference": reference,
+               "kinds": rows, "goals": goals(rows, reference["nrmse"]), "info": bed.info}
+    return Scores(summary, predictions)
+
+
+def reliability(std: np.ndarray, abs_err: np.ndarray, bins: int = 12) -> dict[str, np.ndarray]:
+    """Binned calibration: predicted std in quantile bins against the RMS of the observed error
+    there (an honest Gaussian model lies on the line rms = std)."""
+    order = np.argsort(std)
+    groups = np.array_split(order, min(bins, max(1, len(std))))
+    return {"std": np.array([std[g].mean() for g in groups]),
+            "rms_error": np.array([np.sqrt(np.mean(abs_err[g] ** 2)) for g in groups]),
+            "count": np.array([len(g) for g in groups])}
+
+
+def goals(rows: dict[str, dict], reference: float) -> dict:
+    """Issue 11's goals on a bed: each kind's nRMSE / the reference's (<= 1 wanted), and PI's and
+    SP's nRMSE / min(der, np) (<= 0.5 wanted off the training region); None where not scored."""
+    score = {k: r["nrmse"] for k, r in rows.items() if "nrmse" in r}
+    base = min((score[k] for k in ("der", "np") if k in score), default=None)
+    return {"vs_reference": {k: v / reference for k, v in score.items()},
+            "physics_vs_nonparametric": {k: (score[k] / base if base and k in score else None)
+                                         for k in ("pi", "sp", "pi-der", "sp-der")}}
