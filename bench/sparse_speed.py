@@ -46,7 +46,7 @@ from gp_speed import DT, LAYOUT, M, history_data  # noqa: E402
 
 from dfsb.kernels import RBF, Block  # noqa: E402
 from dfsb.physics import PhysicalModel, build_kernel  # noqa: E402
-from dfsb.sparse import SparseGP, _rbf_cross, select_inducing  # noqa: E402
+from dfsb.sparse import SparseGP, _rbf_cross  # noqa: E402
 
 
 def timed(fn, reps):

@@ -261,7 +261,6 @@ def test_cli_fit_sparse_and_device_errors(tmp_path):
 
 
 def test_hyper_points_trains_on_a_subset_and_predicts_from_every_window():
-    from dfsb.distributed import posterior_from_sums  # noqa: F401  (the same sums route)
     X, y = data(300, seed=2)
     gp = SparseGP(kernel("sp", X=X), m=15, center=False)
     gp.fit(X, y, max_iter=10, hyper_points=100)
