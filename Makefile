@@ -27,7 +27,7 @@ bench: $(STAMP)
 	for t in $(BENCH_THREADS); do for n in $(BENCH_N); do \
 		$(BIN)/python bench/gp_speed.py --n $$n --threads $$t --table bench/gp_speed.md || exit 1; \
 	done; done
-	$(BIN)/python bench/sparse_speed.py --n 20000 --m 256 --json
+	$(BIN)/python bench/sparse_speed.py --n 10000 --m 256 --json
 	$(BIN)/python bench/online_speed.py --budgets 500 1000 2000 --json
 
 clean:
