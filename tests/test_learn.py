@@ -237,3 +237,20 @@ def test_learn_cli_errors(tmp_path, capsys):
     assert "seed" in capsys.readouterr().err
     assert main(["learn", "--kind", "sp", "--risk", "-1", "--out", str(tmp_path)]) == 2
     assert "risk" in capsys.readouterr().err
+
+
+def test_swing_up_retry_from_the_measured_state(tiny):
+    """Still hanging 20 steps after the planned arrival: the guess of lowest model cost from the
+    measured state becomes a new swing-up plan arriving a guess-length later."""
+    dyn = tiny
+    G = np.stack([0.4 * np.sin(np.arange(25) * f) for f in (0.05, 0.1, 0.2)])
+    ms = MPCSettings(horizon=8, alphas=(1.0,), budget_ms=None)
+    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt),
+                         ms, guesses=lambda: G)
+    U = np.zeros(10)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, 10)
+    for _ in range(31):
+        ctrl.act(0.0, 0.0)
+    assert ctrl.retries == 1
+    assert ctrl.k_up == 30 + 25
+    assert any(np.allclose(ctrl.U[: len(g)], g) for g in G) or ctrl.plan_k > 30

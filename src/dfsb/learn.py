@@ -244,6 +244,14 @@ def _task_costs(dyn, swing, p):
     return costs_for
 
 
+def _retry_guesses(swing, p):
+    """guesses() of the MPC's swing-up retries: the task's resonant sinusoids."""
+    from .tasks.furuta import initial_guesses
+
+    G = initial_guesses(swing.horizon, p.dt, p.u_max, p.rate_max, p.pendulum_period)
+    return lambda: G
+
+
 def _episode_cost(theta, n):
     """Mean of (1 + cos theta) / 2 over the first n steps: 0 upright, 1 hanging at rest."""
     th = np.asarray(theta[1:n + 1])
@@ -331,7 +339,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 U, X = res.U[:, 0].copy(), res.X
             plan_s = time.perf_counter() - t0
             prev_plan = U[None]
-            ctrl = MPCController(dyn, lim, _task_costs(dyn, s.swing, p), s.mpc)
+            ctrl = MPCController(dyn, lim, _task_costs(dyn, s.swing, p), s.mpc,
+                                 guesses=_retry_guesses(s.swing, p))
             ctrl.start(U, X, plan.target, len(U))
             log, applied, summ = _run_episode(env, ctrl, lim, s, ep_seed[e], kicks=True)
             violations += _violations(log.sent, applied, lim) + ctrl.violations
@@ -350,7 +359,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "deadline_misses": int(ctrl.misses), "replans": len(ctrl.replan_ms),
                 "stale_steps": int(ctrl.stale_steps),
                 "replan_wall_ms_median": _pct(ctrl.replan_wall_ms, 50),
-                "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)),
+                "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries),
                 "cost": _episode_cost(log.theta, n_steps), "n_train": int(model.gp.X.shape[0]),
                 "fit_s": fit_s, "fit_nll": float(rep.nll), "plan_s": plan_s,
                 "plan_theta_end": float(plan.X[-1, 0]), "target": plan.target,

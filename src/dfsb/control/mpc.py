@@ -91,6 +91,7 @@ class MPCSettings:
     q_bal_speed: float = 0.02
     q_alpha: float = 1.0
     risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
+    retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
     lqr_q_theta: float = 50.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
@@ -231,14 +232,18 @@ class MPCController:
     """Receding-horizon iLQG on a ``PlanningDynamics`` at every step, in simulated real time.
 
     ``costs_for(target) -> (running PenaltyCost, terminal cost)``: the task's costs towards an
-    upright ``target``.  ``start(U, X, target, k_up)``: the initial plan (set-points U (H,), states X (H+1, n),
+    upright ``target``.  ``guesses()`` -> (G, H) set-point sequences (e.g. the task's resonant
+    sinusoids): when the pendulum is still ``retry_tol`` from upright 20 steps after the planned
+    arrival (or fell), the one of lowest model cost from the measured state becomes the plan of a
+    new swing-up arriving H steps later.  ``start(U, X, target, k_up)``: the initial plan (set-points U (H,), states X (H+1, n),
     from rest), its upright target and arrival step.  ``act(theta, alpha)`` with the
     measurements of step k (appended to the histories) returns the set-point u_k, always
     within ``limits``.  Per replan: CPU and wall milliseconds, deadline misses.
     """
 
-    def __init__(self, dyn, limits: SetpointLimits, costs_for, settings: MPCSettings | None = None):
-        self.dyn, self.lim, self.costs_for = dyn, limits, costs_for
+    def __init__(self, dyn, limits: SetpointLimits, costs_for, settings: MPCSettings | None = None,
+                 guesses=None):
+        self.dyn, self.lim, self.costs_for, self.guesses = dyn, limits, costs_for, guesses
         self.s = settings or MPCSettings()
         self.penalty, self.terminal = None, None
 
@@ -257,6 +262,7 @@ class MPCController:
         self.mode = "mpc"
         self.K_lqr = self.x_lqr = None
         self.phases = []                # per step: "mpc", "stale" or "lqr"
+        self.retries = 0
         self._costs_for(self.target)
 
     def _costs_for(self, target):
@@ -309,7 +315,10 @@ class MPCController:
             self.phases.append("stale")
             self.stale_steps += 1
             return self._send(self._planned(k, x), prev)
-        self._replan(k, x)
+        if self.guesses is not None and k >= self.k_up + 20 and abs(err) > self.s.retry_tol:
+            self._retry(k, x)
+        else:
+            self._replan(k, x)
         if self.pending is not None:      # late: this step from the previous plan
             self.phases.append("stale")
             self.stale_steps += 1
@@ -346,9 +355,34 @@ class MPCController:
             plan = (k, res.U[:, 0].copy(), res.X, res.K)
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
-        c = time.thread_time() - c0
+        self._install(plan, k, time.thread_time() - c0, time.perf_counter() - w0)
+
+    def _retry(self, k: int, x: np.ndarray) -> None:
+        """A new swing-up from the measured state: the guess of lowest model cost."""
+        from .costs import trajectory_costs
+
+        c0, w0 = time.thread_time(), time.perf_counter()
+        tgt = nearest_upright(self.theta[-1])
+        self._costs_for(tgt)
+        G = np.clip(np.atleast_2d(self.guesses()), -self.lim.u_max, self.lim.u_max)
+        with np.errstate(all="ignore"):
+            X = self.dyn.simulate(x, G)
+            rc = TaskCost(self.dyn, self.penalty, G.shape[1], G.shape[1], tgt, self.s, self.lim.dt)
+            cost = trajectory_costs(rc, self.terminal, X, G[:, :, None])
+        cost[~np.isfinite(cost)] = np.inf
+        if not np.isfinite(cost).any():
+            return self._replan(k, x)
+        b = int(np.argmin(cost))
+        self.k_up, self.target, self.retries = k + G.shape[1], tgt, self.retries + 1
+        self._install((k, G[b].copy(), X[b], None), k, time.thread_time() - c0,
+                      time.perf_counter() - w0)
+
+    def _install(self, plan, k: int, c: float, wall: float) -> None:
+        """Use a new plan now, or after the steps its compute c (s) occupied (a deadline miss)."""
+        dt = self.lim.dt
+        s = self.s
         self.replan_ms.append(1e3 * c)
-        self.replan_wall_ms.append(1e3 * (time.perf_counter() - w0))
+        self.replan_wall_ms.append(1e3 * wall)
         if plan is None:
             return
         late = s.budget_ms is not None and 1e3 * c > s.budget_ms
