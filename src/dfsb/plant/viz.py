@@ -15,10 +15,35 @@ import numpy as np
 
 from ..data import Trajectory
 from ..errors import DfsbError
+from . import gl
 from .mjcf import build_model
 from .params import FurutaParams
 
-__all__ = ["frame_renderer", "plot_run", "render_gif"]
+__all__ = ["frame_renderer", "plot_columns", "plot_run", "render_gif"]
+
+
+def plot_columns(measured: Trajectory, panels, ylabels, path: str | Path) -> Path:
+    """PNG: one panel per group of columns against time (e.g. arm3's angles and torques)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 2.6 * len(panels)), sharex=True)
+    for ax, names, label in zip(np.atleast_1d(axes), panels, ylabels):
+        for name in names:
+            ax.plot(measured.t, measured.column(name), lw=1.0, label=name)
+        ax.set_ylabel(label)
+        ax.legend(loc="upper right", fontsize=8)
+    np.atleast_1d(axes)[-1].set_xlabel("t (s)")
+    meta = measured.meta
+    fig.suptitle(f"dfsb {meta.get('plant', 'plant')}: excitation {meta.get('excitation', '?')}, "
+                 f"seed {meta.get('excitation_seed', meta.get('seed', '?'))}")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def plot_run(measured: Trajectory, truth: dict[str, np.ndarray] | None, path: str | Path) -> Path:
@@ -62,15 +87,16 @@ def plot_run(measured: Trajectory, truth: dict[str, np.ndarray] | None, path: st
 
 def frame_renderer(model: mujoco.MjModel, width: int = 320, height: int = 240) -> mujoco.Renderer:
     """A MuJoCo offscreen renderer in this process, or a DfsbError saying why there is none
-    (MuJoCo picks its OpenGL backend, ``MUJOCO_GL``, when it is first imported)."""
+    (MuJoCo picks its OpenGL backend, ``MUJOCO_GL``, when it is first imported: ``dfsb.plant.gl``)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             return mujoco.Renderer(model, height, width)
         except Exception as exc:  # every backend fails in its own way
             raise DfsbError(
-                f"cannot render on this machine with MUJOCO_GL={os.environ.get('MUJOCO_GL') or '(default)'} "
-                f"({_one_line(exc)}); headless rendering needs MUJOCO_GL=egl or osmesa set before mujoco is imported"
+                f"cannot render on this machine with {gl.describe()} ({_one_line(exc)}); headless "
+                f"rendering needs EGL or OSMesa (e.g. apt-get install libegl1 or libosmesa6), or "
+                f"MUJOCO_GL=egl/osmesa set before mujoco is imported"
             ) from None
 
 
@@ -92,7 +118,7 @@ def render_gif(
     failing driver cannot take this process down. DfsbError when no backend works.
     """
     path = Path(path)
-    backends = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]
+    backends = [gl.USER_CHOICE] if gl.USER_CHOICE else ["egl", "osmesa"]
     errors = []
     with tempfile.TemporaryDirectory() as tmp:
         job = Path(tmp) / "job.npz"
