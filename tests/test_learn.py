@@ -133,8 +133,9 @@ def test_risk_term_is_larger_off_the_data(tiny):
     dyn = tiny
     cost = TaskCost(dyn, PenaltyFree(dyn.n), 1, 1, math.pi, MPCSettings(risk=1.0), P.dt)
     on = dyn.rest_state(theta=0.0)[None]          # at rest hanging: in the data
-    off = dyn.rest_state(theta=math.pi)[None]     # upright at rest: never in 6 s of D_sin
-    off[0, dyn.slices["alpha"]] = 1.1
+    off = dyn.rest_state(theta=1.5)[None]         # the wrist at 42 rad/s: never in the data
+    sl = dyn.slices["alpha"]
+    off[0, sl] = 0.3 * np.arange(sl.stop - sl.start)
     u = torch.zeros(1, 1, dtype=torch.float64)
     with torch.no_grad():
         v_on = float(cost.var(torch.from_numpy(on), u))

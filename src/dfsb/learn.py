@@ -244,6 +244,39 @@ def _task_costs(dyn, swing, p):
     return costs_for
 
 
+def _plan_from_rest(dyn, p, s: LearnSettings, previous):
+    """``plan_swingup`` (the resonant guesses plus the previous plan, the best ``starts`` per
+    direction optimised, the lower model cost kept) with the compiled planner when it applies."""
+    if not s.mpc.compiled:
+        return plan_swingup(dyn, p, s.swing, guesses=previous)
+    from types import SimpleNamespace
+
+    from .control.compiled import CompiledPlanner
+    from .tasks.furuta import initial_guesses
+
+    t0 = time.perf_counter()
+    G = initial_guesses(s.swing.horizon, p.dt, p.u_max, p.rate_max, p.pendulum_period)
+    if previous is not None:
+        G = np.vstack([np.clip(np.atleast_2d(previous), -p.u_max, p.u_max), G])
+    x0 = dyn.rest_state()
+    XG = dyn.simulate(x0, G)
+    cp, best = None, None
+    for target in s.swing.targets:
+        rc, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, target)
+        if cp is None:
+            cp = CompiledPlanner(dyn, rc, tc)
+        else:
+            cp.set_costs(rc, tc)
+        gc = cp.costs(XG, G)
+        for g in np.argsort(gc)[: s.swing.starts]:
+            res = cp.plan(x0, G[g], -p.u_max, p.u_max, max_iter=s.swing.max_iter, tol=1e-7)
+            if best is None or res.cost < best[1].cost:
+                best = (float(target), res)
+    target, res = best
+    return SimpleNamespace(U=res.U[:, 0].copy(), X=res.X.copy(), target=target, cost=float(res.cost),
+                           seconds=time.perf_counter() - t0)
+
+
 def _retry_guesses(swing, p):
     """guesses() of the MPC's swing-up retries: the task's resonant sinusoids."""
     from .tasks.furuta import initial_guesses
@@ -329,7 +362,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             fit_s = time.perf_counter() - t0
             dyn = PlanningDynamics(model, arx)
             t0 = time.perf_counter()
-            plan = plan_swingup(dyn, p, s.swing, guesses=prev_plan)
+            plan = _plan_from_rest(dyn, p, s, prev_plan)
             U, X = plan.U, plan.X
             if s.mpc.risk > 0 and s.risk_plan_iter > 0:   # the initial plan with the risk term too
                 rc0, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)

@@ -27,7 +27,8 @@ discrete Riccati equation of the same model linearised at the upright rest state
 
 Limits: every set-point leaves through ``SetpointLimits.clamp`` (the box +-u_max after the rate
 limit from the previous set-point), whatever the measurements (non-finite ones hold the last
-good measurement): set-points never leave the box or the rate limit (a property test).
+good measurement, as does one beyond ``MAX_ANGLE``): set-points never leave the box or the rate
+limit (a property test).
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ from .ilqg import ilqg
 
 __all__ = ["MPCController", "MPCSettings", "SetpointLimits", "TaskCost", "lqr_upright",
            "nearest_upright"]
+
+
+MAX_ANGLE = 1e4   # rad: a reading beyond this is a broken measurement (the last good one is held)
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,9 @@ class MPCSettings:
     q_alpha: float = 1.0
     risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
     retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
+    mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
+    compiled: bool = False        # swing-up replans by CompiledPlanner: off, it corrupted the heap
+    #                               in tests/test_learn.py (retry, end-to-end; docs/learn.md)
     lqr_q_theta: float = 50.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
@@ -268,9 +275,19 @@ class MPCController:
     def _costs_for(self, target):
         rc, tc = self.costs_for(target)
         self.penalty, self.terminal, self._cost_target = rc, tc, target
+        if getattr(self, "_compiled", None) is not None:
+            self._compiled.set_costs(rc, tc)
+
+    def _planner(self):
+        """The compiled planner of the swing-up replans (numba; built on first use)."""
+        if getattr(self, "_compiled", None) is None:
+            from .compiled import CompiledPlanner
+            self._compiled = CompiledPlanner(self.dyn, self.penalty, self.terminal)
+        return self._compiled
 
     def _measure(self, theta, alpha):
-        ok = math.isfinite(theta) and math.isfinite(alpha)
+        ok = (math.isfinite(theta) and math.isfinite(alpha)
+              and abs(theta) < MAX_ANGLE and abs(alpha) < MAX_ANGLE)
         if not ok and self.theta:          # a broken reading: hold the last good one
             theta, alpha = self.theta[-1], self.alpha[-1]
         elif not ok:
@@ -347,11 +364,18 @@ class MPCController:
         U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
         rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
         c0, w0 = time.thread_time(), time.perf_counter()
+        fast = (s.compiled and s.risk == 0 and not rc.w.any()   # the task's PenaltyCost alone
+                and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all())
         try:
             with np.errstate(all="ignore"):   # garbage measurements: non-finite rollouts
-                res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max,
-                           self.lim.u_max, max_iter=s.iterations, dynamics_jac=self.dyn.jacobians,
-                           tol=1e-7, alphas=s.alphas)
+                if fast:
+                    res = self._planner().plan(x, U0, -self.lim.u_max, self.lim.u_max,
+                                               max_iter=s.iterations, tol=1e-7, alphas=s.alphas,
+                                               mu_init=s.mu_init)
+                else:
+                    res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max,
+                               self.lim.u_max, max_iter=s.iterations, dynamics_jac=self.dyn.jacobians,
+                               tol=1e-7, alphas=s.alphas, mu_init=s.mu_init)
             plan = (k, res.U[:, 0].copy(), res.X, res.K)
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
