@@ -497,7 +497,7 @@ def _figure(episodes, logs, dt, s, path, kind, seed) -> None:
     ax.set_ylim(0, math.pi)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|wrap(theta - pi)| (rad)")
-    ax.legend(fontsize=7, ncol=4)
+    ax.legend(fontsize=7, ncol=4, loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
