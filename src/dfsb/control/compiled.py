@@ -540,9 +540,19 @@ def _pack_mean(cm) -> tuple:
          i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
          f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra))
     max_size = max([pwoff[j + 1] - pwoff[j] for j in range(len(pnf))], default=1)
+    # _mean stacks the suffix contractions u_K, u_{K-1}, ..., u_0 in one buffer: S + S / d_K +
+    # ... + 1, which is up to (K + 1) S when factors have one feature (g(q_k) reads one sample),
+    # not the 2 S of factors with d >= 2 (undersized, numba wrote past the buffer: heap corruption)
+    max_stack = 1
+    for j in range(len(pnf)):
+        sz = stack = pwoff[j + 1] - pwoff[j]
+        for dj in reversed(pfl[pfoff[j]:pfoff[j + 1]]):
+            sz //= dj
+            stack += sz
+        max_stack = max(max_stack, stack)
     max_n = max([rnoff[j + 1] - rnoff[j] for j in range(len(rnf))], default=1)
     max_f = max(rnf, default=1)
-    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(2 * max_size + 2),
+    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(max_stack + 2),
             np.zeros(max_size + 1), np.zeros(2 * max(rioff[-1], 1)), np.zeros((max_f, max_n)),
             np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n))
     centres = int(rnoff[-1])
