@@ -77,7 +77,9 @@ def test_primal_features_reproduce_the_pi_kernel():
     Phi, g = pf.features(X), pf.log_g().exp().detach()
     K = sum(t(X, X) for t in primal).detach()
     assert rbf is not None
-    assert pf.p == 4 * 4 + 10 * 4 + 4 + 1          # symmetric degree-2 factor: 10 monomials
+    # second differences of a (2) x cos(b_k); squared first differences (3 values: 6 monomials)
+    # x sin(2 b_k); sin(b_k); the constant (docs/decisions.md: the factor rules)
+    assert pf.p == 2 * 1 + 6 * 1 + 1 + 1
     assert torch.allclose((Phi * g) @ Phi.T, K, rtol=1e-12, atol=1e-12 * float(K.abs().max()))
 
 
