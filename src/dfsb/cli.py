@@ -485,9 +485,6 @@ def bound_threads(n: int):
     except RuntimeError:   # only settable before the first parallel work of the process
         pass
     limiter = threadpool_limits(limits=n)
-    if "numba" in sys.modules:   # numba's own pool, where something already imported it
-        import numba
-        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
 
     def restore():
         limiter.restore_original_limits()
