@@ -77,7 +77,13 @@ def test_primal_features_reproduce_the_pi_kernel():
     Phi, g = pf.features(X), pf.log_g().exp().detach()
     K = sum(t(X, X) for t in primal).detach()
     assert rbf is not None
-    assert pf.p == 4 * 4 + 10 * 4 + 4 + 1          # symmetric degree-2 factor: 10 monomials
+    # a degree-p factor on d inputs has comb(d + p - 1, p) symmetric monomials
+    expected = 0
+    for k in primal:
+        parts = list(k.parts) if hasattr(k, "parts") else [k]
+        expected += math.prod(math.comb(q.inputs.out_dim + q.degree - 1, q.degree)
+                              for q in parts if hasattr(q, "degree"))
+    assert pf.p == expected
     assert torch.allclose((Phi * g) @ Phi.T, K, rtol=1e-12, atol=1e-12 * float(K.abs().max()))
 
 

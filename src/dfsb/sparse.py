@@ -53,6 +53,7 @@ DEFAULT_INDUCING = 500
 # windows the hyperparameters are trained on at most (the posterior uses all): EMPS (24,841)
 # trains on all of them; at 10^5 plant windows the L-BFGS runs on 30,000 (docs/decisions.md)
 HYPER_POINTS = 30_000
+WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
 CHUNK = 8192            # samples per column block of K_uf
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 
@@ -277,11 +278,14 @@ def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0) -> torc
             chosen.append(i)
             torch.minimum(dist, ((a - a[i]) ** 2).sum(1), out=dist)
             total = float(dist.sum())
-            if total <= 0.0:                             # only duplicates are left
+            if not total > 0.0:                          # only duplicates (or NaN features) left
                 break
-            i = int(np.searchsorted(np.cumsum(dist.numpy()), rng.uniform(0.0, total)))
-            i = min(i, n - 1)
-            if dist[i] <= 0.0:
+            if math.isinf(total):                        # distances overflowed: the farthest
+                i = int(torch.argmax(dist))
+            else:
+                i = int(np.searchsorted(np.cumsum(dist.numpy()), rng.uniform(0.0, total)))
+                i = min(i, n - 1)
+            if not dist[i] > 0.0:
                 i = int(torch.argmax(dist))
     return torch.tensor(chosen, dtype=torch.long)
 
@@ -500,11 +504,12 @@ class SparseGP(ExactGP):
             self.set_data(X[idx], y[idx])
         else:
             self.set_data(X, y)
+        t0 = time.perf_counter()
         if init:
             self.kernel.init_from_data(self.X)
             with torch.no_grad():
                 self.log_noise.fill_(math.log(0.01))
-        t0 = time.perf_counter()
+            self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
         report = self._minimise(max_iter, restarts, seed, progress)
         if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
@@ -520,6 +525,29 @@ class SparseGP(ExactGP):
             self._factor()
         report.seconds = time.perf_counter() - t0
         return report
+
+    def _warm_start(self, max_iter: int, seed: int) -> None:
+        """Start hyperparameters from an exact GP on WARM_POINTS evenly spread windows.
+
+        From the data-based start the bound's trace term can dominate when m inducing windows
+        cover the inputs poorly, and L-BFGS then switches the RBF part off (noise variance 1:
+        sklearn's check_regressors_train, 200 points in 10-D, m = 32: R^2 0.00002 without, the
+        exact GP's 0.80 with; docs/decisions.md). The exact subset fit costs O(500^3) per step.
+        """
+        n = self.X.shape[0]
+        if self.rbf is None or n <= self.m:
+            return
+        from .data import _even_indices
+        idx = torch.from_numpy(_even_indices(n, min(n, WARM_POINTS))).to(self.X.device)
+        exact = ExactGP(self.kernel, center=self.center).to(self.log_noise.device)
+        y = self.y * self.y_scale + self.y_mean
+        try:
+            exact.fit(self.X[idx], y[idx], max_iter=max_iter, seed=seed, init=False)
+        except (np.linalg.LinAlgError, RuntimeError):
+            return
+        ratio = float(exact.y_scale / self.y_scale) ** 2     # its standardised units to ours
+        with torch.no_grad():
+            self.log_noise.fill_(max(math.log(exact.noise_var * ratio), math.log(1e-6)))
 
     def _minimise(self, max_iter, restarts, seed, progress) -> TrainReport:
         start = self._vector()
