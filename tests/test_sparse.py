@@ -77,9 +77,16 @@ def test_primal_features_reproduce_the_pi_kernel():
     Phi, g = pf.features(X), pf.log_g().exp().detach()
     K = sum(t(X, X) for t in primal).detach()
     assert rbf is not None
+    # a degree-p factor on d inputs has comb(d + p - 1, p) symmetric monomials
+    expected = 0
+    for k in primal:
+        parts = list(k.parts) if hasattr(k, "parts") else [k]
+        expected += math.prod(math.comb(q.inputs.out_dim + q.degree - 1, q.degree)
+                              for q in parts if hasattr(q, "degree"))
+    assert pf.p == expected
     # second differences of a (2) x cos(b_k); squared first differences (3 values: 6 monomials)
     # x sin(2 b_k); sin(b_k); the constant (docs/decisions.md: the factor rules)
-    assert pf.p == 2 * 1 + 6 * 1 + 1 + 1
+    assert pf.p == expected == 2 * 1 + 6 * 1 + 1 + 1
     assert torch.allclose((Phi * g) @ Phi.T, K, rtol=1e-12, atol=1e-12 * float(K.abs().max()))
 
 
