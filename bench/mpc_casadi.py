@@ -125,15 +125,15 @@ def solve_casadi(f, l, lf, x0, X0, U0, u_max, exact_hessian, max_iter, tol, max_
     if not exact_hessian:
         opts["ipopt.hessian_approximation"] = "limited-memory"
     opti.solver("ipopt", opts)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         sol = opti.solve()
         Us, status = np.asarray(sol.value(U)).ravel(), "solved"
     except RuntimeError:  # not converged: take the last iterate
         Us, status = np.asarray(opti.debug.value(U)).ravel(), opti.return_status()
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     stats = opti.stats()
-    return Us, seconds, int(stats.get("iter_count", -1)), status
+    return Us, seconds, cpu, int(stats.get("iter_count", -1)), status
 
 
 def main(argv=None):
@@ -142,7 +142,7 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=150)
     ap.add_argument("--max-iter", type=int, default=150, help="iLQG iterations (the swing-up's default)")
     ap.add_argument("--ipopt-iter", type=int, default=1000, help="IPOPT iterations")
-    ap.add_argument("--ipopt-max-s", type=float, default=300.0, help="IPOPT CPU-time limit per solve")
+    ap.add_argument("--ipopt-max-s", type=float, default=120.0, help="IPOPT CPU-time limit per solve")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -173,13 +173,20 @@ def main(argv=None):
         return float(cp.costs(dyn.simulate(x0, U), U[None])[0])
 
     rows = []
-    t0 = time.perf_counter()
+
+    def report(row):
+        rows.append(row)
+        print(f"  {row[0]}: {row[1]:.2f} s wall, {row[2]:.2f} s CPU, {row[3]} iterations, cost "
+              f"{row[4]:.6g} ({row[5]})", flush=True)
+    t0, c0 = time.perf_counter(), time.process_time()
     r = cp.plan(x0, U0, -p.u_max, p.u_max, max_iter=args.max_iter, tol=1e-7)
-    rows.append(("dfsb compiled iLQG", time.perf_counter() - t0, r.iterations, model_cost(r.U[:, 0]), r.message))
-    t0 = time.perf_counter()
+    report(("dfsb compiled iLQG", time.perf_counter() - t0, time.process_time() - c0, r.iterations,
+            model_cost(r.U[:, 0]), r.message))
+    t0, c0 = time.perf_counter(), time.process_time()
     r = ilqg(dyn, rc, tc, x0, U0[:, None], -p.u_max, p.u_max, max_iter=args.max_iter,
              dynamics_jac=dyn.jacobians, tol=1e-7)
-    rows.append(("dfsb ilqg (reference)", time.perf_counter() - t0, r.iterations, model_cost(r.U[:, 0]), r.message))
+    report(("dfsb ilqg (reference)", time.perf_counter() - t0, time.process_time() - c0, r.iterations,
+            model_cost(r.U[:, 0]), r.message))
     t0 = time.perf_counter()
     f = casadi_dynamics(dyn)
     l, lf = casadi_costs(rc, tc, dyn.n)
@@ -188,27 +195,29 @@ def main(argv=None):
     xs = np.vstack([xs, xs + 0.3 * np.random.default_rng(0).standard_normal(xs.shape)])
     err = max(float(np.abs(np.asarray(f(xk, 0.2)).ravel() - dyn.step_numpy(xk[None], np.array([[0.2]]))[0]).max())
               for xk in xs)
+    print(f"CasADi model built in {build:.2f} s (not counted), |f_casadi - f| = {err:.1e}", flush=True)
     for exact in (False, True):
-        Us, sec, it, status = solve_casadi(f, l, lf, x0, X0, U0, p.u_max, exact, args.ipopt_iter, 1e-8,
-                                            args.ipopt_max_s)
-        rows.append((f"CasADi + IPOPT ({'exact Hessian' if exact else 'L-BFGS Hessian'})", sec, it,
-                     model_cost(Us), status))
+        Us, sec, cpu, it, status = solve_casadi(f, l, lf, x0, X0, U0, p.u_max, exact, args.ipopt_iter,
+                                                1e-8, args.ipopt_max_s)
+        report((f"CasADi + IPOPT ({'exact Hessian' if exact else 'L-BFGS Hessian'})", sec, cpu, it,
+                model_cost(Us), status))
     print(f"swing-up on {args.model}: {model.gp.X.shape[0]} training windows, {cp.centres} RBF centres, "
           f"n = {dyn.n}, H = {Hh}, one thread, load average {os.getloadavg()[0]:.1f}; initial guess cost "
-          f"{model_cost(U0):.5g}; CasADi model built in {build:.2f} s (not counted), |f_casadi - f| = {err:.1e}")
-    print(f"| solver | time to solution [s] | iterations | cost reached | status |")
-    print("| --- | --- | --- | --- | --- |")
-    for name, sec, it, cost, status in rows:
-        print(f"| {name} | {sec:.2f} | {it} | {cost:.6g} | {status} |")
+          f"{model_cost(U0):.5g}")
+    print("| solver | time to solution, wall [s] | CPU [s] | iterations | cost reached | status |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, sec, cpu, it, cost, status in rows:
+        print(f"| {name} | {sec:.2f} | {cpu:.2f} | {it} | {cost:.6g} | {status} |")
     ours = rows[0]
-    peers = rows[2:]
-    best_peer = min(peers, key=lambda r: r[3])
-    print(f"ours vs the best-cost CasADi run: {best_peer[1] / ours[1]:.1f}x faster, cost "
-          f"{ours[3]:.6g} vs {best_peer[3]:.6g} ({'equal or lower' if ours[3] <= best_peer[3] * (1 + 1e-6) else 'higher'})")
+    best_peer = min(rows[2:], key=lambda r: r[4])
+    print(f"ours vs the best-cost CasADi run: {best_peer[2] / ours[2]:.1f}x less CPU time "
+          f"({best_peer[1] / ours[1]:.1f}x wall), cost {ours[4]:.6g} vs {best_peer[4]:.6g} "
+          f"({'equal or lower' if ours[4] <= best_peer[4] * (1 + 1e-6) else 'higher'})")
     if args.json:
         print(json.dumps({"horizon": Hh, "n_train": int(model.gp.X.shape[0]), "rbf_centres": cp.centres,
                           "threads": args.threads, "casadi_model_error": err, "casadi_build_s": build,
-                          "rows": [dict(zip(("solver", "seconds", "iterations", "cost", "status"), r)) for r in rows],
+                          "rows": [dict(zip(("solver", "seconds", "cpu_seconds", "iterations", "cost", "status"), r))
+                                   for r in rows],
                           "loadavg_1min": os.getloadavg()[0]}))
 
 

@@ -11,15 +11,19 @@ same problem (same measured state, same warm start):
              and 4 step sizes (1, 0.5, 0.25, 0.1), as ``bench/ilqg_speed.py`` times it;
   same       ``CompiledPlanner.plan`` with the baseline's settings (its plan must equal the
              baseline's to rounding: the cost difference is printed);
-  fast       ``CompiledPlanner.plan`` with ``--alphas`` (default 1, 0.5: a warm-started replan
-             rarely needs a shorter step), the configuration the JSON line reports.
+  fast       ``CompiledPlanner.plan`` with ``--alphas`` (default: the baseline's 4) on
+             ``--sparse-model`` if given (the same model fitted as a sparse GP, its RBF part on a
+             few hundred inducing windows: ``fit --sparse M``), else on the model itself; the
+             configuration the JSON line reports.  Its plan is costed on ``--model`` (rolled out
+             there from the same measured state), so "cost within 1 %" is on today's problem.
 
 Prints the profile of each (initial rollout + Jacobians, backward pass, line search, the rest)
 and, with ``--json``, one JSON object as the last line:
 {"replan_ms_median", "replan_ms_p99", "budget_ms", "horizon", "n_train", "rbf_centres",
 "threads", "baseline_ms_median", ...}.
 
-    python bench/mpc_speed.py --model OUT/models/sp.pt [--horizon 150] [--replans 150] [--json]
+    python bench/mpc_speed.py --model OUT/models/sp.pt [--sparse-model SPARSE.pt] [--horizon 100]
+        [--replans 150] [--json]
 """
 
 from __future__ import annotations
@@ -40,12 +44,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True, metavar="PATH",
                     help="a trained forward model with its alpha ARX (dfsb reproduce: OUT/models/sp.pt)")
-    ap.add_argument("--horizon", type=int, default=150)
+    ap.add_argument("--sparse-model", default=None, metavar="PATH",
+                    help="the fast replan plans on this model (e.g. the same fit with --sparse 300)")
+    ap.add_argument("--horizon", type=int, default=100,
+                    help="planning horizon in steps (the budget asks for >= 100; H = 150 costs 1.4x)")
     ap.add_argument("--replans", type=int, default=150, help="closed-loop steps timed")
     ap.add_argument("--alphas", default="1,0.5,0.25,0.1", help="step sizes of the fast replan")
-    ap.add_argument("--stage", type=int, default=2,
-                    help="fast replan: roll the step sizes out this many at a time, stopping when a "
-                         "longer step is best (0: all at once)")
     ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -69,6 +73,13 @@ def main(argv=None):
     dyn = PlanningDynamics(model, arx)
     rc, tc = swingup_costs(dyn, SwingupSettings(horizon=Hh), p.dt, p.rate_max, math.pi)
     cp = CompiledPlanner(dyn, rc, tc)
+    fast_cp = cp
+    if args.sparse_model:
+        sm = DynamicsModel.load(args.sparse_model)
+        sdyn = PlanningDynamics(sm, arx)        # the same ARX: only the GP differs
+        if sdyn.n != dyn.n:
+            raise SystemExit(f"{args.sparse_model}: another history layout than {args.model}")
+        fast_cp = CompiledPlanner(sdyn, rc, tc)
     base_alphas = [1.0, 0.5, 0.25, 0.1]
     fast_alphas = [float(a) for a in args.alphas.split(",")]
     lo, hi = -p.u_max, p.u_max
@@ -81,8 +92,7 @@ def main(argv=None):
         return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas)
 
     def fast(x, U):
-        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas,
-                       alpha_stage=args.stage or None)
+        return fast_cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas)
 
     # the initial plan (the swing-up from rest; compiles the kernels on the way)
     t0 = time.perf_counter()
@@ -90,7 +100,9 @@ def main(argv=None):
     x0 = dyn.rest_state()
     g = int(np.argmin(cp.costs(dyn.simulate(x0, G), G)))
     plan = cp.plan(x0, G[g], lo, hi, max_iter=60, tol=1e-7)
-    print(f"model {args.model}: {model.gp.X.shape[0]} training windows, {cp.centres} RBF centres, "
+    fast_cp.plan(x0, G[g], lo, hi, max_iter=2)
+    print(f"model {args.model}: {model.gp.X.shape[0]} training windows, {cp.centres} RBF centres "
+          f"(fast replan: {fast_cp.centres}), "
           f"state n = {dyn.n}, H = {Hh}; initial plan cost {plan.cost:.4g} in {plan.iterations} "
           f"iterations ({time.perf_counter() - t0:.1f} s including numba compilation)")
 
@@ -111,7 +123,11 @@ def main(argv=None):
             res[name] = r
             rec[name]["ms"].append(ms)
             rec[name]["cpu_ms"].append(1e3 * (time.thread_time() - c1))
-            rec[name]["cost"].append(r.cost)
+            if name == "fast" and fast_cp is not cp:   # its plan on today's model
+                Xe, Ue = cp.rollout(x, r.U[:, 0])
+                rec[name]["cost"].append(float(cp.costs(Xe, Ue)[0]))
+            else:
+                rec[name]["cost"].append(r.cost)
             tm = r.history[0]["time"]
             rec[name]["split"].append([1e3 * tm.get("initial_rollout_s", 0.0) + 1e3 * tm["jacobians_s"],
                                        1e3 * tm["backward_s"], 1e3 * (tm["dynamics_s"] + tm["forward_s"]), ms])
@@ -145,7 +161,7 @@ def main(argv=None):
               f"{o['cpu_p99']:8.2f}   {o['rollout_jacobians_ms']:10.2f}"
               f" {o['backward_ms']:9.2f} {o['line_search_ms']:12.2f} {o['rest_ms']:6.2f}")
     print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast (step sizes "
-          f"{fast_alphas}, {args.stage or len(fast_alphas)} at a time) vs baseline: cost (fast - baseline) / "
+          f"{fast_alphas}{', sparse model' if args.sparse_model else ''}) vs baseline: cost (fast - baseline) / "
           f"baseline median {np.median(rel_fast):+.2e}, max {rel_fast.max():+.2e}, above +1 % in "
           f"{int((rel_fast > 0.01).sum())} of {rel_fast.size}; speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
           f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'}")
@@ -153,7 +169,7 @@ def main(argv=None):
         print(json.dumps({
             "replan_ms_median": out["fast"]["median"], "replan_ms_p99": out["fast"]["p99"],
             "budget_ms": round(BUDGET_MS, 2), "horizon": Hh, "n_train": int(model.gp.X.shape[0]),
-            "rbf_centres": cp.centres, "threads": args.threads,
+            "rbf_centres": fast_cp.centres, "threads": args.threads,
             "baseline_ms_median": out["baseline"]["median"], "baseline_ms_p99": out["baseline"]["p99"],
             "replan_cpu_ms_median": out["fast"]["cpu_median"], "replan_cpu_ms_p99": out["fast"]["cpu_p99"],
             "baseline_cpu_ms_median": out["baseline"]["cpu_median"],
@@ -161,7 +177,7 @@ def main(argv=None):
             "same_ms_median": out["same"]["median"], "same_cost_rel_diff_max": float(rel_same.max()),
             "fast_cost_rel_diff_median": float(np.median(rel_fast)),
             "fast_cost_rel_diff_max": float(rel_fast.max()), "fast_alphas": fast_alphas,
-            "fast_alpha_stage": args.stage, "fast_cost_above_1pct": int((rel_fast > 0.01).sum()),
+            "fast_model": args.sparse_model or str(args.model), "fast_cost_above_1pct": int((rel_fast > 0.01).sum()),
             "replans": args.replans, "profile_ms": out, "loadavg_1min": [load0, load1],
             "cpus": os.cpu_count(), "model": str(args.model)}))
 

@@ -665,15 +665,10 @@ class CompiledPlanner:
     def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
-             z_min: float = 0.0, reg: str = "control", alpha_stage: int | None = None) -> ILQGResult:
+             z_min: float = 0.0, reg: str = "control") -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
-        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``.
-
-        ``alpha_stage`` s: roll out the step sizes s at a time (largest first) and go on to the
-        next s only while the best so far is the smallest one tried or none reduced the cost;
-        the same choice as all at once (``ilqg``) whenever the cost is unimodal in alpha, at
-        s / len(alphas) of the line-search cost when a long step is best (warm starts)."""
+        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
         x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
@@ -729,19 +724,10 @@ class CompiledPlanner:
                 converged, message = True, "gradient norm below tol_grad"
                 break
             t0 = time.perf_counter()
-            step = alphas.size if alpha_stage is None else max(1, int(alpha_stage))
-            Xs, Us_, cs = [], [], []
-            for j in range(0, alphas.size, step):
-                Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas[j:j + step], lo, hi)
-                c = cost - self.costs(Xc, Uc)
-                c[~np.isfinite(c) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
-                Xs.append(Xc), Us_.append(Uc), cs.append(c)
-                dc = np.concatenate(cs)
-                best = int(np.argmax(dc))
-                if dc[best] > 0 and best < dc.size - 1:
-                    break
-            Xc, Uc, dcosts = np.concatenate(Xs), np.concatenate(Us_), np.concatenate(cs)
-            costs = cost - dcosts
+            Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
+            costs = self.costs(Xc, Uc)
+            dcosts = cost - costs
+            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
             w = int(np.argmax(dcosts))
             dcost, alpha = float(dcosts[w]), float(alphas[w])
             expected = -alpha * (dV[0] + alpha * dV[1])
