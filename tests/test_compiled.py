@@ -131,3 +131,24 @@ def test_wrong_costs_are_one_clear_error(problem):
         cp.set_costs(QuadraticCost(np.eye(dyn.n), np.eye(1)), rc)
     with pytest.raises(ControlError, match="PlanningDynamics"):
         CompiledPlanner(PlanningDynamics(dyn.model, dyn.arx, fast=False), rc, None)
+
+
+def test_sparse_model_plans_through_the_same_kernels(problem):
+    """A sparse SP model (dfsb.sparse: RBF centres = inducing windows) compiles the same way."""
+    from dfsb.experiments import furuta_physics, furuta_spec
+    from dfsb.model import DynamicsModel
+
+    dyn, rc, tc, _, U = problem
+    tr, _ = run_excitation("sin", 6.0, 3)
+    sm = DynamicsModel.create("sp", furuta_spec(4), tr.dt, physics=furuta_physics(),
+                              r_kind="structured", periodic=("theta",), sparse=25)
+    sm.fit([tr], max_points=300, max_iter=10, seed=0)
+    sdyn = PlanningDynamics(sm, dyn.arx)
+    cp = CompiledPlanner(sdyn, rc, tc)
+    assert cp.centres == 25
+    x0 = sdyn.rest_state(0.3)
+    X, _ = cp.rollout(x0, U)
+    assert np.abs(X[0] - sdyn.simulate(x0, U)[0]).max() < 1e-10
+    Xt, Ut = torch.from_numpy(X[0, :-1].copy()), torch.from_numpy(U[:, None].copy())
+    gx, _ = finite_difference_jacobians(sdyn, Xt, Ut)
+    assert np.abs(cp.jacobians(X[0, :-1], U)[0] - gx).max() < 1e-7

@@ -13,12 +13,12 @@ Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) spe
   ARX matrix, g_k the GP mean's gradient), so F'VF costs O(nnz(S) n + n^2) instead of O(n^3);
 * the backward pass and the line-search rollouts (all step sizes) and costs.
 
-Why numba (bench/mpc_speed.py, seed-0 full SP model, 2000 RBF centres, H = 150, one thread):
-numpy's per-operation overhead (~1-2 us x ~25 operations per step) dominated the numpy step
-(127 us per call, batch 1) while its arithmetic is ~15 us; a compiled loop pays the arithmetic
-only.  ``torch.jit``/``torch.compile`` keep a per-call dispatch cost of the same order as numpy's
-and need a C++ toolchain at run time for inductor; CasADi code generation needs a C compiler too
-(bench/mpc_casadi.py uses CasADi's virtual machine instead).  Measured figures: docs/swingup.md.
+Why numba (measured on the seed-0 full SP model, 2000 RBF centres, one thread, thread CPU time):
+the numpy step (``PlanningDynamics.step_numpy``) costs 127 us per call, mostly numpy's
+per-operation overhead (~25 operations); here one GP-mean call costs 7.7 us (10.8 us with its
+gradient) and the whole replan runs without Python per time step: 5.9 ms instead of 26.5 ms at
+H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.compile``d step and
+CasADi's generated C were not measured (both need a compiler at run time).
 """
 
 from __future__ import annotations
@@ -122,13 +122,14 @@ def _mean(W, G, want_grad, M, work):
     out = 0.0
     for d in range(D):
         out += W[d] * wlin[d]
-    # polynomial terms: sum_i w_i prod_j f_j[i_j] (Kronecker order: the last factor fastest);
-    # suffix contractions u_j (w contracted with factors after j), prefix products p_j
+    # polynomial terms: sum_i w_i prod_j f_j[i_j] over factors j = 0..K-1 (Kronecker order: the
+    # last factor fastest).  Value: contract w with the factors from the last one; the stack in
+    # ubuf holds U^(K) = w at 0, then U^(K-1), ..., U^(0) = the value (U^(j): w contracted with
+    # factors j..K-1).  Gradient of factor j: sum_a p_j[a] U^(j+1)[a d_j + b], p_j = f_0 x .. x f_{j-1}.
     for t in range(pnf.shape[0]):
         K = pnf[t]
         f0 = pfoff[t]
         size = pwoff[t + 1] - pwoff[t]
-        # ubuf holds u_K = w, then u_{K-1}, ... stacked: offsets uo[j]
         w0 = pwoff[t]
         for i in range(size):
             ubuf[i] = pw[w0 + i]
@@ -148,17 +149,13 @@ def _mean(W, G, want_grad, M, work):
             sz = nsz
         out += ubuf[uo_j]
         if want_grad:
-            # walk forward: p_0 = [1]; grad_j[b] = sum_a p_{j-1}[a] u_j[a dj + b]
-            pbuf[0] = 1.0
+            pbuf[0] = 1.0                  # p_0 = [1]
             psz = 1
-            # offsets of u_j in ubuf: u_K at 0 (size S), u_{K-1} at S, ...
-            # find offset of u_1 (size d_1): walk the stack from the top
-            offs = 0
+            offs = 0                       # offset and size of U^(1) in the stack
             szs = size
             for j in range(K - 1, 0, -1):
                 offs += szs
                 szs //= pfl[f0 + j]
-            # offs is u_1's offset; go j = 1..K with u_j offsets decreasing
             cur_off = offs
             cur_sz = szs
             for j in range(K):
@@ -170,7 +167,7 @@ def _mean(W, G, want_grad, M, work):
                         acc += pbuf[a] * ubuf[cur_off + a * dj + b]
                     gF[sj + b] += acc
                 if j < K - 1:
-                    # prefix p_j (size psz * dj), into the tail of pbuf
+                    # p_{j+1} = p_j x f_j in place (from the end), U^(j+2) below U^(j+1)
                     for a in range(psz - 1, -1, -1):
                         pa = pbuf[a]
                         for b in range(dj - 1, -1, -1):
