@@ -19,14 +19,21 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 BENCH_N ?= 1000 2000 4000
+# the study's full SP model (with its alpha ARX) for the MPC benches, written by the full study
+MPC_MODEL ?= out/full/models/sp.pt
 BENCH_THREADS ?= 1 2
 
-bench: $(STAMP)
+bench: $(STAMP) $(MPC_MODEL)
 	$(BIN)/python -m pip install -c constraints.txt -e '.[bench]'
 	rm -f bench/gp_speed.md
 	for t in $(BENCH_THREADS); do for n in $(BENCH_N); do \
 		$(BIN)/python bench/gp_speed.py --n $$n --threads $$t --table bench/gp_speed.md || exit 1; \
 	done; done
+	$(BIN)/python bench/mpc_speed.py --model $(MPC_MODEL) --json
+	$(BIN)/python bench/mpc_casadi.py --model $(MPC_MODEL) --json
+
+$(MPC_MODEL): | $(STAMP)
+	$(BIN)/dfsb reproduce --seed 0 --out $(patsubst %/models/sp.pt,%,$(MPC_MODEL)) --threads 1
 
 clean:
 	rm -rf $(VENV) out
