@@ -3,6 +3,7 @@ replaces: PlanningDynamics' numpy/torch step, its exact Jacobians and central fi
 differences, ilqg's backward pass and iterations, and numpy's exp."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +153,37 @@ def test_sparse_model_plans_through_the_same_kernels(problem):
     Xt, Ut = torch.from_numpy(X[0, :-1].copy()), torch.from_numpy(U[:, None].copy())
     gx, _ = finite_difference_jacobians(sdyn, Xt, Ut)
     assert np.abs(cp.jacobians(X[0, :-1], U)[0] - gx).max() < 1e-7
+
+
+def test_kernels_stay_in_bounds(tmp_path):
+    """The kernels run without bounds checks; a child process with numba's checks on plans the
+    same problem (an out-of-bounds write would corrupt memory silently otherwise)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import math, numpy as np\n"
+        "from dfsb.arx import ARXModel\n"
+        "from dfsb.control import PlanningDynamics\n"
+        "from dfsb.control.compiled import CompiledPlanner\n"
+        "from dfsb.experiments import make_model\n"
+        "from dfsb.plant.excitation import run_excitation\n"
+        "from dfsb.plant.params import FurutaParams\n"
+        "from dfsb.tasks.furuta import SwingupSettings, swingup_costs\n"
+        "P = FurutaParams()\n"
+        "tr, _ = run_excitation('sin', 3.0, 3)\n"
+        "model = make_model('sp', 4, tr.dt)\n"
+        "model.fit([tr], max_points=80, max_iter=3, seed=0)\n"
+        "dyn = PlanningDynamics(model, ARXModel.fit([tr], 'alpha', 'u', na=2, nb=3))\n"
+        "rc, tc = swingup_costs(dyn, SwingupSettings(horizon=8, acc_max=80.0), P.dt, P.rate_max, math.pi)\n"
+        "cp = CompiledPlanner(dyn, rc, tc)\n"
+        "U = 0.3 * np.sin(np.arange(8.0))\n"
+        "for reg in ('control', 'state'):\n"
+        "    cp.plan(dyn.rest_state(0.2), U, -P.u_max, P.u_max, max_iter=2, reg=reg)\n"
+        "print('in bounds')\n")
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path), OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1] / "src"),
+                                           os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and "in bounds" in r.stdout, r.stderr[-2000:]

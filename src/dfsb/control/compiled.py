@@ -311,7 +311,7 @@ def _rollout(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, feedback, X, Uo, Gz, want
                     u += Kfb[k, j] * (X[a, k, j] - Xbar[k, j])
             u = min(max(u, lo[k]), hi[k])
             Uo[a, k] = u
-            _step(X[a, k], u, X[a, k + 1], Gz[k], want_grad, S, M, work)
+            _step(X[a, k], u, X[a, k + 1], Gz[k if want_grad else 0], want_grad, S, M, work)
 
 
 @_njit
@@ -537,9 +537,16 @@ def _pack_mean(cm) -> tuple:
          i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
          f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra))
     max_size = max([pwoff[j + 1] - pwoff[j] for j in range(len(pnf))], default=1)
+    stack = 1                       # the suffix-contraction stack: sum_j |U^(j)| (factors of
+    for t in range(len(pnf)):       # length 1 do not shrink it)
+        sz, tot = pwoff[t + 1] - pwoff[t], pwoff[t + 1] - pwoff[t]
+        for length in reversed(pfl[pfoff[t]:pfoff[t + 1]]):
+            sz //= length
+            tot += sz
+        stack = max(stack, tot)
     max_n = max([rnoff[j + 1] - rnoff[j] for j in range(len(rnf))], default=1)
     max_f = max(rnf, default=1)
-    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(2 * max_size + 2),
+    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(stack + 1),
             np.zeros(max_size + 1), np.zeros(2 * max(rioff[-1], 1)), np.zeros((max_f, max_n)),
             np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n))
     centres = int(rnoff[-1])
