@@ -99,20 +99,27 @@ def test_windows_of_a_trajectory_match_the_dynamics_model():
     X, y = trajectory_windows(traj, target="theta", positions=("alpha", "theta"), inputs=("u",), lags=8)
     est = DFSBRegressor(kind="sp", physics=text, lags=5, positions=("alpha", "theta"), inputs=("u",),
                         periodic=("theta",), dt=traj.dt, max_iter=15, max_points=None).fit(X, y)
+    # the estimator's training inputs are exactly DynamicsModel's lags-5 windows from step 3 on
+    # (lags 8 start at step 8), and with the same hyperparameters it predicts what that model does
     spec = WindowSpec(task="forward", target="theta", positions=("alpha", "theta"), inputs=("u",), lags=5)
     ref = DynamicsModel.create("sp", spec, traj.dt, physics=PhysicalModel.from_toml(text),
                                periodic=("theta",))
-    late = traj.segment(3)  # lags 5 from step 3 on: the same windows as lags 8 from step 0
-    ref.fit([late], max_points=None, max_iter=15)
-    Xref, _ = trajectory_windows(late, target="theta", positions=("alpha", "theta"), inputs=("u",), lags=5)
-    m_ref, v_ref = ref.predict(Xref)
+    w = ref.windows([traj.segment(3)], max_points=None)
+    np.testing.assert_array_equal(est.model_.gp.X.numpy(), ref.prepare(w.X).numpy())
+    np.testing.assert_array_equal(w.y, y)
+    ref.gp.X, ref.gp.y = est.model_.gp.X, est.model_.gp.y
+    ref.gp.load_state_dict(est.model_.gp.state_dict())
+    m_ref, v_ref = ref.predict(w.X)
     mean, std = est.predict(X, return_std=True)
-    # same windows, same fit; only rounding differs (BLAS results depend on memory alignment,
-    # and the L-BFGS steps, in SP's two stages (physics first), carry a last-bit difference to
-    # ~1e-6 in the hyperparameters: measured up to 2.6e-4 relative on a few means)
-    np.testing.assert_allclose(mean, m_ref.numpy(), rtol=1e-3, atol=1e-8)
+    np.testing.assert_allclose(mean, m_ref.numpy(), rtol=1e-12, atol=1e-15)
     noise = ref.gp.noise_var * float(ref.gp.y_scale) ** 2
-    np.testing.assert_allclose(std, np.sqrt(v_ref.numpy() + noise), rtol=1e-3)
+    np.testing.assert_allclose(std, np.sqrt(v_ref.numpy() + noise), rtol=1e-12)
+    # and fit_windows on those windows is the trajectory fit: same NLL to rounding
+    # (BLAS results depend on memory alignment; L-BFGS carries last bits along)
+    ref2 = DynamicsModel.create("sp", spec, traj.dt, physics=PhysicalModel.from_toml(text),
+                                periodic=("theta",))
+    ref2.fit([traj.segment(3)], max_points=None, max_iter=15)
+    assert abs(ref2.report.nll - est.nll_) < 1e-4 * abs(est.nll_)
     assert est.score(X, y) > 0.9
 
 
