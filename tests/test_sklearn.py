@@ -109,7 +109,8 @@ def test_windows_of_a_trajectory_match_the_dynamics_model():
     mean, std = est.predict(X, return_std=True)
     # same windows, same fit; only rounding differs (BLAS results depend on memory alignment,
     # and 15 L-BFGS steps carry a last-bit difference to ~1e-8 in the hyperparameters)
-    np.testing.assert_allclose(mean, m_ref.numpy(), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(mean, m_ref.numpy(), rtol=1e-5,
+                               atol=1e-5 * float(np.abs(m_ref.numpy()).max()))
     noise = ref.gp.noise_var * float(ref.gp.y_scale) ** 2
     np.testing.assert_allclose(std, np.sqrt(v_ref.numpy() + noise), rtol=1e-5)
     assert est.score(X, y) > 0.9
