@@ -84,6 +84,9 @@ def test_primal_features_reproduce_the_pi_kernel():
         expected += math.prod(math.comb(q.inputs.out_dim + q.degree - 1, q.degree)
                               for q in parts if hasattr(q, "degree"))
     assert pf.p == expected
+    # second differences of a (2) x cos(b_k); squared first differences (3 values: 6 monomials)
+    # x sin(2 b_k); sin(b_k); the constant (docs/decisions.md: the factor rules)
+    assert pf.p == expected == 2 * 1 + 6 * 1 + 1 + 1
     assert torch.allclose((Phi * g) @ Phi.T, K, rtol=1e-12, atol=1e-12 * float(K.abs().max()))
 
 

@@ -13,12 +13,12 @@ Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) spe
   ARX matrix, g_k the GP mean's gradient), so F'VF costs O(nnz(S) n + n^2) instead of O(n^3);
 * the backward pass and the line-search rollouts (all step sizes) and costs.
 
-Why numba (bench/mpc_speed.py, seed-0 full SP model, 2000 RBF centres, H = 150, one thread):
-numpy's per-operation overhead (~1-2 us x ~25 operations per step) dominated the numpy step
-(127 us per call, batch 1) while its arithmetic is ~15 us; a compiled loop pays the arithmetic
-only.  ``torch.jit``/``torch.compile`` keep a per-call dispatch cost of the same order as numpy's
-and need a C++ toolchain at run time for inductor; CasADi code generation needs a C compiler too
-(bench/mpc_casadi.py uses CasADi's virtual machine instead).  Measured figures: docs/swingup.md.
+Why numba (measured on the seed-0 full SP model, 2000 RBF centres, one thread, thread CPU time):
+the numpy step (``PlanningDynamics.step_numpy``) costs 127 us per call, mostly numpy's
+per-operation overhead (~25 operations); here one GP-mean call costs 7.7 us (10.8 us with its
+gradient) and the whole replan runs without Python per time step: 5.9 ms instead of 26.5 ms at
+H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.compile``d step and
+CasADi's generated C were not measured (both need a compiler at run time).
 """
 
 from __future__ import annotations
@@ -122,13 +122,14 @@ def _mean(W, G, want_grad, M, work):
     out = 0.0
     for d in range(D):
         out += W[d] * wlin[d]
-    # polynomial terms: sum_i w_i prod_j f_j[i_j] (Kronecker order: the last factor fastest);
-    # suffix contractions u_j (w contracted with factors after j), prefix products p_j
+    # polynomial terms: sum_i w_i prod_j f_j[i_j] over factors j = 0..K-1 (Kronecker order: the
+    # last factor fastest).  Value: contract w with the factors from the last one; the stack in
+    # ubuf holds U^(K) = w at 0, then U^(K-1), ..., U^(0) = the value (U^(j): w contracted with
+    # factors j..K-1).  Gradient of factor j: sum_a p_j[a] U^(j+1)[a d_j + b], p_j = f_0 x .. x f_{j-1}.
     for t in range(pnf.shape[0]):
         K = pnf[t]
         f0 = pfoff[t]
         size = pwoff[t + 1] - pwoff[t]
-        # ubuf holds u_K = w, then u_{K-1}, ... stacked: offsets uo[j]
         w0 = pwoff[t]
         for i in range(size):
             ubuf[i] = pw[w0 + i]
@@ -148,17 +149,13 @@ def _mean(W, G, want_grad, M, work):
             sz = nsz
         out += ubuf[uo_j]
         if want_grad:
-            # walk forward: p_0 = [1]; grad_j[b] = sum_a p_{j-1}[a] u_j[a dj + b]
-            pbuf[0] = 1.0
+            pbuf[0] = 1.0                  # p_0 = [1]
             psz = 1
-            # offsets of u_j in ubuf: u_K at 0 (size S), u_{K-1} at S, ...
-            # find offset of u_1 (size d_1): walk the stack from the top
-            offs = 0
+            offs = 0                       # offset and size of U^(1) in the stack
             szs = size
             for j in range(K - 1, 0, -1):
                 offs += szs
                 szs //= pfl[f0 + j]
-            # offs is u_1's offset; go j = 1..K with u_j offsets decreasing
             cur_off = offs
             cur_sz = szs
             for j in range(K):
@@ -170,7 +167,7 @@ def _mean(W, G, want_grad, M, work):
                         acc += pbuf[a] * ubuf[cur_off + a * dj + b]
                     gF[sj + b] += acc
                 if j < K - 1:
-                    # prefix p_j (size psz * dj), into the tail of pbuf
+                    # p_{j+1} = p_j x f_j in place (from the end), U^(j+2) below U^(j+1)
                     for a in range(psz - 1, -1, -1):
                         pa = pbuf[a]
                         for b in range(dj - 1, -1, -1):
@@ -314,7 +311,7 @@ def _rollout(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, feedback, X, Uo, Gz, want
                     u += Kfb[k, j] * (X[a, k, j] - Xbar[k, j])
             u = min(max(u, lo[k]), hi[k])
             Uo[a, k] = u
-            _step(X[a, k], u, X[a, k + 1], Gz[k], want_grad, S, M, work)
+            _step(X[a, k], u, X[a, k + 1], Gz[k if want_grad else 0], want_grad, S, M, work)
 
 
 @_njit
@@ -540,19 +537,16 @@ def _pack_mean(cm) -> tuple:
          i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
          f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra))
     max_size = max([pwoff[j + 1] - pwoff[j] for j in range(len(pnf))], default=1)
-    # _mean stacks the suffix contractions u_K, u_{K-1}, ..., u_0 in one buffer: S + S / d_K +
-    # ... + 1, which is up to (K + 1) S when factors have one feature (g(q_k) reads one sample),
-    # not the 2 S of factors with d >= 2 (undersized, numba wrote past the buffer: heap corruption)
-    max_stack = 1
-    for j in range(len(pnf)):
-        sz = stack = pwoff[j + 1] - pwoff[j]
-        for dj in reversed(pfl[pfoff[j]:pfoff[j + 1]]):
-            sz //= dj
-            stack += sz
-        max_stack = max(max_stack, stack)
+    stack = 1                       # the suffix-contraction stack: sum_j |U^(j)| (factors of
+    for t in range(len(pnf)):       # length 1 do not shrink it)
+        sz, tot = pwoff[t + 1] - pwoff[t], pwoff[t + 1] - pwoff[t]
+        for length in reversed(pfl[pfoff[t]:pfoff[t + 1]]):
+            sz //= length
+            tot += sz
+        stack = max(stack, tot)
     max_n = max([rnoff[j + 1] - rnoff[j] for j in range(len(rnf))], default=1)
     max_f = max(rnf, default=1)
-    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(max_stack + 2),
+    work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(stack + 1),
             np.zeros(max_size + 1), np.zeros(2 * max(rioff[-1], 1)), np.zeros((max_f, max_n)),
             np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n))
     centres = int(rnoff[-1])
@@ -675,15 +669,10 @@ class CompiledPlanner:
     def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
-             z_min: float = 0.0, reg: str = "control", alpha_stage: int | None = None) -> ILQGResult:
+             z_min: float = 0.0, reg: str = "control") -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
-        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``.
-
-        ``alpha_stage`` s: roll out the step sizes s at a time (largest first) and go on to the
-        next s only while the best so far is the smallest one tried or none reduced the cost;
-        the same choice as all at once (``ilqg``) whenever the cost is unimodal in alpha, at
-        s / len(alphas) of the line-search cost when a long step is best (warm starts)."""
+        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
         x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
@@ -739,19 +728,10 @@ class CompiledPlanner:
                 converged, message = True, "gradient norm below tol_grad"
                 break
             t0 = time.perf_counter()
-            step = alphas.size if alpha_stage is None else max(1, int(alpha_stage))
-            Xs, Us_, cs = [], [], []
-            for j in range(0, alphas.size, step):
-                Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas[j:j + step], lo, hi)
-                c = cost - self.costs(Xc, Uc)
-                c[~np.isfinite(c) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
-                Xs.append(Xc), Us_.append(Uc), cs.append(c)
-                dc = np.concatenate(cs)
-                best = int(np.argmax(dc))
-                if dc[best] > 0 and best < dc.size - 1:
-                    break
-            Xc, Uc, dcosts = np.concatenate(Xs), np.concatenate(Us_), np.concatenate(cs)
-            costs = cost - dcosts
+            Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
+            costs = self.costs(Xc, Uc)
+            dcosts = cost - costs
+            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
             w = int(np.argmax(dcosts))
             dcost, alpha = float(dcosts[w]), float(alphas[w])
             expected = -alpha * (dV[0] + alpha * dV[1])
