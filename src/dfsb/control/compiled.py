@@ -15,8 +15,8 @@ Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) spe
 
 Why numba (measured on the seed-0 full SP model, 2000 RBF centres, one thread, thread CPU time):
 the numpy step (``PlanningDynamics.step_numpy``) costs 127 us per call, mostly numpy's
-per-operation overhead (~25 operations); here one GP-mean call costs 7.7 us (10.8 us with its
-gradient) and the whole replan runs without Python per time step: 5.9 ms instead of 26.5 ms at
+per-operation overhead (~25 operations); here one GP-mean call costs 7.1 us (9.3 us with its
+gradient) and the whole replan runs without Python per time step: 4.4 ms instead of 25.5 ms at
 H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.compile``d step and
 CasADi's generated C were not measured (both need a compiler at run time).
 """
