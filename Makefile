@@ -29,6 +29,8 @@ bench: $(STAMP) $(MPC_MODEL)
 	for t in $(BENCH_THREADS); do for n in $(BENCH_N); do \
 		$(BIN)/python bench/gp_speed.py --n $$n --threads $$t --table bench/gp_speed.md || exit 1; \
 	done; done
+	$(BIN)/python bench/sparse_speed.py --n 10000 --m 256 --json
+	$(BIN)/python bench/online_speed.py --budgets 500 1000 2000 --json
 	$(BIN)/python bench/mpc_speed.py --model $(MPC_MODEL) --json
 	$(BIN)/python bench/mpc_casadi.py --model $(MPC_MODEL) --json
 

@@ -133,8 +133,9 @@ def test_risk_term_is_larger_off_the_data(tiny):
     dyn = tiny
     cost = TaskCost(dyn, PenaltyFree(dyn.n), 1, 1, math.pi, MPCSettings(risk=1.0), P.dt)
     on = dyn.rest_state(theta=0.0)[None]          # at rest hanging: in the data
-    off = dyn.rest_state(theta=math.pi)[None]     # upright at rest: never in 6 s of D_sin
-    off[0, dyn.slices["alpha"]] = 1.1
+    off = dyn.rest_state(theta=1.5)[None]         # the wrist at 42 rad/s: never in the data
+    sl = dyn.slices["alpha"]
+    off[0, sl] = 0.3 * np.arange(sl.stop - sl.start)
     u = torch.zeros(1, 1, dtype=torch.float64)
     with torch.no_grad():
         v_on = float(cost.var(torch.from_numpy(on), u))
@@ -237,3 +238,20 @@ def test_learn_cli_errors(tmp_path, capsys):
     assert "seed" in capsys.readouterr().err
     assert main(["learn", "--kind", "sp", "--risk", "-1", "--out", str(tmp_path)]) == 2
     assert "risk" in capsys.readouterr().err
+
+
+def test_swing_up_retry_from_the_measured_state(tiny):
+    """Still hanging 20 steps after the planned arrival: the guess of lowest model cost from the
+    measured state becomes a new swing-up plan arriving a guess-length later."""
+    dyn = tiny
+    G = np.stack([0.4 * np.sin(np.arange(25) * f) for f in (0.05, 0.1, 0.2)])
+    ms = MPCSettings(horizon=8, alphas=(1.0,), budget_ms=None)
+    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt),
+                         ms, guesses=lambda: G)
+    U = np.zeros(10)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, 10)
+    for _ in range(31):
+        ctrl.act(0.0, 0.0)
+    assert ctrl.retries == 1
+    assert ctrl.k_up == 30 + 25
+    assert any(np.allclose(ctrl.U[: len(g)], g) for g in G) or ctrl.plan_k > 30

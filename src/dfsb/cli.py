@@ -259,7 +259,7 @@ def cmd_fit(args) -> int:
     else:
         max_points = args.max_points or None
     sparse = args.sparse
-    if sparse is None and args.model != "der" and "-der" not in args.model:
+    if sparse is None:
         windows = sum(max(0, len(tr) - 1 - spec.first_step) for tr in trajs)
         if min(windows, max_points or windows) > AUTO_SPARSE_ABOVE:
             sparse = AUTO_INDUCING
@@ -485,9 +485,6 @@ def bound_threads(n: int):
     except RuntimeError:   # only settable before the first parallel work of the process
         pass
     limiter = threadpool_limits(limits=n)
-    if "numba" in sys.modules:   # numba's own pool, where something already imported it
-        import numba
-        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
 
     def restore():
         limiter.restore_original_limits()
