@@ -97,8 +97,7 @@ class MPCSettings:
     risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
     retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
-    compiled: bool = False        # swing-up replans by CompiledPlanner: off, it corrupted the heap
-    #                               in tests/test_learn.py (retry, end-to-end; docs/learn.md)
+    compiled: bool = True         # swing-up replans (no balance stages, no risk) by CompiledPlanner
     lqr_q_theta: float = 50.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
