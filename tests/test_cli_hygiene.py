@@ -196,19 +196,7 @@ def test_one_thread_fit_uses_one_thread(tmp_path):
 
 
 # ----------------------------------------------------------------------------- --time, --resample
-# The forward model of the toy mass: Delta q_{k+1} from q, q', the force and Coulomb friction
-# (an order-r factor reads r-th differences, so the velocity must be a term of its own).
-FORWARD_PHYSICS = """
-target = "q"
-[[term]]
-factors = [{var = "q", order = 1}]
-[[term]]
-factors = [{var = "q"}]
-[[term]]
-factors = [{var = "f"}]
-[[term]]
-factors = [{var = "q", order = 1, fn = "sign"}]
-"""
+from test_evaluation import FORWARD_PHYSICS  # noqa: E402  (the toy mass's forward physics file)
 
 
 def _irregular_csv(path, seed=0, n=900):
