@@ -17,6 +17,7 @@ def test_tutorial_notebook_executes(tmp_path, monkeypatch):
     entries = [e for e in os.environ.get("PYTHONPATH", "").split(os.pathsep) if e]
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(str(Path(e).resolve()) for e in entries))
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # the tutorial's model folder (mkdtemp) goes here
     monkeypatch.delenv("MPLBACKEND", raising=False)  # dfsb.figures sets Agg for this process
     nb = nbformat.read(NOTEBOOK, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "commit it without outputs"
