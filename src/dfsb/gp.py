@@ -115,6 +115,53 @@ class TrainReport:
     message: str = ""
 
 
+
+def lbfgs_restarts(module, nll_and_grad: Callable[[], torch.Tensor], start: np.ndarray, bounds, *,
+                   max_iter: int, restarts: int, seed: int, progress=None, evaluations: int = 0,
+                   what: str = "marginal likelihood") -> tuple[float, int, list[float], str]:
+    """L-BFGS-B on `module`'s flat hyperparameter vector (`_vector`/`_assign`) from `start` and
+    `restarts` starts perturbed by N(0, 1), inside `bounds`. `nll_and_grad()` returns the loss
+    with the gradients left in the parameters' .grad; an evaluation that fails or is not finite
+    scores 1e10. The best finite evaluation is kept (else `start`, with a warning) and assigned.
+    Returns (best loss, evaluations counted from `evaluations`, final loss per start, message)."""
+    rng = np.random.default_rng(seed)
+    best = {"f": math.inf, "v": start.copy()}
+    count = [evaluations]
+
+    def objective(v):
+        module._assign(v)
+        count[0] += 1
+        module.zero_grad(set_to_none=True)
+        try:
+            f = float(nll_and_grad())
+        except (np.linalg.LinAlgError, RuntimeError):
+            return 1e10, np.zeros_like(v)
+        g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+                       for p in module.parameters()]).cpu().numpy()
+        if not (math.isfinite(f) and np.all(np.isfinite(g))):
+            return 1e10, np.zeros_like(v)
+        if f < best["f"]:
+            best["f"], best["v"] = f, v.copy()
+        if progress is not None:
+            progress(count[0], f)
+        return f, g.astype(np.float64)
+
+    finals, message = [], ""
+    for r in range(restarts + 1):
+        v0 = start if r == 0 else start + rng.normal(0.0, 1.0, start.shape)
+        v0 = np.clip(v0, [b[0] if b[0] is not None else -np.inf for b in bounds],
+                     [b[1] if b[1] is not None else np.inf for b in bounds])
+        res = minimize(objective, v0, jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": max_iter, "maxfun": int(max_iter * 1.5)})
+        finals.append(float(res.fun))
+        message = str(res.message)
+    if not math.isfinite(best["f"]):
+        warnings.warn(f"no finite {what} was found; keeping the initial hyperparameters")
+        best["v"] = start
+    module._assign(best["v"])
+    return best["f"], count[0], finals, message
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -251,50 +298,19 @@ class ExactGP(nn.Module):
                 first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress)
                 held = tuple(f"kernel.parts.0.{n}" for n, _ in self.kernel.physics.named_parameters())
         start = self._vector()
-        rng = np.random.default_rng(seed)
         bounds = self._bounds()
         if held:
             names = [n for n, p in self.named_parameters() for _ in range(p.numel())]
             bounds = [(float(v), float(v)) if n in held else b for n, v, b in zip(names, start, bounds)]
-        best = {"f": math.inf, "v": start.copy()}
-        count = [first.evaluations if first else 0]
         n = self.X.shape[0]
         buffer = torch.empty(n, n, dtype=torch.float64)   # K / L / K^-1, reused by every call
         t0 = time.perf_counter()
-
-        def objective(v):
-            self._assign(v)
-            count[0] += 1
-            self.zero_grad(set_to_none=True)
-            try:
-                f = float(self.nll_and_grad(buffer))
-            except (np.linalg.LinAlgError, RuntimeError):
-                return 1e10, np.zeros_like(v)
-            g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
-                           for p in self.parameters()]).numpy()
-            if not (math.isfinite(f) and np.all(np.isfinite(g))):
-                return 1e10, np.zeros_like(v)
-            if f < best["f"]:
-                best["f"], best["v"] = f, v.copy()
-            if progress is not None:
-                progress(count[0], f)
-            return f, g.astype(np.float64)
-
-        finals, message = [], ""
-        for r in range(restarts + 1):
-            v0 = start if r == 0 else start + rng.normal(0.0, 1.0, start.shape)
-            v0 = np.clip(v0, [b[0] if b[0] is not None else -np.inf for b in bounds],
-                         [b[1] if b[1] is not None else np.inf for b in bounds])
-            res = minimize(objective, v0, jac=True, method="L-BFGS-B", bounds=bounds,
-                           options={"maxiter": max_iter, "maxfun": int(max_iter * 1.5)})
-            finals.append(float(res.fun))
-            message = str(res.message)
-        if not math.isfinite(best["f"]):
-            warnings.warn("no finite marginal likelihood was found; keeping the initial hyperparameters")
-            best["v"] = start
-        self._assign(best["v"])
+        nll, evaluations, finals, message = lbfgs_restarts(
+            self, lambda: self.nll_and_grad(buffer), start, bounds, max_iter=max_iter,
+            restarts=restarts, seed=seed, progress=progress,
+            evaluations=first.evaluations if first else 0, what="marginal likelihood")
         seconds = time.perf_counter() - t0 + (first.seconds if first else 0.0)
-        return TrainReport(nll=best["f"], evaluations=count[0], seconds=seconds,
+        return TrainReport(nll=nll, evaluations=evaluations, seconds=seconds,
                            restarts=finals, message=message)
 
     def _fit_physics_first(self, X, y, max_iter, restarts, seed, progress) -> TrainReport:

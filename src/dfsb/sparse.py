@@ -37,15 +37,13 @@ from __future__ import annotations
 import itertools
 import math
 import time
-import warnings
 from typing import Callable
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
 
 from .errors import ModelError
-from .gp import ExactGP, TrainReport
+from .gp import ExactGP, TrainReport, lbfgs_restarts
 from .kernels import RBF, Constant, Kernel, Poly, Product, Sum, _trainable
 
 METHODS = ("titsias", "fitc")
@@ -353,7 +351,6 @@ class SparseGP(ExactGP):
         s2 = self.log_noise.exp()
         lg = self.primal.log_g()
         sg = (0.5 * lg).exp()
-        blocks_rhs = []
         p = PtP.shape[0]
         if self.rbf is not None:
             _, Luu = self._kuu(self.Z)
@@ -550,44 +547,10 @@ class SparseGP(ExactGP):
             self.log_noise.fill_(max(math.log(exact.noise_var * ratio), math.log(1e-6)))
 
     def _minimise(self, max_iter, restarts, seed, progress) -> TrainReport:
-        start = self._vector()
-        rng = np.random.default_rng(seed)
-        bounds = self._bounds()
-        best = {"f": math.inf, "v": start.copy()}
-        count = [0]
-
-        def objective(v):
-            self._assign(v)
-            count[0] += 1
-            self.zero_grad(set_to_none=True)
-            try:
-                f = float(self.nll_and_grad())
-            except (np.linalg.LinAlgError, RuntimeError):
-                return 1e10, np.zeros_like(v)
-            g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
-                           for p in self.parameters()]).cpu().numpy()
-            if not (math.isfinite(f) and np.all(np.isfinite(g))):
-                return 1e10, np.zeros_like(v)
-            if f < best["f"]:
-                best["f"], best["v"] = f, v.copy()
-            if progress is not None:
-                progress(count[0], f)
-            return f, g.astype(np.float64)
-
-        finals, message = [], ""
-        for r in range(restarts + 1):
-            v0 = start if r == 0 else start + rng.normal(0.0, 1.0, start.shape)
-            v0 = np.clip(v0, [b[0] if b[0] is not None else -np.inf for b in bounds],
-                         [b[1] if b[1] is not None else np.inf for b in bounds])
-            res = minimize(objective, v0, jac=True, method="L-BFGS-B", bounds=bounds,
-                           options={"maxiter": max_iter, "maxfun": int(max_iter * 1.5)})
-            finals.append(float(res.fun))
-            message = str(res.message)
-        if not math.isfinite(best["f"]):
-            warnings.warn("no finite bound was found; keeping the initial hyperparameters")
-            best["v"] = start
-        self._assign(best["v"])
-        return TrainReport(nll=best["f"], evaluations=count[0], seconds=0.0, restarts=finals,
+        nll, evaluations, finals, message = lbfgs_restarts(
+            self, self.nll_and_grad, self._vector(), self._bounds(), max_iter=max_iter,
+            restarts=restarts, seed=seed, progress=progress, what="bound")
+        return TrainReport(nll=nll, evaluations=evaluations, seconds=0.0, restarts=finals,
                            message=message)
 
     def _vector(self) -> np.ndarray:
