@@ -38,6 +38,8 @@ from dfsb.evaluation import online_predictions  # noqa: E402
 from dfsb.metrics import nrmse, rmse  # noqa: E402
 from dfsb.model import DynamicsModel  # noqa: E402
 from dfsb.physics import DEFAULT_DER_POLE, PhysicalModel  # noqa: E402
+from dfsb.errors import DfsbError  # noqa: E402
+from dfsb.testbeds import emps_data_dir  # noqa: E402
 
 KINDS = ("der", "np", "pi", "sp", "pi-der", "sp-der")
 # Published reference model (Janot et al. 2019): force = M qdd + Fv qd + Fc sign(qd) + offset
@@ -47,12 +49,13 @@ GTAU = 35.15065188248547   # N/V, also stored in the MAT files (read from there 
 
 # ----------------------------------------------------------------------------- data
 def data_dir(arg: str | None) -> Path:
-    """--data, else $DFSB_EMPS, else ../shared/data/emps relative to the repository root."""
-    for cand in (arg, os.environ.get("DFSB_EMPS"), REPO.parent / "shared" / "data" / "emps"):
-        if cand and (Path(cand) / "DATA_EMPS.mat").is_file():
-            return Path(cand)
-    sys.exit("emps: data folder not found (give --data DIR or set DFSB_EMPS); it holds "
-             "DATA_EMPS.mat and DATA_EMPS_PULSES.mat")
+    """--data, else $DFSB_EMPS, else ../shared/data/emps relative to the repository root
+    (`dfsb.testbeds.emps_data_dir`, the one lookup)."""
+    try:
+        return emps_data_dir(arg)
+    except DfsbError:
+        sys.exit("emps: data folder not found (give --data DIR or set DFSB_EMPS); it holds "
+                 "DATA_EMPS.mat and DATA_EMPS_PULSES.mat")
 
 
 # ----------------------------------------------------------------------------- reference model
