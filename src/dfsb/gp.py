@@ -170,6 +170,13 @@ class ExactGP(nn.Module):
     alone, then the nonparametric part and the noise with the physics hyperparameters held
     (docs/decisions.md). False: all hyperparameters jointly from the start (eq. 9 as written)."""
 
+    sp_posterior = "residual"
+    """How a physics-first SP's posterior is formed. "residual" (two stages, the default): PI's
+    posterior from PI alone (noise s_PI^2), the nonparametric GP fitted to what PI's posterior
+    mean leaves, r = y - m_PI(X); mean m_PI(x) + m_NP(x), latent variance var_PI(x) + var_NP(x),
+    observation noise the residual GP's. "joint": one GP with k_PI + k_NP (eq. 9), the physics
+    hyperparameters held (docs/decisions.md, "SP never worse than its parts (session 4)")."""
+
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
         Physics kernels take `center=False`: their basis functions say what the mean structure
@@ -182,6 +189,8 @@ class ExactGP(nn.Module):
         self.register_buffer("y", torch.zeros(0, dtype=torch.float64))
         self.register_buffer("y_mean", torch.zeros((), dtype=torch.float64))
         self.register_buffer("y_scale", torch.ones((), dtype=torch.float64))
+        # log s_PI^2 of a two-stage SP's physics stage (standardised units); NaN: one joint GP
+        self.register_buffer("physics_log_noise", torch.tensor(math.nan, dtype=torch.float64))
         self._cache = None
 
     # ------------------------------------------------------------------ data and likelihood
@@ -189,6 +198,11 @@ class ExactGP(nn.Module):
     def noise_var(self) -> float:
         """Noise variance in standardised target units."""
         return float(self.log_noise.detach().exp())
+
+    @property
+    def two_stage(self) -> bool:
+        """True for a residual (two-stage) SP: see `sp_posterior`."""
+        return isinstance(self.kernel, Semiparametric) and math.isfinite(float(self.physics_log_noise))
 
     def set_data(self, X, y) -> None:
         X = torch.as_tensor(X, dtype=torch.float64)
@@ -294,9 +308,17 @@ class ExactGP(nn.Module):
             self.kernel.init_from_data(self.X)
             with torch.no_grad():
                 self.log_noise.fill_(math.log(0.01))
+                self.physics_log_noise.fill_(math.nan)
             if isinstance(self.kernel, Semiparametric) and self.physics_first:
                 first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress)
+                if self.sp_posterior == "residual":
+                    return self._fit_residual(first, max_iter, restarts, seed, progress)
                 held = tuple(f"kernel.parts.0.{n}" for n, _ in self.kernel.physics.named_parameters())
+        elif self.two_stage:   # warm refit of a two-stage SP: both stages from where they are
+            first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress, init=False)
+            return self._fit_residual(first, max_iter, restarts, seed, progress)
+        if self.sp_posterior not in ("residual", "joint"):
+            raise ModelError(f"sp_posterior must be 'residual' or 'joint', got {self.sp_posterior!r}")
         start = self._vector()
         bounds = self._bounds()
         if held:
@@ -313,57 +335,146 @@ class ExactGP(nn.Module):
         return TrainReport(nll=nll, evaluations=evaluations, seconds=seconds,
                            restarts=finals, message=message)
 
-    def _fit_physics_first(self, X, y, max_iter, restarts, seed, progress) -> TrainReport:
+    def _fit_physics_first(self, X, y, max_iter, restarts, seed, progress,
+                           init: bool = True) -> TrainReport:
         """Stage 1 of a semiparametric fit: the physics kernel alone (same data, same scaling);
         the nonparametric part then starts at the size of what it leaves (output scale = the
-        residual noise std, standardised units)."""
+        residual noise std, standardised units). `init=False`: a warm refit of a two-stage SP
+        (physics and nonparametric hyperparameters from where they are)."""
         physics = ExactGP(self.kernel.physics, center=self.center)
-        report = physics.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, progress=progress)
+        if not init:
+            with torch.no_grad():
+                physics.log_noise.copy_(self.physics_log_noise)
+        report = physics.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed,
+                             progress=progress, init=init)
         with torch.no_grad():
-            self.log_noise.copy_(physics.log_noise)
-            rbfs = [m for m in self.kernel.nonparametric.modules() if hasattr(m, "log_outputscale")]
-            for k in rbfs:
-                k.log_outputscale.fill_(0.5 * float(physics.log_noise))
+            self.physics_log_noise.copy_(physics.log_noise)
+            if init:
+                self.log_noise.copy_(physics.log_noise)
+                rbfs = [m for m in self.kernel.nonparametric.modules() if hasattr(m, "log_outputscale")]
+                for k in rbfs:
+                    k.log_outputscale.fill_(0.5 * float(physics.log_noise))
+            if self.sp_posterior != "residual":
+                self.physics_log_noise.fill_(math.nan)
         self._cache = None
         return report
 
+    def residuals(self) -> torch.Tensor:
+        """r = y - m_PI(X): what the physics stage's posterior mean leaves on the training windows
+        (standardised units), m_PI(X) = K_PI (K_PI + s_PI^2 I)^-1 y (R&W eq. 2.25)."""
+        L, a = self._physics_factor()
+        with torch.no_grad():
+            fitted = torch.cat([self.kernel.physics(chunk, self.X) @ a
+                                for chunk in torch.split(self.X, PREDICT_CHUNK)])
+        return self.y - fitted
+
+    def _fit_residual(self, first: TrainReport, max_iter, restarts, seed, progress) -> TrainReport:
+        """Stage 2 of a two-stage SP: the nonparametric kernel and the noise by the marginal
+        likelihood of the residuals r (`residuals`), y's standardisation kept (no new scaling)."""
+        self._cache = None
+        r = self.residuals()
+        stage = ExactGP(self.kernel.nonparametric, center=False)
+        stage.X, stage.y = self.X, r
+        with torch.no_grad():
+            stage.log_noise.copy_(self.log_noise)
+        n = self.X.shape[0]
+        buffer = torch.empty(n, n, dtype=torch.float64)
+        t0 = time.perf_counter()
+        nll, evaluations, finals, message = lbfgs_restarts(
+            stage, lambda: stage.nll_and_grad(buffer), stage._vector(), stage._bounds(),
+            max_iter=max_iter, restarts=restarts, seed=seed, progress=progress,
+            evaluations=first.evaluations, what="marginal likelihood of the residuals")
+        with torch.no_grad():
+            self.log_noise.copy_(stage.log_noise)
+        self._cache = None
+        return TrainReport(nll=nll, evaluations=evaluations,
+                           seconds=time.perf_counter() - t0 + first.seconds, restarts=finals,
+                           message=f"two-stage SP (NLL/n of the residuals; physics stage "
+                                   f"{first.nll:.4f}): {message}")
+
     # ------------------------------------------------------------------ prediction
     @torch.no_grad()
+    def _solve(self, kernel: Kernel, s2: float, y: torch.Tensor):
+        """(L, alpha): the Cholesky factor of k(X, X) + s2 I (column-major) and alpha = that^-1 y."""
+        n = self.X.shape[0]
+        L, _ = _factor_in_place(kernel.gram_term(self.X), torch.empty(n, n, dtype=torch.float64),
+                                s2, row_blocks(n))
+        v = torch.linalg.solve_triangular(L, y[:, None], upper=False)
+        return L, torch.linalg.solve_triangular(L.mT, v, upper=True)[:, 0]
+
     def _factor(self):
-        """(L, alpha): the Cholesky factor of K + s^2 I (column-major) and K^-1 y, cached."""
+        """(L, alpha): the Cholesky factor of K + s^2 I (column-major) and K^-1 y, cached.
+        A two-stage SP has one per stage: `parts()`."""
+        if self.two_stage:
+            raise ModelError("a two-stage SP has one posterior per stage: use ExactGP.parts()")
         if self._cache is None:
-            n = self.X.shape[0]
-            L, _ = _factor_in_place(self.kernel.gram_term(self.X), torch.empty(n, n, dtype=torch.float64),
-                                    self.noise_var, row_blocks(n))
-            v = torch.linalg.solve_triangular(L, self.y[:, None], upper=False)
-            alpha = torch.linalg.solve_triangular(L.mT, v, upper=True)[:, 0]
-            self._cache = (L, alpha)
+            self._cache = self._solve(self.kernel, self.noise_var, self.y)
+        return self._cache
+
+    def _physics_factor(self):
+        """(L_PI, alpha_PI) of a two-stage SP's physics stage (noise s_PI^2)."""
+        return self._solve(self.kernel.physics, float(self.physics_log_noise.exp()), self.y)
+
+    def parts(self) -> list[tuple[Kernel, torch.Tensor, torch.Tensor]]:
+        """The posterior as a sum of GPs on the training windows X: [(kernel, L, alpha), ...];
+        mean(x) = sum k(x, X) alpha, latent variance sum k(x, x) - |L^-1 k(X, x)|^2.
+        One GP: [(kernel, L, K^-1 y)]; a two-stage SP: the physics stage on y and the
+        nonparametric stage on its residuals r (`residuals`), cached."""
+        if not self.two_stage:
+            L, alpha = self._factor()
+            return [(self.kernel, L, alpha)]
+        if self._cache is None:
+            L1, a1 = self._physics_factor()
+            with torch.no_grad():
+                r = self.y - torch.cat([self.kernel.physics(c, self.X) @ a1
+                                        for c in torch.split(self.X, PREDICT_CHUNK)])
+            L2, a2 = self._solve(self.kernel.nonparametric, self.noise_var, r)
+            self._cache = [(self.kernel.physics, L1, a1), (self.kernel.nonparametric, L2, a2)]
         return self._cache
 
     def predict(self, Xs, *, with_var: bool = True):
-        """Posterior mean and latent variance of f at Xs, in target units (eqs. 2.25-2.26 of R&W)."""
+        """Posterior mean and latent variance of f at Xs, in target units (eqs. 2.25-2.26 of R&W;
+        a two-stage SP sums its stages', `parts`)."""
         Xs = torch.as_tensor(Xs, dtype=torch.float64)
         means, variances = [], []
         with torch.no_grad():
-            L, alpha = self._factor()
+            parts = self.parts()
             for chunk in torch.split(Xs, PREDICT_CHUNK):
-                Ks = self.kernel(chunk, self.X)
-                means.append(Ks @ alpha * self.y_scale + self.y_mean)
+                m, var = 0.0, 0.0
+                for kernel, L, alpha in parts:
+                    Ks = kernel(chunk, self.X)
+                    m = m + Ks @ alpha
+                    if with_var:
+                        v = torch.linalg.solve_triangular(L, Ks.T, upper=False)
+                        var = var + (kernel.diag(chunk) - (v * v).sum(0)).clamp(min=0.0)
+                means.append(m * self.y_scale + self.y_mean)
                 if with_var:
-                    v = torch.linalg.solve_triangular(L, Ks.T, upper=False)
-                    variances.append((self.kernel.diag(chunk) - (v * v).sum(0)).clamp(min=0.0)
-                                     * self.y_scale ** 2)
+                    variances.append(var * self.y_scale ** 2)
         mean = torch.cat(means) if means else torch.zeros(0, dtype=torch.float64)
         return mean, (torch.cat(variances) if with_var and variances else None)
 
     def mean_function(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """A differentiable posterior mean x -> m(x) in target units (for Jacobians in control)."""
-        L, alpha = self._factor()
+        parts = self.parts()
         X, scale, offset = self.X, self.y_scale, self.y_mean
 
         def mean(Xs):
-            return self.kernel(Xs, X) @ alpha * scale + offset
+            return sum(k(Xs, X) @ alpha for k, _, alpha in parts) * scale + offset
         return mean
+
+    def variance_function(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A differentiable latent variance x -> var(x) in standardised units (R&W eq. 2.26,
+        summed over `parts`), e.g. for a risk term in control."""
+        parts = self.parts()
+        X = self.X
+
+        def variance(Xs):
+            out = 0.0
+            for k, L, _ in parts:
+                v = torch.linalg.solve_triangular(L, k(X, Xs), upper=False)
+                out = out + (k.diag(Xs) - (v * v).sum(0)).clamp(min=0.0)
+            return out
+        return variance
 
 
 # --------------------------------------------------------------------------- weight-space mean
@@ -398,8 +509,10 @@ class CompiledMean:
             weight_space = getattr(gp, "weight_space", None)
             if weight_space is not None:
                 X, alpha, self._poly_w = weight_space()
-            else:
-                (_, alpha), X, self._poly_w = gp._factor(), gp.X, {}
+                parts = [(gp.kernel, alpha)]
+            else:   # one GP, or a two-stage SP's stages, each with its own alpha (gp.parts())
+                parts = [(k, a) for k, _, a in gp.parts()]
+                X, alpha, self._poly_w = gp.X, parts[0][1], {}
             self.D = X.shape[1]
             self.scale = float(gp.y_scale)
             self.offset = float(gp.y_mean)
@@ -411,7 +524,8 @@ class CompiledMean:
             self.w_lin = torch.zeros(self.D, dtype=torch.float64)
             self.terms: list[tuple] = []
             self.X, self.alpha = X, alpha
-            self._build(gp.kernel, X, alpha)
+            for kernel, a in parts:
+                self._build(kernel, X, a)
             self.P = torch.cat(self._P, 1) if self._P else torch.zeros(self.D, 0, dtype=torch.float64)
         self.generic = sum(t[0] in ("generic", "map") for t in self.terms) + sum(
             leaf[0] == "map" for leaf in self._leaves)

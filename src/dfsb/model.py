@@ -256,6 +256,8 @@ class DynamicsModel:
             model.gp.X, model.gp.y = X, y
             if "Z" in state:                      # a sparse model's inducing windows
                 model.gp.Z = state["Z"]
+            # files written before the two-stage SP: one joint GP (the posterior they were fitted as)
+            state = {"physics_log_noise": torch.tensor(math.nan, dtype=torch.float64), **state}
             model.gp.load_state_dict(state)
         except Exception as exc:
             raise ModelError(f"{path}: its stored hyperparameters do not fit the {config.kind} "

@@ -127,15 +127,12 @@ class _Variance:
     def __init__(self, dyn):
         gp = dyn.model.gp
         self.dyn, self.gp = dyn, gp
-        self.L, _ = gp._factor()
+        self.var = gp.variance_function()    # summed over a two-stage SP's stages (gp.parts())
         self.noise = float(gp.noise_var)     # standardised units: var / y_scale^2 / noise_var
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         Z = self.dyn.model.prepare(self.dyn.window(x, u))
-        Ks = self.gp.kernel(Z, self.gp.X)
-        v = torch.linalg.solve_triangular(self.L, Ks.T, upper=False)
-        var = (self.gp.kernel.diag(Z) - (v * v).sum(0)).clamp(min=0.0)
-        return var / self.noise
+        return self.var(Z) / self.noise
 
 
 class TaskCost:

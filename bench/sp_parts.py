@@ -1,0 +1,154 @@
+"""SP against its parts on the study's quick seeds, one SP variant at a time (issue 11 item 4).
+
+    python bench/sp_parts.py --seeds 0-9 --variant residual --cache /tmp/sp_cache --out v.jsonl
+
+Per seed, the quick study's data, alpha ARX model, choice of R (and M) for f_NP, and its pi and np
+models (`dfsb reproduce --quick` does the same, so its figures are the same); pi and np, their
+rollouts and the choice are cached in --cache (they do not depend on the SP variant). Then SP
+with `ExactGP.sp_posterior = variant` ("residual" two-stage or "joint"). One line of JSON per seed:
+one-step nRMSE on D_sin and D_trw, RMSE^k (alpha from the ARX model, the study's starts), the
+claims SP <= 1.02 min(PI, NP) one step and at every k <= 100, and a bootstrap over the rollout
+starts of SP / min(PI, NP) at each k (the same resampled starts for all three models).
+Per-start errors go to --cache/seedS/<variant>.npz (and pi/np.npz).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dfsb import experiments as ex
+from dfsb.arx import ARXModel
+from dfsb.gp import ExactGP
+from dfsb.metrics import kstep_rmse
+from dfsb.model import DynamicsModel
+from dfsb.plant import standard_datasets
+from dfsb.rollout import default_starts, history_needed, rollout
+
+TESTS = ("D_sin", "D_trw")
+
+
+def seeds_arg(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def errors_of(model, tests, starts, arx, horizon) -> dict:
+    return {name: rollout(model, tr, horizon, starts=starts[name], predictors={"alpha": arx}).errors
+            for name, tr in tests.items()}
+
+
+def bootstrap_ratio(e_sp, e_pi, e_np, draws=1000, seed=0) -> dict:
+    """SP / min(PI, NP) of RMSE^k over starts resampled with replacement (same rows for all)."""
+    rng = np.random.default_rng(seed)
+    S = e_sp.shape[0]
+    worst, per_k = [], []
+    for _ in range(draws):
+        i = rng.integers(0, S, S)
+        r = np.sqrt((e_sp[i] ** 2).mean(0)) / np.minimum(np.sqrt((e_pi[i] ** 2).mean(0)),
+                                                        np.sqrt((e_np[i] ** 2).mean(0)))
+        worst.append(r.max())
+        per_k.append(r)
+    per_k = np.asarray(per_k)
+    lo, hi = np.percentile(per_k, [5, 95], axis=0)
+    return {"worst_k_90": [float(x) for x in np.percentile(worst, [5, 50, 95])],
+            "k_interval_width_max": float((hi - lo).max()),
+            "k100_90": [float(lo[-1]), float(hi[-1])]}
+
+
+def run_seed(seed: int, variant: str, cache: Path, settings) -> dict:
+    d = cache / f"seed{seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    data = standard_datasets(seed, True)
+    train, tests = data["train"], {n: data[n] for n in TESTS}
+    dt = train.dt
+    arx = ARXModel.select([train], "alpha", "u", horizon=settings.horizon)
+    cf = d / "choice.json"
+    if cf.exists():
+        choice = json.loads(cf.read_text())
+    else:
+        choice = ex.select_np(train, dt, settings, seed, quiet=True)
+        cf.write_text(json.dumps({"lags": choice["lags"], "r_kind": choice["r_kind"]}))
+    lags, r_kind = choice["lags"], choice["r_kind"]
+    # the study's starts: after every model's history (der's filters are the longest)
+    need = max(history_needed(ex.make_model(k, lags, dt, r_kind), {"alpha": arx})
+               for k in ex.MAIN_KINDS + ex.EXTRA_KINDS)
+    models, errs, one = {}, {}, {}
+    for kind in ("pi", "np"):
+        path = d / f"{kind}.pt"
+        if path.exists():
+            models[kind] = DynamicsModel.load(path)
+        else:
+            models[kind] = ex.fit_model(kind, [train], dt, settings, seed, lags=lags, r_kind=r_kind)
+            models[kind].save(path)
+    t0 = time.perf_counter()
+    ExactGP.sp_posterior = "joint" if variant == "joint" else "residual"
+    if variant == "residual-loo":   # screening only: the RBF stage fitted to PI's LOO residuals
+        def loo(gp):
+            L, a = gp._physics_factor()
+            return a / torch.cholesky_inverse(L).diagonal()
+        ExactGP.residuals = loo
+    models["sp"] = ex.fit_model("sp", [train], dt, settings, seed, lags=lags, r_kind=r_kind)
+    fit_s = time.perf_counter() - t0
+    starts = {}
+    for name, tr in tests.items():
+        s = default_starts(tr, models["sp"], settings.horizon, settings.starts)
+        starts[name] = s[s >= need]
+    for kind, m in models.items():
+        one[kind] = {name: ex.one_step_nrmse(m, tr) for name, tr in tests.items()}
+        path = d / f"{kind if kind != 'sp' else variant}.npz"
+        if kind != "sp" and path.exists():
+            errs[kind] = dict(np.load(path))
+        else:
+            errs[kind] = errors_of(m, tests, starts, arx, settings.horizon)
+            np.savez(path, **errs[kind])
+    out = {"seed": seed, "variant": variant, "sp_fit_s": round(fit_s, 1), "one_step": one,
+           "rmse_100": {}, "one_step_ratio": {}, "worst_k_ratio": {}, "worst_k_at": {},
+           "bootstrap": {}}
+    for name in TESTS:
+        k = {kind: kstep_rmse(errs[kind][name]) for kind in models}
+        ratio = k["sp"] / np.minimum(k["pi"], k["np"])
+        out["rmse_100"][name] = {kind: float(v[-1]) for kind, v in k.items()}
+        out["one_step_ratio"][name] = one["sp"][name] / min(one["pi"][name], one["np"][name])
+        out["worst_k_ratio"][name] = float(ratio.max())
+        out["worst_k_at"][name] = int(ratio.argmax()) + 1
+        out["bootstrap"][name] = bootstrap_ratio(errs["sp"][name], errs["pi"][name], errs["np"][name],
+                                                 seed=seed)
+    out["claim_one_step"] = max(out["one_step_ratio"].values()) <= 1.02
+    out["claim_every_k"] = max(out["worst_k_ratio"].values()) <= 1.02
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--variant", default="residual", choices=("residual", "joint", "residual-loo"))
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/sp_parts_cache"))
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    settings = ex.StudySettings.for_mode(True)
+    for seed in seeds_arg(a.seeds):
+        row = run_seed(seed, a.variant, a.cache, settings)
+        line = json.dumps(row)
+        print(f"seed {seed} {a.variant}: one step {row['one_step_ratio']}, worst k "
+              f"{row['worst_k_ratio']}", file=sys.stderr, flush=True)
+        if a.out:
+            with a.out.open("a") as f:
+                f.write(line + "\n")
+        else:
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
