@@ -214,13 +214,22 @@ class ExactGP(nn.Module):
         self.y = (y - self.y_mean) / self.y_scale
         self._cache = None
 
+    def _objective(self) -> tuple[Kernel, torch.Tensor]:
+        """(kernel, targets) of the marginal likelihood that training maximises: this GP's, or
+        for a two-stage SP its second stage's, the nonparametric kernel on the residuals."""
+        if self.two_stage:
+            return self.kernel.nonparametric, self.residuals()
+        return self.kernel, self.y
+
     def nll(self) -> torch.Tensor:
-        """Negative log marginal likelihood per point, standardised targets (Rasmussen eq. 2.30)."""
+        """Negative log marginal likelihood per point, standardised targets (Rasmussen eq. 2.30);
+        a two-stage SP's is that of its residual stage (`_objective`)."""
+        kernel, y = self._objective()
         n = self.X.shape[0]
-        K = self.kernel(self.X, self.X) + self.log_noise.exp() * torch.eye(n, dtype=torch.float64)
+        K = kernel(self.X, self.X) + self.log_noise.exp() * torch.eye(n, dtype=torch.float64)
         L, _ = robust_cholesky(K)
-        a = torch.cholesky_solve(self.y[:, None], L)
-        return 0.5 * (self.y @ a[:, 0]) / n + L.diagonal().log().sum() / n + 0.5 * math.log(2 * math.pi)
+        a = torch.cholesky_solve(y[:, None], L)
+        return 0.5 * (y @ a[:, 0]) / n + L.diagonal().log().sum() / n + 0.5 * math.log(2 * math.pi)
 
     def nll_and_grad(self, buffer: torch.Tensor | None = None) -> torch.Tensor:
         """`nll()` (as a detached scalar), with its gradient added to each parameter's `.grad`.
@@ -237,13 +246,14 @@ class ExactGP(nn.Module):
         if buffer is None or buffer.shape != (n, n) or not buffer.is_contiguous():
             buffer = torch.empty(n, n, dtype=torch.float64)
         blocks = row_blocks(n)
+        kernel, y = self._objective()
         with torch.no_grad():
-            term = self.kernel.gram_term(self.X)
+            term = kernel.gram_term(self.X)
             s2 = float(self.log_noise.detach().exp())
             L, jitter = _factor_in_place(term, buffer, s2, blocks)
-            v = torch.linalg.solve_triangular(L, self.y[:, None], upper=False)
+            v = torch.linalg.solve_triangular(L, y[:, None], upper=False)
             alpha = torch.linalg.solve_triangular(L.mT, v, upper=True)[:, 0]
-            value = (0.5 * (self.y @ alpha) / n + L.diagonal().log().sum() / n
+            value = (0.5 * (y @ alpha) / n + L.diagonal().log().sum() / n
                      + 0.5 * math.log(2 * math.pi))
             torch.cholesky_inverse(L, out=L)          # buffer now holds K^-1 (upper triangle used)
             c = 0.5 / n
@@ -301,7 +311,9 @@ class ExactGP(nn.Module):
 
         A Semiparametric kernel is trained in two stages when `physics_first` (the default):
         `_fit_physics_first`, then the rest with the physics hyperparameters held (L-BFGS-B
-        boxes of zero width)."""
+        boxes of zero width): with `sp_posterior` "residual" on the marginal likelihood of the
+        residuals (`_objective`), with "joint" on that of the joint GP. `init=False` on a
+        two-stage SP refits both stages warm."""
         self.set_data(X, y)
         held, first = (), None
         if init:
@@ -311,14 +323,10 @@ class ExactGP(nn.Module):
                 self.physics_log_noise.fill_(math.nan)
             if isinstance(self.kernel, Semiparametric) and self.physics_first:
                 first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress)
-                if self.sp_posterior == "residual":
-                    return self._fit_residual(first, max_iter, restarts, seed, progress)
-                held = tuple(f"kernel.parts.0.{n}" for n, _ in self.kernel.physics.named_parameters())
         elif self.two_stage:   # warm refit of a two-stage SP: both stages from where they are
             first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress, init=False)
-            return self._fit_residual(first, max_iter, restarts, seed, progress)
-        if self.sp_posterior not in ("residual", "joint"):
-            raise ModelError(f"sp_posterior must be 'residual' or 'joint', got {self.sp_posterior!r}")
+        if first is not None:
+            held = tuple(f"kernel.parts.0.{n}" for n, _ in self.kernel.physics.named_parameters())
         start = self._vector()
         bounds = self._bounds()
         if held:
@@ -332,6 +340,8 @@ class ExactGP(nn.Module):
             restarts=restarts, seed=seed, progress=progress,
             evaluations=first.evaluations if first else 0, what="marginal likelihood")
         seconds = time.perf_counter() - t0 + (first.seconds if first else 0.0)
+        if self.two_stage:
+            message = f"two-stage SP: NLL/n of the residuals (physics stage {first.nll:.4f}); {message}"
         return TrainReport(nll=nll, evaluations=evaluations, seconds=seconds,
                            restarts=finals, message=message)
 
@@ -341,6 +351,8 @@ class ExactGP(nn.Module):
         the nonparametric part then starts at the size of what it leaves (output scale = the
         residual noise std, standardised units). `init=False`: a warm refit of a two-stage SP
         (physics and nonparametric hyperparameters from where they are)."""
+        if self.sp_posterior not in ("residual", "joint"):
+            raise ModelError(f"sp_posterior must be 'residual' or 'joint', got {self.sp_posterior!r}")
         physics = ExactGP(self.kernel.physics, center=self.center)
         if not init:
             with torch.no_grad():
@@ -360,37 +372,19 @@ class ExactGP(nn.Module):
         return report
 
     def residuals(self) -> torch.Tensor:
-        """r = y - m_PI(X): what the physics stage's posterior mean leaves on the training windows
-        (standardised units), m_PI(X) = K_PI (K_PI + s_PI^2 I)^-1 y (R&W eq. 2.25)."""
-        L, a = self._physics_factor()
-        with torch.no_grad():
-            fitted = torch.cat([self.kernel.physics(chunk, self.X) @ a
-                                for chunk in torch.split(self.X, PREDICT_CHUNK)])
-        return self.y - fitted
-
-    def _fit_residual(self, first: TrainReport, max_iter, restarts, seed, progress) -> TrainReport:
-        """Stage 2 of a two-stage SP: the nonparametric kernel and the noise by the marginal
-        likelihood of the residuals r (`residuals`), y's standardisation kept (no new scaling)."""
-        self._cache = None
-        r = self.residuals()
-        stage = ExactGP(self.kernel.nonparametric, center=False)
-        stage.X, stage.y = self.X, r
-        with torch.no_grad():
-            stage.log_noise.copy_(self.log_noise)
-        n = self.X.shape[0]
-        buffer = torch.empty(n, n, dtype=torch.float64)
-        t0 = time.perf_counter()
-        nll, evaluations, finals, message = lbfgs_restarts(
-            stage, lambda: stage.nll_and_grad(buffer), stage._vector(), stage._bounds(),
-            max_iter=max_iter, restarts=restarts, seed=seed, progress=progress,
-            evaluations=first.evaluations, what="marginal likelihood of the residuals")
-        with torch.no_grad():
-            self.log_noise.copy_(stage.log_noise)
-        self._cache = None
-        return TrainReport(nll=nll, evaluations=evaluations,
-                           seconds=time.perf_counter() - t0 + first.seconds, restarts=finals,
-                           message=f"two-stage SP (NLL/n of the residuals; physics stage "
-                                   f"{first.nll:.4f}): {message}")
+        """r = y - m_PI(X): what a two-stage SP's physics stage leaves on the training windows
+        (standardised units), m_PI(X) = K_PI (K_PI + s_PI^2 I)^-1 y (R&W eq. 2.25). Cached for
+        the physics hyperparameters, its noise and the data it was computed at."""
+        key = (id(self.X), id(self.y), tuple(self.X.shape), float(self.X.sum()), float(self.y.sum()),
+               float(self.physics_log_noise),
+               tuple(p.detach().cpu().numpy().tobytes() for p in self.kernel.physics.parameters()))
+        if getattr(self, "_residual_cache", (None,))[0] != key:
+            L, a = self._physics_factor()
+            with torch.no_grad():
+                fitted = torch.cat([self.kernel.physics(chunk, self.X) @ a
+                                    for chunk in torch.split(self.X, PREDICT_CHUNK)])
+            self._residual_cache = (key, self.y - fitted)
+        return self._residual_cache[1]
 
     # ------------------------------------------------------------------ prediction
     @torch.no_grad()
@@ -425,10 +419,7 @@ class ExactGP(nn.Module):
             return [(self.kernel, L, alpha)]
         if self._cache is None:
             L1, a1 = self._physics_factor()
-            with torch.no_grad():
-                r = self.y - torch.cat([self.kernel.physics(c, self.X) @ a1
-                                        for c in torch.split(self.X, PREDICT_CHUNK)])
-            L2, a2 = self._solve(self.kernel.nonparametric, self.noise_var, r)
+            L2, a2 = self._solve(self.kernel.nonparametric, self.noise_var, self.residuals())
             self._cache = [(self.kernel.physics, L1, a1), (self.kernel.nonparametric, L2, a2)]
         return self._cache
 
