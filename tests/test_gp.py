@@ -193,16 +193,20 @@ factors = [{var = "a", order = 1}]
     return make, X, y
 
 
-def test_semiparametric_fit_trains_the_physics_first_and_holds_it():
+@pytest.mark.parametrize("posterior", ["residual", "joint"])
+def test_semiparametric_fit_trains_the_physics_first_and_holds_it(posterior, monkeypatch):
     """SP's physics hyperparameters are those of PI fitted alone on the same data; with complete
-    physics SP predicts as PI does and its marginal likelihood is no worse."""
+    physics SP predicts as PI does; the joint SP's marginal likelihood is no worse than PI's."""
+    monkeypatch.setattr(ExactGP, "sp_posterior", posterior)
     make, X, y = _sp_toy()
     pi, sp = ExactGP(make("pi"), center=False), ExactGP(make("sp"), center=False)
     r_pi = pi.fit(X, y, max_iter=60)
     r_sp = sp.fit(X, y, max_iter=60)
     for (n1, p1), (n2, p2) in zip(pi.kernel.named_parameters(), sp.kernel.physics.named_parameters()):
         assert n1 == n2 and torch.allclose(p1, p2)
-    assert r_sp.nll <= r_pi.nll + 1e-6
+    assert sp.two_stage == (posterior == "residual")
+    if posterior == "joint":
+        assert r_sp.nll <= r_pi.nll + 1e-6
     Xs = X + 0.05
     m_pi, _ = pi.predict(Xs, with_var=False)
     m_sp, _ = sp.predict(Xs, with_var=False)

@@ -127,7 +127,10 @@ class OnlineGP:
 
     @classmethod
     def from_gp(cls, gp, **kwargs) -> "OnlineGP":
-        """Start from a trained GP: gp.kernel, noise_var, X, y (standardised), y_mean, y_scale."""
+        """Start from a trained GP: gp.kernel, noise_var, X, y (standardised), y_mean, y_scale.
+        A two-stage SP (gp.two_stage) gives a `TwoStageOnlineGP`."""
+        if getattr(gp, "two_stage", False):
+            return TwoStageOnlineGP.from_gp(gp, **kwargs)
         y_mean, y_scale = float(gp.y_mean), float(gp.y_scale)
         y = torch.as_tensor(gp.y, dtype=torch.float64).detach() * y_scale + y_mean
         return cls(gp.kernel, float(gp.noise_var), gp.X, y, y_mean=y_mean, y_scale=y_scale,
@@ -364,6 +367,67 @@ class OnlineGP:
         if len(y) != len(X):
             raise ValueError(f"{len(X)} inputs but {len(y)} targets")
         return X, y
+
+
+# ----------------------------------------------------------------------------- two-stage SP
+class TwoStageOnlineGP:
+    """Online form of a two-stage SP (dfsb.gp.ExactGP.sp_posterior = "residual"): one `OnlineGP`
+    for the physics stage on y (noise s_PI^2) and one for the nonparametric stage on the
+    residuals r. Starts from the batch stages exactly (r = y - m_PI(X) of the training windows);
+    each new sample is learnt by the physics stage first, then its residual y - m_PI(x), with the
+    physics posterior that includes it (the batch definition), by the second stage. Earlier
+    residuals are not revised when the physics stage learns more. Mean and latent variance are
+    the stages' sums (ExactGP.predict). Hyperparameters fixed: no retraining."""
+
+    def __init__(self, physics: "OnlineGP", residual: "OnlineGP"):
+        self.physics, self.residual = physics, residual
+        self.policy, self.budget = physics.policy, physics.budget
+        self.retrains = 0
+
+    @classmethod
+    def from_gp(cls, gp, *, budget=None, policy="window", retrain=None, retrain_every=None):
+        if retrain is not None or retrain_every is not None:
+            raise ModelError("online retraining of a two-stage SP is not implemented "
+                             "(its hyperparameters stay fixed online)")
+        y_mean, y_scale = float(gp.y_mean), float(gp.y_scale)
+        y = gp.y.detach() * y_scale + y_mean
+        r = gp.residuals().detach() * y_scale
+        physics = OnlineGP(gp.kernel.physics, float(gp.physics_log_noise.exp()), gp.X, y,
+                           budget=budget, policy=policy, y_mean=y_mean, y_scale=y_scale)
+        residual = OnlineGP(gp.kernel.nonparametric, float(gp.noise_var), gp.X, r,
+                            budget=budget, policy=policy, y_scale=y_scale)
+        return cls(physics, residual)
+
+    def __len__(self) -> int:
+        return len(self.physics)
+
+    @property
+    def noise_var(self) -> float:
+        return self.residual.noise_var
+
+    @property
+    def jitter(self) -> float:
+        return self.residual.jitter
+
+    @property
+    def y_scale(self) -> float:
+        return self.residual.y_scale
+
+    def predict(self, Xs) -> tuple[torch.Tensor, torch.Tensor]:
+        m1, v1 = self.physics.predict(Xs)
+        m2, v2 = self.residual.predict(Xs)
+        return m1 + m2, v1 + v2
+
+    def update(self, X, y) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prequential step: predict X, then learn (X, y) in both stages."""
+        m1, v1 = self.physics.update(X, y)
+        y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
+        r = y - self.physics.predict(X)[0]
+        m2, v2 = self.residual.update(X, r)
+        return m1 + m2, v1 + v2
+
+    def add(self, X, y) -> None:
+        self.update(X, y)
 
 
 # ----------------------------------------------------------------------------- sparse online GP
