@@ -47,24 +47,6 @@ def errors_of(model, tests, starts, arx, horizon) -> dict:
             for name, tr in tests.items()}
 
 
-def bootstrap_ratio(e_sp, e_pi, e_np, draws=1000, seed=0) -> dict:
-    """SP / min(PI, NP) of RMSE^k over starts resampled with replacement (same rows for all)."""
-    rng = np.random.default_rng(seed)
-    S = e_sp.shape[0]
-    worst, per_k = [], []
-    for _ in range(draws):
-        i = rng.integers(0, S, S)
-        r = np.sqrt((e_sp[i] ** 2).mean(0)) / np.minimum(np.sqrt((e_pi[i] ** 2).mean(0)),
-                                                        np.sqrt((e_np[i] ** 2).mean(0)))
-        worst.append(r.max())
-        per_k.append(r)
-    per_k = np.asarray(per_k)
-    lo, hi = np.percentile(per_k, [5, 95], axis=0)
-    return {"worst_k_90": [float(x) for x in np.percentile(worst, [5, 50, 95])],
-            "k_interval_width_max": float((hi - lo).max()),
-            "k100_90": [float(lo[-1]), float(hi[-1])]}
-
-
 def run_seed(seed: int, variant: str, cache: Path, settings) -> dict:
     d = cache / f"seed{seed}"
     d.mkdir(parents=True, exist_ok=True)
@@ -92,7 +74,7 @@ def run_seed(seed: int, variant: str, cache: Path, settings) -> dict:
             models[kind] = ex.fit_model(kind, [train], dt, settings, seed, lags=lags, r_kind=r_kind)
             models[kind].save(path)
     t0 = time.perf_counter()
-    ExactGP.sp_posterior = "joint" if variant == "joint" else "residual"
+    ExactGP.sp_posterior = "residual" if variant == "residual-loo" else variant
     if variant == "residual-loo":   # screening only: the RBF stage fitted to PI's LOO residuals
         def loo(gp):
             L, a = gp._physics_factor()
@@ -113,6 +95,7 @@ def run_seed(seed: int, variant: str, cache: Path, settings) -> dict:
             errs[kind] = errors_of(m, tests, starts, arx, settings.horizon)
             np.savez(path, **errs[kind])
     out = {"seed": seed, "variant": variant, "sp_fit_s": round(fit_s, 1), "one_step": one,
+           "sp_message": models["sp"].report.message[:160],
            "rmse_100": {}, "one_step_ratio": {}, "worst_k_ratio": {}, "worst_k_at": {},
            "bootstrap": {}}
     for name in TESTS:
@@ -122,20 +105,35 @@ def run_seed(seed: int, variant: str, cache: Path, settings) -> dict:
         out["one_step_ratio"][name] = one["sp"][name] / min(one["pi"][name], one["np"][name])
         out["worst_k_ratio"][name] = float(ratio.max())
         out["worst_k_at"][name] = int(ratio.argmax()) + 1
-        out["bootstrap"][name] = bootstrap_ratio(errs["sp"][name], errs["pi"][name], errs["np"][name],
-                                                 seed=seed)
+        out["bootstrap"][name] = ex.parts_ratio_band(errs["sp"][name], errs["pi"][name],
+                                                     errs["np"][name], seed=seed)
     out["claim_one_step"] = max(out["one_step_ratio"].values()) <= 1.02
     out["claim_every_k"] = max(out["worst_k_ratio"].values()) <= 1.02
     return out
 
 
+def drop_term(i: int) -> None:
+    """The study's physics without its i-th term (PI and SP both use ex.furuta_physics)."""
+    from dfsb.physics import PhysicalModel
+    text = ex.furuta_physics().text
+    head, *terms = text.split("[[term]]")
+    kept = "[[term]]".join([head] + [t for j, t in enumerate(terms) if j != i])
+    physics = PhysicalModel.from_toml(kept, f"furuta.toml without term {i}")
+    ex.furuta_physics = lambda: physics
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-9")
-    ap.add_argument("--variant", default="residual", choices=("residual", "joint", "residual-loo"))
+    ap.add_argument("--variant", default="residual", choices=("residual", "joint", "validated", "residual-loo"))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/sp_parts_cache"))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--drop-term", type=int, default=None, metavar="I",
+                    help="remove the I-th [[term]] (0-based) of furuta.toml: physics that misses an "
+                         "effect (use its own --cache)")
     a = ap.parse_args(argv)
+    if a.drop_term is not None:
+        drop_term(a.drop_term)
     torch.set_num_threads(1)
     settings = ex.StudySettings.for_mode(True)
     for seed in seeds_arg(a.seeds):

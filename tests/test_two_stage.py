@@ -226,3 +226,18 @@ def test_online_form_starts_at_the_batch_stages_and_learns_both(fitted):
     from dfsb.errors import ModelError
     with pytest.raises(ModelError, match="retraining"):
         OnlineGP.from_gp(sp, retrain=lambda X, y: None, retrain_every=5)
+
+
+def test_parts_ratio_band_is_exact_where_the_ratio_is_fixed():
+    """Bootstrap of SP / min(PI, NP) over rollout starts: SP's errors 1.1 x PI's and NP's twice
+    PI's give 1.1 in every resample; independent errors give an interval around the plain ratio."""
+    from dfsb.experiments import parts_ratio_band
+    rng = np.random.default_rng(0)
+    e = rng.normal(size=(30, 100))
+    b = parts_ratio_band(1.1 * e, e, 2 * e, draws=200)
+    assert b["worst_k"] == pytest.approx([1.1] * 3, rel=1e-12) and b["widest_k_interval"] < 1e-12
+    e2 = rng.normal(size=(30, 100))
+    b = parts_ratio_band(e2, e, 2 * e, draws=200)
+    plain = np.sqrt((e2 ** 2).mean(0)) / np.sqrt((e ** 2).mean(0))
+    assert b["last_k"][0] < plain[-1] < b["last_k"][1]
+    assert b["worst_k"][2] >= plain.max() * 0.9

@@ -249,7 +249,9 @@ def reproduce(out: Path, *, quick: bool = False, seed: int = 0, quiet: bool = Fa
         "fits": fit_info,
         "settings": {**settings.__dict__, "quick": quick, "seed": seed, "lags": lags, "r_kind": r_kind},
         "timings_s": st.times,
-        "claims": claims(table, kstep["D_trw"], kstep),
+        "claims": claims(table, kstep["D_trw"], kstep,
+                         errors={name: {k: r.errors for k, r in by.items()} for name, by in rolls.items()},
+                         seed=seed),
         "environment": {"dfsb": __version__, "python": platform.python_version(),
                         "torch": torch.__version__, "threads": torch.get_num_threads()},
     }
@@ -295,11 +297,34 @@ def signal_floor(traj: Trajectory) -> dict:
     return {"std_delta_theta": std, "encoder_noise_rmse": noise, "nrmse_floor": noise / std}
 
 
-def claims(table: dict, kstep_trw: dict, kstep: dict | None = None) -> dict:
+def parts_ratio_band(e_sp: np.ndarray, e_pi: np.ndarray, e_np: np.ndarray, *, draws: int = 1000,
+                     seed: int = 0) -> dict:
+    """Bootstrap over rollout starts of rho_k = RMSE^k_SP / min(RMSE^k_PI, RMSE^k_NP): the starts
+    (rows of the (S, K) error arrays) resampled with replacement, the same rows for the three
+    models. Returns the 5 / 50 / 95 % points of max_k rho_k, the largest width of the per-k 90 %
+    interval, and that interval at the last k."""
+    rng = np.random.default_rng(seed)
+    S = e_sp.shape[0]
+    worst, per_k = np.empty(draws), np.empty((draws, e_sp.shape[1]))
+    for d in range(draws):
+        i = rng.integers(0, S, S)
+        rms = [np.sqrt(np.mean(e[i] ** 2, axis=0)) for e in (e_sp, e_pi, e_np)]
+        per_k[d] = rms[0] / np.minimum(rms[1], rms[2])
+        worst[d] = per_k[d].max()
+    lo, hi = np.percentile(per_k, [5, 95], axis=0)
+    return {"worst_k": [float(x) for x in np.percentile(worst, [5, 50, 95])],
+            "widest_k_interval": float((hi - lo).max()),
+            "last_k": [float(lo[-1]), float(hi[-1])]}
+
+
+def claims(table: dict, kstep_trw: dict, kstep: dict | None = None, *, errors: dict | None = None,
+           seed: int = 0) -> dict:
     """The study's claims (issues 4 and 11), each true or false, with the numbers behind it.
 
     `kstep`: RMSE^k by test set and model, for issue 11's "SP never worse than its parts":
     SP <= 1.02 min(PI, NP) one step on both test sets, and at every k of the rollouts.
+    `errors`: the rollouts' per-start errors by test set and model; adds the bootstrap of
+    SP / min(PI, NP) over the starts (`parts_ratio_band`), how far chance alone moves the ratio.
     """
     s, t = table["D_sin"], table["D_trw"]
     r100 = {k: float(v[-1]) for k, v in kstep_trw.items()}
@@ -329,6 +354,10 @@ def claims(table: dict, kstep_trw: dict, kstep: dict | None = None) -> dict:
                  for name, by in kstep.items()}
         out["sp_within_2pct_of_its_parts_every_k"] = bool(max(worst.values()) <= 1.02)
         out["sp_over_best_part_worst_k"] = worst
+    if errors is not None:
+        out["sp_over_best_part_bootstrap"] = {
+            name: parts_ratio_band(by["sp"], by["pi"], by["np"], seed=seed)
+            for name, by in errors.items() if all(k in by for k in ("sp", "pi", "np"))}
     return out
 
 
@@ -390,6 +419,11 @@ def report_markdown(r: dict) -> str:
     lines += ["", f"SP over the best other model (< 1: SP ahead): nRMSE D_sin {m['D_sin']:.3f}, "
               f"D_trw {m['D_trw']:.3f}, RMSE^100 on D_trw {m['rmse_100']:.3f}. SP over its own D_sin: "
               f"{r['nrmse']['D_trw']['sp'] / r['nrmse']['D_sin']['sp']:.2f}."]
+    band = r["claims"].get("sp_over_best_part_bootstrap", {})
+    if band:
+        lines += ["", "SP / min(PI, NP) at its worst k, bootstrap over the rollout starts (5 / 50 / 95 %): "
+                  + "; ".join(f"{name} {b['worst_k'][0]:.2f} / {b['worst_k'][1]:.2f} / {b['worst_k'][2]:.2f}"
+                              for name, b in band.items()) + "."]
     sw = r["swingup"]
     lines += ["", "## iLQG swing-up (Figure 5)", "",
               f"success: **{sw['success']}**, final |theta - pi| = {sw['final_theta_error']:.3f} rad, "
