@@ -14,7 +14,6 @@ plain autograd reference, kept for tests and for users who want a differentiable
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 import warnings
@@ -39,8 +38,7 @@ BLOCK_ELEMENTS = 1 << 16  # kernel entries per row block of the training sweep (
 # ops gain little from more threads, and on a loaded machine each pays an OpenMP barrier that costs
 # more than it gains (bench/gp_speed.md); the Cholesky and its inverse keep the caller's threads.
 SWEEP_THREADS: int | None = 1
-SP_POSTERIORS = ("residual", "joint", "validated")   # ExactGP.sp_posterior
-VALIDATION_SPLIT = 0.75   # "validated": fit on this first share of the windows, score the rest
+SP_POSTERIORS = ("residual", "joint")   # ExactGP.sp_posterior
 
 
 @contextmanager
@@ -318,24 +316,20 @@ class ExactGP(nn.Module):
         residuals (`_objective`), with "joint" on that of the joint GP. `init=False` on a
         two-stage SP refits both stages warm."""
         self.set_data(X, y)
-        first, posterior, chosen = None, self.sp_posterior, ""
-        if posterior not in SP_POSTERIORS:
-            raise ModelError(f"sp_posterior must be one of {SP_POSTERIORS}, got {posterior!r}")
+        first = None
+        if self.sp_posterior not in SP_POSTERIORS:
+            raise ModelError(f"sp_posterior must be one of {SP_POSTERIORS}, got {self.sp_posterior!r}")
         if init:
             self.kernel.init_from_data(self.X)
             with torch.no_grad():
                 self.log_noise.fill_(math.log(0.01))
                 self.physics_log_noise.fill_(math.nan)
             if isinstance(self.kernel, Semiparametric) and self.physics_first:
-                if posterior == "validated":
-                    posterior, chosen = self._validate_posterior(max_iter, restarts, seed)
                 first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress,
-                                                residual=posterior == "residual")
+                                                residual=self.sp_posterior == "residual")
         elif self.two_stage:   # warm refit of a two-stage SP: both stages from where they are
             first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress, init=False)
-        report = self._train(first, max_iter, restarts, seed, progress)
-        report.message = chosen + report.message
-        return report
+        return self._train(first, max_iter, restarts, seed, progress)
 
     def _train(self, first: TrainReport | None, max_iter, restarts, seed, progress) -> TrainReport:
         """L-BFGS-B on the marginal likelihood (`_objective`); after a physics stage `first`, with
@@ -360,34 +354,6 @@ class ExactGP(nn.Module):
             message = f"two-stage SP: NLL/n of the residuals (physics stage {first.nll:.4f}); {message}"
         return TrainReport(nll=nll, evaluations=evaluations, seconds=seconds,
                            restarts=finals, message=message)
-
-    def _validate_posterior(self, max_iter, restarts, seed) -> tuple[str, str]:
-        """sp_posterior "validated": fit SP on the first VALIDATION_SPLIT of the training windows
-        (in their order: time, file after file) both ways, the physics stage shared, and keep the
-        posterior with the lower mean squared error on the rest. Returns (choice, a note)."""
-        cut = int(VALIDATION_SPLIT * self.X.shape[0])
-        Xa, Xb = self.X[:cut], self.X[cut:]
-        ya = self.y[:cut] * self.y_scale + self.y_mean
-        yb = self.y[cut:] * self.y_scale + self.y_mean
-        trial = ExactGP(copy.deepcopy(self.kernel), center=self.center)
-        trial.set_data(Xa, ya)
-        trial.kernel.init_from_data(trial.X)
-        first = trial._fit_physics_first(Xa, ya, max_iter, restarts, seed, None, residual=True)
-        after_physics = copy.deepcopy(trial)
-        errors = {}
-        for posterior in ("residual", "joint"):
-            if posterior == "joint":
-                trial = after_physics
-                with torch.no_grad():
-                    trial.physics_log_noise.fill_(math.nan)
-                trial._cache = None
-            trial._train(first, max_iter, restarts, seed, None)
-            mean, _ = trial.predict(Xb, with_var=False)
-            errors[posterior] = float((mean - yb).square().mean())
-        choice = min(errors, key=errors.get)
-        return choice, (f"{choice} SP posterior by validation (MSE on the last "
-                        f"{1 - VALIDATION_SPLIT:.0%}: residual {errors['residual']:.4g}, joint "
-                        f"{errors['joint']:.4g}); ")
 
     def _fit_physics_first(self, X, y, max_iter, restarts, seed, progress,
                            init: bool = True, residual: bool = True) -> TrainReport:
