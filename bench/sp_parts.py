@@ -125,7 +125,7 @@ def drop_term(i: int) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-9")
-    ap.add_argument("--variant", default="residual", choices=("residual", "joint", "residual-loo"))
+    ap.add_argument("--variant", default="residual", choices=("auto", "residual", "joint", "residual-loo"))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/sp_parts_cache"))
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--drop-term", type=int, default=None, metavar="I",

@@ -42,6 +42,7 @@ def kernel(kind):
 def fitted():
     X, y = data()
     sp = ExactGP(kernel("sp"), center=False)
+    sp.sp_posterior = "residual"
     sp.fit(X, y, max_iter=40)
     return sp, X, y
 
@@ -160,6 +161,25 @@ def test_warm_refit_keeps_two_stages(fitted):
     assert gp.two_stage and "two-stage" in gp.fit(X[:100], y[:100], init=False, max_iter=2).message
 
 
+@pytest.mark.parametrize("missing, joint", [(0.0, False), (0.4, True)])
+def test_auto_posterior_is_joint_only_where_the_physics_misses_an_effect(missing, joint):
+    """"auto": with complete physics the joint fit cannot halve PI's noise variance (0.02^2 here)
+    and the posterior is the two-stage one, equal to a "residual" fit; with cos(3 a_k) of
+    amplitude 0.4 missing from the physics file the joint fit keeps its posterior."""
+    X, y = data(missing=missing)
+    sp = ExactGP(kernel("sp"), center=False)
+    report = sp.fit(X, y, max_iter=40)
+    assert sp.two_stage != joint
+    assert ("joint SP posterior" in report.message) == joint
+    if not joint:
+        ref = ExactGP(kernel("sp"), center=False)
+        ref.sp_posterior = "residual"
+        ref.fit(X, y, max_iter=40)
+        Xs = data(20, seed=4)[0]
+        assert torch.allclose(sp.predict(Xs)[0], ref.predict(Xs)[0], rtol=1e-10, atol=1e-12)
+        assert float(sp.physics_log_noise) == float(ref.physics_log_noise)
+
+
 def test_joint_posterior_stays_available(monkeypatch):
     monkeypatch.setattr(ExactGP, "sp_posterior", "joint")
     X, y = data()
@@ -176,6 +196,7 @@ def _model_and_windows():
     tr, _ = run_excitation("sin", 4.0, 2)
     model = DynamicsModel.create("sp", furuta_spec(4), tr.dt, physics=furuta_physics(),
                                  periodic=("theta",))
+    model.gp.sp_posterior = "residual"
     model.fit([tr], max_points=150, max_iter=10, seed=0)
     return model, model.windows([tr])
 

@@ -38,7 +38,8 @@ BLOCK_ELEMENTS = 1 << 16  # kernel entries per row block of the training sweep (
 # ops gain little from more threads, and on a loaded machine each pays an OpenMP barrier that costs
 # more than it gains (bench/gp_speed.md); the Cholesky and its inverse keep the caller's threads.
 SWEEP_THREADS: int | None = 1
-SP_POSTERIORS = ("residual", "joint")   # ExactGP.sp_posterior
+SP_POSTERIORS = ("auto", "residual", "joint")   # ExactGP.sp_posterior
+JOINT_NOISE_RATIO = 2.0   # "auto": the joint SP posterior where it lowers PI's noise variance this much
 
 
 @contextmanager
@@ -171,12 +172,14 @@ class ExactGP(nn.Module):
     alone, then the nonparametric part and the noise with the physics hyperparameters held
     (docs/decisions.md). False: all hyperparameters jointly from the start (eq. 9 as written)."""
 
-    sp_posterior = "residual"
-    """How a physics-first SP's posterior is formed. "residual" (two stages, the default): PI's
-    posterior from PI alone (noise s_PI^2), the nonparametric GP fitted to what PI's posterior
-    mean leaves, r = y - m_PI(X); mean m_PI(x) + m_NP(x), latent variance var_PI(x) + var_NP(x),
-    observation noise the residual GP's. "joint": one GP with k_PI + k_NP (eq. 9), the physics
-    hyperparameters held (docs/decisions.md, "SP never worse than its parts (session 4)")."""
+    sp_posterior = "auto"
+    """How a physics-first SP's posterior is formed (docs/decisions.md, "SP never worse than its
+    parts (session 4)"). "residual" (two stages): PI's posterior from PI alone (noise s_PI^2),
+    the nonparametric GP fitted to what PI's posterior mean leaves, r = y - m_PI(X); mean
+    m_PI(x) + m_NP(x), latent variance var_PI(x) + var_NP(x), observation noise the residual
+    GP's. "joint": one GP with k_PI + k_NP (eq. 9), the physics hyperparameters held. "auto"
+    (the default): joint where it lowers PI's noise variance at least JOINT_NOISE_RATIO-fold
+    (the physics visibly misses an effect), else residual (`_fit_auto`)."""
 
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
@@ -327,9 +330,34 @@ class ExactGP(nn.Module):
             if isinstance(self.kernel, Semiparametric) and self.physics_first:
                 first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress,
                                                 residual=self.sp_posterior == "residual")
+                if self.sp_posterior == "auto":
+                    return self._fit_auto(first, max_iter, restarts, seed, progress)
         elif self.two_stage:   # warm refit of a two-stage SP: both stages from where they are
             first = self._fit_physics_first(X, y, max_iter, restarts, seed, progress, init=False)
         return self._train(first, max_iter, restarts, seed, progress)
+
+    def _fit_auto(self, first: TrainReport, max_iter, restarts, seed, progress) -> TrainReport:
+        """sp_posterior "auto": the joint stage 2 first; kept if the nonparametric part lowers the
+        noise variance at least JOINT_NOISE_RATIO-fold below PI's (s_PI^2 / s_SP^2: the physics
+        visibly misses an effect, and the RBF may correct its estimate), else the stage-2
+        start is restored and the posterior is the two-stage one (`sp_posterior`)."""
+        start = {n: p.detach().clone() for n, p in self.named_parameters()}
+        joint = self._train(first, max_iter, restarts, seed, progress)
+        ratio = math.exp(float(start["log_noise"]) - float(self.log_noise.detach()))
+        if ratio >= JOINT_NOISE_RATIO:
+            joint.message = (f"joint SP posterior (noise variance {ratio:.3g}x below PI's, >= "
+                             f"{JOINT_NOISE_RATIO:g}); {joint.message}")
+            return joint
+        with torch.no_grad():
+            for n, p in self.named_parameters():
+                p.copy_(start[n])
+            self.physics_log_noise.copy_(start["log_noise"])
+        self._cache = None
+        first = TrainReport(nll=first.nll, evaluations=joint.evaluations, seconds=joint.seconds)
+        report = self._train(first, max_iter, restarts, seed, progress)
+        report.message = (f"two-stage SP posterior (jointly the noise variance fell only "
+                          f"{ratio:.3g}x below PI's, < {JOINT_NOISE_RATIO:g}); {report.message}")
+        return report
 
     def _train(self, first: TrainReport | None, max_iter, restarts, seed, progress) -> TrainReport:
         """L-BFGS-B on the marginal likelihood (`_objective`); after a physics stage `first`, with
