@@ -1,11 +1,13 @@
 """SP against its parts on the study's quick seeds, one SP variant at a time (issue 11 item 4).
 
-    python bench/sp_parts.py --seeds 0-9 --variant residual --cache /tmp/sp_cache --out v.jsonl
+    python bench/sp_parts.py --seeds 0-9 --variant auto --cache /tmp/sp_cache --out v.jsonl
+    python bench/sp_parts.py --seeds 0,1 --variant joint --drop-term 3 --cache /tmp/drop3 ...
 
 Per seed, the quick study's data, alpha ARX model, choice of R (and M) for f_NP, and its pi and np
 models (`dfsb reproduce --quick` does the same, so its figures are the same); pi and np, their
 rollouts and the choice are cached in --cache (they do not depend on the SP variant). Then SP
-with `ExactGP.sp_posterior = variant` ("residual" two-stage or "joint"). One line of JSON per seed:
+with `ExactGP.sp_posterior = variant` ("auto", "residual" two-stage or "joint"; "residual-loo":
+the RBF stage on PI's leave-one-out residuals, measured, not adopted). One line of JSON per seed:
 one-step nRMSE on D_sin and D_trw, RMSE^k (alpha from the ARX model, the study's starts), the
 claims SP <= 1.02 min(PI, NP) one step and at every k <= 100, and a bootstrap over the rollout
 starts of SP / min(PI, NP) at each k (the same resampled starts for all three models).
