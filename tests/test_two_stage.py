@@ -244,9 +244,31 @@ def test_online_form_starts_at_the_batch_stages_and_learns_both(fitted):
         a2 = torch.linalg.solve(A2, r2)
         want = (k1(Xn[1:], X2) @ a1 + k2(Xn[1:], X2) @ a2) * s
     assert torch.allclose(ogp.predict(Xn[1:])[0], want, rtol=1e-8, atol=1e-10)
-    from dfsb.errors import ModelError
-    with pytest.raises(ModelError, match="retraining"):
-        OnlineGP.from_gp(sp, retrain=lambda X, y: None, retrain_every=5)
+
+
+def test_online_retraining_rebuilds_both_stages_on_the_kept_samples(fitted):
+    """retrain_every 2: after two samples the stages are those of the refitted two-stage GP on
+    the kept samples (budget 100: the newest 100), i.e. its batch prediction."""
+    import copy
+    sp, X, y = fitted
+    latest = {}
+
+    def retrain(Xk, yk):
+        gp = copy.deepcopy(sp)
+        gp.fit(Xk, yk, init=False, max_iter=3)
+        latest["gp"] = gp
+        return gp
+    ogp = OnlineGP.from_gp(sp, budget=100, retrain=retrain, retrain_every=2)
+    Xn, yn = data(3, seed=12)
+    ogp.update(Xn[:1], yn[:1])
+    assert ogp.retrains == 0
+    ogp.update(Xn[1:2], yn[1:2])
+    assert ogp.retrains == 1 and len(ogp) == 100
+    kept = torch.cat([X, Xn[:2]])[-100:]
+    assert torch.equal(latest["gp"].X, kept)
+    m, v = ogp.predict(Xn[2:])
+    m0, v0 = latest["gp"].predict(Xn[2:])
+    assert torch.allclose(m, m0, rtol=1e-8) and torch.allclose(v, v0, rtol=1e-6)
 
 
 def test_parts_ratio_band_is_exact_where_the_ratio_is_fixed():

@@ -73,7 +73,8 @@ class OnlineResult:
 
 def _retrainer(model: DynamicsModel, max_iter: int, timer: list, threads: int):
     """retrain(X, y) for OnlineGP: a warm-started L-BFGS refit of a copy of the latest GP on the
-    kept data (X already prepared), returning its kernel, noise and standardisation. The refit
+    kept data (X already prepared), returning its kernel, noise and standardisation (a two-stage
+    SP: the refitted GP itself, for dfsb.online.TwoStageOnlineGP). The refit
     runs with `threads` torch threads (dense Cholesky gains from two)."""
     latest = [model.gp]
 
@@ -87,6 +88,8 @@ def _retrainer(model: DynamicsModel, max_iter: int, timer: list, threads: int):
             torch.set_num_threads(before)
         latest[0] = gp
         timer[0] += time.perf_counter() - t0
+        if getattr(gp, "two_stage", False):   # dfsb.online.TwoStageOnlineGP rebuilds both stages
+            return gp
         return gp.kernel, gp.noise_var, float(gp.y_mean), float(gp.y_scale)
     return retrain
 

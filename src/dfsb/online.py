@@ -377,18 +377,28 @@ class TwoStageOnlineGP:
     each new sample is learnt by the physics stage first, then its residual y - m_PI(x), with the
     physics posterior that includes it (the batch definition), by the second stage. Earlier
     residuals are not revised when the physics stage learns more. Mean and latent variance are
-    the stages' sums (ExactGP.predict). Hyperparameters fixed: no retraining."""
+    the stages' sums (ExactGP.predict). Retraining: every `retrain_every` learned samples,
+    retrain(X, y) on the physics stage's kept samples returns a refitted two-stage ExactGP, from
+    which both stages are rebuilt on those samples."""
 
-    def __init__(self, physics: "OnlineGP", residual: "OnlineGP"):
+    def __init__(self, physics: "OnlineGP", residual: "OnlineGP", retrain=None,
+                 retrain_every=None):
+        if (retrain is None) != (retrain_every is None) or (retrain_every is not None
+                                                            and int(retrain_every) < 1):
+            raise ValueError("give both retrain and a positive retrain_every, or neither")
         self.physics, self.residual = physics, residual
         self.policy, self.budget = physics.policy, physics.budget
+        self.retrain, self.retrain_every = retrain, retrain_every
         self.retrains = 0
+        self._since_retrain = 0
 
     @classmethod
     def from_gp(cls, gp, *, budget=None, policy="window", retrain=None, retrain_every=None):
-        if retrain is not None or retrain_every is not None:
-            raise ModelError("online retraining of a two-stage SP is not implemented "
-                             "(its hyperparameters stay fixed online)")
+        physics, residual = cls._stages(gp, budget, policy)
+        return cls(physics, residual, retrain, retrain_every)
+
+    @staticmethod
+    def _stages(gp, budget, policy):
         y_mean, y_scale = float(gp.y_mean), float(gp.y_scale)
         y = gp.y.detach() * y_scale + y_mean
         r = gp.residuals().detach() * y_scale
@@ -396,7 +406,7 @@ class TwoStageOnlineGP:
                            budget=budget, policy=policy, y_mean=y_mean, y_scale=y_scale)
         residual = OnlineGP(gp.kernel.nonparametric, float(gp.noise_var), gp.X, r,
                             budget=budget, policy=policy, y_scale=y_scale)
-        return cls(physics, residual)
+        return physics, residual
 
     def __len__(self) -> int:
         return len(self.physics)
@@ -424,6 +434,14 @@ class TwoStageOnlineGP:
         y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
         r = y - self.physics.predict(X)[0]
         m2, v2 = self.residual.update(X, r)
+        self._since_retrain += len(y)
+        if self.retrain is not None and self._since_retrain >= self.retrain_every:
+            self._since_retrain = 0
+            gp = self.retrain(self.physics.X, self.physics.y)
+            if not getattr(gp, "two_stage", False):
+                raise ValueError("retrain of a two-stage SP must return the refitted two-stage GP")
+            self.physics, self.residual = self._stages(gp, self.budget, self.policy)
+            self.retrains += 1
         return m1 + m2, v1 + v2
 
     def add(self, X, y) -> None:
