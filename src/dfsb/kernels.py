@@ -314,7 +314,8 @@ class Semiparametric(Sum):
     Trained physics first (`ExactGP.fit`): the physics part alone by the marginal likelihood,
     then the nonparametric part and the noise on what it leaves, the physics hyperparameters held
     (docs/decisions.md: trained jointly, the RBF took over part of the physics and SP
-    extrapolated worse than PI).
+    extrapolated worse than PI). Its posterior is the joint GP of k_PI + k_NP or the two-stage
+    one (`ExactGP.sp_posterior`, `ExactGP.parts`).
     """
 
     def __init__(self, physics: Kernel, nonparametric: Kernel):
