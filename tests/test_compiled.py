@@ -115,6 +115,135 @@ def test_plan_equals_ilqg(problem, kw):
     assert [h["accepted"] for h in got.history] == [h["accepted"] for h in ref.history]
 
 
+def _task_cost(dyn, rc, risk, first_balance=H // 2):
+    from dfsb.control.mpc import MPCSettings, TaskCost
+    return TaskCost(dyn, rc, H, first_balance, math.pi, MPCSettings(risk=risk), P.dt)
+
+
+@pytest.mark.parametrize("risk", [0.0, 0.3])
+def test_task_cost_compiled_equals_its_torch_form(problem, risk):
+    """Balance stage terms and the GP-variance risk: the compiled costs are TaskCost's torch
+    costs, the risk's gradient is central finite differences of the cost, its Hessian the
+    Gauss-Newton form of TaskCost.derivatives."""
+    dyn, rc, tc, _, U = problem
+    task = _task_cost(dyn, rc, risk)
+    cp = CompiledPlanner(dyn, task, tc)
+    rng = np.random.default_rng(3)
+    k, K = 0.3 * rng.standard_normal(H), 0.05 * rng.standard_normal((H, dyn.n))
+    x0 = dyn.rest_state(2.9, 0.1)
+    X, _ = cp.rollout(x0, U)
+    Xc, Uc = cp.rollout(x0, U, X[0], k, K, [1.0, 0.3], -P.u_max, P.u_max)
+    ref = trajectory_costs(task, tc, Xc, Uc[..., None])
+    assert np.allclose(cp.costs(Xc, Uc), ref, rtol=1e-12)
+    if risk == 0:
+        assert cp.risk_derivatives(X[0, :-1], U) is None
+        return
+    Xs, Us = Xc[0, :-1], Uc[0]
+    gz, gzz = cp.risk_derivatives(Xs, Us)
+    lx, lu, lxx, luu, lux = task.derivatives(Xs, Us[:, None])
+    lx0, lu0, lxx0, luu0, lux0 = _task_cost(dyn, rc, 0.0).derivatives(Xs, Us[:, None])
+    # TaskCost's derivatives minus those without the risk (at the scale of the penalty terms)
+    assert np.abs(gz[:, :dyn.n] - (lx - lx0)).max() <= 1e-12 * np.abs(lx).max()
+    assert np.abs(gz[:, dyn.n] - (lu - lu0)[:, 0]).max() <= 1e-12 * np.abs(lu).max()
+    assert np.abs(gzz[:, :dyn.n, :dyn.n] - (lxx - lxx0)).max() <= 1e-12 * np.abs(lxx).max()
+    assert np.abs(gzz[:, dyn.n, :dyn.n] - (lux - lux0)[:, 0]).max() <= 1e-12 * np.abs(lxx).max()
+    from dfsb.control.compiled import risk_terms
+    eps = 1e-6
+    Z = np.concatenate([Xs, Us[:, None]], 1)
+    for j in (dyn.i_theta, dyn.i_theta + 1, dyn.i_alpha, dyn.n):
+        Zp, Zm = Z.copy(), Z.copy()
+        Zp[:, j] += eps
+        Zm[:, j] -= eps
+        fd = (risk_terms(task.var, risk, Zp[:, :-1], Zp[:, -1]) -
+              risk_terms(task.var, risk, Zm[:, :-1], Zm[:, -1])) / (2 * eps)
+        assert np.abs(fd - gz[:, j]).max() <= 1e-6 * max(1.0, np.abs(gz[:, j]).max())
+
+
+@pytest.mark.parametrize("risk,kw", [(0.0, dict(max_iter=1, mu_init=1e-6, alphas=[1.0, 0.5, 0.25, 0.1])),
+                                     (0.0, dict(max_iter=5)),
+                                     (0.3, dict(max_iter=3, alphas=[1.0, 0.5, 0.2])),
+                                     (0.3, dict(max_iter=2, reg="state", line_search="backtracking")),
+                                     (0.0, dict(max_iter=5, line_search="backtracking",
+                                                alphas=[1.0, 0.5, 0.25, 0.1]))])
+def test_task_cost_plan_equals_ilqg(problem, risk, kw):
+    """The closed loop's replan cost (TaskCost: penalty + balance stages + risk) planned by the
+    compiled planner equals ilqg on the same problem, batched and backtracking line search."""
+    dyn, rc, tc, _, U = problem
+    task = _task_cost(dyn, rc, risk, first_balance=H // 3)
+    cp = CompiledPlanner(dyn, task, tc)
+    x0 = dyn.rest_state(2.6, 0.05)
+    ref = ilqg(dyn, task, tc, x0, U[:, None], -P.u_max, P.u_max, dynamics_jac=dyn.jacobians, tol=1e-7, **kw)
+    got = cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, **kw)
+    assert got.iterations == ref.iterations and got.message == ref.message
+    assert [h["accepted"] for h in got.history] == [h["accepted"] for h in ref.history]
+    assert [h["alpha"] for h in got.history] == [h["alpha"] for h in ref.history]
+    assert abs(got.cost - ref.cost) <= 1e-8 * abs(ref.cost)
+    assert np.abs(got.U - ref.U).max() < 1e-6 and np.abs(got.X - ref.X).max() < 1e-6
+
+
+def test_backtracking_takes_the_first_acceptable_step(problem):
+    """Backtracking (z_min = 0) takes the first step size that lowers the cost, recomputed here
+    from the plan's own gains (none: rejected); the batched search the lowest cost among them."""
+    dyn, rc, tc, cp, U = problem
+    alphas = [1.0, 0.5, 0.25, 0.1, 0.01]
+    rest = dyn.rest_state(0.05)
+    pl = cp.plan(rest, U, -P.u_max, P.u_max, max_iter=40)
+    shifted = np.concatenate([pl.U[1:, 0], pl.U[-1:, 0]])
+    far = dyn.rest_state(2.5)
+    cases = [(rest, U), (pl.X[1], shifted),            # a guess; an MPC replan (full step)
+             (far, cp.plan(far, U, -P.u_max, P.u_max, max_iter=30).U[:, 0])]
+    seen = []
+    for x0, Uw in cases:
+        b = cp.plan(x0, Uw, -P.u_max, P.u_max, max_iter=1, mu_init=1e-6, alphas=alphas,
+                    line_search="backtracking")
+        a = cp.plan(x0, Uw, -P.u_max, P.u_max, max_iter=1, mu_init=1e-6, alphas=alphas)
+        X0, U0 = cp.rollout(x0, Uw, u_min=-P.u_max, u_max=P.u_max)
+        c0 = cp.costs(X0, U0)[0]
+        Xc, Uc = cp.rollout(x0, U0[0], X0[0], b.k[:, 0], b.K[:, 0], alphas, -P.u_max, P.u_max)
+        c = cp.costs(Xc, Uc)
+        first = next((i for i in range(len(alphas)) if c[i] < c0), None)
+        seen.append(first)
+        assert b.history[0]["accepted"] == (first is not None) == a.history[0]["accepted"]
+        if first is None:
+            assert b.cost == a.cost == pytest.approx(c0, rel=1e-12)
+            continue
+        assert b.history[0]["alpha"] == alphas[first]
+        assert b.cost == pytest.approx(c[first], rel=1e-12)
+        assert a.cost == pytest.approx(c.min(), rel=1e-12) and a.cost <= b.cost
+    assert 0 in seen                     # the replan takes the full step
+    with pytest.raises(ControlError, match="line_search"):
+        cp.plan(rest, U, -P.u_max, P.u_max, line_search="armijo")
+
+
+@pytest.mark.parametrize("risk,balance", [(0.0, "mpc"), (0.2, "lqr")])
+def test_closed_loop_replans_compiled_equal_ilqg(problem, risk, balance):
+    """MPCController with every replan compiled (balance stages from step k_up - H on, the risk
+    term) sends the set-points that ilqg's replans send, step by step, on a noisy plant."""
+    from dfsb.control.mpc import MPCController, MPCSettings, SetpointLimits
+    from dfsb.plant.sim import FurutaPlant
+
+    dyn, rc, tc, cp, U = problem
+    pl = cp.plan(dyn.rest_state(), U, -P.u_max, P.u_max, max_iter=15)
+    sent = {}
+    for compiled in (True, False):
+        ms = MPCSettings(horizon=12, alphas=(1.0, 0.5, 0.2), budget_ms=None, compiled=compiled,
+                         risk=risk, balance=balance, line_search="backtracking" if risk else "batched")
+        ctrl = MPCController(dyn, SetpointLimits.from_params(P),
+                             lambda tgt: swingup_costs(dyn, SwingupSettings(horizon=H, acc_max=80.0),
+                                                       P.dt, P.rate_max, tgt), ms)
+        ctrl.start(pl.U[:, 0], pl.X, math.pi, 20)     # arrival at step 20: balance stages from step 8
+        plant = FurutaPlant(P, seed=4)
+        m = plant.reset(0.0)
+        out = []
+        for _ in range(30):
+            u = ctrl.act(m[1], m[0])
+            out.append(u)
+            m = plant.step(u)
+        sent[compiled] = np.array(out)
+        assert ctrl.phases.count("mpc") >= 20
+    assert np.abs(sent[True] - sent[False]).max() < 1e-6
+
+
 @settings(max_examples=15, deadline=None)
 @given(lo=st.floats(-1.0, 0.2), width=st.floats(0.0, 1.2), seed=st.integers(0, 10_000))
 def test_planned_setpoints_stay_in_the_box(problem, lo, width, seed):
@@ -129,7 +258,7 @@ def test_planned_setpoints_stay_in_the_box(problem, lo, width, seed):
 
 def test_wrong_costs_are_one_clear_error(problem):
     dyn, rc, _, cp, _ = problem
-    with pytest.raises(ControlError, match="PenaltyCost and a QuadraticTerminalCost"):
+    with pytest.raises(ControlError, match="PenaltyCost \\(or a TaskCost\\) and a QuadraticTerminalCost"):
         cp.set_costs(QuadraticCost(np.eye(dyn.n), np.eye(1)), rc)
     with pytest.raises(ControlError, match="PlanningDynamics"):
         CompiledPlanner(PlanningDynamics(dyn.model, dyn.arx, fast=False), rc, None)

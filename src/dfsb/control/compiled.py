@@ -325,21 +325,27 @@ def _gradients(X, U, Gz, S, M, work, tmp):
 
 
 @_njit
-def _costs(X, U, C, r, w, gmax, Qf, xref, out):
-    """PenaltyCost summed over the horizon + QuadraticTerminalCost, per trajectory (A,)."""
+def _costs(X, U, C, r, w, gmax, off, Sw, Qf, xref, out):
+    """Running cost sum_k sum_j Sw_kj (0.5 r_j g_j^2 + 0.5 w_j max(|g_j| - g_j^max, 0)^2),
+    g_j = c_j'[x_k; u_k] - off_j (``PenaltyCost``: Sw = 1, off = 0; the balance stage terms of
+    ``TaskCost``: Sw_kj its stage weights, w_j = 0) + QuadraticTerminalCost, per trajectory (A,)."""
     A, H, n = X.shape[0], U.shape[1], X.shape[2]
     J = C.shape[0]
     for a in range(A):
         tot = 0.0
         for k in range(H):
             for j in range(J):
-                g = C[j, n] * U[a, k]
+                s = Sw[k, j]
+                if s == 0.0:
+                    continue
+                g = C[j, n] * U[a, k] - off[j]
                 for c in range(n):
                     g += C[j, c] * X[a, k, c]
                 over = abs(g) - gmax[j]
-                tot += 0.5 * r[j] * g * g
+                v = 0.5 * r[j] * g * g
                 if over > 0.0:
-                    tot += 0.5 * w[j] * over * over
+                    v += 0.5 * w[j] * over * over
+                tot += s * v
         term = 0.0
         for i in range(n):
             di = X[a, H, i] - xref[i]
@@ -354,10 +360,12 @@ def _costs(X, U, C, r, w, gmax, Qf, xref, out):
 
 
 @_njit
-def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu, state_reg,
-              kff, Kfb, Vxx, Qzz, VF, lz, Qz, Fu, res):
+def _backward(X, U, Gz, C, r, w, gmax, off, Sw, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu, state_reg,
+              has_extra, Lze, Lzze, kff, Kfb, Vxx, Qzz, VF, lz, Qz, Fu, res):
     """Backward pass of ``ilqg._backward_pass`` for one control (the clamped Newton step),
-    F_k = S + e_theta Gz_k' in structured form.  res = (ok, dV1, dV2, n_free)."""
+    F_k = S + e_theta Gz_k' in structured form; running cost as ``_costs`` plus, with ``has_extra``,
+    per-stage gradients Lze (H, n+1) and Hessians Lzze (H, n+1, n+1) of another term (the
+    risk).  res = (ok, dV1, dV2, n_free)."""
     H, n = U.shape[0], X.shape[1]
     nz = n + 1
     J = C.shape[0]
@@ -373,13 +381,22 @@ def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu
     n_free = 0
     for k in range(H - 1, -1, -1):
         g = Gz[k]
-        # running-cost derivatives of PenaltyCost (C is sparse: skip zeros)
-        for a in range(nz):
-            lz[a] = 0.0
-            for b in range(nz):
-                Qzz[a, b] = 0.0
+        # running-cost derivatives of the staged penalty terms (C is sparse: skip zeros)
+        if has_extra:
+            for a in range(nz):
+                lz[a] = Lze[k, a]
+                for b in range(nz):
+                    Qzz[a, b] = Lzze[k, a, b]
+        else:
+            for a in range(nz):
+                lz[a] = 0.0
+                for b in range(nz):
+                    Qzz[a, b] = 0.0
         for j in range(J):
-            gj = C[j, n] * U[k]
+            s = Sw[k, j]
+            if s == 0.0:
+                continue
+            gj = C[j, n] * U[k] - off[j]
             for c in range(n):
                 gj += C[j, c] * X[k, c]
             over = abs(gj) - gmax[j]
@@ -388,6 +405,8 @@ def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu
             if over > 0.0:
                 d1 += w[j] * over * (1.0 if gj > 0 else -1.0)
                 d2 += w[j]
+            d1 *= s
+            d2 *= s
             for a in range(nz):
                 ca = C[j, a]
                 if ca != 0.0:
@@ -556,14 +575,72 @@ def _pack_mean(cm) -> tuple:
 # --------------------------------------------------------------------------- the planner
 
 
-class CompiledPlanner:
-    """iLQG on ``PlanningDynamics`` with a ``PenaltyCost`` and a ``QuadraticTerminalCost``, every
-    per-step operation compiled (module docstring).  ``plan`` is ``ilqg`` (the same iterations,
-    regularisation schedule, line search and stopping tests; results equal to rounding, a test);
-    ``rollout``, ``jacobians`` and ``costs`` are its parts.  u_min, u_max: scalars or (H,).
-    The numba kernels compile on first use (cached on disk afterwards)."""
+def _staged_terms(running):
+    """(C, r, w, gmax, off, stage weights (H, J) or None = 1 everywhere, risk) of a running cost:
+    a ``PenaltyCost``, or a ``TaskCost``-like one (``pen`` its PenaltyCost; stage-weighted
+    quadratic terms 0.5 w_k sum_j r_j (c_j'[x; u] - off_j)^2 from ``C``, ``r``, ``off``, ``w``
+    (H,); ``risk`` * log(1 + ``var``(x, u)) per stage when ``risk`` > 0)."""
+    if isinstance(running, PenaltyCost):
+        return (running.C, running.r, running.w, running.gmax, np.zeros(len(running.r)), None, None)
+    pen = getattr(running, "pen", None)
+    if not isinstance(pen, PenaltyCost) or not all(hasattr(running, a) for a in ("C", "r", "off", "w")):
+        return None
+    Jb = len(running.r)
+    C = np.concatenate([pen.C, np.asarray(running.C, dtype=np.float64)])
+    r = np.concatenate([pen.r, np.asarray(running.r, dtype=np.float64)])
+    w = np.concatenate([pen.w, np.zeros(Jb)])
+    gmax = np.concatenate([pen.gmax, np.full(Jb, np.inf)])
+    off = np.concatenate([np.zeros(len(pen.r)), np.asarray(running.off, dtype=np.float64)])
+    wk = np.asarray(running.w, dtype=np.float64).reshape(-1)
+    Sw = np.concatenate([np.ones((wk.size, len(pen.r))), np.repeat(wk[:, None], Jb, 1)], 1)
+    risk = float(getattr(running, "risk", 0.0) or 0.0)
+    var = getattr(running, "var", None) if risk > 0 else None
+    if risk > 0 and var is None:
+        return None
+    return C, r, w, gmax, off, Sw, (risk, var) if risk > 0 else None
 
-    def __init__(self, dyn: PlanningDynamics, running: PenaltyCost, terminal: QuadraticTerminalCost):
+
+def risk_terms(var, risk: float, X: np.ndarray, U: np.ndarray, derivatives: bool = False):
+    """c_k = risk log(1 + var_k) of ``TaskCost`` (var: its ``_Variance``, the latent GP variance
+    of Delta theta in units of the noise, R&W eq. 2.26) at X (B, n), U (B,); with
+    ``derivatives`` also its exact gradient gz (B, n + 1) (autograd, no graph through the
+    hyperparameters) and the Gauss-Newton Hessian gz gz' / (2 max(c, 1e-12)) of
+    ``TaskCost.derivatives``."""
+    import torch
+
+    Xt = torch.from_numpy(np.ascontiguousarray(X, dtype=np.float64))
+    Ut = torch.from_numpy(np.ascontiguousarray(U, dtype=np.float64).reshape(-1, 1))
+    if not derivatives:
+        with torch.no_grad():
+            return (risk * torch.log1p(var(Xt, Ut))).numpy()
+    Xt.requires_grad_(True)
+    Ut.requires_grad_(True)
+    params = [q for q in var.gp.parameters() if q.requires_grad]
+    try:
+        for q in params:
+            q.requires_grad_(False)
+        with torch.enable_grad():
+            c = risk * torch.log1p(var(Xt, Ut))
+            gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut), allow_unused=True)
+    finally:
+        for q in params:
+            q.requires_grad_(True)
+    gu = torch.zeros_like(Ut) if gu is None else gu
+    gz = torch.cat([gx, gu], 1).detach().numpy()
+    cv = np.maximum(c.detach().numpy(), 1e-12)
+    return c.detach().numpy(), gz, gz[:, :, None] * gz[:, None, :] / (2.0 * cv[:, None, None])
+
+
+class CompiledPlanner:
+    """iLQG on ``PlanningDynamics`` with a ``PenaltyCost`` (or ``TaskCost``: penalty + balance
+    stage terms + GP-variance risk) and a ``QuadraticTerminalCost``, every per-step operation
+    compiled (module docstring; the risk's variance and its gradient in torch, batched over the
+    horizon).  ``plan`` is ``ilqg`` (the same iterations, regularisation schedule, line search
+    and stopping tests; results equal to rounding, a test); ``rollout``, ``jacobians`` and
+    ``costs`` are its parts.  u_min, u_max: scalars or (H,).  The numba kernels compile on
+    first use (cached on disk afterwards)."""
+
+    def __init__(self, dyn: PlanningDynamics, running, terminal: QuadraticTerminalCost):
         if nb is None:  # pragma: no cover
             raise ControlError("the compiled planner needs numba (pip install numba)")
         if not isinstance(dyn, PlanningDynamics) or not dyn.fast or dyn.m != 1:
@@ -585,17 +662,32 @@ class CompiledPlanner:
         self._Sjac = (Sr.astype(np.int64), Sc.astype(np.int64), SAB[Sr, Sc].copy())
         self._bw = (np.zeros((n, n)), np.zeros((n + 1, n + 1)), np.zeros((n, n + 1)), np.zeros(n + 1),
                     np.zeros(n + 1), np.zeros(n), np.zeros(4))
+        self._no_extra = (np.zeros((1, n + 1)), np.zeros((1, n + 1, n + 1)))
         self.set_costs(running, terminal)
 
-    def set_costs(self, running: PenaltyCost, terminal: QuadraticTerminalCost) -> None:
-        """Swap the costs (e.g. another target), keeping the compiled dynamics."""
-        if not isinstance(running, PenaltyCost) or not isinstance(terminal, QuadraticTerminalCost):
-            raise ControlError("the compiled planner needs a PenaltyCost and a QuadraticTerminalCost")
-        if running.C.shape[1] != self.n + 1 or terminal.Qf.shape != (self.n, self.n):
+    def set_costs(self, running, terminal: QuadraticTerminalCost) -> None:
+        """Swap the costs (e.g. another target, or the replan's ``TaskCost``), keeping the
+        compiled dynamics."""
+        terms = _staged_terms(running)
+        if terms is None or not isinstance(terminal, QuadraticTerminalCost):
+            raise ControlError("the compiled planner needs a PenaltyCost (or a TaskCost) and a "
+                               "QuadraticTerminalCost")
+        C, r, w, gmax, off, Sw, risk = terms
+        if C.shape[1] != self.n + 1 or terminal.Qf.shape != (self.n, self.n):
             raise ControlError("the costs' dimensions do not match the planning dynamics")
-        self._C = (np.ascontiguousarray(running.C), running.r.copy(), running.w.copy(), running.gmax.copy())
+        self._C = (np.ascontiguousarray(C), r.copy(), w.copy(), gmax.copy(), off.copy())
+        self._Sw = None if Sw is None else np.ascontiguousarray(Sw)
+        self._risk = risk
         Qf = np.ascontiguousarray(terminal.Qf)
         self._T = (Qf, 0.5 * (Qf + Qf.T), terminal.x_ref.copy())
+
+    def _stage_weights(self, H: int) -> np.ndarray:
+        if self._Sw is None:
+            return np.ones((H, self._C[0].shape[0]))
+        if self._Sw.shape[0] < H:
+            raise ControlError(f"the running cost has stage weights for {self._Sw.shape[0]} steps, "
+                               f"the plan {H}")
+        return self._Sw[:H]
 
     # ---------------------------------------------------------------- parts
     def _box(self, b, H):
@@ -647,19 +739,36 @@ class CompiledPlanner:
         U = np.ascontiguousarray(U, dtype=np.float64)
         if X.ndim == 2:
             X, U = X[None], U.reshape(1, -1)
-        out = np.empty(X.shape[0])
-        _costs(X, U, *self._C, self._T[0], self._T[2], out)
+        A, H = U.shape
+        out = np.empty(A)
+        _costs(X, U, *self._C, self._stage_weights(H), self._T[0], self._T[2], out)
+        if self._risk is not None:
+            risk, var = self._risk
+            out += risk_terms(var, risk, X[:, :H].reshape(A * H, self.n), U.reshape(-1)).reshape(A, H).sum(1)
         return out
 
-    def backward(self, X, U, Gz, u_min, u_max, mu: float, reg: str = "control"):
+    def risk_derivatives(self, X, U):
+        """(gz (H, n+1), Gauss-Newton Hessian (H, n+1, n+1)) of the risk term at (X[k], U[k]), or
+        None without one."""
+        if self._risk is None:
+            return None
+        risk, var = self._risk
+        _, gz, gzz = risk_terms(var, risk, X, U, derivatives=True)
+        return np.ascontiguousarray(gz), np.ascontiguousarray(gzz)
+
+    def backward(self, X, U, Gz, u_min, u_max, mu: float, reg: str = "control", extra=None):
         """(k (H,), K (H, n), dV (2,), n_free) or None when Q_uu + regularisation is not
-        positive (``ilqg._backward_pass``)."""
+        positive (``ilqg._backward_pass``).  ``extra``: ``risk_derivatives`` along (X, U)."""
         H = U.shape[0]
         kff, Kfb = np.zeros(H), np.zeros((H, self.n))
         bw = self._bw
+        if extra is None and self._risk is not None:
+            extra = self.risk_derivatives(X[:-1], U)
+        ex = self._no_extra if extra is None else extra
         _backward(np.ascontiguousarray(X), np.ascontiguousarray(U).reshape(-1), Gz, *self._C,
-                  self._T[1], self._T[2], *self._Sjac, self.dyn.i_theta, self._box(u_min, H),
-                  self._box(u_max, H), float(mu), reg == "state", kff, Kfb, *bw)
+                  self._stage_weights(H), self._T[1], self._T[2], *self._Sjac, self.dyn.i_theta,
+                  self._box(u_min, H), self._box(u_max, H), float(mu), reg == "state",
+                  extra is not None, ex[0], ex[1], kff, Kfb, *bw)
         res = bw[-1]
         if res[0] == 0.0:
             return None
@@ -669,18 +778,23 @@ class CompiledPlanner:
     def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
-             z_min: float = 0.0, reg: str = "control") -> ILQGResult:
+             z_min: float = 0.0, reg: str = "control", line_search: str = "batched") -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
-        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``."""
+        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``;
+        ``line_search="backtracking"`` rolls the step sizes out one at a time and takes the
+        first acceptable one (``ilqg``'s option)."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
+        if line_search not in ("batched", "backtracking"):
+            raise ControlError(f"line_search must be 'batched' or 'backtracking', not {line_search!r}")
         x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
         U0 = np.asarray(U0, dtype=np.float64).reshape(-1)
         H = U0.shape[0]
         lo, hi = self._box(u_min, H), self._box(u_max, H)
         if np.any(lo > hi) or np.isnan(lo).any() or np.isnan(hi).any():
             raise ControlError("u_min must be <= u_max everywhere")
+        self._stage_weights(H)
         alphas = np.asarray(alphas, dtype=np.float64).reshape(-1)
         t0 = time.perf_counter()
         Xa, Ua, Gz = self.rollout(x0, np.clip(U0, lo, hi), u_min=lo, u_max=hi, gradients=True)
@@ -688,6 +802,7 @@ class CompiledPlanner:
         cost = float(self.costs(Xa, Ua)[0])
         if not (np.isfinite(cost) and np.isfinite(X).all()):
             raise ControlError("the initial rollout of U0 is not finite")
+        extra = self.risk_derivatives(X[:-1], U)
         t_init = time.perf_counter() - t0
         mu, dmu = float(mu_init), 1.0
         k_ff = K_fb = None
@@ -701,10 +816,11 @@ class CompiledPlanner:
             if Gz is None:
                 t0 = time.perf_counter()
                 Gz = self.gradients(X[:-1], U)
+                extra = self.risk_derivatives(X[:-1], U)
                 timing["jacobians_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             while True:
-                bp = self.backward(X, U, Gz, lo, hi, mu, reg)
+                bp = self.backward(X, U, Gz, lo, hi, mu, reg, extra)
                 if bp is not None:
                     break
                 dmu = max(dmu * mu_factor, mu_factor)
@@ -728,16 +844,23 @@ class CompiledPlanner:
                 converged, message = True, "gradient norm below tol_grad"
                 break
             t0 = time.perf_counter()
-            Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
-            costs = self.costs(Xc, Uc)
-            dcosts = cost - costs
-            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
-            w = int(np.argmax(dcosts))
-            dcost, alpha = float(dcosts[w]), float(alphas[w])
-            expected = -alpha * (dV[0] + alpha * dV[1])
-            z = dcost / expected if expected > 0 else float(np.sign(dcost))
+            if line_search == "batched":
+                Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
+                costs = self.costs(Xc, Uc)
+                accepted, w, dcost, alpha, expected, z = _line_search_pick(
+                    cost, costs, Xc, alphas, dV, z_min)
+            else:   # one step size at a time, the first acceptable one (Tassa's serial search)
+                best = None
+                for a in alphas:
+                    Xa, Ua = self.rollout(x0, U, X, k_ff, K_fb, [a], lo, hi)
+                    ca = self.costs(Xa, Ua)
+                    pick = _line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
+                    if best is None or pick[2] > best[0][2]:
+                        best = (pick, Xa, Ua, ca)
+                    if pick[0]:
+                        break
+                (accepted, w, dcost, alpha, expected, z), Xc, Uc, costs = best
             timing["dynamics_s"] = time.perf_counter() - t0   # rollouts and costs, fused
-            accepted = bool(np.isfinite(dcost) and z > z_min)
             entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
                          accepted=accepted, mu=mu)
             if accepted:
@@ -759,3 +882,15 @@ class CompiledPlanner:
         return ILQGResult(X=X, U=U[:, None].copy(), cost=cost, iterations=it, converged=converged,
                           history=history, message=message, k=None if k_ff is None else k_ff[:, None],
                           K=None if K_fb is None else K_fb[:, None, :])
+
+
+def _line_search_pick(cost, costs, Xc, alphas, dV, z_min):
+    """(accepted, index, reduction, alpha, expected, ratio) of the largest cost reduction among
+    the candidates (``ilqg``'s acceptance test: actual / expected reduction > z_min)."""
+    dcosts = cost - costs
+    dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
+    w = int(np.argmax(dcosts))
+    dcost, alpha = float(dcosts[w]), float(alphas[w])
+    expected = -alpha * (dV[0] + alpha * dV[1])
+    z = dcost / expected if expected > 0 else float(np.sign(dcost))
+    return bool(np.isfinite(dcost) and z > z_min), w, dcost, alpha, expected, z

@@ -312,6 +312,7 @@ def ilqg(
     mu_factor: float = 1.6,
     z_min: float = 0.0,
     reg: str = "control",
+    line_search: str = "batched",
 ) -> ILQGResult:
     """Box-constrained iLQG (Tassa 2014, with the regularisation schedule of Tassa 2012).
 
@@ -331,11 +332,16 @@ def ilqg(
     gradient-norm test of iLQG.m (mean over k of max_j |k_j| / (|u_j| + 1)), applied when
     mu < 1e-5 or when every control component is clamped.
     mu: Levenberg-Marquardt regularisation, ``reg="control"`` adds mu I to Q_uu,
-    ``reg="state"`` adds mu I to V_xx (Tassa 2012).  callback(info) is called after
+    ``reg="state"`` adds mu I to V_xx (Tassa 2012).  ``line_search``: "batched" rolls all
+    ``alphas`` out at once and takes the largest reduction; "backtracking" tries them in order
+    and takes the first with actual / expected reduction > z_min (Tassa's serial search, about
+    one rollout when the full step is good).  callback(info) is called after
     each iteration with the history entry plus X, U; returning True stops.
     """
     if reg not in ("control", "state"):
         raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
+    if line_search not in ("batched", "backtracking"):
+        raise ControlError(f"line_search must be 'batched' or 'backtracking', not {line_search!r}")
     x0 = np.asarray(x0, dtype=np.float64)
     U0 = np.asarray(U0, dtype=np.float64)
     if U0.ndim == 1:
@@ -431,22 +437,29 @@ def ilqg(
             if verbose:
                 print(f"iLQG {it:3d} cost {cost:.9g}  g_norm {g_norm:.3g}  converged")
             break
-        # ---- batched line search (all alphas in one rollout)
+        # ---- line search: all alphas in one batched rollout, or one at a time (backtracking)
         t0 = time.perf_counter()
-        Xc, Uc = rollout(dynamics, x0, U, X, k_ff, K_fb, alphas, lo, hi, timing)
-        costs = trajectory_costs(running_cost, terminal_cost, Xc, Uc)
-        dcosts = cost - costs
-        dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
-        w = int(np.argmax(dcosts))
-        dcost, alpha = float(dcosts[w]), float(alphas[w])
-        expected = -alpha * (dV[0] + alpha * dV[1])
-        z = dcost / expected if expected > 0 else float(np.sign(dcost))
+        best = None
+        for cand in ([alphas] if line_search == "batched" else [alphas[i:i + 1] for i in range(len(alphas))]):
+            Xa, Ua = rollout(dynamics, x0, U, X, k_ff, K_fb, cand, lo, hi, timing)
+            ca = trajectory_costs(running_cost, terminal_cost, Xa, Ua)
+            dcosts = cost - ca
+            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xa).all(axis=(1, 2))] = -np.inf
+            j = int(np.argmax(dcosts))
+            dcost, alpha = float(dcosts[j]), float(cand[j])
+            expected = -alpha * (dV[0] + alpha * dV[1])
+            z = dcost / expected if expected > 0 else float(np.sign(dcost))
+            accepted = bool(np.isfinite(dcost) and z > z_min)
+            if best is None or dcost > best[0]:
+                best = (dcost, alpha, expected, z, accepted, Xa[j], Ua[j], float(ca[j]))
+            if accepted:
+                break
+        dcost, alpha, expected, z, accepted, Xw, Uw, cost_w = best
         timing["forward_s"] = time.perf_counter() - t0 - timing["dynamics_s"]
-        accepted = bool(np.isfinite(dcost) and z > z_min)
         entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
                      accepted=accepted, mu=mu)
         if accepted:
-            X, U, old_cost, cost = Xc[w], Uc[w], cost, float(costs[w])
+            X, U, old_cost, cost = Xw, Uw, cost, cost_w
             entry["cost"] = cost
             derivs = None
             dmu = min(dmu / mu_factor, 1.0 / mu_factor)

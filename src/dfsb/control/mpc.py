@@ -97,7 +97,8 @@ class MPCSettings:
     risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
     retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
-    compiled: bool = True         # swing-up replans (no balance stages, no risk) by CompiledPlanner
+    compiled: bool = True         # replans by CompiledPlanner (else ilqg; the same plans)
+    line_search: str = "batched"  # "batched" (best of alphas) or "backtracking" (first acceptable)
     lqr_q_theta: float = 50.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
@@ -108,6 +109,8 @@ class MPCSettings:
             raise DfsbError(f"balance must be 'mpc' or 'lqr', not {self.balance!r}")
         if not self.risk >= 0:
             raise DfsbError(f"the risk weight must be >= 0, got {self.risk!r}")
+        if self.line_search not in ("batched", "backtracking"):
+            raise DfsbError(f"line_search must be 'batched' or 'backtracking', not {self.line_search!r}")
         if self.horizon < 2 or self.iterations < 1:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
 
@@ -274,15 +277,19 @@ class MPCController:
     def _costs_for(self, target):
         rc, tc = self.costs_for(target)
         self.penalty, self.terminal, self._cost_target = rc, tc, target
-        if getattr(self, "_compiled", None) is not None:
+        if getattr(self, "_compiled", None):
             self._compiled.set_costs(rc, tc)
 
     def _planner(self):
-        """The compiled planner of the swing-up replans (numba; built on first use)."""
+        """The compiled planner of the replans (numba; built on first use), or None for a model
+        without a compiled form (generic kernel parts: ``ilqg`` plans)."""
         if getattr(self, "_compiled", None) is None:
             from .compiled import CompiledPlanner
-            self._compiled = CompiledPlanner(self.dyn, self.penalty, self.terminal)
-        return self._compiled
+            try:
+                self._compiled = CompiledPlanner(self.dyn, self.penalty, self.terminal)
+            except DfsbError:
+                self._compiled = False
+        return self._compiled or None
 
     def _measure(self, theta, alpha):
         ok = (math.isfinite(theta) and math.isfinite(alpha)
@@ -362,19 +369,21 @@ class MPCController:
         U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
         U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
         rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
+        planner = self._planner() if s.compiled else None      # built before the clock starts
         c0, w0 = time.thread_time(), time.perf_counter()
-        fast = (s.compiled and s.risk == 0 and not rc.w.any()   # the task's PenaltyCost alone
-                and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all())
+        # every TaskCost (penalty, balance stages, risk) plans compiled: the same iterations as ilqg
+        fast = planner is not None and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all()
         try:
             with np.errstate(all="ignore"):   # garbage measurements: non-finite rollouts
                 if fast:
-                    res = self._planner().plan(x, U0, -self.lim.u_max, self.lim.u_max,
-                                               max_iter=s.iterations, tol=1e-7, alphas=s.alphas,
-                                               mu_init=s.mu_init)
+                    planner.set_costs(rc, self.terminal)
+                    res = planner.plan(x, U0, -self.lim.u_max, self.lim.u_max,
+                                       max_iter=s.iterations, tol=1e-7, alphas=s.alphas,
+                                       mu_init=s.mu_init, line_search=s.line_search)
                 else:
                     res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max,
                                self.lim.u_max, max_iter=s.iterations, dynamics_jac=self.dyn.jacobians,
-                               tol=1e-7, alphas=s.alphas, mu_init=s.mu_init)
+                               tol=1e-7, alphas=s.alphas, mu_init=s.mu_init, line_search=s.line_search)
             plan = (k, res.U[:, 0].copy(), res.X, res.K)
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
