@@ -50,6 +50,13 @@ def main(argv=None):
                     help="planning horizon in steps (the budget asks for >= 100; H = 150 costs 1.4x)")
     ap.add_argument("--replans", type=int, default=150, help="closed-loop steps timed")
     ap.add_argument("--alphas", default="1,0.5,0.25,0.1", help="step sizes of the fast replan")
+    ap.add_argument("--line-search", choices=("batched", "backtracking"), default="backtracking",
+                    help="the fast replan's line search: all step sizes, best kept (the baseline's), "
+                         "or the first acceptable one")
+    ap.add_argument("--precision", choices=("float64", "mixed"), default="mixed",
+                    help="the fast replan's RBF cross kernel: float64, or float32 products and exp (mixed)")
+    ap.add_argument("--z-min", type=float, default=0.0,
+                    help="the fast replan's acceptance ratio (actual / expected reduction)")
     ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -73,13 +80,13 @@ def main(argv=None):
     dyn = PlanningDynamics(model, arx)
     rc, tc = swingup_costs(dyn, SwingupSettings(horizon=Hh), p.dt, p.rate_max, math.pi)
     cp = CompiledPlanner(dyn, rc, tc)
-    fast_cp = cp
+    fast_cp = CompiledPlanner(dyn, rc, tc, precision=args.precision)
     if args.sparse_model:
         sm = DynamicsModel.load(args.sparse_model)
         sdyn = PlanningDynamics(sm, arx)        # the same ARX: only the GP differs
         if sdyn.n != dyn.n:
             raise SystemExit(f"{args.sparse_model}: another history layout than {args.model}")
-        fast_cp = CompiledPlanner(sdyn, rc, tc)
+        fast_cp = CompiledPlanner(sdyn, rc, tc, precision=args.precision)
     base_alphas = [1.0, 0.5, 0.25, 0.1]
     fast_alphas = [float(a) for a in args.alphas.split(",")]
     lo, hi = -p.u_max, p.u_max
@@ -92,7 +99,8 @@ def main(argv=None):
         return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas)
 
     def fast(x, U):
-        return fast_cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas)
+        return fast_cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas,
+                            line_search=args.line_search, z_min=args.z_min)
 
     # the initial plan (the swing-up from rest; compiles the kernels on the way)
     t0 = time.perf_counter()
@@ -110,7 +118,7 @@ def main(argv=None):
     m0 = plant.reset(0.0)
     theta, alpha, sent = [m0[1]], [m0[0]], []
     U = plan.U[:, 0].copy()
-    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": []} for name in ("baseline", "same", "fast")}
+    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": [], "rollouts": []} for name in ("baseline", "same", "fast")}
     load0 = os.getloadavg()[0]
     for k in range(args.replans):
         x = dyn.state_from_history(theta, alpha, sent)
@@ -123,12 +131,13 @@ def main(argv=None):
             res[name] = r
             rec[name]["ms"].append(ms)
             rec[name]["cpu_ms"].append(1e3 * (time.thread_time() - c1))
-            if name == "fast" and fast_cp is not cp:   # its plan on today's model
+            if name == "fast":   # its plan costed on today's model (float64) from the same state
                 Xe, Ue = cp.rollout(x, r.U[:, 0])
                 rec[name]["cost"].append(float(cp.costs(Xe, Ue)[0]))
             else:
                 rec[name]["cost"].append(r.cost)
             tm = r.history[0]["time"]
+            rec[name]["rollouts"].append(tm.get("rollouts", len(base_alphas)))
             rec[name]["split"].append([1e3 * tm.get("initial_rollout_s", 0.0) + 1e3 * tm["jacobians_s"],
                                        1e3 * tm["backward_s"], 1e3 * (tm["dynamics_s"] + tm["forward_s"]), ms])
         U = res["baseline"].U[:, 0].copy()          # the loop follows today's plans
@@ -147,7 +156,9 @@ def main(argv=None):
                      "min": float(ms.min()), "cpu_median": float(np.median(cpu)),
                      "cpu_p99": float(np.percentile(cpu, 99)), "rollout_jacobians_ms": float(sp[0]),
                      "backward_ms": float(sp[1]), "line_search_ms": float(sp[2]),
-                     "rest_ms": float(sp[3] - sp[0] - sp[1] - sp[2])}
+                     "rest_ms": float(sp[3] - sp[0] - sp[1] - sp[2]),
+                     "line_search_rollouts_mean": float(np.mean(r["rollouts"])),
+                     "line_search_rollouts_max": int(np.max(r["rollouts"]))}
     cb, cs, cf = (np.asarray(rec[n]["cost"]) for n in ("baseline", "same", "fast"))
     rel_same = np.abs(cs - cb) / np.abs(cb)
     rel_fast = (cf - cb) / np.abs(cb)
@@ -173,6 +184,13 @@ def main(argv=None):
             "baseline_ms_median": out["baseline"]["median"], "baseline_ms_p99": out["baseline"]["p99"],
             "replan_cpu_ms_median": out["fast"]["cpu_median"], "replan_cpu_ms_p99": out["fast"]["cpu_p99"],
             "baseline_cpu_ms_median": out["baseline"]["cpu_median"],
+            "baseline_cpu_ms_p99": out["baseline"]["cpu_p99"],
+            "speedup_cpu_median": out["baseline"]["cpu_median"] / out["fast"]["cpu_median"],
+            "same_cpu_ms_median": out["same"]["cpu_median"], "same_cpu_ms_p99": out["same"]["cpu_p99"],
+            "same_ms_p99": out["same"]["p99"], "fast_line_search": args.line_search, "fast_z_min": args.z_min,
+            "fast_precision": args.precision,
+            "fast_rollouts_mean": out["fast"]["line_search_rollouts_mean"],
+            "fast_rollouts_max": out["fast"]["line_search_rollouts_max"],
             "speedup_median": out["baseline"]["median"] / out["fast"]["median"],
             "same_ms_median": out["same"]["median"], "same_cost_rel_diff_max": float(rel_same.max()),
             "fast_cost_rel_diff_median": float(np.median(rel_fast)),

@@ -84,13 +84,42 @@ def _vexp(x, n, tb):
         x[i] *= tb[i]
 
 
+_F = np.float32
+_E32 = (_F(1.4426950408889634), _F(12582912.0), _F(0.693145751953125), _F(1.428606765330187e-06),
+        _F(-87.0), _F(1.0), _F(0.5), _F(1.0 / 6), _F(1.0 / 24), _F(1.0 / 120), _F(1.0 / 720),
+        _F(1.0 / 5040), _F(0.0))
+
+
+@_njit
+def _vexp32(x, n, tb):
+    """float32 x[:n] = exp(x[:n]) in place, vectorisable: _vexp's method in single precision
+    (Cody-Waite with ln 2 = hi + lo, the degree-7 Taylor polynomial on |r| <= ln 2 / 2, 2^k from
+    the low bits of x / ln 2 + 1.5 2^23; relative error < 3e-7, a test); exp(x) = 0 below -87."""
+    log2e, rnd, ln2hi, ln2lo, xmin, c1, c2, c3, c4, c5, c6, c7, zero = _E32
+    ti = tb.view(np.int32)
+    for i in range(n):
+        x0 = x[i]
+        xi = max(x0, xmin)
+        t = xi * log2e + rnd
+        k = t - rnd
+        r = (xi - k * ln2hi) - k * ln2lo
+        p = c1 + r * (c1 + r * (c2 + r * (c3 + r * (c4 + r * (c5 + r * (c6 + r * c7))))))
+        x[i] = zero if x0 < xmin else p
+        tb[i] = t
+    for i in range(n):
+        ti[i] = (ti[i] - 0x4B400000 + 127) << 23
+    for i in range(n):
+        x[i] *= tb[i]
+
+
 @_njit(fastmath=_REASSOC)
 def _mean(W, G, want_grad, M, work):
     """m(W) of one prepared window W (D,) = CompiledMean.numpy; dm/dW into G (D,) if want_grad."""
     (P, PT, fcode, fscale, wlin, scale, offset,
      pnf, pfs, pfl, pfoff, pwoff, pw,
-     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, raoff, ra) = M
-    F, dF, gF, ubuf, pbuf, gacc, qv, mv, cv, tb = work
+     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, raoff, ra,
+     mixed, rB32, rbar, rcbc) = M
+    F, dF, gF, ubuf, pbuf, gacc, qv, mv, cv, tb, qv32, tb32 = work
     D, ncol = P.shape
     for c in range(ncol):
         z = 0.0
@@ -179,7 +208,9 @@ def _mean(W, G, want_grad, M, work):
                     cur_sz = nsz
     # RBF terms: sum_i a_i prod_r exp(min(a_r.b_ri + cb_ri - |a_r|^2 / 2, log s2_r)), a_r the
     # factor's features divided by its lengthscales (gacc: a_r, then its gradient sums); loops
-    # over the centres are elementwise so that LLVM vectorises them (B stored (d, N))
+    # over the centres are elementwise so that LLVM vectorises them (B stored (d, N)).  mixed:
+    # a_r and b_ri centred on the centres' mean (the distance is unchanged, cb recomputed), the
+    # products a_r.b_ri and the gradient sums over the centres in float32 (8 lanes, not 4)
     for t in range(rnf.shape[0]):
         N = rnoff[t + 1] - rnoff[t]
         f0 = rfoff[t]
@@ -192,21 +223,44 @@ def _mean(W, G, want_grad, M, work):
             aa = 0.0
             for j in range(ds):
                 v = F[rfs[fr] + j] * rinv[rioff[fr] + j]
+                if mixed:
+                    v -= rbar[rioff[fr] + j]
                 gacc[g0 + j] = v
                 aa += v * v
             half = 0.5 * aa
             bo = rboff[fr]
             q = qv[r]
             mk = mv[r]
-            cbv = rcb[rcoff[fr]:rcoff[fr] + N]
-            for i in range(N):
-                q[i] = cbv[i] - half
-            for j in range(ds):
-                aj = gacc[g0 + j]
-                Bj = rB[bo + j * N:bo + (j + 1) * N]
-                for i in range(N):
-                    q[i] += aj * Bj[i]
             ls2 = rlogs2[fr]
+            if mixed:   # the whole cross kernel in float32, then back to float64
+                q32 = qv32[r]
+                h32 = np.float32(half)
+                l32 = np.float32(ls2)
+                cbv32 = rcbc[rcoff[fr]:rcoff[fr] + N]
+                for i in range(N):
+                    q32[i] = cbv32[i] - h32
+                for j in range(ds):
+                    aj32 = np.float32(gacc[g0 + j])
+                    Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
+                    for i in range(N):
+                        q32[i] += aj32 * Bj32[i]
+                for i in range(N):
+                    qi = q32[i]
+                    mk[i] = 1.0 if qi < l32 else 0.0
+                    q32[i] = qi if qi < l32 else l32
+                _vexp32(q32, N, tb32)
+                for i in range(N):
+                    q[i] = q32[i]
+                continue
+            else:
+                cbv = rcb[rcoff[fr]:rcoff[fr] + N]
+                for i in range(N):
+                    q[i] = cbv[i] - half
+                for j in range(ds):
+                    aj = gacc[g0 + j]
+                    Bj = rB[bo + j * N:bo + (j + 1) * N]
+                    for i in range(N):
+                        q[i] += aj * Bj[i]
             for i in range(N):
                 qi = q[i]
                 mk[i] = 1.0 if qi < ls2 else 0.0
@@ -246,12 +300,22 @@ def _mean(W, G, want_grad, M, work):
                     for i in range(N):
                         tb[i] = cv[i] * mk[i]
                         csum += tb[i]
-                for j in range(ds):
-                    Bj = rB[bo + j * N:bo + (j + 1) * N]
-                    acc = 0.0
+                if mixed:
                     for i in range(N):
-                        acc += tb[i] * Bj[i]
-                    gF[rfs[fr] + j] += (acc - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+                        tb32[i] = tb[i]
+                    for j in range(ds):
+                        Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
+                        acc32 = np.float32(0.0)
+                        for i in range(N):
+                            acc32 += tb32[i] * Bj32[i]
+                        gF[rfs[fr] + j] += (acc32 - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+                else:
+                    for j in range(ds):
+                        Bj = rB[bo + j * N:bo + (j + 1) * N]
+                        acc = 0.0
+                        for i in range(N):
+                            acc += tb[i] * Bj[i]
+                        gF[rfs[fr] + j] += (acc - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
     if want_grad:
         for d in range(D):
             g = wlin[d]
@@ -498,9 +562,10 @@ def _backward(X, U, Gz, C, r, w, gmax, off, Sw, Qs, xref, Sr, Sc, Sv, i_theta, l
 # --------------------------------------------------------------------------- packing
 
 
-def _pack_mean(cm) -> tuple:
+def _pack_mean(cm, precision: str = "float64") -> tuple:
     """CompiledMean's numpy form as flat arrays for ``_mean`` (ControlError if a part has no
-    compiled form: generic kernels, non-linear input maps, polynomial factors on an RBF)."""
+    compiled form: generic kernels, non-linear input maps, polynomial factors on an RBF);
+    precision "mixed" adds the centred float32 centres of ``_mean``'s mixed mode."""
     d = cm._np
     if d is None or any(leaf[0] != "cols" for leaf in cm._leaves):
         raise ControlError("the compiled planner needs a GP mean without generic kernel parts "
@@ -514,6 +579,7 @@ def _pack_mean(cm) -> tuple:
     pnf, pfs, pfl, pfoff, pwoff, pw = [], [], [], [0], [0], []
     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, ra = \
         [], [0], [], [], [0], [], [0], [], [0], [], [], [0], []
+    rB32, rbar, rcbc = [], [], []
     for t in d["terms"]:
         if t[0] == "poly":
             fac = [cm._leaves[leaf][1] for leaf, power in t[1] for _ in range(power)]
@@ -540,6 +606,12 @@ def _pack_mean(cm) -> tuple:
                 rcb.append(np.asarray(cb, dtype=np.float64).ravel())
                 rcoff.append(rcoff[-1] + a.size)
                 rlogs2.append(float(logs2))
+                Bc = np.asarray(Bt, dtype=np.float64)
+                bar = Bc.mean(1)
+                Bc = Bc - bar[:, None]
+                rbar.append(bar)
+                rcbc.append((float(logs2) - 0.5 * (Bc * Bc).sum(0)).astype(np.float32))
+                rB32.append(np.ascontiguousarray(Bc.astype(np.float32)).ravel())
             rfoff.append(len(rfs))
             ra.append(a)
             rnoff.append(rnoff[-1] + a.size)
@@ -554,7 +626,9 @@ def _pack_mean(cm) -> tuple:
          np.asarray(d["w_lin"], dtype=np.float64), float(cm.scale), float(cm.offset),
          i(pnf), i(pfs), i(pfl), i(pfoff), i(pwoff), f(pw),
          i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
-         f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra))
+         f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra),
+         precision == "mixed", np.concatenate(rB32) if rB32 else np.zeros(0, np.float32),
+         f(rbar), np.concatenate(rcbc) if rcbc else np.zeros(0, np.float32))
     max_size = max([pwoff[j + 1] - pwoff[j] for j in range(len(pnf))], default=1)
     stack = 1                       # the suffix-contraction stack: sum_j |U^(j)| (factors of
     for t in range(len(pnf)):       # length 1 do not shrink it)
@@ -567,7 +641,8 @@ def _pack_mean(cm) -> tuple:
     max_f = max(rnf, default=1)
     work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(stack + 1),
             np.zeros(max_size + 1), np.zeros(2 * max(rioff[-1], 1)), np.zeros((max_f, max_n)),
-            np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n))
+            np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n),
+            np.zeros((max_f, max_n), np.float32), np.zeros(max_n, np.float32))
     centres = int(rnoff[-1])
     return M, work, centres
 
@@ -637,17 +712,23 @@ class CompiledPlanner:
     compiled (module docstring; the risk's variance and its gradient in torch, batched over the
     horizon).  ``plan`` is ``ilqg`` (the same iterations, regularisation schedule, line search
     and stopping tests; results equal to rounding, a test); ``rollout``, ``jacobians`` and
-    ``costs`` are its parts.  u_min, u_max: scalars or (H,).  The numba kernels compile on
-    first use (cached on disk afterwards)."""
+    ``costs`` are its parts.  u_min, u_max: scalars or (H,).  ``precision="mixed"``: the RBF
+    cross kernel's products with the centres in float32 (centred; exponent, sums and everything
+    else float64): ~2x faster GP means, means within ~1e-6 of float64 (a test).  The numba kernels
+    compile on first use (cached on disk afterwards)."""
 
-    def __init__(self, dyn: PlanningDynamics, running, terminal: QuadraticTerminalCost):
+    def __init__(self, dyn: PlanningDynamics, running, terminal: QuadraticTerminalCost,
+                 precision: str = "float64"):
         if nb is None:  # pragma: no cover
             raise ControlError("the compiled planner needs numba (pip install numba)")
         if not isinstance(dyn, PlanningDynamics) or not dyn.fast or dyn.m != 1:
             raise ControlError("the compiled planner needs a PlanningDynamics(model, arx, fast=True)")
+        if precision not in ("float64", "mixed"):
+            raise ControlError(f"precision must be 'float64' or 'mixed', not {precision!r}")
         self.dyn = dyn
         self.n = n = dyn.n
-        self._M, self._work, self.centres = _pack_mean(dyn._mean)
+        self.precision = precision
+        self._M, self._work, self.centres = _pack_mean(dyn._mean, precision)
         per = [dyn.model.layout[name] for name in dyn.model.config.periodic]
         SAB = np.concatenate([dyn.A, dyn.B], 1)               # S = [A B], (n, n + 1)
         Ar, Ac = np.nonzero(dyn.A)
@@ -849,9 +930,12 @@ class CompiledPlanner:
                 costs = self.costs(Xc, Uc)
                 accepted, w, dcost, alpha, expected, z = _line_search_pick(
                     cost, costs, Xc, alphas, dV, z_min)
+                timing["rollouts"] = len(alphas)
             else:   # one step size at a time, the first acceptable one (Tassa's serial search)
                 best = None
+                tried = 0
                 for a in alphas:
+                    tried += 1
                     Xa, Ua = self.rollout(x0, U, X, k_ff, K_fb, [a], lo, hi)
                     ca = self.costs(Xa, Ua)
                     pick = _line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
@@ -860,6 +944,7 @@ class CompiledPlanner:
                     if pick[0]:
                         break
                 (accepted, w, dcost, alpha, expected, z), Xc, Uc, costs = best
+                timing["rollouts"] = tried
             timing["dynamics_s"] = time.perf_counter() - t0   # rollouts and costs, fused
             entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
                          accepted=accepted, mu=mu)
