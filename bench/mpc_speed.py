@@ -11,11 +11,17 @@ same problem (same measured state, same warm start):
              and 4 step sizes (1, 0.5, 0.25, 0.1), as ``bench/ilqg_speed.py`` times it;
   same       ``CompiledPlanner.plan`` with the baseline's settings (its plan must equal the
              baseline's to rounding: the cost difference is printed);
-  fast       ``CompiledPlanner.plan`` with ``--alphas`` (default: the baseline's 4) on
-             ``--sparse-model`` if given (the same model fitted as a sparse GP, its RBF part on a
-             few hundred inducing windows: ``fit --sparse M``), else on the model itself; the
-             configuration the JSON line reports.  Its plan is costed on ``--model`` (rolled out
-             there from the same measured state), so "cost within 1 %" is on today's problem.
+  fast       ``CompiledPlanner.plan`` with ``--precision`` (default mixed: the RBF cross kernel
+             in float32), ``--line-search`` (default batched, the baseline's) and ``--alphas``
+             (default: the baseline's 4) on ``--sparse-model`` if given (the same model fitted as
+             a sparse GP, its RBF part on a few hundred inducing windows: ``fit --sparse M``),
+             else on the model itself; the configuration the JSON line reports.  Its plan is
+             costed on ``--model`` in float64 (rolled out there from the same measured state), so
+             "cost within 1 %" is on today's problem.
+
+The cost's own sensitivity is printed next to it: the baseline's plan with its set-points
+multiplied by (1 + 1e-6 N(0, 1)) (seeded), costed the same way; a replan whose cost moves by
+more than 1 % under such a perturbation cannot be told apart from the baseline's by that test.
 
 Prints the profile of each (initial rollout + Jacobians, backward pass, line search, the rest)
 and, with ``--json``, one JSON object as the last line:
@@ -50,7 +56,7 @@ def main(argv=None):
                     help="planning horizon in steps (the budget asks for >= 100; H = 150 costs 1.4x)")
     ap.add_argument("--replans", type=int, default=150, help="closed-loop steps timed")
     ap.add_argument("--alphas", default="1,0.5,0.25,0.1", help="step sizes of the fast replan")
-    ap.add_argument("--line-search", choices=("batched", "backtracking"), default="backtracking",
+    ap.add_argument("--line-search", choices=("batched", "backtracking"), default="batched",
                     help="the fast replan's line search: all step sizes, best kept (the baseline's), "
                          "or the first acceptable one")
     ap.add_argument("--precision", choices=("float64", "mixed"), default="mixed",
@@ -119,6 +125,8 @@ def main(argv=None):
     theta, alpha, sent = [m0[1]], [m0[0]], []
     U = plan.U[:, 0].copy()
     rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": [], "rollouts": []} for name in ("baseline", "same", "fast")}
+    pert_rng = np.random.default_rng(args.seed)
+    pert_cost = []
     load0 = os.getloadavg()[0]
     for k in range(args.replans):
         x = dyn.state_from_history(theta, alpha, sent)
@@ -141,6 +149,8 @@ def main(argv=None):
             rec[name]["split"].append([1e3 * tm.get("initial_rollout_s", 0.0) + 1e3 * tm["jacobians_s"],
                                        1e3 * tm["backward_s"], 1e3 * (tm["dynamics_s"] + tm["forward_s"]), ms])
         U = res["baseline"].U[:, 0].copy()          # the loop follows today's plans
+        Up = np.clip(U * (1.0 + 1e-6 * pert_rng.standard_normal(U.shape)), lo, hi)
+        pert_cost.append(float(cp.costs(*cp.rollout(x, Up))[0]))
         meas = plant.step(U[0])
         sent.append(plant.last_u)
         alpha.append(meas[0])
@@ -162,6 +172,7 @@ def main(argv=None):
     cb, cs, cf = (np.asarray(rec[n]["cost"]) for n in ("baseline", "same", "fast"))
     rel_same = np.abs(cs - cb) / np.abs(cb)
     rel_fast = (cf - cb) / np.abs(cb)
+    rel_pert = np.abs(np.asarray(pert_cost) - cb) / np.abs(cb)
     print(f"{args.replans} closed-loop replans (1 iteration, warm start = shifted plan, measured "
           f"history), one thread, load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} CPUs")
     print(f"{'':9s} {'median':>8s} {'p99':>8s} {'min':>8s} {'cpu med':>8s} {'cpu p99':>8s}   rollout+Jac  "
@@ -171,11 +182,14 @@ def main(argv=None):
         print(f"{name:9s} {o['median']:8.2f} {o['p99']:8.2f} {o['min']:8.2f} {o['cpu_median']:8.2f} "
               f"{o['cpu_p99']:8.2f}   {o['rollout_jacobians_ms']:10.2f}"
               f" {o['backward_ms']:9.2f} {o['line_search_ms']:12.2f} {o['rest_ms']:6.2f}")
-    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast (step sizes "
+    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast ({args.precision}, "
+          f"{args.line_search} line search, step sizes "
           f"{fast_alphas}{', sparse model' if args.sparse_model else ''}) vs baseline: cost (fast - baseline) / "
           f"baseline median {np.median(rel_fast):+.2e}, max {rel_fast.max():+.2e}, above +1 % in "
-          f"{int((rel_fast > 0.01).sum())} of {rel_fast.size}; speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
-          f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'}")
+          f"{int((rel_fast > 0.01).sum())} of {rel_fast.size} (the baseline's plan perturbed by 1e-6: "
+          f"|change| above 1 % in {int((rel_pert > 0.01).sum())}, max {rel_pert.max():.2e}); speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
+          f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'} (wall), "
+          f"{'met' if out['fast']['cpu_p99'] <= BUDGET_MS else 'missed'} (CPU)")
     if args.json:
         print(json.dumps({
             "replan_ms_median": out["fast"]["median"], "replan_ms_p99": out["fast"]["p99"],
@@ -186,6 +200,8 @@ def main(argv=None):
             "baseline_cpu_ms_median": out["baseline"]["cpu_median"],
             "baseline_cpu_ms_p99": out["baseline"]["cpu_p99"],
             "speedup_cpu_median": out["baseline"]["cpu_median"] / out["fast"]["cpu_median"],
+            "speedup_cpu_p99": out["baseline"]["cpu_p99"] / out["fast"]["cpu_p99"],
+            "fast_over_same_cpu_median": out["fast"]["cpu_median"] / out["same"]["cpu_median"],
             "same_cpu_ms_median": out["same"]["cpu_median"], "same_cpu_ms_p99": out["same"]["cpu_p99"],
             "same_ms_p99": out["same"]["p99"], "fast_line_search": args.line_search, "fast_z_min": args.z_min,
             "fast_precision": args.precision,
@@ -196,6 +212,8 @@ def main(argv=None):
             "fast_cost_rel_diff_median": float(np.median(rel_fast)),
             "fast_cost_rel_diff_max": float(rel_fast.max()), "fast_alphas": fast_alphas,
             "fast_model": args.sparse_model or str(args.model), "fast_cost_above_1pct": int((rel_fast > 0.01).sum()),
+            "baseline_perturbed_1e-6_above_1pct": int((rel_pert > 0.01).sum()),
+            "baseline_perturbed_1e-6_rel_max": float(rel_pert.max()),
             "replans": args.replans, "profile_ms": out, "loadavg_1min": [load0, load1],
             "cpus": os.cpu_count(), "model": str(args.model)}))
 

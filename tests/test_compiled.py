@@ -13,7 +13,7 @@ from hypothesis import given, settings, strategies as st
 from dfsb.arx import ARXModel
 from dfsb.control import (ControlError, PlanningDynamics, QuadraticCost, finite_difference_jacobians,
                           ilqg, rollout, trajectory_costs)
-from dfsb.control.compiled import CompiledPlanner, _vexp
+from dfsb.control.compiled import CompiledPlanner, _vexp, _vexp32
 from dfsb.control.ilqg import _backward_pass
 from dfsb.experiments import make_model
 from dfsb.plant.excitation import run_excitation
@@ -45,6 +45,39 @@ def test_vexp_matches_numpy_exp():
     ok = x >= -708.0
     assert np.max(np.abs(y[ok] / ref[ok] - 1.0)) < 5e-16
     assert np.all(y[~ok] == 0.0) and np.all(ref[~ok] < 3e-308)   # libm's subnormals
+
+
+def test_vexp32_matches_numpy_exp():
+    x = np.concatenate([np.linspace(-86.9, 10.0, 200_001), [-90.0, -87.5, 0.0]]).astype(np.float32)
+    y = x.copy()
+    _vexp32(y, y.size, np.empty_like(y))
+    ref = np.exp(x.astype(np.float64))
+    ok = x >= -87.0
+    assert np.max(np.abs(y[ok] / ref[ok] - 1.0)) < 3e-7
+    assert np.all(y[~ok] == 0.0)
+
+
+def test_mixed_precision_is_float64_to_single_rounding(problem):
+    """precision="mixed" (float32 RBF cross kernel): GP means within 1e-6 of the float64 ones at
+    the scale of the mean, gradients within 1e-5, a plan's cost within 1e-5."""
+    dyn, rc, tc, cp, U = problem
+    mp = CompiledPlanner(dyn, rc, tc, precision="mixed")
+    rng = np.random.default_rng(5)
+    X = dyn.simulate(dyn.rest_state(0.4), U)[0][:-1] + 0.05 * rng.standard_normal((H, dyn.n))
+    Uk = U + 0.1 * rng.standard_normal(H)
+    one = np.empty((2, H, dyn.n))
+    for j, planner in enumerate((cp, mp)):
+        for k in range(H):
+            one[j, k] = planner.rollout(X[k], Uk[k:k + 1])[0][0, 1]
+    scale = np.abs(one[0, :, dyn.i_theta] - X[:, dyn.i_theta]).max()
+    assert np.abs(one[1] - one[0]).max() <= 1e-6 * scale
+    g64, g32 = cp.gradients(X, Uk), mp.gradients(X, Uk)
+    assert np.abs(g32 - g64).max() <= 1e-5 * np.abs(g64).max()
+    x0 = dyn.rest_state(0.05)
+    a, b = (pl.plan(x0, U, -P.u_max, P.u_max, max_iter=8) for pl in (cp, mp))
+    assert abs(cp.costs(*cp.rollout(x0, b.U[:, 0]))[0] - a.cost) <= 1e-5 * a.cost
+    with pytest.raises(ControlError, match="precision"):
+        CompiledPlanner(dyn, rc, tc, precision="half")
 
 
 @pytest.mark.parametrize("theta0", [0.1, 3.0 + 4 * math.pi])

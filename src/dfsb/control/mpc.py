@@ -2,7 +2,8 @@
 
 At every control step k the controller receives the measured positions, rebuilds the
 planning state s_k (the histories a ``PlanningDynamics`` reads, newest first) and replans
-with ``ilqg`` warm-started from the previous plan shifted by the steps that passed.
+with ``ilqg`` warm-started from the previous plan shifted by the steps that passed (compiled:
+``CompiledPlanner``, the same iterations, for every cost below).
 
 Simulated real time: each replan's compute is timed (thread CPU time, i.e. what one
 dedicated core would need; wall time is recorded too).  A replan that takes c > budget
@@ -99,6 +100,7 @@ class MPCSettings:
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
     compiled: bool = True         # replans by CompiledPlanner (else ilqg; the same plans)
     line_search: str = "batched"  # "batched" (best of alphas) or "backtracking" (first acceptable)
+    precision: str = "float64"    # compiled GP mean: "float64" (ilqg's plans) or "mixed" (float32 RBF)
     lqr_q_theta: float = 50.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
@@ -109,6 +111,8 @@ class MPCSettings:
             raise DfsbError(f"balance must be 'mpc' or 'lqr', not {self.balance!r}")
         if not self.risk >= 0:
             raise DfsbError(f"the risk weight must be >= 0, got {self.risk!r}")
+        if self.precision not in ("float64", "mixed"):
+            raise DfsbError(f"precision must be 'float64' or 'mixed', not {self.precision!r}")
         if self.line_search not in ("batched", "backtracking"):
             raise DfsbError(f"line_search must be 'batched' or 'backtracking', not {self.line_search!r}")
         if self.horizon < 2 or self.iterations < 1:
@@ -286,7 +290,8 @@ class MPCController:
         if getattr(self, "_compiled", None) is None:
             from .compiled import CompiledPlanner
             try:
-                self._compiled = CompiledPlanner(self.dyn, self.penalty, self.terminal)
+                self._compiled = CompiledPlanner(self.dyn, self.penalty, self.terminal,
+                                                 precision=self.s.precision)
             except DfsbError:
                 self._compiled = False
         return self._compiled or None
