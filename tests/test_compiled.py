@@ -101,6 +101,13 @@ def test_rollout_equals_the_reference_step(problem, theta0):
     assert np.allclose(cp.costs(Xc, Uc), trajectory_costs(rc, tc, Xr, Ur), rtol=1e-12)
 
 
+def test_simulate_equals_planning_dynamics(problem):
+    dyn, _, _, cp, _ = problem
+    G = initial_guesses(H, P.dt, P.u_max, P.rate_max, P.pendulum_period)
+    x0 = dyn.rest_state(0.3, -0.1)
+    assert np.abs(cp.simulate(x0, G) - dyn.simulate(x0, G)).max() < 1e-10
+
+
 def test_jacobians_equal_finite_differences_and_the_exact_ones(problem):
     dyn, _, _, cp, U = problem
     X = dyn.simulate(dyn.rest_state(0.2), U)[0][:-1]

@@ -795,6 +795,12 @@ class CompiledPlanner:
                  self._S, self._M, self._work)
         return (X, Uo, Gz) if gradients else (X, Uo)
 
+    def simulate(self, x0, G) -> np.ndarray:
+        """Open-loop rollouts X (B, H+1, n) of set-point sequences G (B, H) from x0 (n,)
+        (``PlanningDynamics.simulate`` compiled; no clamping)."""
+        G = np.atleast_2d(np.asarray(G, dtype=np.float64))
+        return np.stack([self.rollout(x0, g)[0][0] for g in G])
+
     def gradients(self, X, U) -> np.ndarray:
         """Gz (H, n + 1): the GP mean's gradient at the points (X[k], U[k])."""
         X = np.ascontiguousarray(X, dtype=np.float64)
