@@ -2,8 +2,10 @@
 
 The same algorithm as ``dfsb.control.ilqg`` (Tassa 2014 / 2012: backward pass with the clamped
 Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) specialised to
-``PlanningDynamics`` (history state, one control), a ``PenaltyCost`` running cost and a
-``QuadraticTerminalCost``, with every per-step operation compiled:
+``PlanningDynamics`` (history state, one control), a ``PenaltyCost`` running cost or the MPC's
+``TaskCost`` (penalty + balance stage terms + the GP-variance risk, whose variance and gradient
+stay torch, batched over the horizon) and a ``QuadraticTerminalCost``, with every per-step
+operation compiled:
 
 * one fused step: window, periodic wrap, the compiled GP mean (``CompiledMean``'s numpy form:
   features W P and their transforms, polynomial terms in weight space, RBF cross kernels), the
@@ -18,7 +20,9 @@ the numpy step (``PlanningDynamics.step_numpy``) costs 127 us per call, mostly n
 per-operation overhead (~25 operations); here one GP-mean call costs 7.1 us (9.3 us with its
 gradient) and the whole replan runs without Python per time step: 4.4 ms instead of 25.5 ms at
 H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.compile``d step and
-CasADi's generated C were not measured (both need a compiler at run time).
+CasADi's generated C were not measured (both need a compiler at run time).  ``precision="mixed"``
+computes the RBF cross kernel (centred products and exp) in float32: 13.4 -> 7.4 us per GP-mean
+call on the current full-study model (30 RBF features), 9.0 -> 5.1 ms per replan.
 """
 
 from __future__ import annotations
