@@ -9,10 +9,11 @@ same problem (same measured state, same warm start):
 
   baseline   today's implementation: ``dfsb.control.ilqg`` with ``PlanningDynamics.jacobians``
              and 4 step sizes (1, 0.5, 0.25, 0.1), as ``bench/ilqg_speed.py`` times it;
-  same       ``CompiledPlanner.plan`` with the baseline's settings (its plan must equal the
-             baseline's to rounding: the cost difference is printed);
+  same       ``CompiledPlanner.plan`` with the baseline's settings, float64, every candidate
+             rolled out in full (``prune=False``: the compiled planner before session 4; its plan
+             must equal the baseline's to rounding: the cost difference is printed);
   fast       ``CompiledPlanner.plan`` with ``--precision`` (default mixed: the RBF cross kernel
-             in float32), ``--line-search`` (default batched, the baseline's) and ``--alphas``
+             in float32), pruned line-search candidates (unless ``--no-prune``), ``--line-search`` (default batched, the baseline's) and ``--alphas``
              (default: the baseline's 4) on ``--sparse-model`` if given (the same model fitted as
              a sparse GP, its RBF part on a few hundred inducing windows: ``fit --sparse M``),
              else on the model itself; the configuration the JSON line reports.  Its plan is
@@ -61,6 +62,9 @@ def main(argv=None):
                          "or the first acceptable one")
     ap.add_argument("--precision", choices=("float64", "mixed"), default="mixed",
                     help="the fast replan's RBF cross kernel: float64, or float32 products and exp (mixed)")
+    ap.add_argument("--no-prune", action="store_true",
+                    help="the fast replan rolls every line-search candidate out in full (default: "
+                         "a candidate stops once it costs more than the plan; the same plans)")
     ap.add_argument("--z-min", type=float, default=0.0,
                     help="the fast replan's acceptance ratio (actual / expected reduction)")
     ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
@@ -102,11 +106,11 @@ def main(argv=None):
                     alphas=base_alphas, dynamics_jac=dyn.jacobians)
 
     def same(x, U):
-        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas)
+        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas, prune=False)
 
     def fast(x, U):
         return fast_cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas,
-                            line_search=args.line_search, z_min=args.z_min)
+                            line_search=args.line_search, z_min=args.z_min, prune=not args.no_prune)
 
     # the initial plan (the swing-up from rest; compiles the kernels on the way)
     t0 = time.perf_counter()
@@ -204,7 +208,7 @@ def main(argv=None):
             "fast_over_same_cpu_median": out["fast"]["cpu_median"] / out["same"]["cpu_median"],
             "same_cpu_ms_median": out["same"]["cpu_median"], "same_cpu_ms_p99": out["same"]["cpu_p99"],
             "same_ms_p99": out["same"]["p99"], "fast_line_search": args.line_search, "fast_z_min": args.z_min,
-            "fast_precision": args.precision,
+            "fast_precision": args.precision, "fast_prune": not args.no_prune,
             "fast_rollouts_mean": out["fast"]["line_search_rollouts_mean"],
             "fast_rollouts_max": out["fast"]["line_search_rollouts_max"],
             "speedup_median": out["baseline"]["median"] / out["fast"]["median"],

@@ -216,9 +216,42 @@ def test_task_cost_plan_equals_ilqg(problem, risk, kw):
     got = cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, **kw)
     assert got.iterations == ref.iterations and got.message == ref.message
     assert [h["accepted"] for h in got.history] == [h["accepted"] for h in ref.history]
-    assert [h["alpha"] for h in got.history] == [h["alpha"] for h in ref.history]
+    # the accepted step sizes (a rejected step's reported alpha depends on pruning, below)
+    assert ([h["alpha"] for h in got.history if h["accepted"]]
+            == [h["alpha"] for h in ref.history if h["accepted"]])
     assert abs(got.cost - ref.cost) <= 1e-8 * abs(ref.cost)
     assert np.abs(got.U - ref.U).max() < 1e-6 and np.abs(got.X - ref.X).max() < 1e-6
+    full = cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, prune=False, **kw)
+    assert [h["alpha"] for h in full.history] == [h["alpha"] for h in ref.history]
+
+
+@pytest.mark.parametrize("risk", [0.0, 0.3])
+def test_pruned_line_search_is_the_same_search(problem, risk):
+    """Candidates stopped at the cutoff really cost more than it (rolled out in full here); the
+    others' costs are ``costs``; plans with and without pruning are identical."""
+    dyn, rc, tc, _, U = problem
+    cp = CompiledPlanner(dyn, _task_cost(dyn, rc, risk), tc)
+    rng = np.random.default_rng(7)
+    x0 = dyn.rest_state(1.0)
+    X, Uo = cp.rollout(x0, U, u_min=-P.u_max, u_max=P.u_max)
+    alphas = [1.0, 0.5, 0.25, 0.1, 0.01]
+    k, K = 0.5 * rng.standard_normal(H), 0.05 * rng.standard_normal((H, dyn.n))
+    c0 = cp.costs(X, Uo)[0]
+    Xf, Uf = cp.rollout(x0, Uo[0], X[0], k, K, alphas, -P.u_max, P.u_max)
+    full = cp.costs(Xf, Uf)
+    for cutoff in (c0, float(np.median(full)), np.inf):
+        Xc, Uc, cs = cp.search(x0, Uo[0], X[0], k, K, alphas, -P.u_max, P.u_max, cutoff)
+        kept = np.isfinite(cs)
+        assert np.allclose(cs[kept], full[kept], rtol=1e-12)
+        assert np.all(full[~kept] > cutoff)
+        assert not kept.any() or np.abs(Xc[kept] - Xf[kept]).max() < 1e-12
+        assert kept.all() if cutoff == np.inf else kept[np.argmin(full)] == (full.min() <= cutoff)
+    assert (~np.isfinite(cp.search(x0, Uo[0], X[0], k, K, alphas, -P.u_max, P.u_max, c0)[2])).any()
+    for kw in (dict(max_iter=6), dict(max_iter=1, mu_init=1e-6, alphas=alphas)):
+        a = cp.plan(x0, U, -P.u_max, P.u_max, **kw)
+        b = cp.plan(x0, U, -P.u_max, P.u_max, prune=False, **kw)
+        assert a.cost == b.cost and np.array_equal(a.U, b.U) and np.array_equal(a.X, b.X)
+        assert [h["accepted"] for h in a.history] == [h["accepted"] for h in b.history]
 
 
 def test_backtracking_takes_the_first_acceptable_step(problem):

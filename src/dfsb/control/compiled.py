@@ -424,6 +424,61 @@ def _costs(X, U, C, r, w, gmax, off, Sw, Qf, xref, out):
         out[a] = tot + 0.5 * term
 
 
+@_njit
+def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w, gmax, off, Sw,
+            Qf, xref, cutoff, adaptive, out):
+    """The line search's candidates (``_rollout`` with gains) with their costs (``_costs``) in one
+    pass, each stopped as soon as its running cost so far exceeds ``cutoff`` (out = inf): every
+    term is >= 0 (checked by the caller), so such a candidate costs more than the current plan
+    and can be neither accepted nor the best.  ``adaptive``: the cutoff falls to the cheapest
+    finished candidate."""
+    H = Ubar.shape[0]
+    n = x0.shape[0]
+    J = C.shape[0]
+    thr = cutoff
+    Gz = np.empty((1, n + 1))             # unused (no gradients)
+    for a in range(alphas.shape[0]):
+        for j in range(n):
+            X[a, 0, j] = x0[j]
+        tot = 0.0
+        pruned = False
+        for k in range(H):
+            u = Ubar[k] + alphas[a] * kff[k]
+            for j in range(n):
+                u += Kfb[k, j] * (X[a, k, j] - Xbar[k, j])
+            u = min(max(u, lo[k]), hi[k])
+            Uo[a, k] = u
+            for j in range(J):
+                sw = Sw[k, j]
+                if sw == 0.0:
+                    continue
+                g = C[j, n] * u - off[j]
+                for c in range(n):
+                    g += C[j, c] * X[a, k, c]
+                over = abs(g) - gmax[j]
+                v = 0.5 * r[j] * g * g
+                if over > 0.0:
+                    v += 0.5 * w[j] * over * over
+                tot += sw * v
+            if tot > thr:
+                pruned = True
+                break
+            _step(X[a, k], u, X[a, k + 1], Gz[0], False, S, M, work)
+        if pruned:
+            out[a] = np.inf
+            continue
+        term = 0.0
+        for i in range(n):
+            di = X[a, H, i] - xref[i]
+            acc = 0.0
+            for j in range(n):
+                acc += Qf[i, j] * (X[a, H, j] - xref[j])
+            term += di * acc
+        out[a] = tot + 0.5 * term
+        if adaptive and out[a] < thr:
+            thr = out[a]
+
+
 # --------------------------------------------------------------------------- backward pass
 
 
@@ -765,6 +820,9 @@ class CompiledPlanner:
         self._risk = risk
         Qf = np.ascontiguousarray(terminal.Qf)
         self._T = (Qf, 0.5 * (Qf + Qf.T), terminal.x_ref.copy())
+        # every cost term >= 0: a line-search candidate may stop once it costs more than the plan
+        self._prunable = bool((r >= 0).all() and (w >= 0).all() and (Sw is None or (Sw >= 0).all())
+                              and np.linalg.eigvalsh(self._T[1]).min() >= 0.0)
 
     def _stage_weights(self, H: int) -> np.ndarray:
         if self._Sw is None:
@@ -838,6 +896,34 @@ class CompiledPlanner:
             out += risk_terms(var, risk, X[:, :H].reshape(A * H, self.n), U.reshape(-1)).reshape(A, H).sum(1)
         return out
 
+    def search(self, x0, U, X, k, K, alphas, u_min, u_max, cutoff: float = np.inf):
+        """Line-search candidates (X (A, H+1, n), U (A, H), costs (A,)) of
+        ``rollout(x0, U, X, k, K, alphas, ...)`` and ``costs``; with a finite ``cutoff`` (and
+        every cost term >= 0) a candidate whose running cost passes it (or, without a risk term,
+        passes the cheapest finished candidate) is stopped there: cost inf, its states unset."""
+        U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
+        H, n = U.shape[0], self.n
+        alphas = np.ascontiguousarray(alphas, dtype=np.float64).reshape(-1)
+        if not self._prunable:
+            cutoff = np.inf
+        Xc = np.empty((alphas.size, H + 1, n))
+        Uc = np.empty((alphas.size, H))
+        out = np.empty(alphas.size)
+        _search(np.ascontiguousarray(x0, dtype=np.float64).reshape(-1), U, np.ascontiguousarray(X),
+                np.ascontiguousarray(k, dtype=np.float64).reshape(-1),
+                np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n), alphas,
+                self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work,
+                *self._C, self._stage_weights(H), self._T[0], self._T[2], float(cutoff),
+                self._risk is None, out)
+        if self._risk is not None:
+            risk, var = self._risk
+            ok = np.isfinite(out)
+            if ok.any():
+                A = int(ok.sum())
+                out[ok] += risk_terms(var, risk, Xc[ok, :H].reshape(A * H, n),
+                                      Uc[ok].reshape(-1)).reshape(A, H).sum(1)
+        return Xc, Uc, out
+
     def risk_derivatives(self, X, U):
         """(gz (H, n+1), Gauss-Newton Hessian (H, n+1, n+1)) of the risk term at (X[k], U[k]), or
         None without one."""
@@ -869,12 +955,15 @@ class CompiledPlanner:
     def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
-             z_min: float = 0.0, reg: str = "control", line_search: str = "batched") -> ILQGResult:
+             z_min: float = 0.0, reg: str = "control", line_search: str = "batched",
+             prune: bool = True) -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
         replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``;
         ``line_search="backtracking"`` rolls the step sizes out one at a time and takes the
-        first acceptable one (``ilqg``'s option)."""
+        first acceptable one (``ilqg``'s option).  ``prune``: line-search candidates stop once
+        they cost more than the current plan (``search``): the same plan, accepted or not, as
+        without; only a rejected step's reported alpha and ratio can differ."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
         if line_search not in ("batched", "backtracking"):
@@ -935,9 +1024,9 @@ class CompiledPlanner:
                 converged, message = True, "gradient norm below tol_grad"
                 break
             t0 = time.perf_counter()
+            cutoff = cost if (prune and z_min >= 0.0) else np.inf
             if line_search == "batched":
-                Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
-                costs = self.costs(Xc, Uc)
+                Xc, Uc, costs = self.search(x0, U, X, k_ff, K_fb, alphas, lo, hi, cutoff)
                 accepted, w, dcost, alpha, expected, z = _line_search_pick(
                     cost, costs, Xc, alphas, dV, z_min)
                 timing["rollouts"] = len(alphas)
@@ -946,8 +1035,7 @@ class CompiledPlanner:
                 tried = 0
                 for a in alphas:
                     tried += 1
-                    Xa, Ua = self.rollout(x0, U, X, k_ff, K_fb, [a], lo, hi)
-                    ca = self.costs(Xa, Ua)
+                    Xa, Ua, ca = self.search(x0, U, X, k_ff, K_fb, [a], lo, hi, cutoff)
                     pick = _line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
                     if best is None or pick[2] > best[0][2]:
                         best = (pick, Xa, Ua, ca)
