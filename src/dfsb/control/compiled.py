@@ -13,7 +13,8 @@ operation compiled:
   mode, so the rollout from the measured state and the Jacobians along it are one pass;
 * the Jacobian kept in structured form F_k = S + e_theta g_k^T (S = [A B] the constant shift and
   ARX matrix, g_k the GP mean's gradient), so F'VF costs O(nnz(S) n + n^2) instead of O(n^3);
-* the backward pass and the line-search rollouts (all step sizes) and costs.
+* the backward pass and the line-search rollouts (all step sizes) and costs, each candidate
+  stopped once its running cost passes the plan's (every term is >= 0: the same search).
 
 Why numba (measured on the seed-0 full SP model, 2000 RBF centres, one thread, thread CPU time):
 the numpy step (``PlanningDynamics.step_numpy``) costs 127 us per call, mostly numpy's
@@ -22,7 +23,8 @@ gradient) and the whole replan runs without Python per time step: 4.4 ms instead
 H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.compile``d step and
 CasADi's generated C were not measured (both need a compiler at run time).  ``precision="mixed"``
 computes the RBF cross kernel (centred products and exp) in float32: 13.4 -> 7.4 us per GP-mean
-call on the current full-study model (30 RBF features), 9.0 -> 5.1 ms per replan.
+call on the current full-study model (30 RBF features), 9.0 -> 5.1 ms per replan (4.4-4.9 ms
+with the pruned line search; bench/mpc_speed.py, CPU time under load).
 """
 
 from __future__ import annotations
