@@ -286,3 +286,52 @@ def test_hyper_points_trains_on_a_subset_and_predicts_from_every_window():
     sub.X, sub.y, sub.y_scale, sub.y_mean = gp.X[::3], gp.y[::3], gp.y_scale, gp.y_mean
     sub.set_inducing(gp.Z)
     assert not torch.allclose(sub.predict(X[:20], with_var=False)[0], mean, rtol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["np", "sp"])
+def test_inducing_window_gradient_matches_autograd_and_central_differences(kind):
+    """dF/dZ of `nll_and_grad` (K_uu by autograd, K_uf by the closed-form chain) against
+    autograd of the whole dense bound and central differences of it."""
+    from dfsb.sparse import _WithInducing
+    _, sp = pair(kind, m=7)
+    joint = _WithInducing(sp)
+    try:
+        joint.zero_grad()
+        v1 = float(sp.nll_and_grad())
+        g1 = sp.Z.grad.clone()
+        joint.zero_grad()
+        v2 = sp.nll()
+        v2.backward()
+        g2 = sp.Z.grad.clone()
+        assert v1 == pytest.approx(float(v2.detach()), rel=1e-12)
+        assert torch.allclose(g1, g2, rtol=1e-8, atol=1e-10)
+        v0, h = joint._vector(), 1e-6
+        k = sp.Z.numel()
+        fd = []
+        for i in range(len(v0) - k, len(v0)):
+            e = np.zeros_like(v0)
+            e[i] = h
+            joint._assign(v0 + e)
+            fp = float(sp.nll().detach())
+            joint._assign(v0 - e)
+            fm = float(sp.nll().detach())
+            fd.append((fp - fm) / (2 * h))
+        joint._assign(v0)
+        assert np.allclose(g1.reshape(-1).numpy(), fd, rtol=1e-4, atol=1e-6)
+        assert np.abs(fd).max() > 1e-4          # the bound does depend on Z here
+    finally:
+        joint.release()
+    assert not sp.Z.requires_grad
+
+
+def test_optimising_the_inducing_windows_improves_the_bound():
+    X, y = data(n=120)
+    fits = {}
+    for opt in (False, True):
+        sp = SparseGP(kernel("sp", X=X), m=6)
+        sp.fit(X, y, max_iter=40, optimise_inducing=opt)
+        with torch.no_grad():
+            fits[opt] = (float(sp.nll()), sp.Z.clone())
+    assert fits[True][0] < fits[False][0]
+    # the optimised Z are no longer training windows
+    assert not any(torch.equal(z, x) for z in fits[True][1] for x in X)

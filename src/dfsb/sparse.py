@@ -44,13 +44,14 @@ import torch
 
 from .errors import ModelError
 from .gp import ExactGP, TrainReport, lbfgs_restarts
-from .kernels import RBF, Constant, Kernel, Poly, Product, Sum, _trainable
+from .kernels import RBF, Constant, Kernel, Poly, Product, Semiparametric, Sum, _trainable
 
 METHODS = ("titsias", "fitc")
 DEFAULT_INDUCING = 500
 # windows the hyperparameters are trained on at most (the posterior uses all): EMPS (24,841)
 # trains on all of them; at 10^5 plant windows the L-BFGS runs on 30,000 (docs/decisions.md)
 HYPER_POINTS = 30_000
+WARM_MODE = "hold-noise"
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
 CHUNK = 8192            # samples per column block of K_uf
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
@@ -443,7 +444,7 @@ class SparseGP(ExactGP):
         _add_grad(r.log_lengthscale, g_ell)
         _add_grad(r.log_outputscale, torch.tensor(g_s, dtype=torch.float64, device=fx.device))
         # chain through the input maps: d/dfeature = d/dscaled / ell (Z and, if trainable, X)
-        if trainable_x:
+        if trainable_x or self.Z.requires_grad:      # Z itself when optimised (`fit`)
             with torch.enable_grad():
                 fzg = r.inputs(self.Z)
                 fzg.backward(dA / ell)
@@ -476,7 +477,8 @@ class SparseGP(ExactGP):
     def fit(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
             init: bool = True, progress: Callable[[int, float], None] | None = None,
             reselect: bool = True, device: str = "cpu",
-            hyper_points: int | None = HYPER_POINTS) -> TrainReport:
+            hyper_points: int | None = HYPER_POINTS,
+            optimise_inducing: bool = False) -> TrainReport:
         """L-BFGS-B on -F/n (module doc). Inducing windows are chosen from the data at the
         start hyperparameters and, with `reselect`, once more at the trained ones (a short
         warm-started second run). `device`: train there (e.g. "cuda"), then return to the CPU.
@@ -488,7 +490,7 @@ class SparseGP(ExactGP):
             try:
                 return self.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, init=init,
                                 progress=progress, reselect=reselect, device="cpu",
-                                hyper_points=hyper_points)
+                                hyper_points=hyper_points, optimise_inducing=optimise_inducing)
             finally:
                 self.to("cpu")
                 self._stats = self._cache = None
@@ -502,18 +504,30 @@ class SparseGP(ExactGP):
         else:
             self.set_data(X, y)
         t0 = time.perf_counter()
+        self._held = ()
+        first = None
         if init:
             self.kernel.init_from_data(self.X)
             with torch.no_grad():
                 self.log_noise.fill_(math.log(0.01))
+            if (isinstance(self.kernel, Semiparametric) and self.physics_first
+                    and self.rbf is not None):
+                first = self._fit_physics_first(max_iter, restarts, seed, progress)
+                self._held = tuple(f"kernel.parts.0.{n}"
+                                   for n, _ in self.kernel.physics.named_parameters())
             self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
         report = self._minimise(max_iter, restarts, seed, progress)
         if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
             self.choose_inducing(seed)
-            second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
+            if optimise_inducing:
+                second = self._minimise(max_iter, 0, seed, progress, with_z=True)
+            else:
+                second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
             report = TrainReport(nll=second.nll, evaluations=report.evaluations + second.evaluations,
                                  seconds=0.0, restarts=report.restarts, message=second.message)
+        if first is not None:
+            report.evaluations += first.evaluations
         if subset:        # every window, with the subset's standardisation and hyperparameters
             device = self.log_noise.device
             self.X = X.to(device)
@@ -522,6 +536,31 @@ class SparseGP(ExactGP):
             self._factor()
         report.seconds = time.perf_counter() - t0
         return report
+
+    def _fit_physics_first(self, max_iter, restarts, seed, progress) -> TrainReport:
+        """Stage 1 of a semiparametric fit, the exact GP's policy (`ExactGP.physics_first`): the
+        physics kernel alone, exact in weight space on the same windows and scaling; the RBF
+        then starts at the size of what it leaves (output scale = the residual noise std) and
+        the physics hyperparameters are held (`_held`) through the warm start and the bound."""
+        physics = SparseGP(self.kernel.physics, m=self.m, center=self.center)
+        y = self.y * self.y_scale + self.y_mean
+        report = physics.fit(self.X, y, max_iter=max_iter, restarts=restarts, seed=seed,
+                             progress=progress, hyper_points=None)
+        with torch.no_grad():
+            self.log_noise.copy_(physics.log_noise)
+            self.rbf.log_outputscale.fill_(0.5 * float(physics.log_noise))
+        self._stats = self._cache = None
+        return report
+
+    def _bounds(self):
+        """ExactGP's boxes, zero-width on the held (physics) hyperparameters."""
+        bounds = super()._bounds()
+        held = getattr(self, "_held", ())
+        if not held:
+            return bounds
+        names = [n for n, p in self.named_parameters() for _ in range(p.numel())]
+        start = self._vector()
+        return [(float(v), float(v)) if n in held else b for n, v, b in zip(names, start, bounds)]
 
     def _warm_start(self, max_iter: int, seed: int) -> None:
         """Start hyperparameters from an exact GP on WARM_POINTS evenly spread windows.
@@ -532,24 +571,45 @@ class SparseGP(ExactGP):
         exact GP's 0.80 with; docs/decisions.md). The exact subset fit costs O(500^3) per step.
         """
         n = self.X.shape[0]
-        if self.rbf is None or n <= self.m:
+        if self.rbf is None or n <= self.m or (self._held and WARM_MODE == "skip"):
             return
         from .data import _even_indices
         idx = torch.from_numpy(_even_indices(n, min(n, WARM_POINTS))).to(self.X.device)
         exact = ExactGP(self.kernel, center=self.center).to(self.log_noise.device)
         y = self.y * self.y_scale + self.y_mean
+        exact.set_data(self.X[idx], y[idx])
+        ratio = float(exact.y_scale / self.y_scale) ** 2     # its standardised units to ours
+        with torch.no_grad():       # the noise (held or not) starts from ours, in its units
+            exact.log_noise.fill_(float(self.log_noise) - math.log(ratio))
+        bounds = exact._bounds()
+        if self._held:
+            held = self._held + (("log_noise",) if WARM_MODE == "hold-noise" else ())
+            names = [nm for nm, p in exact.named_parameters() for _ in range(p.numel())]
+            start = exact._vector()
+            bounds = [(float(v), float(v)) if nm in held else b
+                      for nm, v, b in zip(names, start, bounds)]
+        buffer = torch.empty(len(idx), len(idx), dtype=torch.float64)
         try:
-            exact.fit(self.X[idx], y[idx], max_iter=max_iter, seed=seed, init=False)
+            lbfgs_restarts(exact, lambda: exact.nll_and_grad(buffer), exact._vector(), bounds,
+                           max_iter=max_iter, restarts=0, seed=seed)
         except (np.linalg.LinAlgError, RuntimeError):
             return
-        ratio = float(exact.y_scale / self.y_scale) ** 2     # its standardised units to ours
         with torch.no_grad():
             self.log_noise.fill_(max(math.log(exact.noise_var * ratio), math.log(1e-6)))
 
-    def _minimise(self, max_iter, restarts, seed, progress) -> TrainReport:
-        nll, evaluations, finals, message = lbfgs_restarts(
-            self, self.nll_and_grad, self._vector(), self._bounds(), max_iter=max_iter,
-            restarts=restarts, seed=seed, progress=progress, what="bound")
+    def _minimise(self, max_iter, restarts, seed, progress, with_z: bool = False) -> TrainReport:
+        if with_z:      # the inducing windows join the hyperparameters (_WithInducing)
+            joint = _WithInducing(self)
+            try:
+                nll, evaluations, finals, message = lbfgs_restarts(
+                    joint, self.nll_and_grad, joint._vector(), joint._bounds(), max_iter=max_iter,
+                    restarts=restarts, seed=seed, progress=progress, what="bound")
+            finally:
+                joint.release()
+        else:
+            nll, evaluations, finals, message = lbfgs_restarts(
+                self, self.nll_and_grad, self._vector(), self._bounds(), max_iter=max_iter,
+                restarts=restarts, seed=seed, progress=progress, what="bound")
         return TrainReport(nll=nll, evaluations=evaluations, seconds=0.0, restarts=finals,
                            message=message)
 
@@ -665,6 +725,40 @@ class SparseGP(ExactGP):
         if not out:
             return torch.zeros(Xs.shape[0], dtype=torch.float64)
         return torch.cat(out, 1) @ w_pi
+
+
+class _WithInducing:
+    """A SparseGP's hyperparameters and its inducing windows Z as one vector for
+    `gp.lbfgs_restarts`: Z becomes a leaf that requires grad, so `nll_and_grad` leaves dF/dZ in
+    Z.grad (through K_uu by autograd, through K_uf by the closed-form dF/da chained through the
+    RBF's input map); `release` puts it back as a plain buffer."""
+
+    def __init__(self, gp: SparseGP):
+        self.gp = gp
+        gp.Z = gp.Z.detach().clone().requires_grad_(True)
+
+    def parameters(self):
+        return [*self.gp.parameters(), self.gp.Z]
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.gp.zero_grad(set_to_none=set_to_none)
+        self.gp.Z.grad = None
+
+    def _vector(self) -> np.ndarray:
+        return np.concatenate([self.gp._vector(), self.gp.Z.detach().reshape(-1).cpu().numpy()])
+
+    def _bounds(self):
+        return self.gp._bounds() + [(None, None)] * self.gp.Z.numel()
+
+    def _assign(self, v: np.ndarray) -> None:
+        k = self.gp.Z.numel()
+        self.gp._assign(v[:len(v) - k])
+        with torch.no_grad():
+            self.gp.Z.copy_(torch.from_numpy(v[len(v) - k:]).reshape(self.gp.Z.shape))
+
+    def release(self) -> None:
+        self.gp.Z = self.gp.Z.detach().clone()
+        self.gp._cache = None
 
 
 class _LogdetQuad(torch.autograd.Function):
