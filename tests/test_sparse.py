@@ -265,6 +265,11 @@ def test_cli_fit_sparse_and_device_errors(tmp_path):
     assert main(base + ["--sparse", "16", "--max-points", "100"]) == 0
     assert DynamicsModel.load(tmp_path / "m.pt").gp.X.shape[0] == 100
     assert main(base + ["--max-points", "-1"]) == 2
+    assert main(base + ["--optimise-inducing"]) == 2             # needs --sparse
+    Z0 = DynamicsModel.load(tmp_path / "m.pt").gp.Z
+    assert main(base + ["--sparse", "16", "--max-points", "100", "--optimise-inducing"]) == 0
+    moved = DynamicsModel.load(tmp_path / "m.pt")
+    assert moved.gp.Z.shape == Z0.shape and not moved.gp.Z.requires_grad
     if not torch.cuda.is_available():
         assert main(base + ["--sparse", "16", "--device", "cuda"]) == 2
 

@@ -6,7 +6,7 @@ and validates them on DATA_EMPS_PULSES.mat, beside the benchmark's published rig
 how the derivative-free kernel should treat the Coulomb term sign(qd), and runs the best model
 online (prequential: each validation sample is predicted, then learned) at several budgets.
 
-    .venv/bin/python examples/emps/run.py --out DIR [--max-points 1000] [--seed 0]
+    .venv/bin/python examples/emps/run.py --out DIR [--max-points 1000] [--seed 0] [--sparse 64]
 
 Writes DIR/emps_report.md (tables), DIR/emps_results.json, DIR/emps_force.png (measured vs
 predicted force, 2-sigma band, full run and zoom), DIR/emps_online.png (running error online vs
@@ -104,8 +104,9 @@ def physics_variant(name: str, scale: float | None = None) -> PhysicalModel:
     return PhysicalModel.from_toml(text, f"{path.name}" + (f" (scale {scale:g})" if scale else ""))
 
 
-def fit_or_load(kind, physics, tag, train, args, log) -> tuple[DynamicsModel, dict]:
-    """Fit one model on the estimation file (or reuse DIR/models/TAG.pt with --reuse)."""
+def fit_or_load(kind, physics, tag, train, args, log, sparse: int = 0) -> tuple[DynamicsModel, dict]:
+    """Fit one model on the estimation file (or reuse DIR/models/TAG.pt with --reuse);
+    `sparse` M > 0: the sparse SP with M inducing windows on every window (--sparse)."""
     path = args.out / "models" / f"{tag}.pt"
     if args.reuse and path.is_file():
         model = DynamicsModel.load(path)
@@ -113,9 +114,9 @@ def fit_or_load(kind, physics, tag, train, args, log) -> tuple[DynamicsModel, di
         log(f"  {tag:18s} reused {path}")
     else:
         spec = WindowSpec(task="inverse", target="vir", positions=("qm",), lags=args.lags)
-        model = DynamicsModel.create(kind, spec, train.dt, physics=physics)
-        rep = model.fit([train], max_points=args.max_points or None, max_iter=args.max_iter,
-                        seed=args.seed)
+        model = DynamicsModel.create(kind, spec, train.dt, physics=physics, sparse=sparse)
+        rep = model.fit([train], max_points=None if sparse else (args.max_points or None),
+                        max_iter=args.max_iter, seed=args.seed)
         model.save(path)
     info = {"kind": kind, "windows": int(model.gp.X.shape[0]),
             "fit_s": float(rep.seconds) if rep else float("nan"),
@@ -228,6 +229,9 @@ def main(argv=None) -> int:
                     help="only the first N validation samples online (default: all)")
     ap.add_argument("--zoom", default="6.0,8.0", help="T0,T1 [s] of the zoomed panel")
     ap.add_argument("--reuse", action="store_true", help="reuse DIR/models/*.pt when present")
+    ap.add_argument("--sparse", default="", metavar="M,...",
+                    help="also the sparse sp on every window with M inducing windows, one row "
+                         "each (sp-sparseM), e.g. 32,64 (docs/emps.md)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     folder = data_dir(args.data)
@@ -250,6 +254,12 @@ def main(argv=None) -> int:
         physics = physics_variant("sign") if kind in ("pi", "sp", "pi-der", "sp-der") else None
         models[kind], infos[kind] = fit_or_load(kind, physics, kind, train, args, log)
         preds[kind] = predict_by_step(models[kind], valid)
+    for m in (int(v) for v in args.sparse.split(",") if v):     # sp on every window, sparse
+        tag = f"sp-sparse{m}"
+        models[tag], infos[tag] = fit_or_load("sp", physics_variant("sign"), tag, train, args,
+                                              log, sparse=m)
+        preds[tag] = predict_by_step(models[tag], valid)
+        kinds.append(tag)
 
     # ---- sign(qd) study: (a) sign of backward differences, (b) none, (c) tanh(scale * .)
     study = {}

@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--sparse objective: Titsias' variational bound (default) or FITC")
     p.add_argument("--device", default="cpu", metavar="DEV",
                    help="torch device of the sparse GP engine: cpu (default) or cuda")
+    p.add_argument("--optimise-inducing", action="store_true",
+                   help="--sparse: also optimise the inducing windows by the bound's gradient "
+                        "(off by default: docs/decisions.md, ## Sparse on EMPS (session 4))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -270,6 +273,8 @@ def cmd_fit(args) -> int:
                             f"{torch.__version__}, CUDA available: {torch.cuda.is_available()})")
         if not sparse:
             raise DfsbError("--device cuda runs the sparse engine only: add --sparse M")
+    if args.optimise_inducing and not sparse:
+        raise DfsbError("--optimise-inducing needs the sparse engine: add --sparse M")
     model = DynamicsModel.create(
         args.model, spec, trajs[0].dt, physics=physics, r_kind=args.r_kind,
         der_pole=DEFAULT_DER_POLE if args.der_pole is None else args.der_pole,
@@ -286,7 +291,7 @@ def cmd_fit(args) -> int:
     try:
         report = model.fit(trajs, max_points=max_points, max_iter=args.max_iter,
                            restarts=args.restarts, seed=args.seed, progress=progress,
-                           device=args.device)
+                           device=args.device, optimise_inducing=args.optimise_inducing)
     finally:
         progress.close()
     model.save(args.out)

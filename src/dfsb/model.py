@@ -148,16 +148,18 @@ class DynamicsModel:
     def fit(self, trajs: Sequence[Trajectory], *, max_points: int | None = DEFAULT_MAX_POINTS,
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
             progress: Callable[[int, float], None] | None = None,
-            device: str = "cpu") -> TrainReport:
+            device: str = "cpu", optimise_inducing: bool = False) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
-        (the trained model comes back to the CPU)."""
+        (the trained model comes back to the CPU) and optimise its inducing windows."""
         w = self.windows(trajs, max_points=max_points)
         return self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
-                                progress=progress, device=device, _caller_depth=2)
+                                progress=progress, device=device,
+                                optimise_inducing=optimise_inducing, _caller_depth=2)
 
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,
-                    device: str = "cpu", _caller_depth: int = 1) -> TrainReport:
+                    device: str = "cpu", optimise_inducing: bool = False,
+                    _caller_depth: int = 1) -> TrainReport:
         """Train on history windows X (eq. 5, in this model's layout) and targets y
         (``fit`` on trajectories, ``dfsb.sklearn.DFSBRegressor`` on window arrays)."""
         y = np.asarray(y, dtype=np.float64)
@@ -167,6 +169,10 @@ class DynamicsModel:
         options = {"device": device} if device != "cpu" else {}
         if options and not self.config.sparse:
             raise ModelError("only the sparse engine runs on another device (use sparse=M)")
+        if optimise_inducing:
+            if not self.config.sparse:
+                raise ModelError("only the sparse engine has inducing windows (use sparse=M)")
+            options["optimise_inducing"] = True
         self.report = self.gp.fit(self.prepare(X), y, max_iter=max_iter, restarts=restarts,
                                   seed=seed, progress=progress, **options)
         return self.report

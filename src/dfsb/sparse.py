@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from .errors import ModelError
-from .gp import ExactGP, TrainReport, lbfgs_restarts
+from .gp import MIN_LOG_NOISE, ExactGP, TrainReport, lbfgs_restarts
 from .kernels import RBF, Constant, Kernel, Poly, Product, Semiparametric, Sum, _trainable
 
 METHODS = ("titsias", "fitc")
@@ -51,7 +51,6 @@ DEFAULT_INDUCING = 500
 # windows the hyperparameters are trained on at most (the posterior uses all): EMPS (24,841)
 # trains on all of them; at 10^5 plant windows the L-BFGS runs on 30,000 (docs/decisions.md)
 HYPER_POINTS = 30_000
-WARM_MODE = "hold-noise"
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
 CHUNK = 8192            # samples per column block of K_uf
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
@@ -517,6 +516,8 @@ class SparseGP(ExactGP):
                                    for n, _ in self.kernel.physics.named_parameters())
             self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
+        if init:
+            self._refit_noise()
         report = self._minimise(max_iter, restarts, seed, progress)
         if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
             self.choose_inducing(seed)
@@ -552,6 +553,38 @@ class SparseGP(ExactGP):
         self._stats = self._cache = None
         return report
 
+    @torch.no_grad()
+    def _refit_noise(self) -> None:
+        """The noise variance that minimises the bound at the current kernel and inducing windows
+        (1-D, bounded; the sums do not depend on it, so each step costs only the small algebra).
+        The warm start's exact GP on 500 spread windows can end at a noise far below what m
+        inducing windows explain, and the trace term tr(K_ff - Q) / s^2 then makes L-BFGS switch
+        the RBF off (docs/decisions.md, ## Sparse on EMPS (session 4))."""
+        if self.rbf is None or "log_noise" in self._held:
+            return
+        from scipy.optimize import minimize_scalar
+        st = self.fixed_stats()
+        r = self.rbf
+        ell = r.log_lengthscale.exp()
+        log_s2f = float(2 * r.log_outputscale)
+        _, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell, log_s2f,
+                                         st["Phi"], self.y)
+        tr = st["n"] * math.exp(log_s2f)
+
+        def bound(v):
+            self.log_noise.fill_(float(v))
+            try:
+                return float(self._small_bound(st["n"], st["yy"], st["PtP"], st["Pty"], Psi, Xi,
+                                               b, tr)) / st["n"]
+            except (RuntimeError, np.linalg.LinAlgError):
+                return math.inf
+        start = float(self.log_noise)
+        res = minimize_scalar(bound, bounds=(MIN_LOG_NOISE, max(start, 0.0) + 2.0),
+                              method="bounded", options={"xatol": 1e-3})
+        best = float(res.x) if math.isfinite(res.fun) and res.fun < bound(start) else start
+        self.log_noise.fill_(best)
+        self._cache = None
+
     def _bounds(self):
         """ExactGP's boxes, zero-width on the held (physics) hyperparameters."""
         bounds = super()._bounds()
@@ -571,7 +604,7 @@ class SparseGP(ExactGP):
         exact GP's 0.80 with; docs/decisions.md). The exact subset fit costs O(500^3) per step.
         """
         n = self.X.shape[0]
-        if self.rbf is None or n <= self.m or (self._held and WARM_MODE == "skip"):
+        if self.rbf is None or n <= self.m:
             return
         from .data import _even_indices
         idx = torch.from_numpy(_even_indices(n, min(n, WARM_POINTS))).to(self.X.device)
@@ -583,7 +616,7 @@ class SparseGP(ExactGP):
             exact.log_noise.fill_(float(self.log_noise) - math.log(ratio))
         bounds = exact._bounds()
         if self._held:
-            held = self._held + (("log_noise",) if WARM_MODE == "hold-noise" else ())
+            held = self._held
             names = [nm for nm, p in exact.named_parameters() for _ in range(p.numel())]
             start = exact._vector()
             bounds = [(float(v), float(v)) if nm in held else b
