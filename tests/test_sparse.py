@@ -340,3 +340,29 @@ def test_optimising_the_inducing_windows_improves_the_bound():
     assert fits[True][0] < fits[False][0]
     # the optimised Z are no longer training windows
     assert not any(torch.equal(z, x) for z in fits[True][1] for x in X)
+
+
+def test_sparse_sp_is_trained_physics_first_and_holds_it():
+    """The sparse SP's physics hyperparameters are those of the PI part fitted alone (exactly,
+    in weight space) on the same windows, its bound is no worse than PI's marginal likelihood,
+    and with an effect the physics misses its RBF part picks it up (as the exact SP's does,
+    tests/test_gp.py)."""
+    from test_gp import _sp_toy
+    make, X, y = _sp_toy(missing=0.4)
+    pi, sp = SparseGP(make("pi"), center=False), SparseGP(make("sp"), m=20, center=False)
+    r_pi = pi.fit(X, y, max_iter=60)
+    r_sp = sp.fit(X, y, max_iter=60)
+    for (n1, p1), (n2, p2) in zip(pi.kernel.named_parameters(), sp.kernel.physics.named_parameters()):
+        assert n1 == n2 and torch.allclose(p1, p2)
+    assert r_sp.nll <= r_pi.nll + 1e-6
+    e_pi = float((pi.predict(X, with_var=False)[0] - y).square().mean().sqrt())
+    e_sp = float((sp.predict(X, with_var=False)[0] - y).square().mean().sqrt())
+    assert e_sp < 0.5 * e_pi
+    SparseGP.physics_first = False        # the joint policy moves the physics hyperparameters
+    try:
+        joint = SparseGP(make("sp"), m=20, center=False)
+        joint.fit(X, y, max_iter=60)
+    finally:
+        SparseGP.physics_first = True
+    assert not all(torch.allclose(p1, p2) for p1, p2 in
+                   zip(pi.kernel.parameters(), joint.kernel.physics.parameters()))

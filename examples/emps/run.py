@@ -389,6 +389,9 @@ def report(r: dict) -> str:
               "benchmark's Butterworth (4th order, 100 Hz) filtfilt + central differences (non-causal); "
               "causal = backward differences low-passed by (1 - 0.6)/(1 - 0.6 z^-1) (exact IIR), "
               "ending at q_{k+1} like the models' windows.",
+              *[f"{name}: the sparse sp (M = {name[9:]} inducing windows) on every window "
+                f"({row['windows']}), trained physics first (docs/emps.md)."
+                for name, row in r["table"].items() if name.startswith("sp-sparse")],
               f"Best model: {r['best']}; share of validation samples inside its 2-sigma "
               f"predictive band: {r['best_2sigma_coverage']:.3f}.", ""]
     if r["sign_study"]:

@@ -28,6 +28,10 @@ to the cross kernel, dF/dK_uf = (G_psi + G_psi^T) K_uf + G_xi phi0^T + g_b y^T, 
 RBF hyperparameters in closed form (kernels._RBFTerm's formulas for a cross block). FITC uses
 plain autograd (it is the measured alternative, not the default).
 
+Training (`SparseGP.fit`): physics first (the PI part alone, then the RBF and the noise with the
+PI hyperparameters held), optionally with the inducing windows Z as free parameters
+(dF/dZ: K_uu by autograd, K_uf by the same closed-form dF/da chained through the input map).
+
 Prediction (SGPR): mean(x) = phi0(x)^T w_PI + k(x, Z) w_Z, with v = L_B^-T c, w_PI = sqrt(g) v_p,
 w_Z = L_uu^-T v_u; var(x) = k(x, x) - |L_uu^-1 k_Z(x)|^2 + |L_B^-1 Lp^-1 k_all(x)|^2.
 """
@@ -478,9 +482,14 @@ class SparseGP(ExactGP):
             reselect: bool = True, device: str = "cpu",
             hyper_points: int | None = HYPER_POINTS,
             optimise_inducing: bool = False) -> TrainReport:
-        """L-BFGS-B on -F/n (module doc). Inducing windows are chosen from the data at the
-        start hyperparameters and, with `reselect`, once more at the trained ones (a short
-        warm-started second run). `device`: train there (e.g. "cuda"), then return to the CPU.
+        """L-BFGS-B on -F/n (module doc). A Semiparametric kernel is trained physics first, as
+        the exact GP is (`ExactGP.physics_first`): the PI part alone (exact in weight space),
+        then the RBF part and the noise with the PI hyperparameters held. Then: the exact warm
+        start (`_warm_start`), the inducing windows chosen from the data, the noise re-fitted
+        by the bound (`_refit_noise`), L-BFGS; with `reselect` the windows are chosen once more
+        at the trained hyperparameters and a short warm-started second run follows, which with
+        `optimise_inducing` also moves Z by the bound's gradient (a full-length run; off by
+        default: docs/decisions.md). `device`: train there (e.g. "cuda"), then return to the CPU.
         `hyper_points`: above this many windows the hyperparameters and inducing windows are
         trained on that many evenly spread ones, and the posterior is then computed from every
         window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed)."""
