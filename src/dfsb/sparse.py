@@ -596,13 +596,7 @@ class SparseGP(ExactGP):
 
     def _bounds(self):
         """ExactGP's boxes, zero-width on the held (physics) hyperparameters."""
-        bounds = super()._bounds()
-        held = getattr(self, "_held", ())
-        if not held:
-            return bounds
-        names = [n for n, p in self.named_parameters() for _ in range(p.numel())]
-        start = self._vector()
-        return [(float(v), float(v)) if n in held else b for n, v, b in zip(names, start, bounds)]
+        return _hold(self, getattr(self, "_held", ()))
 
     def _warm_start(self, max_iter: int, seed: int) -> None:
         """Start hyperparameters from an exact GP on WARM_POINTS evenly spread windows.
@@ -623,13 +617,7 @@ class SparseGP(ExactGP):
         ratio = float(exact.y_scale / self.y_scale) ** 2     # its standardised units to ours
         with torch.no_grad():       # the noise (held or not) starts from ours, in its units
             exact.log_noise.fill_(float(self.log_noise) - math.log(ratio))
-        bounds = exact._bounds()
-        if self._held:
-            held = self._held
-            names = [nm for nm, p in exact.named_parameters() for _ in range(p.numel())]
-            start = exact._vector()
-            bounds = [(float(v), float(v)) if nm in held else b
-                      for nm, v, b in zip(names, start, bounds)]
+        bounds = _hold(exact, self._held)
         buffer = torch.empty(len(idx), len(idx), dtype=torch.float64)
         try:
             lbfgs_restarts(exact, lambda: exact.nll_and_grad(buffer), exact._vector(), bounds,
@@ -767,6 +755,16 @@ class SparseGP(ExactGP):
         if not out:
             return torch.zeros(Xs.shape[0], dtype=torch.float64)
         return torch.cat(out, 1) @ w_pi
+
+
+def _hold(gp: ExactGP, held: tuple[str, ...]):
+    """`ExactGP._bounds` of `gp` with zero-width boxes on the parameters named in `held`."""
+    bounds = ExactGP._bounds(gp)
+    if not held:
+        return bounds
+    names = [n for n, p in gp.named_parameters() for _ in range(p.numel())]
+    return [(float(v), float(v)) if n in held else b
+            for n, v, b in zip(names, gp._vector(), bounds)]
 
 
 class _WithInducing:
