@@ -2,8 +2,10 @@
 
 The same algorithm as ``dfsb.control.ilqg`` (Tassa 2014 / 2012: backward pass with the clamped
 Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) specialised to
-``PlanningDynamics`` (history state, one control), a ``PenaltyCost`` running cost and a
-``QuadraticTerminalCost``, with every per-step operation compiled:
+``PlanningDynamics`` (history state, one control), a ``PenaltyCost`` running cost or the MPC's
+``TaskCost`` (penalty + balance stage terms + the GP-variance risk, whose variance and gradient
+stay torch, batched over the horizon) and a ``QuadraticTerminalCost``, with every per-step
+operation compiled:
 
 * one fused step: window, periodic wrap, the compiled GP mean (``CompiledMean``'s numpy form:
   features W P and their transforms, polynomial terms in weight space, RBF cross kernels), the
@@ -11,14 +13,18 @@ Newton step of one control, Levenberg-Marquardt ``mu``, batched line search) spe
   mode, so the rollout from the measured state and the Jacobians along it are one pass;
 * the Jacobian kept in structured form F_k = S + e_theta g_k^T (S = [A B] the constant shift and
   ARX matrix, g_k the GP mean's gradient), so F'VF costs O(nnz(S) n + n^2) instead of O(n^3);
-* the backward pass and the line-search rollouts (all step sizes) and costs.
+* the backward pass and the line-search rollouts (all step sizes) and costs, each candidate
+  stopped once its running cost passes the plan's (every term is >= 0: the same search).
 
 Why numba (measured on the seed-0 full SP model, 2000 RBF centres, one thread, thread CPU time):
 the numpy step (``PlanningDynamics.step_numpy``) costs 127 us per call, mostly numpy's
 per-operation overhead (~25 operations); here one GP-mean call costs 7.1 us (9.3 us with its
 gradient) and the whole replan runs without Python per time step: 4.4 ms instead of 25.5 ms at
 H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.compile``d step and
-CasADi's generated C were not measured (both need a compiler at run time).
+CasADi's generated C were not measured (both need a compiler at run time).  ``precision="mixed"``
+computes the RBF cross kernel (centred products and exp) in float32: 13.4 -> 7.4 us per GP-mean
+call on the current full-study model (30 RBF features), 9.0 -> 5.1 ms per replan (4.4-4.9 ms
+with the pruned line search; bench/mpc_speed.py, CPU time under load).
 """
 
 from __future__ import annotations
@@ -84,13 +90,42 @@ def _vexp(x, n, tb):
         x[i] *= tb[i]
 
 
+_F = np.float32
+_E32 = (_F(1.4426950408889634), _F(12582912.0), _F(0.693145751953125), _F(1.428606765330187e-06),
+        _F(-87.0), _F(1.0), _F(0.5), _F(1.0 / 6), _F(1.0 / 24), _F(1.0 / 120), _F(1.0 / 720),
+        _F(1.0 / 5040), _F(0.0))
+
+
+@_njit
+def _vexp32(x, n, tb):
+    """float32 x[:n] = exp(x[:n]) in place, vectorisable: _vexp's method in single precision
+    (Cody-Waite with ln 2 = hi + lo, the degree-7 Taylor polynomial on |r| <= ln 2 / 2, 2^k from
+    the low bits of x / ln 2 + 1.5 2^23; relative error < 3e-7, a test); exp(x) = 0 below -87."""
+    log2e, rnd, ln2hi, ln2lo, xmin, c1, c2, c3, c4, c5, c6, c7, zero = _E32
+    ti = tb.view(np.int32)
+    for i in range(n):
+        x0 = x[i]
+        xi = max(x0, xmin)
+        t = xi * log2e + rnd
+        k = t - rnd
+        r = (xi - k * ln2hi) - k * ln2lo
+        p = c1 + r * (c1 + r * (c2 + r * (c3 + r * (c4 + r * (c5 + r * (c6 + r * c7))))))
+        x[i] = zero if x0 < xmin else p
+        tb[i] = t
+    for i in range(n):
+        ti[i] = (ti[i] - 0x4B400000 + 127) << 23
+    for i in range(n):
+        x[i] *= tb[i]
+
+
 @_njit(fastmath=_REASSOC)
 def _mean(W, G, want_grad, M, work):
     """m(W) of one prepared window W (D,) = CompiledMean.numpy; dm/dW into G (D,) if want_grad."""
     (P, PT, fcode, fscale, wlin, scale, offset,
      pnf, pfs, pfl, pfoff, pwoff, pw,
-     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, raoff, ra) = M
-    F, dF, gF, ubuf, pbuf, gacc, qv, mv, cv, tb = work
+     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, raoff, ra,
+     mixed, rB32, rbar, rcbc) = M
+    F, dF, gF, ubuf, pbuf, gacc, qv, mv, cv, tb, qv32, tb32 = work
     D, ncol = P.shape
     for c in range(ncol):
         z = 0.0
@@ -179,7 +214,9 @@ def _mean(W, G, want_grad, M, work):
                     cur_sz = nsz
     # RBF terms: sum_i a_i prod_r exp(min(a_r.b_ri + cb_ri - |a_r|^2 / 2, log s2_r)), a_r the
     # factor's features divided by its lengthscales (gacc: a_r, then its gradient sums); loops
-    # over the centres are elementwise so that LLVM vectorises them (B stored (d, N))
+    # over the centres are elementwise so that LLVM vectorises them (B stored (d, N)).  mixed:
+    # a_r and b_ri centred on the centres' mean (the distance is unchanged, cb recomputed), the
+    # products a_r.b_ri and the gradient sums over the centres in float32 (8 lanes, not 4)
     for t in range(rnf.shape[0]):
         N = rnoff[t + 1] - rnoff[t]
         f0 = rfoff[t]
@@ -192,21 +229,44 @@ def _mean(W, G, want_grad, M, work):
             aa = 0.0
             for j in range(ds):
                 v = F[rfs[fr] + j] * rinv[rioff[fr] + j]
+                if mixed:
+                    v -= rbar[rioff[fr] + j]
                 gacc[g0 + j] = v
                 aa += v * v
             half = 0.5 * aa
             bo = rboff[fr]
             q = qv[r]
             mk = mv[r]
-            cbv = rcb[rcoff[fr]:rcoff[fr] + N]
-            for i in range(N):
-                q[i] = cbv[i] - half
-            for j in range(ds):
-                aj = gacc[g0 + j]
-                Bj = rB[bo + j * N:bo + (j + 1) * N]
-                for i in range(N):
-                    q[i] += aj * Bj[i]
             ls2 = rlogs2[fr]
+            if mixed:   # the whole cross kernel in float32, then back to float64
+                q32 = qv32[r]
+                h32 = np.float32(half)
+                l32 = np.float32(ls2)
+                cbv32 = rcbc[rcoff[fr]:rcoff[fr] + N]
+                for i in range(N):
+                    q32[i] = cbv32[i] - h32
+                for j in range(ds):
+                    aj32 = np.float32(gacc[g0 + j])
+                    Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
+                    for i in range(N):
+                        q32[i] += aj32 * Bj32[i]
+                for i in range(N):
+                    qi = q32[i]
+                    mk[i] = 1.0 if qi < l32 else 0.0
+                    q32[i] = qi if qi < l32 else l32
+                _vexp32(q32, N, tb32)
+                for i in range(N):
+                    q[i] = q32[i]
+                continue
+            else:
+                cbv = rcb[rcoff[fr]:rcoff[fr] + N]
+                for i in range(N):
+                    q[i] = cbv[i] - half
+                for j in range(ds):
+                    aj = gacc[g0 + j]
+                    Bj = rB[bo + j * N:bo + (j + 1) * N]
+                    for i in range(N):
+                        q[i] += aj * Bj[i]
             for i in range(N):
                 qi = q[i]
                 mk[i] = 1.0 if qi < ls2 else 0.0
@@ -246,12 +306,22 @@ def _mean(W, G, want_grad, M, work):
                     for i in range(N):
                         tb[i] = cv[i] * mk[i]
                         csum += tb[i]
-                for j in range(ds):
-                    Bj = rB[bo + j * N:bo + (j + 1) * N]
-                    acc = 0.0
+                if mixed:
                     for i in range(N):
-                        acc += tb[i] * Bj[i]
-                    gF[rfs[fr] + j] += (acc - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+                        tb32[i] = tb[i]
+                    for j in range(ds):
+                        Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
+                        acc32 = np.float32(0.0)
+                        for i in range(N):
+                            acc32 += tb32[i] * Bj32[i]
+                        gF[rfs[fr] + j] += (acc32 - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+                else:
+                    for j in range(ds):
+                        Bj = rB[bo + j * N:bo + (j + 1) * N]
+                        acc = 0.0
+                        for i in range(N):
+                            acc += tb[i] * Bj[i]
+                        gF[rfs[fr] + j] += (acc - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
     if want_grad:
         for d in range(D):
             g = wlin[d]
@@ -325,21 +395,27 @@ def _gradients(X, U, Gz, S, M, work, tmp):
 
 
 @_njit
-def _costs(X, U, C, r, w, gmax, Qf, xref, out):
-    """PenaltyCost summed over the horizon + QuadraticTerminalCost, per trajectory (A,)."""
+def _costs(X, U, C, r, w, gmax, off, Sw, Qf, xref, out):
+    """Running cost sum_k sum_j Sw_kj (0.5 r_j g_j^2 + 0.5 w_j max(|g_j| - g_j^max, 0)^2),
+    g_j = c_j'[x_k; u_k] - off_j (``PenaltyCost``: Sw = 1, off = 0; the balance stage terms of
+    ``TaskCost``: Sw_kj its stage weights, w_j = 0) + QuadraticTerminalCost, per trajectory (A,)."""
     A, H, n = X.shape[0], U.shape[1], X.shape[2]
     J = C.shape[0]
     for a in range(A):
         tot = 0.0
         for k in range(H):
             for j in range(J):
-                g = C[j, n] * U[a, k]
+                s = Sw[k, j]
+                if s == 0.0:
+                    continue
+                g = C[j, n] * U[a, k] - off[j]
                 for c in range(n):
                     g += C[j, c] * X[a, k, c]
                 over = abs(g) - gmax[j]
-                tot += 0.5 * r[j] * g * g
+                v = 0.5 * r[j] * g * g
                 if over > 0.0:
-                    tot += 0.5 * w[j] * over * over
+                    v += 0.5 * w[j] * over * over
+                tot += s * v
         term = 0.0
         for i in range(n):
             di = X[a, H, i] - xref[i]
@@ -350,14 +426,71 @@ def _costs(X, U, C, r, w, gmax, Qf, xref, out):
         out[a] = tot + 0.5 * term
 
 
+@_njit
+def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w, gmax, off, Sw,
+            Qf, xref, cutoff, adaptive, out):
+    """The line search's candidates (``_rollout`` with gains) with their costs (``_costs``) in one
+    pass, each stopped as soon as its running cost so far exceeds ``cutoff`` (out = inf): every
+    term is >= 0 (checked by the caller), so such a candidate costs more than the current plan
+    and can be neither accepted nor the best.  ``adaptive``: the cutoff falls to the cheapest
+    finished candidate."""
+    H = Ubar.shape[0]
+    n = x0.shape[0]
+    J = C.shape[0]
+    thr = cutoff
+    Gz = np.empty((1, n + 1))             # unused (no gradients)
+    for a in range(alphas.shape[0]):
+        for j in range(n):
+            X[a, 0, j] = x0[j]
+        tot = 0.0
+        pruned = False
+        for k in range(H):
+            u = Ubar[k] + alphas[a] * kff[k]
+            for j in range(n):
+                u += Kfb[k, j] * (X[a, k, j] - Xbar[k, j])
+            u = min(max(u, lo[k]), hi[k])
+            Uo[a, k] = u
+            for j in range(J):
+                sw = Sw[k, j]
+                if sw == 0.0:
+                    continue
+                g = C[j, n] * u - off[j]
+                for c in range(n):
+                    g += C[j, c] * X[a, k, c]
+                over = abs(g) - gmax[j]
+                v = 0.5 * r[j] * g * g
+                if over > 0.0:
+                    v += 0.5 * w[j] * over * over
+                tot += sw * v
+            if tot > thr:
+                pruned = True
+                break
+            _step(X[a, k], u, X[a, k + 1], Gz[0], False, S, M, work)
+        if pruned:
+            out[a] = np.inf
+            continue
+        term = 0.0
+        for i in range(n):
+            di = X[a, H, i] - xref[i]
+            acc = 0.0
+            for j in range(n):
+                acc += Qf[i, j] * (X[a, H, j] - xref[j])
+            term += di * acc
+        out[a] = tot + 0.5 * term
+        if adaptive and out[a] < thr:
+            thr = out[a]
+
+
 # --------------------------------------------------------------------------- backward pass
 
 
 @_njit
-def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu, state_reg,
-              kff, Kfb, Vxx, Qzz, VF, lz, Qz, Fu, res):
+def _backward(X, U, Gz, C, r, w, gmax, off, Sw, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu, state_reg,
+              has_extra, Lze, Lzze, kff, Kfb, Vxx, Qzz, VF, lz, Qz, Fu, res):
     """Backward pass of ``ilqg._backward_pass`` for one control (the clamped Newton step),
-    F_k = S + e_theta Gz_k' in structured form.  res = (ok, dV1, dV2, n_free)."""
+    F_k = S + e_theta Gz_k' in structured form; running cost as ``_costs`` plus, with ``has_extra``,
+    per-stage gradients Lze (H, n+1) and Hessians Lzze (H, n+1, n+1) of another term (the
+    risk).  res = (ok, dV1, dV2, n_free)."""
     H, n = U.shape[0], X.shape[1]
     nz = n + 1
     J = C.shape[0]
@@ -373,13 +506,22 @@ def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu
     n_free = 0
     for k in range(H - 1, -1, -1):
         g = Gz[k]
-        # running-cost derivatives of PenaltyCost (C is sparse: skip zeros)
-        for a in range(nz):
-            lz[a] = 0.0
-            for b in range(nz):
-                Qzz[a, b] = 0.0
+        # running-cost derivatives of the staged penalty terms (C is sparse: skip zeros)
+        if has_extra:
+            for a in range(nz):
+                lz[a] = Lze[k, a]
+                for b in range(nz):
+                    Qzz[a, b] = Lzze[k, a, b]
+        else:
+            for a in range(nz):
+                lz[a] = 0.0
+                for b in range(nz):
+                    Qzz[a, b] = 0.0
         for j in range(J):
-            gj = C[j, n] * U[k]
+            s = Sw[k, j]
+            if s == 0.0:
+                continue
+            gj = C[j, n] * U[k] - off[j]
             for c in range(n):
                 gj += C[j, c] * X[k, c]
             over = abs(gj) - gmax[j]
@@ -388,6 +530,8 @@ def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu
             if over > 0.0:
                 d1 += w[j] * over * (1.0 if gj > 0 else -1.0)
                 d2 += w[j]
+            d1 *= s
+            d2 *= s
             for a in range(nz):
                 ca = C[j, a]
                 if ca != 0.0:
@@ -479,9 +623,10 @@ def _backward(X, U, Gz, C, r, w, gmax, Qs, xref, Sr, Sc, Sv, i_theta, lo, hi, mu
 # --------------------------------------------------------------------------- packing
 
 
-def _pack_mean(cm) -> tuple:
+def _pack_mean(cm, precision: str = "float64") -> tuple:
     """CompiledMean's numpy form as flat arrays for ``_mean`` (ControlError if a part has no
-    compiled form: generic kernels, non-linear input maps, polynomial factors on an RBF)."""
+    compiled form: generic kernels, non-linear input maps, polynomial factors on an RBF);
+    precision "mixed" adds the centred float32 centres of ``_mean``'s mixed mode."""
     d = cm._np
     if d is None or any(leaf[0] != "cols" for leaf in cm._leaves):
         raise ControlError("the compiled planner needs a GP mean without generic kernel parts "
@@ -495,6 +640,7 @@ def _pack_mean(cm) -> tuple:
     pnf, pfs, pfl, pfoff, pwoff, pw = [], [], [], [0], [0], []
     rnf, rfoff, rfs, rfl, rioff, rinv, rboff, rB, rcoff, rcb, rlogs2, rnoff, ra = \
         [], [0], [], [], [0], [], [0], [], [0], [], [], [0], []
+    rB32, rbar, rcbc = [], [], []
     for t in d["terms"]:
         if t[0] == "poly":
             fac = [cm._leaves[leaf][1] for leaf, power in t[1] for _ in range(power)]
@@ -521,6 +667,12 @@ def _pack_mean(cm) -> tuple:
                 rcb.append(np.asarray(cb, dtype=np.float64).ravel())
                 rcoff.append(rcoff[-1] + a.size)
                 rlogs2.append(float(logs2))
+                Bc = np.asarray(Bt, dtype=np.float64)
+                bar = Bc.mean(1)
+                Bc = Bc - bar[:, None]
+                rbar.append(bar)
+                rcbc.append((float(logs2) - 0.5 * (Bc * Bc).sum(0)).astype(np.float32))
+                rB32.append(np.ascontiguousarray(Bc.astype(np.float32)).ravel())
             rfoff.append(len(rfs))
             ra.append(a)
             rnoff.append(rnoff[-1] + a.size)
@@ -535,7 +687,9 @@ def _pack_mean(cm) -> tuple:
          np.asarray(d["w_lin"], dtype=np.float64), float(cm.scale), float(cm.offset),
          i(pnf), i(pfs), i(pfl), i(pfoff), i(pwoff), f(pw),
          i(rnf), i(rfoff), i(rfs), i(rfl), i(rioff), f(rinv), i(rboff[:-1]), f(rB), i(rcoff[:-1]),
-         f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra))
+         f(rcb), np.asarray(rlogs2, dtype=np.float64), i(rnoff), i(rnoff[:-1]), f(ra),
+         precision == "mixed", np.concatenate(rB32) if rB32 else np.zeros(0, np.float32),
+         f(rbar), np.concatenate(rcbc) if rcbc else np.zeros(0, np.float32))
     max_size = max([pwoff[j + 1] - pwoff[j] for j in range(len(pnf))], default=1)
     stack = 1                       # the suffix-contraction stack: sum_j |U^(j)| (factors of
     for t in range(len(pnf)):       # length 1 do not shrink it)
@@ -548,7 +702,8 @@ def _pack_mean(cm) -> tuple:
     max_f = max(rnf, default=1)
     work = (np.zeros(ncol), np.zeros(ncol), np.zeros(ncol), np.zeros(stack + 1),
             np.zeros(max_size + 1), np.zeros(2 * max(rioff[-1], 1)), np.zeros((max_f, max_n)),
-            np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n))
+            np.zeros((max_f, max_n)), np.zeros(max_n), np.zeros(max_n),
+            np.zeros((max_f, max_n), np.float32), np.zeros(max_n, np.float32))
     centres = int(rnoff[-1])
     return M, work, centres
 
@@ -556,21 +711,85 @@ def _pack_mean(cm) -> tuple:
 # --------------------------------------------------------------------------- the planner
 
 
-class CompiledPlanner:
-    """iLQG on ``PlanningDynamics`` with a ``PenaltyCost`` and a ``QuadraticTerminalCost``, every
-    per-step operation compiled (module docstring).  ``plan`` is ``ilqg`` (the same iterations,
-    regularisation schedule, line search and stopping tests; results equal to rounding, a test);
-    ``rollout``, ``jacobians`` and ``costs`` are its parts.  u_min, u_max: scalars or (H,).
-    The numba kernels compile on first use (cached on disk afterwards)."""
+def _staged_terms(running):
+    """(C, r, w, gmax, off, stage weights (H, J) or None = 1 everywhere, risk) of a running cost:
+    a ``PenaltyCost``, or a ``TaskCost``-like one (``pen`` its PenaltyCost; stage-weighted
+    quadratic terms 0.5 w_k sum_j r_j (c_j'[x; u] - off_j)^2 from ``C``, ``r``, ``off``, ``w``
+    (H,); ``risk`` * log(1 + ``var``(x, u)) per stage when ``risk`` > 0)."""
+    if isinstance(running, PenaltyCost):
+        return (running.C, running.r, running.w, running.gmax, np.zeros(len(running.r)), None, None)
+    pen = getattr(running, "pen", None)
+    if not isinstance(pen, PenaltyCost) or not all(hasattr(running, a) for a in ("C", "r", "off", "w")):
+        return None
+    Jb = len(running.r)
+    C = np.concatenate([pen.C, np.asarray(running.C, dtype=np.float64)])
+    r = np.concatenate([pen.r, np.asarray(running.r, dtype=np.float64)])
+    w = np.concatenate([pen.w, np.zeros(Jb)])
+    gmax = np.concatenate([pen.gmax, np.full(Jb, np.inf)])
+    off = np.concatenate([np.zeros(len(pen.r)), np.asarray(running.off, dtype=np.float64)])
+    wk = np.asarray(running.w, dtype=np.float64).reshape(-1)
+    Sw = np.concatenate([np.ones((wk.size, len(pen.r))), np.repeat(wk[:, None], Jb, 1)], 1)
+    risk = float(getattr(running, "risk", 0.0) or 0.0)
+    var = getattr(running, "var", None) if risk > 0 else None
+    if risk > 0 and var is None:
+        return None
+    return C, r, w, gmax, off, Sw, (risk, var) if risk > 0 else None
 
-    def __init__(self, dyn: PlanningDynamics, running: PenaltyCost, terminal: QuadraticTerminalCost):
+
+def risk_terms(var, risk: float, X: np.ndarray, U: np.ndarray, derivatives: bool = False):
+    """c_k = risk log(1 + var_k) of ``TaskCost`` (var: its ``_Variance``, the latent GP variance
+    of Delta theta in units of the noise, R&W eq. 2.26) at X (B, n), U (B,); with
+    ``derivatives`` also its exact gradient gz (B, n + 1) (autograd, no graph through the
+    hyperparameters) and the Gauss-Newton Hessian gz gz' / (2 max(c, 1e-12)) of
+    ``TaskCost.derivatives``."""
+    import torch
+
+    Xt = torch.from_numpy(np.ascontiguousarray(X, dtype=np.float64))
+    Ut = torch.from_numpy(np.ascontiguousarray(U, dtype=np.float64).reshape(-1, 1))
+    if not derivatives:
+        with torch.no_grad():
+            return (risk * torch.log1p(var(Xt, Ut))).numpy()
+    Xt.requires_grad_(True)
+    Ut.requires_grad_(True)
+    params = [q for q in var.gp.parameters() if q.requires_grad]
+    try:
+        for q in params:
+            q.requires_grad_(False)
+        with torch.enable_grad():
+            c = risk * torch.log1p(var(Xt, Ut))
+            gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut), allow_unused=True)
+    finally:
+        for q in params:
+            q.requires_grad_(True)
+    gu = torch.zeros_like(Ut) if gu is None else gu
+    gz = torch.cat([gx, gu], 1).detach().numpy()
+    cv = np.maximum(c.detach().numpy(), 1e-12)
+    return c.detach().numpy(), gz, gz[:, :, None] * gz[:, None, :] / (2.0 * cv[:, None, None])
+
+
+class CompiledPlanner:
+    """iLQG on ``PlanningDynamics`` with a ``PenaltyCost`` (or ``TaskCost``: penalty + balance
+    stage terms + GP-variance risk) and a ``QuadraticTerminalCost``, every per-step operation
+    compiled (module docstring; the risk's variance and its gradient in torch, batched over the
+    horizon).  ``plan`` is ``ilqg`` (the same iterations, regularisation schedule, line search
+    and stopping tests; results equal to rounding, a test); ``rollout``, ``jacobians`` and
+    ``costs`` are its parts.  u_min, u_max: scalars or (H,).  ``precision="mixed"``: the RBF
+    cross kernel's products with the centres in float32 (centred; exponent, sums and everything
+    else float64): ~2x faster GP means, means within ~1e-6 of float64 (a test).  The numba kernels
+    compile on first use (cached on disk afterwards)."""
+
+    def __init__(self, dyn: PlanningDynamics, running, terminal: QuadraticTerminalCost,
+                 precision: str = "float64"):
         if nb is None:  # pragma: no cover
             raise ControlError("the compiled planner needs numba (pip install numba)")
         if not isinstance(dyn, PlanningDynamics) or not dyn.fast or dyn.m != 1:
             raise ControlError("the compiled planner needs a PlanningDynamics(model, arx, fast=True)")
+        if precision not in ("float64", "mixed"):
+            raise ControlError(f"precision must be 'float64' or 'mixed', not {precision!r}")
         self.dyn = dyn
         self.n = n = dyn.n
-        self._M, self._work, self.centres = _pack_mean(dyn._mean)
+        self.precision = precision
+        self._M, self._work, self.centres = _pack_mean(dyn._mean, precision)
         per = [dyn.model.layout[name] for name in dyn.model.config.periodic]
         SAB = np.concatenate([dyn.A, dyn.B], 1)               # S = [A B], (n, n + 1)
         Ar, Ac = np.nonzero(dyn.A)
@@ -585,17 +804,35 @@ class CompiledPlanner:
         self._Sjac = (Sr.astype(np.int64), Sc.astype(np.int64), SAB[Sr, Sc].copy())
         self._bw = (np.zeros((n, n)), np.zeros((n + 1, n + 1)), np.zeros((n, n + 1)), np.zeros(n + 1),
                     np.zeros(n + 1), np.zeros(n), np.zeros(4))
+        self._no_extra = (np.zeros((1, n + 1)), np.zeros((1, n + 1, n + 1)))
         self.set_costs(running, terminal)
 
-    def set_costs(self, running: PenaltyCost, terminal: QuadraticTerminalCost) -> None:
-        """Swap the costs (e.g. another target), keeping the compiled dynamics."""
-        if not isinstance(running, PenaltyCost) or not isinstance(terminal, QuadraticTerminalCost):
-            raise ControlError("the compiled planner needs a PenaltyCost and a QuadraticTerminalCost")
-        if running.C.shape[1] != self.n + 1 or terminal.Qf.shape != (self.n, self.n):
+    def set_costs(self, running, terminal: QuadraticTerminalCost) -> None:
+        """Swap the costs (e.g. another target, or the replan's ``TaskCost``), keeping the
+        compiled dynamics."""
+        terms = _staged_terms(running)
+        if terms is None or not isinstance(terminal, QuadraticTerminalCost):
+            raise ControlError("the compiled planner needs a PenaltyCost (or a TaskCost) and a "
+                               "QuadraticTerminalCost")
+        C, r, w, gmax, off, Sw, risk = terms
+        if C.shape[1] != self.n + 1 or terminal.Qf.shape != (self.n, self.n):
             raise ControlError("the costs' dimensions do not match the planning dynamics")
-        self._C = (np.ascontiguousarray(running.C), running.r.copy(), running.w.copy(), running.gmax.copy())
+        self._C = (np.ascontiguousarray(C), r.copy(), w.copy(), gmax.copy(), off.copy())
+        self._Sw = None if Sw is None else np.ascontiguousarray(Sw)
+        self._risk = risk
         Qf = np.ascontiguousarray(terminal.Qf)
         self._T = (Qf, 0.5 * (Qf + Qf.T), terminal.x_ref.copy())
+        # every cost term >= 0: a line-search candidate may stop once it costs more than the plan
+        self._prunable = bool((r >= 0).all() and (w >= 0).all() and (Sw is None or (Sw >= 0).all())
+                              and np.linalg.eigvalsh(self._T[1]).min() >= 0.0)
+
+    def _stage_weights(self, H: int) -> np.ndarray:
+        if self._Sw is None:
+            return np.ones((H, self._C[0].shape[0]))
+        if self._Sw.shape[0] < H:
+            raise ControlError(f"the running cost has stage weights for {self._Sw.shape[0]} steps, "
+                               f"the plan {H}")
+        return self._Sw[:H]
 
     # ---------------------------------------------------------------- parts
     def _box(self, b, H):
@@ -622,6 +859,12 @@ class CompiledPlanner:
                  self._S, self._M, self._work)
         return (X, Uo, Gz) if gradients else (X, Uo)
 
+    def simulate(self, x0, G) -> np.ndarray:
+        """Open-loop rollouts X (B, H+1, n) of set-point sequences G (B, H) from x0 (n,)
+        (``PlanningDynamics.simulate`` compiled; no clamping)."""
+        G = np.atleast_2d(np.asarray(G, dtype=np.float64))
+        return np.stack([self.rollout(x0, g)[0][0] for g in G])
+
     def gradients(self, X, U) -> np.ndarray:
         """Gz (H, n + 1): the GP mean's gradient at the points (X[k], U[k])."""
         X = np.ascontiguousarray(X, dtype=np.float64)
@@ -647,19 +890,64 @@ class CompiledPlanner:
         U = np.ascontiguousarray(U, dtype=np.float64)
         if X.ndim == 2:
             X, U = X[None], U.reshape(1, -1)
-        out = np.empty(X.shape[0])
-        _costs(X, U, *self._C, self._T[0], self._T[2], out)
+        A, H = U.shape
+        out = np.empty(A)
+        _costs(X, U, *self._C, self._stage_weights(H), self._T[0], self._T[2], out)
+        if self._risk is not None:
+            risk, var = self._risk
+            out += risk_terms(var, risk, X[:, :H].reshape(A * H, self.n), U.reshape(-1)).reshape(A, H).sum(1)
         return out
 
-    def backward(self, X, U, Gz, u_min, u_max, mu: float, reg: str = "control"):
+    def search(self, x0, U, X, k, K, alphas, u_min, u_max, cutoff: float = np.inf):
+        """Line-search candidates (X (A, H+1, n), U (A, H), costs (A,)) of
+        ``rollout(x0, U, X, k, K, alphas, ...)`` and ``costs``; with a finite ``cutoff`` (and
+        every cost term >= 0) a candidate whose running cost passes it (or, without a risk term,
+        passes the cheapest finished candidate) is stopped there: cost inf, its states unset."""
+        U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
+        H, n = U.shape[0], self.n
+        alphas = np.ascontiguousarray(alphas, dtype=np.float64).reshape(-1)
+        if not self._prunable:
+            cutoff = np.inf
+        Xc = np.empty((alphas.size, H + 1, n))
+        Uc = np.empty((alphas.size, H))
+        out = np.empty(alphas.size)
+        _search(np.ascontiguousarray(x0, dtype=np.float64).reshape(-1), U, np.ascontiguousarray(X),
+                np.ascontiguousarray(k, dtype=np.float64).reshape(-1),
+                np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n), alphas,
+                self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work,
+                *self._C, self._stage_weights(H), self._T[0], self._T[2], float(cutoff),
+                self._risk is None, out)
+        if self._risk is not None:
+            risk, var = self._risk
+            ok = np.isfinite(out)
+            if ok.any():
+                A = int(ok.sum())
+                out[ok] += risk_terms(var, risk, Xc[ok, :H].reshape(A * H, n),
+                                      Uc[ok].reshape(-1)).reshape(A, H).sum(1)
+        return Xc, Uc, out
+
+    def risk_derivatives(self, X, U):
+        """(gz (H, n+1), Gauss-Newton Hessian (H, n+1, n+1)) of the risk term at (X[k], U[k]), or
+        None without one."""
+        if self._risk is None:
+            return None
+        risk, var = self._risk
+        _, gz, gzz = risk_terms(var, risk, X, U, derivatives=True)
+        return np.ascontiguousarray(gz), np.ascontiguousarray(gzz)
+
+    def backward(self, X, U, Gz, u_min, u_max, mu: float, reg: str = "control", extra=None):
         """(k (H,), K (H, n), dV (2,), n_free) or None when Q_uu + regularisation is not
-        positive (``ilqg._backward_pass``)."""
+        positive (``ilqg._backward_pass``).  ``extra``: ``risk_derivatives`` along (X, U)."""
         H = U.shape[0]
         kff, Kfb = np.zeros(H), np.zeros((H, self.n))
         bw = self._bw
+        if extra is None and self._risk is not None:
+            extra = self.risk_derivatives(X[:-1], U)
+        ex = self._no_extra if extra is None else extra
         _backward(np.ascontiguousarray(X), np.ascontiguousarray(U).reshape(-1), Gz, *self._C,
-                  self._T[1], self._T[2], *self._Sjac, self.dyn.i_theta, self._box(u_min, H),
-                  self._box(u_max, H), float(mu), reg == "state", kff, Kfb, *bw)
+                  self._stage_weights(H), self._T[1], self._T[2], *self._Sjac, self.dyn.i_theta,
+                  self._box(u_min, H), self._box(u_max, H), float(mu), reg == "state",
+                  extra is not None, ex[0], ex[1], kff, Kfb, *bw)
         res = bw[-1]
         if res[0] == 0.0:
             return None
@@ -669,18 +957,26 @@ class CompiledPlanner:
     def plan(self, x0, U0, u_min, u_max, *, max_iter: int = 100, tol: float = 1e-6,
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
-             z_min: float = 0.0, reg: str = "control") -> ILQGResult:
+             z_min: float = 0.0, reg: str = "control", line_search: str = "batched",
+             prune: bool = True) -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
-        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``."""
+        replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``;
+        ``line_search="backtracking"`` rolls the step sizes out one at a time and takes the
+        first acceptable one (``ilqg``'s option).  ``prune``: line-search candidates stop once
+        they cost more than the current plan (``search``): the same plan, accepted or not, as
+        without; only a rejected step's reported alpha and ratio can differ."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
+        if line_search not in ("batched", "backtracking"):
+            raise ControlError(f"line_search must be 'batched' or 'backtracking', not {line_search!r}")
         x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
         U0 = np.asarray(U0, dtype=np.float64).reshape(-1)
         H = U0.shape[0]
         lo, hi = self._box(u_min, H), self._box(u_max, H)
         if np.any(lo > hi) or np.isnan(lo).any() or np.isnan(hi).any():
             raise ControlError("u_min must be <= u_max everywhere")
+        self._stage_weights(H)
         alphas = np.asarray(alphas, dtype=np.float64).reshape(-1)
         t0 = time.perf_counter()
         Xa, Ua, Gz = self.rollout(x0, np.clip(U0, lo, hi), u_min=lo, u_max=hi, gradients=True)
@@ -688,6 +984,7 @@ class CompiledPlanner:
         cost = float(self.costs(Xa, Ua)[0])
         if not (np.isfinite(cost) and np.isfinite(X).all()):
             raise ControlError("the initial rollout of U0 is not finite")
+        extra = self.risk_derivatives(X[:-1], U)
         t_init = time.perf_counter() - t0
         mu, dmu = float(mu_init), 1.0
         k_ff = K_fb = None
@@ -701,10 +998,11 @@ class CompiledPlanner:
             if Gz is None:
                 t0 = time.perf_counter()
                 Gz = self.gradients(X[:-1], U)
+                extra = self.risk_derivatives(X[:-1], U)
                 timing["jacobians_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             while True:
-                bp = self.backward(X, U, Gz, lo, hi, mu, reg)
+                bp = self.backward(X, U, Gz, lo, hi, mu, reg, extra)
                 if bp is not None:
                     break
                 dmu = max(dmu * mu_factor, mu_factor)
@@ -728,16 +1026,26 @@ class CompiledPlanner:
                 converged, message = True, "gradient norm below tol_grad"
                 break
             t0 = time.perf_counter()
-            Xc, Uc = self.rollout(x0, U, X, k_ff, K_fb, alphas, lo, hi)
-            costs = self.costs(Xc, Uc)
-            dcosts = cost - costs
-            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
-            w = int(np.argmax(dcosts))
-            dcost, alpha = float(dcosts[w]), float(alphas[w])
-            expected = -alpha * (dV[0] + alpha * dV[1])
-            z = dcost / expected if expected > 0 else float(np.sign(dcost))
+            cutoff = cost if (prune and z_min >= 0.0) else np.inf
+            if line_search == "batched":
+                Xc, Uc, costs = self.search(x0, U, X, k_ff, K_fb, alphas, lo, hi, cutoff)
+                accepted, w, dcost, alpha, expected, z = _line_search_pick(
+                    cost, costs, Xc, alphas, dV, z_min)
+                timing["rollouts"] = len(alphas)
+            else:   # one step size at a time, the first acceptable one (Tassa's serial search)
+                best = None
+                tried = 0
+                for a in alphas:
+                    tried += 1
+                    Xa, Ua, ca = self.search(x0, U, X, k_ff, K_fb, [a], lo, hi, cutoff)
+                    pick = _line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
+                    if best is None or pick[2] > best[0][2]:
+                        best = (pick, Xa, Ua, ca)
+                    if pick[0]:
+                        break
+                (accepted, w, dcost, alpha, expected, z), Xc, Uc, costs = best
+                timing["rollouts"] = tried
             timing["dynamics_s"] = time.perf_counter() - t0   # rollouts and costs, fused
-            accepted = bool(np.isfinite(dcost) and z > z_min)
             entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
                          accepted=accepted, mu=mu)
             if accepted:
@@ -759,3 +1067,15 @@ class CompiledPlanner:
         return ILQGResult(X=X, U=U[:, None].copy(), cost=cost, iterations=it, converged=converged,
                           history=history, message=message, k=None if k_ff is None else k_ff[:, None],
                           K=None if K_fb is None else K_fb[:, None, :])
+
+
+def _line_search_pick(cost, costs, Xc, alphas, dV, z_min):
+    """(accepted, index, reduction, alpha, expected, ratio) of the largest cost reduction among
+    the candidates (``ilqg``'s acceptance test: actual / expected reduction > z_min)."""
+    dcosts = cost - costs
+    dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
+    w = int(np.argmax(dcosts))
+    dcost, alpha = float(dcosts[w]), float(alphas[w])
+    expected = -alpha * (dV[0] + alpha * dV[1])
+    z = dcost / expected if expected > 0 else float(np.sign(dcost))
+    return bool(np.isfinite(dcost) and z > z_min), w, dcost, alpha, expected, z
