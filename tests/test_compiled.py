@@ -24,17 +24,31 @@ P = FurutaParams()
 H = 40
 
 
-@pytest.fixture(scope="module")
-def problem():
+def _problem(posterior=None):
     """A 4-lag SP model on 300 windows with its ARX, the swing-up costs, the compiled planner."""
     tr, _ = run_excitation("sin", 6.0, 3)
     model = make_model("sp", 4, tr.dt)
+    if posterior is not None:
+        model.gp.sp_posterior = posterior
     model.fit([tr], max_points=300, max_iter=15, seed=0)
     arx = ARXModel.fit([tr], "alpha", "u", na=2, nb=3)
     dyn = PlanningDynamics(model, arx)
     rc, tc = swingup_costs(dyn, SwingupSettings(horizon=H, acc_max=80.0), P.dt, P.rate_max, math.pi)
     U = initial_guesses(H, P.dt, P.u_max, P.rate_max, P.pendulum_period)[5]
     return dyn, rc, tc, CompiledPlanner(dyn, rc, tc), U
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return _problem()
+
+
+@pytest.fixture(scope="module")
+def problem_joint():
+    """The same on the joint SP posterior (session 3's SP, the model this line-search test was
+    written on: on the default two-stage posterior of this tiny fit no step of the one-iteration
+    replan lowers the cost, so "the replan takes the full step" has no case to check)."""
+    return _problem("joint")
 
 
 def test_vexp_matches_numpy_exp():
@@ -254,10 +268,10 @@ def test_pruned_line_search_is_the_same_search(problem, risk):
         assert [h["accepted"] for h in a.history] == [h["accepted"] for h in b.history]
 
 
-def test_backtracking_takes_the_first_acceptable_step(problem):
+def test_backtracking_takes_the_first_acceptable_step(problem_joint):
     """Backtracking (z_min = 0) takes the first step size that lowers the cost, recomputed here
     from the plan's own gains (none: rejected); the batched search the lowest cost among them."""
-    dyn, rc, tc, cp, U = problem
+    dyn, rc, tc, cp, U = problem_joint
     alphas = [1.0, 0.5, 0.25, 0.1, 0.01]
     rest = dyn.rest_state(0.05)
     pl = cp.plan(rest, U, -P.u_max, P.u_max, max_iter=40)
