@@ -38,6 +38,8 @@ BLOCK_ELEMENTS = 1 << 16  # kernel entries per row block of the training sweep (
 # ops gain little from more threads, and on a loaded machine each pays an OpenMP barrier that costs
 # more than it gains (bench/gp_speed.md); the Cholesky and its inverse keep the caller's threads.
 SWEEP_THREADS: int | None = 1
+HYPERPRIOR_WIDTH = 2.0    # std of the log-normal hyperprior around the data-based start (hyperprior)
+PRIOR_SCALES = ("log_sigma", "log_lengthscale", "log_outputscale", "log_c")   # what it covers
 
 
 @contextmanager
@@ -162,6 +164,33 @@ def lbfgs_restarts(module, nll_and_grad: Callable[[], torch.Tensor], start: np.n
     return best["f"], count[0], finals, message
 
 
+def hyperprior(module: nn.Module, centre: np.ndarray, width: float | None, n: int) -> float:
+    """The negative log hyperprior per point, with its gradient added to each parameter's .grad:
+
+        sum_j (theta_j - c_j)^2 / (2 width^2 n)   over the kernels' log scales (PRIOR_SCALES),
+
+    i.e. log-normal priors (std ``width`` in log units) centred on the data-based start ``c``
+    (kernels' ``init_from_data``: lengthscales at the input spread, polynomial scales at
+    E[k(x, x)] ~ 1, output scales at the targets'), so the fit is MAP-II, not ML-II. Per point, like
+    the NLL: the data outweigh it as n grows. Why (docs/decisions.md, "Honest uncertainty"): ML-II
+    on ~100 ARD scales prunes terms the training region does not need (log Sigma to e^-21) and the
+    posterior is then certain that they are zero off that region. The noise and the feature
+    maps' filter parameters (no data-based start) are left free. ``width`` None: no prior (0).
+    Parameters are matched to ``centre`` in ``module.parameters()`` order (``_vector``)."""
+    if width is None:
+        return 0.0
+    value, i = 0.0, 0
+    for name, p in module.named_parameters():
+        k = p.numel()
+        if name.rsplit(".", 1)[-1] in PRIOR_SCALES and p.requires_grad:
+            d = p.detach().reshape(-1) - torch.from_numpy(centre[i:i + k]).to(p.dtype)
+            value += float(d @ d) / (2.0 * width * width * n)
+            g = (d / (width * width * n)).reshape(p.shape)
+            p.grad = g if p.grad is None else p.grad + g
+        i += k
+    return value
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -169,6 +198,9 @@ class ExactGP(nn.Module):
     """A semiparametric kernel (kernels.Semiparametric) is trained physics first: the physics part
     alone, then the nonparametric part and the noise with the physics hyperparameters held
     (docs/decisions.md). False: all hyperparameters jointly from the start (eq. 9 as written)."""
+
+    hyperprior_width: float | None = HYPERPRIOR_WIDTH
+    """Std (log units) of the log-normal hyperprior around the start (``hyperprior``); None: ML-II."""
 
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
@@ -305,10 +337,16 @@ class ExactGP(nn.Module):
         n = self.X.shape[0]
         buffer = torch.empty(n, n, dtype=torch.float64)   # K / L / K^-1, reused by every call
         t0 = time.perf_counter()
+        width = self.hyperprior_width
+
+        def objective():   # MAP-II: the NLL plus the hyperprior around the start
+            return self.nll_and_grad(buffer) + hyperprior(self, start, width, n)
         nll, evaluations, finals, message = lbfgs_restarts(
-            self, lambda: self.nll_and_grad(buffer), start, bounds, max_iter=max_iter,
+            self, objective, start, bounds, max_iter=max_iter,
             restarts=restarts, seed=seed, progress=progress,
             evaluations=first.evaluations if first else 0, what="marginal likelihood")
+        nll -= hyperprior(self, start, width, n)   # report the NLL itself (no .grad use after)
+        self.zero_grad(set_to_none=True)
         seconds = time.perf_counter() - t0 + (first.seconds if first else 0.0)
         return TrainReport(nll=nll, evaluations=evaluations, seconds=seconds,
                            restarts=finals, message=message)
