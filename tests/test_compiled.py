@@ -59,13 +59,18 @@ def test_rollout_equals_the_reference_step(problem, theta0):
     Xbar = X[0] + 0.01 * rng.standard_normal(X[0].shape)
     alphas = [1.0, 0.5, 0.1]
     Xc, Uc = cp.rollout(x0, U, Xbar, k, K, alphas, -0.6, 0.6)
+    args = (U[:, None], Xbar, k[:, None], K[:, None, :], alphas, np.full((H, 1), -0.6),
+            np.full((H, 1), 0.6))
     with torch.no_grad():
-        Xr, Ur = rollout(dyn, x0, U[:, None], Xbar, k[:, None], K[:, None, :], alphas,
-                         np.full((H, 1), -0.6), np.full((H, 1), 0.6))
-    assert np.abs(Xc - Xr).max() < 1e-10 and np.abs(Uc - Ur[..., 0]).max() < 1e-12
+        Xr, Ur = rollout(dyn, x0, *args)
+        # the reference's own rounding sensitivity: these random-gain closed loops can amplify
+        # an ulp of x0 to 3e-7 over 40 steps (measured on the MAP-II model, theta0 = 15.6)
+        Xp, _ = rollout(dyn, x0 * (1.0 + 1e-15), *args)
+    tol = max(1e-10, 10.0 * float(np.abs(Xp - Xr).max()))
+    assert np.abs(Xc - Xr).max() < tol and np.abs(Uc - Ur[..., 0]).max() < max(1e-12, tol)
     assert (np.abs(Uc) <= 0.6).all() and (np.abs(Uc) == 0.6).any()
-    # costs as trajectory_costs
-    assert np.allclose(cp.costs(Xc, Uc), trajectory_costs(rc, tc, Xr, Ur), rtol=1e-12)
+    # costs as trajectory_costs, on the same trajectories (the rollouts differ by rounding)
+    assert np.allclose(cp.costs(Xr, Ur[..., 0]), trajectory_costs(rc, tc, Xr, Ur), rtol=1e-12)
 
 
 def test_jacobians_equal_finite_differences_and_the_exact_ones(problem):
