@@ -1,6 +1,6 @@
 """Honest uncertainty (issue 11, item 5): the log-normal hyperprior of the GP fit (gp.hyperprior)
-against scipy's log-density and finite differences, its Bayesian limits, and the 2-sigma coverage
-it restores on the arm's shoulder off the training postures."""
+against scipy's log-density and finite differences, and its Bayesian limits (the coverage it
+restores on the arm's shoulder: tests/test_testbeds.py)."""
 
 import math
 
@@ -82,22 +82,3 @@ def test_map_fit_reports_the_plain_nll_and_the_data_outweigh_the_prior():
         gap[n] = float(np.sqrt(np.mean(diff ** 2)))
     # measured: 0.034 (n = 15), 0.005 (n = 400); the targets' noise std is 0.1
     assert gap[400] < 0.3 * gap[15] and gap[400] < 0.02
-
-
-def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprior():
-    """arm3 shoulder, quick bed, pi: ML-II leaves 17 % of the test torques outside 2 sigma (a slow,
-    systematic extrapolation error: the weights of pruned terms are 'known' to be zero); MAP-II
-    with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate."""
-    from dfsb.testbeds import arm3_bed, score_bed
-    bed = arm3_bed(seed=0, quick=True, target="tau2")
-    rows = {}
-    for width in (None, 2.0):
-        old = ExactGP.hyperprior_width
-        ExactGP.hyperprior_width = width
-        try:
-            rows[width] = score_bed(bed, ("pi",), max_points=500, max_iter=80).summary["kinds"]["pi"]
-        finally:
-            ExactGP.hyperprior_width = old
-    assert rows[None]["coverage_2sigma"] < 0.88 and rows[None]["z_rms"] > 1.3
-    assert 0.90 <= rows[2.0]["coverage_2sigma"] <= 0.98 and rows[2.0]["z_rms"] < 1.15
-    assert rows[2.0]["nrmse"] < rows[None]["nrmse"]

@@ -129,3 +129,26 @@ def test_example_script_writes_table_json_and_reliability_plot(tmp_path):
     pred = np.load(tmp_path / "predictions_arm3-tau3.npz")
     assert pred["np__y"].shape == pred["pi-der__std"].shape == (saved["beds"][0]["n"],)
     assert mod.main(["--out", str(tmp_path), "--render"]) == 0
+
+
+def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprior(arm_bed):
+    """arm3 shoulder, quick bed, pi: ML-II leaves 17 % of the test torques outside 2 sigma (a slow,
+    systematic extrapolation error: the weights of pruned terms are 'known' to be zero); MAP-II
+    with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate."""
+    from dfsb.gp import ExactGP
+    from dfsb.plant.arm3 import JOINTS
+    spec = WindowSpec(task="inverse", target="tau2", positions=JOINTS, lags=10)
+    # the quick bed's runs do not depend on the target: arm3_bed(0, True, "tau2") on the same data
+    bed = Bed("arm3-tau2", spec, arm_bed.train, arm_bed.test,
+              PhysicalModel.from_toml(arm3_physics_text("tau2")))
+    rows = {}
+    for width in (None, 2.0):
+        old = ExactGP.hyperprior_width
+        ExactGP.hyperprior_width = width
+        try:
+            rows[width] = score_bed(bed, ("pi",), max_points=500, max_iter=80).summary["kinds"]["pi"]
+        finally:
+            ExactGP.hyperprior_width = old
+    assert rows[None]["coverage_2sigma"] < 0.88 and rows[None]["z_rms"] > 1.3
+    assert 0.90 <= rows[2.0]["coverage_2sigma"] <= 0.98 and rows[2.0]["z_rms"] < 1.15
+    assert rows[2.0]["nrmse"] < rows[None]["nrmse"]
