@@ -1,7 +1,8 @@
 """Exact Gaussian process regression in float64, trained by maximising the marginal likelihood.
 
 y = f(x) + eps, f ~ GP(0, k), eps ~ N(0, s^2) (eq. 1). Targets are standardised internally.
-Training: L-BFGS-B (scipy) on the negative log marginal likelihood per point; a few seeded
+Training: L-BFGS-B (scipy) on the negative log marginal likelihood per point plus a log-normal
+hyperprior on the kernel scales around their data-based start (MAP-II, `hyperprior`); a few seeded
 restarts; Cholesky jitter that escalates when a factorisation fails; the best finite
 hyperparameters are always the ones kept (DESIGN.md: L-BFGS on the exact MLL beat Adam).
 
@@ -40,6 +41,8 @@ BLOCK_ELEMENTS = 1 << 16  # kernel entries per row block of the training sweep (
 SWEEP_THREADS: int | None = 1
 SP_POSTERIORS = ("auto", "residual", "joint")   # ExactGP.sp_posterior
 JOINT_NOISE_RATIO = 2.0   # "auto": the joint SP posterior where it lowers PI's noise variance this much
+HYPERPRIOR_WIDTH = 2.0    # std of the log-normal hyperprior around the data-based start (hyperprior)
+PRIOR_SCALES = ("log_sigma", "log_lengthscale", "log_outputscale", "log_c")   # what it covers
 
 
 @contextmanager
@@ -164,6 +167,33 @@ def lbfgs_restarts(module, nll_and_grad: Callable[[], torch.Tensor], start: np.n
     return best["f"], count[0], finals, message
 
 
+def hyperprior(module: nn.Module, centre: np.ndarray, width: float | None, n: int) -> float:
+    """The negative log hyperprior per point, with its gradient added to each parameter's .grad:
+
+        sum_j (theta_j - c_j)^2 / (2 width^2 n)   over the kernels' log scales (PRIOR_SCALES),
+
+    i.e. log-normal priors (std ``width`` in log units) centred on the data-based start ``c``
+    (kernels' ``init_from_data``: lengthscales at the input spread, polynomial scales at
+    E[k(x, x)] ~ 1, output scales at the targets'), so the fit is MAP-II, not ML-II. Per point, like
+    the NLL: the data outweigh it as n grows. Why (docs/decisions.md, "Honest uncertainty"): ML-II
+    on ~100 ARD scales prunes terms the training region does not need (log Sigma to e^-21) and the
+    posterior is then certain that they are zero off that region. The noise and the feature
+    maps' filter parameters (no data-based start) are left free. ``width`` None: no prior (0).
+    Parameters are matched to ``centre`` in ``module.parameters()`` order (``_vector``)."""
+    if width is None:
+        return 0.0
+    value, i = 0.0, 0
+    for name, p in module.named_parameters():
+        k = p.numel()
+        if name.rsplit(".", 1)[-1] in PRIOR_SCALES and p.requires_grad:
+            d = p.detach().reshape(-1) - torch.from_numpy(centre[i:i + k]).to(p.dtype)
+            value += float(d @ d) / (2.0 * width * width * n)
+            g = (d / (width * width * n)).reshape(p.shape)
+            p.grad = g if p.grad is None else p.grad + g
+        i += k
+    return value
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -180,6 +210,8 @@ class ExactGP(nn.Module):
     GP's. "joint": one GP with k_PI + k_NP (eq. 9), the physics hyperparameters held. "auto"
     (the default): joint where it lowers PI's noise variance at least JOINT_NOISE_RATIO-fold
     (the physics visibly misses an effect), else residual (`_fit_auto`)."""
+    hyperprior_width: float | None = HYPERPRIOR_WIDTH
+    """Std (log units) of the log-normal hyperprior around the start (``hyperprior``); None: ML-II."""
 
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
@@ -373,10 +405,19 @@ class ExactGP(nn.Module):
         n = self.X.shape[0]
         buffer = torch.empty(n, n, dtype=torch.float64)   # K / L / K^-1, reused by every call
         t0 = time.perf_counter()
+        # the nonparametric stage of a physics-first SP stays ML-II: its start (output scale =
+        # PI's residual std) is no prior belief, and switching the RBF off where the physics is
+        # complete is what keeps SP at PI (docs/decisions.md, "SP never worse ... (session 4)")
+        width = None if first is not None else self.hyperprior_width
+
+        def objective():   # MAP-II: the NLL plus the hyperprior around the start
+            return self.nll_and_grad(buffer) + hyperprior(self, start, width, n)
         nll, evaluations, finals, message = lbfgs_restarts(
-            self, lambda: self.nll_and_grad(buffer), start, bounds, max_iter=max_iter,
+            self, objective, start, bounds, max_iter=max_iter,
             restarts=restarts, seed=seed, progress=progress,
             evaluations=first.evaluations if first else 0, what="marginal likelihood")
+        nll -= hyperprior(self, start, width, n)   # report the NLL itself (no .grad use after)
+        self.zero_grad(set_to_none=True)
         seconds = time.perf_counter() - t0 + (first.seconds if first else 0.0)
         if self.two_stage:
             message = f"two-stage SP: NLL/n of the residuals (physics stage {first.nll:.4f}); {message}"
