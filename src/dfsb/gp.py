@@ -405,10 +405,10 @@ class ExactGP(nn.Module):
         n = self.X.shape[0]
         buffer = torch.empty(n, n, dtype=torch.float64)   # K / L / K^-1, reused by every call
         t0 = time.perf_counter()
-        # the nonparametric stage of a physics-first SP stays ML-II: its start (output scale =
-        # PI's residual std) is no prior belief, and switching the RBF off where the physics is
+        # the residual stage of a two-stage SP stays ML-II: its start (output scale = PI's
+        # residual std) is no prior belief, and switching the RBF off where the physics is
         # complete is what keeps SP at PI (docs/decisions.md, "SP never worse ... (session 4)")
-        width = None if first is not None else self.hyperprior_width
+        width = None if self.two_stage else self.hyperprior_width
 
         def objective():   # MAP-II: the NLL plus the hyperprior around the start
             return self.nll_and_grad(buffer) + hyperprior(self, start, width, n)
