@@ -34,7 +34,8 @@ from .arx import ARXModel
 from .data import Trajectory, WindowSpec
 from .errors import DfsbError
 from .control import PlanningDynamics, ilqg, wrap_angle
-from .control.mpc import MPCController, MPCSettings, SetpointLimits, TaskCost
+from .control.mpc import (MPCController, MPCSettings, SetpointLimits, TaskCost, balance_candidates,
+                          upright_errors)
 from .tasks.furuta import SwingupSettings, plan_swingup, swingup_costs
 
 __all__ = ["KINDS", "LearnSettings", "excitation_setpoints", "kick", "learn", "learn_command"]
@@ -146,7 +147,30 @@ def _fit(model, trajs, s: LearnSettings, first: bool, seed: int):
     w = model.windows(trajs, max_points=s.max_points)
     torch.manual_seed(seed)
     return model.gp.fit(model.prepare(w.X), w.y, max_iter=s.fit_iter if first else s.refit_iter,
-                        init=first, seed=seed)
+                        init=first, seed=seed), w
+
+
+def _balance_dynamics(dyn, windows, s: LearnSettings):
+    """(name, dynamics, one-step errors) of the balance LQR's linearisation: ``balance_model``,
+    or ("auto") the candidate of ``balance_candidates`` whose linearisation at upright predicts
+    the measured Delta theta of the data windows near upright best (``upright_errors``)."""
+    from .control.mpc import lqr_upright
+
+    cands = balance_candidates(dyn)
+    errs = upright_errors(cands, windows.X, windows.y)
+    choice = s.mpc.balance_model
+    if choice != "auto":
+        if choice not in cands:
+            raise DfsbError(f"balance model {choice!r} needs a model with a physics part (sp, sp-der)")
+        return choice, cands[choice], errs
+    order = sorted(cands, key=lambda k: (errs[k] is None, errs[k] or 0.0))
+    for name in order:                 # the best-predicting one with a stabilising LQR
+        try:
+            lqr_upright(cands[name], math.pi, s.mpc, dyn.model.config.dt)
+        except DfsbError:
+            continue
+        return name, cands[name], errs
+    return "none", None, errs
 
 
 # --------------------------------------------------------------------------- episodes
@@ -291,6 +315,14 @@ def _episode_cost(theta, n):
     return float(np.mean(0.5 * (1.0 + np.cos(th)))) if th.size else float("nan")
 
 
+def _fmt_err(errs):
+    return ", ".join(f"{k} {'-' if v is None else f'{v:.2e}'}" for k, v in errs.items())
+
+
+def _fmt_sw(sw):
+    return " ".join(f"{w['step']}:{w['error']:.2f}/{w['rate']:+.1f}" for w in sw[:4]) or "none"
+
+
 def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else None
 
@@ -357,10 +389,11 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
         prev_plan = None
         for e in range(1, s.max_episodes + 1):
             t0 = time.perf_counter()
-            rep = _fit(model, trajs, s, first=(e == 1), seed=seed)
+            rep, wins = _fit(model, trajs, s, first=(e == 1), seed=seed)
             arx = ARXModel.select(trajs, "alpha", "u")
             fit_s = time.perf_counter() - t0
             dyn = PlanningDynamics(model, arx)
+            bal_name, bal_dyn, bal_err = _balance_dynamics(dyn, wins, s)
             t0 = time.perf_counter()
             plan = _plan_from_rest(dyn, p, s, prev_plan)
             U, X = plan.U, plan.X
@@ -373,7 +406,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             plan_s = time.perf_counter() - t0
             prev_plan = U[None]
             ctrl = MPCController(dyn, lim, _task_costs(dyn, s.swing, p), s.mpc,
-                                 guesses=_retry_guesses(s.swing, p))
+                                 guesses=_retry_guesses(s.swing, p), balance_dyn=bal_dyn)
             ctrl.start(U, X, plan.target, len(U))
             log, applied, summ = _run_episode(env, ctrl, lim, s, ep_seed[e], kicks=True)
             violations += _violations(log.sent, applied, lim) + ctrl.violations
@@ -393,6 +426,9 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "stale_steps": int(ctrl.stale_steps),
                 "replan_wall_ms_median": _pct(ctrl.replan_wall_ms, 50),
                 "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries),
+                "balance_model": bal_name, "upright_rmse": bal_err,
+                "switches": [{"step": a, "error": b, "rate": c} for a, b, c in ctrl.switches],
+                "basin_ms_median": _pct(ctrl.basin_ms, 50), "basin_ms_p99": _pct(ctrl.basin_ms, 99),
                 "cost": _episode_cost(log.theta, n_steps), "n_train": int(model.gp.X.shape[0]),
                 "fit_s": fit_s, "fit_nll": float(rep.nll), "plan_s": plan_s,
                 "plan_theta_end": float(plan.X[-1, 0]), "target": plan.target,
@@ -400,6 +436,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "kicks": summ["kicks"],
             })
             log.plan_theta = X[:, 0].copy()
+            log.phases = list(ctrl.phases)
             logs.append(log)
             # keep the data (up to the success; the kick phase is not training data)
             n_keep = summ["counted_steps"] if ok else summ["steps"]
@@ -412,7 +449,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 f"cost {ep['cost']:.3f}, interaction {interaction:.1f} s, replans {ep['replans']} "
                 f"(median {ep['replan_ms_median'] or 0:.1f} ms, p99 {ep['replan_ms_p99'] or 0:.1f} ms, "
                 f"{ep['deadline_misses']} misses), fit {fit_s:.1f} s on {ep['n_train']} windows, "
-                f"plan {plan_s:.1f} s" + (f", kicks {summ['kicks_recovered']}/{summ['kicks_tried']}"
+                f"plan {plan_s:.1f} s, balance on {bal_name} ({_fmt_err(bal_err)}), switches "
+                f"{_fmt_sw(ep['switches'])}" + (f", kicks {summ['kicks_recovered']}/{summ['kicks_tried']}"
                                           if summ["kicks_tried"] else ""))
             if ok:
                 break
@@ -433,6 +471,11 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
         arrays[f"ep{i}_u"] = np.asarray(lg.sent)
         if getattr(lg, "plan_theta", None) is not None:
             arrays[f"ep{i}_plan_theta"] = lg.plan_theta
+        if getattr(lg, "phases", None):   # per step: 0 MPC, 1 stale plan, 2 LQR
+            code = {"mpc": 0, "stale": 1, "lqr": 2}
+            arrays[f"ep{i}_phase"] = np.asarray([code.get(ph, 3) for ph in lg.phases], dtype=np.int8)
+        if lg.truth:                      # the simulator's state (diagnosis only, never planned on)
+            arrays[f"ep{i}_truth"] = np.asarray(lg.truth)
     np.savez_compressed(out / "episodes.npz", **arrays)
     _figure(episodes, logs, p.dt, s, out / "fig_learning.png", kind, seed)
     result_gif = None

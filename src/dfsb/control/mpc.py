@@ -46,8 +46,8 @@ from .costs import PenaltyCost
 from .dynamics import wrap_angle
 from .ilqg import ilqg
 
-__all__ = ["MPCController", "MPCSettings", "SetpointLimits", "TaskCost", "lqr_upright",
-           "nearest_upright"]
+__all__ = ["Balance", "MPCController", "MPCSettings", "SetpointLimits", "TaskCost",
+           "balance_candidates", "lqr_upright", "nearest_upright", "upright_errors"]
 
 
 MAX_ANGLE = 1e4   # rad: a reading beyond this is a broken measurement (the last good one is held)
@@ -98,12 +98,24 @@ class MPCSettings:
     retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
     compiled: bool = True         # swing-up replans (no balance stages, no risk) by CompiledPlanner
-    lqr_q_theta: float = 50.0
+    switch: str = "basin"         # "basin": LQR once the model's LQR basin holds the state;
+    #                               "angle": once |wrap(theta - pi)| < switch_tol
+    basin_steps: int = 105        # steps the basin check simulates (0.75 s)
+    basin_stay: float = 0.8       # rad: |theta - upright| bound along the simulated catch
+    basin_end: float = 0.1        # rad: where the simulated catch must end ...
+    basin_end_speed: float = 1.0  # rad/s: ... and how slow
+    balance_model: str = "auto"   # LQR linearisation: "auto" (lowest one-step error near upright
+    #                               among balance_candidates), "model", "physics"
+    lqr_q_theta: float = 10.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
-    lqr_r_rate: float = 1e-4
+    lqr_r_rate: float = 1e-2
 
     def __post_init__(self):
+        if self.switch not in ("basin", "angle"):
+            raise DfsbError(f"switch must be 'basin' or 'angle', not {self.switch!r}")
+        if self.balance_model not in ("auto", "model", "physics"):
+            raise DfsbError(f"balance_model must be auto, model or physics, not {self.balance_model!r}")
         if self.balance not in ("mpc", "lqr"):
             raise DfsbError(f"balance must be 'mpc' or 'lqr', not {self.balance!r}")
         if not self.risk >= 0:
@@ -225,10 +237,129 @@ def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarr
     N = -rr * up[:, None]
     try:
         P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=N)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise DfsbError(f"no LQR solution on the model at upright ({exc})") from None
+    except (np.linalg.LinAlgError, ValueError):
+        P = _riccati_iteration(A, B, Q, R, N)    # the Schur method failed: value iteration
     K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+    if not np.isfinite(K).all() or np.abs(np.linalg.eigvals(A - B @ K)).max() >= 1.0:
+        raise DfsbError("no stabilising LQR on the model at upright")
     return K, xs
+
+
+def _riccati_iteration(A, B, Q, R, N, iters: int = 20000, tol: float = 1e-10):
+    """P of the discrete Riccati equation by its fixed-point iteration (from P = Q), for pairs
+    the Schur method of scipy finds too ill-conditioned."""
+    P = Q.copy()
+    for _ in range(iters):
+        G = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+        Pn = Q + A.T @ P @ A - (A.T @ P @ B + N) @ G
+        Pn = 0.5 * (Pn + Pn.T)
+        if not np.isfinite(Pn).all():
+            raise DfsbError("no LQR solution on the model at upright (the Riccati iteration diverged)")
+        if np.abs(Pn - P).max() <= tol * max(1.0, np.abs(P).max()):
+            return Pn
+        P = Pn
+    return P
+
+
+class _PartGP:
+    """A view of a GP whose posterior mean keeps only one part of a sum kernel:
+    m_part(x) = k_part(x, X) alpha y_scale + y_mean, alpha = (K + s^2 I)^-1 y of the whole
+    kernel (the SP mean, eq. 9, is the sum of its parts' terms)."""
+
+    def __init__(self, gp, kernel):
+        self._gp, self.kernel = gp, kernel
+
+    def __getattr__(self, name):
+        return getattr(self._gp, name)
+
+
+def balance_candidates(dyn) -> dict:
+    """Linearisations the balance LQR may use: ``"model"`` (the posterior mean of ``dyn``)
+    and, for a model with a physics part (a ``Semiparametric`` kernel: sp, sp-der), ``"physics"``:
+    that part's term of the same posterior mean (the same alpha)."""
+    import copy
+
+    from ..kernels import Semiparametric
+    from .dynamics import PlanningDynamics
+
+    out = {"model": dyn}
+    kern = dyn.model.gp.kernel
+    if isinstance(kern, Semiparametric):
+        view = copy.copy(dyn.model)
+        view.gp = _PartGP(dyn.model.gp, kern.physics)
+        out["physics"] = PlanningDynamics(view, dyn.arx)
+    return out
+
+
+def upright_errors(candidates: dict, W: np.ndarray, y: np.ndarray, tol: float = 0.5) -> dict:
+    """One-step RMSE of each candidate's linearisation at the upright rest window W*,
+    Delta theta ~ m(W*) + grad m(W*) (W - W*), on the data windows W (raw, (N, D)) whose newest
+    theta lies within ``tol`` of upright (each shifted by 2 pi n onto W*'s upright); y (N,) the
+    measured Delta theta.  None where there are fewer than 10 such windows."""
+    any_dyn = next(iter(candidates.values()))
+    sl = any_dyn.model.layout[any_dyn.target]
+    W = np.asarray(W, dtype=np.float64)
+    th = W[:, sl.start]
+    near = np.abs(wrap_angle(th - math.pi)) < tol
+    if near.sum() < 10:
+        return {name: None for name in candidates}
+    Wn = W[near].copy()
+    Wn[:, sl] -= (th[near] - wrap_angle(th[near] - math.pi) - math.pi)[:, None]   # onto +pi
+    ws = np.zeros(W.shape[1])
+    ws[sl] = math.pi
+    out = {}
+    for name, d in candidates.items():
+        x = torch.from_numpy(ws[None]).requires_grad_(True)
+        params = [q for q in d.model.gp.parameters() if q.requires_grad]
+        try:
+            for q in params:
+                q.requires_grad_(False)
+            with torch.enable_grad():
+                m = d._mean(d.model.prepare(x))
+                (g,) = torch.autograd.grad(m.sum(), x)
+        finally:
+            for q in params:
+                q.requires_grad_(True)
+        pred = float(m.detach()[0]) + (Wn - ws) @ g[0].numpy()
+        out[name] = float(np.sqrt(np.mean((pred - np.asarray(y)[near]) ** 2)))
+    return out
+
+
+class Balance:
+    """The LQR balance u = -K (s - s*) of a linearisation (A, B, c) at the upright rest state
+    s*, and its basin on that model: ``catches(x, u_prev)`` simulates the affine model
+    s_{j+1} = s* + c + A (s_j - s*) + B u_j under the LQR with the set-point limits (box and
+    rate: the nonlinearity that bounds the basin) for ``steps`` steps and says whether theta
+    stays within ``stay_tol`` of upright and ends within ``end_tol`` at speed below ``end_speed``."""
+
+    def __init__(self, dyn, target: float, s: "MPCSettings", limits: "SetpointLimits"):
+        self.K, self.xs = lqr_upright(dyn, target, s, limits.dt)
+        fx, fu = dyn.jacobians(torch.from_numpy(self.xs[None]), torch.zeros(1, 1, dtype=torch.float64))
+        self.A, self.B = fx[0], fu[0][:, 0]
+        self.c = dyn.step_numpy(self.xs[None], np.zeros((1, 1)))[0] - self.xs
+        self.dyn, self.lim, self.s = dyn, limits, s
+        self.it = dyn.i_theta
+        self.target = float(target)
+
+    def u(self, x: np.ndarray, target: float) -> float:
+        xs = self.xs.copy()
+        xs[self.dyn.slices["theta"]] = target
+        return float(-(self.K @ (x - xs))[0])
+
+    def catches(self, x: np.ndarray, u_prev: float, target: float) -> bool:
+        s, lim, it = self.s, self.lim, self.it
+        z = np.asarray(x, dtype=np.float64).copy()
+        z[self.dyn.slices["theta"]] += self.target - target     # onto this LQR's upright
+        d = z - self.xs
+        step, um = lim.rate_max * lim.dt, lim.u_max
+        u = float(u_prev)
+        for _ in range(s.basin_steps):
+            v = float(-(self.K @ d)[0])
+            u = min(max(u + min(max(v - u, -step), step), -um), um)
+            d = self.c + self.A @ d + self.B * u
+            if not abs(d[it]) < s.basin_stay or not np.isfinite(d[it]):
+                return False
+        return abs(d[it]) < s.basin_end and abs(d[it] - d[it + 1]) / lim.dt < s.basin_end_speed
 
 
 # --------------------------------------------------------------------------- controller
@@ -248,10 +379,12 @@ class MPCController:
     """
 
     def __init__(self, dyn, limits: SetpointLimits, costs_for, settings: MPCSettings | None = None,
-                 guesses=None):
+                 guesses=None, balance_dyn=None):
         self.dyn, self.lim, self.costs_for, self.guesses = dyn, limits, costs_for, guesses
         self.s = settings or MPCSettings()
+        self.balance_dyn = balance_dyn if balance_dyn is not None else dyn
         self.penalty, self.terminal = None, None
+        self._bal = None
 
     # ---------------------------------------------------------------- episode
     def start(self, U, X, target: float, k_up: int) -> None:
@@ -266,9 +399,15 @@ class MPCController:
         self.replan_ms, self.replan_wall_ms, self.misses, self.stale_steps = [], [], 0, 0
         self.violations = 0
         self.mode = "mpc"
-        self.K_lqr = self.x_lqr = None
         self.phases = []                # per step: "mpc", "stale" or "lqr"
         self.retries = 0
+        self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
+        self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate)
+        if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
+            try:
+                self._bal = Balance(self.balance_dyn, math.pi, self.s, self.lim)
+            except DfsbError:           # no stabilising LQR on this model: the MPC balances
+                self._bal = None
         self._costs_for(self.target)
 
     def _costs_for(self, target):
@@ -313,20 +452,29 @@ class MPCController:
             self.plan_k, self.U, self.X, self.Kfb = self.pending
             self.pending = None
         err = wrap_angle(self.theta[-1] - math.pi)
-        if (self.s.balance == "lqr" and k >= self.k_up // 2 and abs(err) < self.s.switch_tol):
-            self.mode = "lqr"
+        self._pre_c = self._pre_w = 0.0
+        if self._bal is not None and self.mode != "lqr":
+            tgt = nearest_upright(self.theta[-1])
+            if self.s.switch == "angle":
+                catch = k >= self.k_up // 2 and abs(err) < self.s.switch_tol
+            elif abs(err) < self.s.basin_stay:
+                c0, w0 = time.thread_time(), time.perf_counter()
+                catch = self._bal.catches(x, prev, tgt)
+                self._pre_c, self._pre_w = time.thread_time() - c0, time.perf_counter() - w0
+                self.basin_ms.append(1e3 * self._pre_c)
+            else:
+                catch = False
+            if catch:
+                self.mode = "lqr"
+                self.switches.append((k, float(abs(err)),
+                                      float((self.theta[-1] - self.theta[-2]) / self.lim.dt)
+                                      if len(self.theta) > 1 else 0.0))
         if self.mode == "lqr":
             if abs(err) > 1.0:          # fell: back to MPC on the balance cost
                 self.mode = "mpc"
             else:
-                if self.K_lqr is None:
-                    self.K_lqr, self.x_lqr = lqr_upright(self.dyn, nearest_upright(self.theta[-1]),
-                                                         self.s, self.lim.dt)
-                xs = self.x_lqr.copy()
-                xs[self.dyn.slices["theta"]] = nearest_upright(self.theta[-1])
-                u = float(-(self.K_lqr @ (x - xs))[0])
                 self.phases.append("lqr")
-                return self._send(u, prev)
+                return self._send(self._bal.u(x, nearest_upright(self.theta[-1])), prev)
         if k < self.busy_until:
             self.phases.append("stale")
             self.stale_steps += 1
@@ -404,6 +552,8 @@ class MPCController:
         """Use a new plan now, or after the steps its compute c (s) occupied (a deadline miss)."""
         dt = self.lim.dt
         s = self.s
+        c, wall = c + self._pre_c, wall + self._pre_w     # this step's basin check, if any
+        self._pre_c = self._pre_w = 0.0
         self.replan_ms.append(1e3 * c)
         self.replan_wall_ms.append(1e3 * wall)
         if plan is None:
