@@ -21,8 +21,9 @@ from dfsb.control.costs import _grad_hess_rows
 from dfsb.experiments import make_model
 from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
 from dfsb.control import PlanningDynamics
-from dfsb.control.mpc import (MPCController, MPCSettings, SetpointLimits, TaskCost, lqr_upright,
-                              nearest_upright)
+from dfsb.control.mpc import (Balance, MPCController, MPCSettings, SetpointLimits, TaskCost,
+                              _PartGP, balance_candidates, lqr_upright, nearest_upright,
+                              upright_errors)
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
 from dfsb.tasks.furuta import SwingupSettings, swingup_costs
@@ -166,6 +167,52 @@ def test_lqr_stabilises_the_linearised_model(tiny):
     assert rho < 1.0
     assert nearest_upright(0.1 + 3 * math.pi) == pytest.approx(3 * math.pi)
     assert nearest_upright(-2.9) == pytest.approx(-math.pi)
+
+
+def test_physics_part_plus_gp_part_is_the_sp_posterior_mean(tiny):
+    """The balance LQR's "physics" linearisation is one term of the SP posterior mean: its
+    physics part plus its nonparametric part (same alpha) is ExactGP.predict's mean."""
+    dyn = tiny
+    cands = balance_candidates(dyn)
+    assert set(cands) == {"model", "physics"}
+    gp = dyn.model.gp
+    rng = np.random.default_rng(0)
+    X = dyn.rest_state(theta=math.pi)[None] + 0.3 * rng.standard_normal((6, dyn.n))
+    u = torch.from_numpy(0.2 * rng.standard_normal((6, 1)))
+    Z = dyn.model.prepare(dyn.window(torch.from_numpy(X), u))
+    full, _ = gp.predict(Z, with_var=False)
+    phys = cands["physics"].delta_theta(torch.from_numpy(X), u)
+    npart = PlanningDynamics(_view(dyn.model, gp.kernel.nonparametric), dyn.arx).delta_theta(
+        torch.from_numpy(X), u)
+    assert (phys + npart - float(gp.y_mean)).detach().numpy() == pytest.approx(full.numpy(), abs=1e-9)
+    tr, _ = run_excitation("sin", 3.0, 5)
+    w = dyn.model.windows([tr])
+    errs = upright_errors(cands, w.X, w.y, tol=4.0)      # hanging data: every window counts
+    assert set(errs) == {"model", "physics"} and all(v > 0 for v in errs.values())
+    assert upright_errors(cands, w.X[:5], w.y[:5]) == {"model": None, "physics": None}
+
+
+def _view(model, kernel):
+    import copy
+    view = copy.copy(model)
+    view.gp = _PartGP(model.gp, kernel)
+    return view
+
+
+def test_basin_check_catches_at_rest_upright_and_not_when_falling_fast(tiny):
+    """The basin of the LQR on the SP model's physics part (what dfsb learn balances with)."""
+    d = balance_candidates(tiny)["physics"]
+    b = Balance(d, math.pi, MPCSettings(), LIM)
+    rho = np.abs(np.linalg.eigvals(b.A - np.outer(b.B, b.K))).max()
+    assert rho < 1.0
+    up = d.rest_state(theta=math.pi)
+    assert b.catches(up, 0.0, math.pi)
+    assert b.catches(d.rest_state(theta=3 * math.pi), 0.0, 3 * math.pi)   # any upright
+    assert b.catches(d.rest_state(theta=math.pi + 0.05), 0.0, math.pi)
+    assert not b.catches(d.rest_state(theta=0.0), 0.0, math.pi)          # hanging
+    fast = up.copy()
+    fast[d.slices["theta"]] += 40.0 * P.dt * np.arange(fast[d.slices["theta"]].size)  # 40 rad/s
+    assert not b.catches(fast, 0.0, math.pi)
 
 
 def test_late_replan_plays_the_previous_plan(tiny):

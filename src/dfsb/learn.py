@@ -151,9 +151,10 @@ def _fit(model, trajs, s: LearnSettings, first: bool, seed: int):
 
 
 def _balance_dynamics(dyn, windows, s: LearnSettings):
-    """(name, dynamics, one-step errors) of the balance LQR's linearisation: ``balance_model``,
-    or ("auto") the candidate of ``balance_candidates`` whose linearisation at upright predicts
-    the measured Delta theta of the data windows near upright best (``upright_errors``)."""
+    """(name, dynamics, one-step errors near upright) of the balance LQR's linearisation:
+    ``balance_model``, or ("auto") the physics part of the posterior mean where the model has
+    one and its LQR stabilises, else the whole mean (docs/learn.md: the SP mean's GP part
+    spoils the slope at upright, where the data pass fast)."""
     from .control.mpc import lqr_upright
 
     cands = balance_candidates(dyn)
@@ -163,7 +164,7 @@ def _balance_dynamics(dyn, windows, s: LearnSettings):
         if choice not in cands:
             raise DfsbError(f"balance model {choice!r} needs a model with a physics part (sp, sp-der)")
         return choice, cands[choice], errs
-    order = sorted(cands, key=lambda k: (errs[k] is None, errs[k] or 0.0))
+    order = sorted(cands, key=lambda k: k != "physics")   # physics part first (docs/learn.md)
     for name in order:                 # the best-predicting one with a stabilising LQR
         try:
             lqr_upright(cands[name], math.pi, s.mpc, dyn.model.config.dt)

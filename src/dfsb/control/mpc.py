@@ -104,8 +104,8 @@ class MPCSettings:
     basin_stay: float = 0.8       # rad: |theta - upright| bound along the simulated catch
     basin_end: float = 0.1        # rad: where the simulated catch must end ...
     basin_end_speed: float = 1.0  # rad/s: ... and how slow
-    balance_model: str = "auto"   # LQR linearisation: "auto" (lowest one-step error near upright
-    #                               among balance_candidates), "model", "physics"
+    balance_model: str = "auto"   # LQR linearisation: "auto" (the physics part where the model has
+    #                               one, else the model), "model", "physics"
     lqr_q_theta: float = 10.0
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
@@ -504,7 +504,7 @@ class MPCController:
             tgt = nearest_upright(self.theta[-1])
             if tgt != self._cost_target:
                 self._costs_for(tgt)
-        Hh = max(self.k_up - k, s.horizon)
+        Hh = self.k_up - k if k < self.k_up else s.horizon   # swing-up: shrink to k_up (no balance stages)
         j0 = k - self.plan_k
         U0 = self.U[min(j0, len(self.U) - 1):]
         U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
