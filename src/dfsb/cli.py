@@ -203,6 +203,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
     p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
                    help="near upright: LQR on the model linearised there (default) or the MPC's cost")
+    p.add_argument("--switch", choices=("basin", "angle"), default=None,
+                   help="to the LQR: once the model's LQR basin holds the state (default) or within 0.35 rad")
+    p.add_argument("--balance-model", choices=("auto", "model", "physics"), default=None,
+                   help="the LQR's linearisation (default auto: the SP model's physics part, else the model)")
+    p.add_argument("--plan-model", choices=("model", "physics", "robust"), default=None,
+                   help="swing-up on the model (default), its physics part, or the plan of lower "
+                        "worst-case cost on both")
     p.add_argument("--risk", type=float, default=None, metavar="W",
                    help="weight of the GP-variance risk term in planning (default 0: off)")
     p.add_argument("--budget-ms", type=float, default=None,
@@ -404,11 +411,12 @@ def cmd_learn(args) -> int:
     from .learn import LearnSettings, learn_command
 
     s = LearnSettings()
-    mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk)) if v is not None}
+    mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
+                             ("balance_model", args.balance_model)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
-                             ("kicks", args.kicks)) if v is not None}
+                             ("kicks", args.kicks), ("plan_model", args.plan_model)) if v is not None}
     s = replace(s, mpc=replace(s.mpc, **mpc), gif=not args.no_gif, **top)
     res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
                         seed=args.seed, quiet=args.quiet, settings=s)

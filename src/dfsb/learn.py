@@ -59,6 +59,8 @@ class LearnSettings:
     fit_iter: int = 80            # L-BFGS iterations of the first fit
     refit_iter: int = 30          # of each warm-started refit
     risk_plan_iter: int = 20      # iLQG iterations refining the initial plan with the risk term
+    plan_model: str = "model"     # swing-up on: "model", "physics" (its physics part: sp kinds),
+    #                               "robust" (the plan from rest of lower worst-case cost on both)
     swing: SwingupSettings = field(default_factory=lambda: SwingupSettings(max_iter=60, starts=1))
     mpc: MPCSettings = field(default_factory=MPCSettings)
     kicks: int = 5
@@ -71,6 +73,8 @@ class LearnSettings:
             raise DfsbError(f"excitation must be one of {', '.join(EXCITATIONS)}, not {self.excitation!r}")
         if not 0 < self.excitation_s <= 10 or not 0 < self.episode_s <= 4:
             raise DfsbError("excitation_s must be in (0, 10] s and episode_s in (0, 4] s")
+        if self.plan_model not in ("model", "physics", "robust"):
+            raise DfsbError(f"plan_model must be model, physics or robust, not {self.plan_model!r}")
         if self.max_episodes < 0 or self.max_points < 10:
             raise DfsbError("max_episodes must be >= 0 and max_points >= 10")
 
@@ -302,6 +306,30 @@ def _plan_from_rest(dyn, p, s: LearnSettings, previous):
                            seconds=time.perf_counter() - t0)
 
 
+def _robust_plan(dyn, phys, p, s: LearnSettings, previous, plan):
+    """The plan from rest that is good on the model AND on its physics part: plans optimised
+    on each (``plan``: on ``dyn``), the one with the lower worst-case cost of the two kept
+    (min over plans of max over models, each model's cost from its own prediction)."""
+    from .control import trajectory_costs
+
+    other = _plan_from_rest(phys, p, s, previous)
+    best = None
+    for cand in (plan, other):
+        U = np.asarray(cand.U, dtype=np.float64)
+        worst = -np.inf
+        for d in (dyn, phys):
+            rc, tc = swingup_costs(d, s.swing, p.dt, p.rate_max, cand.target)
+            X = d.simulate(d.rest_state(), U)
+            worst = max(worst, float(trajectory_costs(rc, tc, X, U[None, :, None])[0]))
+        if best is None or worst < best[0]:
+            best = (worst, cand)
+    from types import SimpleNamespace
+    c = best[1]
+    X = dyn.simulate(dyn.rest_state(), np.asarray(c.U))[0]      # the MPC's model's prediction
+    return SimpleNamespace(U=np.asarray(c.U).copy(), X=X, target=c.target, cost=best[0],
+                           seconds=plan.seconds + other.seconds)
+
+
 def _retry_guesses(swing, p):
     """guesses() of the MPC's swing-up retries: the task's resonant sinusoids."""
     from .tasks.furuta import initial_guesses
@@ -396,7 +424,10 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             dyn = PlanningDynamics(model, arx)
             bal_name, bal_dyn, bal_err = _balance_dynamics(dyn, wins, s)
             t0 = time.perf_counter()
-            plan = _plan_from_rest(dyn, p, s, prev_plan)
+            pdyn = bal_dyn if (s.plan_model == "physics" and bal_name == "physics") else dyn
+            plan = _plan_from_rest(pdyn, p, s, prev_plan)
+            if s.plan_model == "robust" and bal_name == "physics":
+                plan = _robust_plan(dyn, bal_dyn, p, s, prev_plan, plan)
             U, X = plan.U, plan.X
             if s.mpc.risk > 0 and s.risk_plan_iter > 0:   # the initial plan with the risk term too
                 rc0, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)
@@ -406,7 +437,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 U, X = res.U[:, 0].copy(), res.X
             plan_s = time.perf_counter() - t0
             prev_plan = U[None]
-            ctrl = MPCController(dyn, lim, _task_costs(dyn, s.swing, p), s.mpc,
+            ctrl = MPCController(pdyn, lim, _task_costs(pdyn, s.swing, p), s.mpc,
                                  guesses=_retry_guesses(s.swing, p), balance_dyn=bal_dyn)
             ctrl.start(U, X, plan.target, len(U))
             log, applied, summ = _run_episode(env, ctrl, lim, s, ep_seed[e], kicks=True)
