@@ -22,7 +22,7 @@ from dfsb.experiments import make_model
 from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
 from dfsb.control import PlanningDynamics
 from dfsb.control.mpc import (Balance, MPCController, MPCSettings, SetpointLimits, TaskCost,
-                              _PartGP, balance_candidates, lqr_upright, nearest_upright,
+                              balance_candidates, lqr_upright, nearest_upright,
                               upright_errors)
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
@@ -169,34 +169,31 @@ def test_lqr_stabilises_the_linearised_model(tiny):
     assert nearest_upright(-2.9) == pytest.approx(-math.pi)
 
 
-def test_physics_part_plus_gp_part_is_the_sp_posterior_mean(tiny):
-    """The balance LQR's "physics" linearisation is one term of the SP posterior mean: its
-    physics part plus its nonparametric part (same alpha) is ExactGP.predict's mean."""
+def test_physics_candidate_is_the_physics_part_conditioned_alone(tiny):
+    """The balance LQR's "physics" linearisation is the SP's physics kernel conditioned alone on
+    the SP's data (the PI model inside it): ExactGP.predict of that kernel, noise and data."""
+    from dfsb.gp import ExactGP
+
     dyn = tiny
     cands = balance_candidates(dyn)
     assert set(cands) == {"model", "physics"}
     gp = dyn.model.gp
+    ref = ExactGP(gp.kernel.physics, noise_var=gp.noise_var, center=gp.center)
+    ref.set_data(gp.X, gp.y * gp.y_scale + gp.y_mean)
     rng = np.random.default_rng(0)
     X = dyn.rest_state(theta=math.pi)[None] + 0.3 * rng.standard_normal((6, dyn.n))
     u = torch.from_numpy(0.2 * rng.standard_normal((6, 1)))
     Z = dyn.model.prepare(dyn.window(torch.from_numpy(X), u))
+    want, _ = ref.predict(Z, with_var=False)
+    got = cands["physics"].delta_theta(torch.from_numpy(X), u).detach().numpy()
+    assert got == pytest.approx(want.numpy(), rel=1e-6, abs=1e-9)
     full, _ = gp.predict(Z, with_var=False)
-    phys = cands["physics"].delta_theta(torch.from_numpy(X), u)
-    npart = PlanningDynamics(_view(dyn.model, gp.kernel.nonparametric), dyn.arx).delta_theta(
-        torch.from_numpy(X), u)
-    assert (phys + npart - float(gp.y_mean)).detach().numpy() == pytest.approx(full.numpy(), abs=1e-9)
+    assert np.abs(got - full.numpy()).max() > 0          # a different posterior than the SP's
     tr, _ = run_excitation("sin", 3.0, 5)
     w = dyn.model.windows([tr])
     errs = upright_errors(cands, w.X, w.y, tol=4.0)      # hanging data: every window counts
     assert set(errs) == {"model", "physics"} and all(v > 0 for v in errs.values())
     assert upright_errors(cands, w.X[:5], w.y[:5]) == {"model": None, "physics": None}
-
-
-def _view(model, kernel):
-    import copy
-    view = copy.copy(model)
-    view.gp = _PartGP(model.gp, kernel)
-    return view
 
 
 def test_basin_check_catches_at_rest_upright_and_not_when_falling_fast(tiny):

@@ -110,6 +110,7 @@ class MPCSettings:
     lqr_q_speed: float = 0.5
     lqr_q_alpha: float = 2.0
     lqr_r_rate: float = 1e-2
+    lqr_r_acc: float = 1e-5       # on the set-point acceleration: no chatter at the rate limit
 
     def __post_init__(self):
         if self.switch not in ("basin", "angle"):
@@ -221,20 +222,21 @@ class TaskCost:
 def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """(K (1, n), s* (n,)): infinite-horizon LQR of the model linearised at the upright rest
     state s* (theta histories at ``target``, alpha and set-points 0), u = -K (s - s*);
-    stage cost q_theta (theta - target)^2 + q_speed theta_rate^2 + q_alpha alpha^2 +
-    r_rate ((u_k - u_{k-1}) / dt)^2 (a cross term in the Riccati equation)."""
+    stage cost on z = [s, u]: q_theta (theta - target)^2 + q_speed theta_rate^2 + q_alpha alpha^2
+    + r_rate ((u_k - u_{k-1}) / dt)^2 + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u^2
+    (the set-point terms give the Riccati equation's cross term N)."""
     xs = dyn.rest_state(theta=target)
     fx, fu = dyn.jacobians(torch.from_numpy(xs[None]), torch.zeros(1, 1, dtype=torch.float64))
     A, B = fx[0], fu[0]
     n = dyn.n
-    e = np.eye(n)
-    th, th1, al, up = e[dyn.i_theta], e[dyn.i_theta + 1], e[dyn.i_alpha], e[dyn.i_u]
-    Q = (s.lqr_q_theta * np.outer(th, th) + s.lqr_q_speed / dt ** 2 * np.outer(th - th1, th - th1)
-         + s.lqr_q_alpha * np.outer(al, al) + 1e-6 * e)
-    rr = s.lqr_r_rate / dt ** 2
-    Q = Q + rr * np.outer(up, up)
-    R = np.array([[rr + 1e-3]])
-    N = -rr * up[:, None]
+    e = np.eye(n + 1)
+    th, th1, al, up, up1, uk = (e[dyn.i_theta], e[dyn.i_theta + 1], e[dyn.i_alpha], e[dyn.i_u],
+                                e[dyn.i_u + 1], e[n])
+    terms = [(s.lqr_q_theta, th), (s.lqr_q_speed / dt ** 2, th - th1), (s.lqr_q_alpha, al),
+             (s.lqr_r_rate / dt ** 2, uk - up), (s.lqr_r_acc / dt ** 4, uk - 2 * up + up1),
+             (1e-3, uk)]
+    Qz = sum(w * np.outer(c, c) for w, c in terms) + 1e-6 * np.diag(np.r_[np.ones(n), 0.0])
+    Q, R, N = Qz[:n, :n], Qz[n:, n:], Qz[:n, n:]
     try:
         P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=N)
     except (np.linalg.LinAlgError, ValueError):
@@ -262,12 +264,20 @@ def _riccati_iteration(A, B, Q, R, N, iters: int = 20000, tol: float = 1e-10):
 
 
 class _PartGP:
-    """A view of a GP whose posterior mean keeps only one part of a sum kernel:
-    m_part(x) = k_part(x, X) alpha y_scale + y_mean, alpha = (K + s^2 I)^-1 y of the whole
-    kernel (the SP mean, eq. 9, is the sum of its parts' terms)."""
+    """A GP of one part of a sum kernel conditioned alone on the same data: the same X, y,
+    noise and hyperparameters, alpha = (K_part + s^2 I)^-1 y (R&W eq. 2.25).  For the SP
+    kernel trained physics first, its physics part alone is the PI model of those data."""
 
     def __init__(self, gp, kernel):
         self._gp, self.kernel = gp, kernel
+        with torch.no_grad():
+            K = kernel(gp.X, gp.X)
+            K.diagonal().add_(float(gp.noise_var) + 1e-10 * float(K.diagonal().mean()))
+            L = torch.linalg.cholesky(K)
+            self._fac = (L, torch.cholesky_solve(gp.y[:, None], L)[:, 0])
+
+    def _factor(self):
+        return self._fac
 
     def __getattr__(self, name):
         return getattr(self._gp, name)
@@ -276,7 +286,7 @@ class _PartGP:
 def balance_candidates(dyn) -> dict:
     """Linearisations the balance LQR may use: ``"model"`` (the posterior mean of ``dyn``)
     and, for a model with a physics part (a ``Semiparametric`` kernel: sp, sp-der), ``"physics"``:
-    that part's term of the same posterior mean (the same alpha)."""
+    that part alone conditioned on the same data (``_PartGP``: the PI model inside the SP)."""
     import copy
 
     from ..kernels import Semiparametric
