@@ -200,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_int, default=None, help="learning episodes (default 6)")
     p.add_argument("--excitation", choices=("chirp", "sin", "trw"), default=None,
                    help="episode 0 (default chirp: a resonance sweep)")
+    p.add_argument("--excitation-s", type=float, default=None, metavar="S",
+                   help="seconds of episode 0 (default 6, at most 10)")
     p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
     p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
                    help="near upright: LQR on the model linearised there (default) or the MPC's cost")
@@ -416,7 +418,8 @@ def cmd_learn(args) -> int:
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
-                             ("kicks", args.kicks), ("plan_model", args.plan_model)) if v is not None}
+                             ("kicks", args.kicks), ("plan_model", args.plan_model),
+                             ("excitation_s", args.excitation_s)) if v is not None}
     s = replace(s, mpc=replace(s.mpc, **mpc), gif=not args.no_gif, **top)
     res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
                         seed=args.seed, quiet=args.quiet, settings=s)
