@@ -265,6 +265,11 @@ def test_cli_fit_sparse_and_device_errors(tmp_path):
     assert main(base + ["--sparse", "16", "--max-points", "100"]) == 0
     assert DynamicsModel.load(tmp_path / "m.pt").gp.X.shape[0] == 100
     assert main(base + ["--max-points", "-1"]) == 2
+    assert main(base + ["--optimise-inducing"]) == 2             # needs --sparse
+    Z0 = DynamicsModel.load(tmp_path / "m.pt").gp.Z
+    assert main(base + ["--sparse", "16", "--max-points", "100", "--optimise-inducing"]) == 0
+    moved = DynamicsModel.load(tmp_path / "m.pt")
+    assert moved.gp.Z.shape == Z0.shape and not moved.gp.Z.requires_grad
     if not torch.cuda.is_available():
         assert main(base + ["--sparse", "16", "--device", "cuda"]) == 2
 
@@ -286,3 +291,78 @@ def test_hyper_points_trains_on_a_subset_and_predicts_from_every_window():
     sub.X, sub.y, sub.y_scale, sub.y_mean = gp.X[::3], gp.y[::3], gp.y_scale, gp.y_mean
     sub.set_inducing(gp.Z)
     assert not torch.allclose(sub.predict(X[:20], with_var=False)[0], mean, rtol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["np", "sp"])
+def test_inducing_window_gradient_matches_autograd_and_central_differences(kind):
+    """dF/dZ of `nll_and_grad` (K_uu by autograd, K_uf by the closed-form chain) against
+    autograd of the whole dense bound and central differences of it."""
+    from dfsb.sparse import _WithInducing
+    _, sp = pair(kind, m=7)
+    joint = _WithInducing(sp)
+    try:
+        joint.zero_grad()
+        v1 = float(sp.nll_and_grad())
+        g1 = sp.Z.grad.clone()
+        joint.zero_grad()
+        v2 = sp.nll()
+        v2.backward()
+        g2 = sp.Z.grad.clone()
+        assert v1 == pytest.approx(float(v2.detach()), rel=1e-12)
+        assert torch.allclose(g1, g2, rtol=1e-8, atol=1e-10)
+        v0, h = joint._vector(), 1e-6
+        k = sp.Z.numel()
+        fd = []
+        for i in range(len(v0) - k, len(v0)):
+            e = np.zeros_like(v0)
+            e[i] = h
+            joint._assign(v0 + e)
+            fp = float(sp.nll().detach())
+            joint._assign(v0 - e)
+            fm = float(sp.nll().detach())
+            fd.append((fp - fm) / (2 * h))
+        joint._assign(v0)
+        assert np.allclose(g1.reshape(-1).numpy(), fd, rtol=1e-4, atol=1e-6)
+        assert np.abs(fd).max() > 1e-4          # the bound does depend on Z here
+    finally:
+        joint.release()
+    assert not sp.Z.requires_grad
+
+
+def test_optimising_the_inducing_windows_improves_the_bound():
+    X, y = data(n=120)
+    fits = {}
+    for opt in (False, True):
+        sp = SparseGP(kernel("sp", X=X), m=6)
+        sp.fit(X, y, max_iter=40, optimise_inducing=opt)
+        with torch.no_grad():
+            fits[opt] = (float(sp.nll()), sp.Z.clone())
+    assert fits[True][0] < fits[False][0]
+    # the optimised Z are no longer training windows
+    assert not any(torch.equal(z, x) for z in fits[True][1] for x in X)
+
+
+def test_sparse_sp_is_trained_physics_first_and_holds_it():
+    """The sparse SP's physics hyperparameters are those of the PI part fitted alone (exactly,
+    in weight space) on the same windows, its bound is no worse than PI's marginal likelihood,
+    and with an effect the physics misses its RBF part picks it up (as the exact SP's does,
+    tests/test_gp.py)."""
+    from test_gp import _sp_toy
+    make, X, y = _sp_toy(missing=0.4)
+    pi, sp = SparseGP(make("pi"), center=False), SparseGP(make("sp"), m=20, center=False)
+    r_pi = pi.fit(X, y, max_iter=60)
+    r_sp = sp.fit(X, y, max_iter=60)
+    for (n1, p1), (n2, p2) in zip(pi.kernel.named_parameters(), sp.kernel.physics.named_parameters()):
+        assert n1 == n2 and torch.allclose(p1, p2)
+    assert r_sp.nll <= r_pi.nll + 1e-6
+    e_pi = float((pi.predict(X, with_var=False)[0] - y).square().mean().sqrt())
+    e_sp = float((sp.predict(X, with_var=False)[0] - y).square().mean().sqrt())
+    assert e_sp < 0.5 * e_pi
+    SparseGP.physics_first = False        # the joint policy moves the physics hyperparameters
+    try:
+        joint = SparseGP(make("sp"), m=20, center=False)
+        joint.fit(X, y, max_iter=60)
+    finally:
+        SparseGP.physics_first = True
+    assert not all(torch.allclose(p1, p2) for p1, p2 in
+                   zip(pi.kernel.parameters(), joint.kernel.physics.parameters()))
