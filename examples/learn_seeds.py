@@ -13,9 +13,12 @@ from pathlib import Path
 
 
 def table(root: Path) -> str:
-    rows = ["| run | success | episodes | interaction s | balance s (best) | kicks | replan ms median / p99 "
-            "| deadline misses / replans | limit violations |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    """One row per run: success, learning episodes to the success, interaction to it (and whether
+    it is within 15 s), the longest balance, kicks, the worst episode's replan median / p99 (CPU),
+    deadline misses over replans, set-points outside the limits."""
+    rows = ["| run | success | episodes to success | interaction s | <= 15 s | balance s (best) | kicks "
+            "| replan ms median / p99 | deadline misses / replans | limit violations |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for f in sorted(root.glob("*/learn.json")):
         r = json.loads(f.read_text())
         eps = [e for e in r["episodes"] if e["episode"] > 0]
@@ -23,8 +26,11 @@ def table(root: Path) -> str:
         p99 = [e["replan_ms_p99"] for e in eps if e["replan_ms_p99"] is not None]
         miss = sum(e["deadline_misses"] for e in eps)
         reps = sum(e.get("replans", 0) for e in eps)
-        inter = "-" if r["interaction_s"] is None else f"{r['interaction_s']:.1f}"
-        rows.append(f"| {f.parent.name} | {r['success']} | {len(eps)} | {inter} | "
+        t = r["interaction_s"]
+        inter = "-" if t is None else f"{t:.1f}"
+        within = "yes" if t is not None and t <= 15.0 else "no"
+        n = len(eps) if r["success"] else "-"
+        rows.append(f"| {f.parent.name} | {r['success']} | {n} | {inter} | {within} | "
                     f"{max([e['balance_s'] for e in eps] or [0]):.2f} | {r['kicks']['recovered']}/{r['kicks']['tried']} | "
                     f"{max(med or [0]):.1f} / {max(p99 or [0]):.1f} | {miss} / {reps} | {r['limit_violations']} |")
     return "\n".join(rows)
