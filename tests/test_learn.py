@@ -44,7 +44,8 @@ def tiny():
 
 def _controller(dyn, **kw):
     ms = MPCSettings(**{"horizon": 8, "alphas": (1.0, 0.5), **kw})
-    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt), ms)
+    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt), ms,
+                         balance_dyn=balance_candidates(dyn)["physics"])
     H = 20
     U = 0.3 * np.sin(np.arange(H) * 0.2)
     X = dyn.simulate(dyn.rest_state(), U)[0]
@@ -83,11 +84,14 @@ measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
        stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
-       balance=st.sampled_from(["mpc", "lqr"]))
+       balance=st.sampled_from(["mpc", "basin", "angle"]))
 def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
     """Whatever the measurements (noise, garbage, NaN, dropouts that repeat a stale reading
-    for a few steps), every set-point is in the box and within one rate step of the last."""
-    ctrl = _controller(tiny, balance=balance, budget_ms=None)
+    for a few steps), every set-point is in the box and within one rate step of the last
+    (the MPC alone, or with the LQR switched in by its basin or by the angle)."""
+    kw = {"balance": "mpc"} if balance == "mpc" else {"balance": "lqr", "switch": balance}
+    ctrl = _controller(tiny, budget_ms=None, **kw)
+    assert (ctrl._bal is None) == (balance == "mpc")
     prev, last = 0.0, (0.0, 0.0)
     for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
         for _ in range(rep + 1):        # a dropout: the same reading again
@@ -97,6 +101,18 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
             prev = u
         last = (th, al)
     assert ctrl.violations == 0
+
+
+def test_lqr_takes_over_at_upright_rest_and_stays_in_the_limits(tiny):
+    """Measured at upright rest from the start: the basin check switches to the LQR at once."""
+    ctrl = _controller(tiny, budget_ms=None)
+    prev = 0.0
+    for k in range(30):
+        u = ctrl.act(math.pi + 0.01 * math.sin(k), 0.0)
+        assert abs(u) <= P.u_max and abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+        prev = u
+    assert ctrl.phases[0] == "lqr" and set(ctrl.phases) == {"lqr"}
+    assert ctrl.switches[0][0] == 0 and ctrl.basin_ms
 
 
 # ------------------------------------------------------------------ MPC pieces
