@@ -9,13 +9,20 @@ same problem (same measured state, same warm start):
 
   baseline   today's implementation: ``dfsb.control.ilqg`` with ``PlanningDynamics.jacobians``
              and 4 step sizes (1, 0.5, 0.25, 0.1), as ``bench/ilqg_speed.py`` times it;
-  same       ``CompiledPlanner.plan`` with the baseline's settings (its plan must equal the
-             baseline's to rounding: the cost difference is printed);
-  fast       ``CompiledPlanner.plan`` with ``--alphas`` (default: the baseline's 4) on
-             ``--sparse-model`` if given (the same model fitted as a sparse GP, its RBF part on a
-             few hundred inducing windows: ``fit --sparse M``), else on the model itself; the
-             configuration the JSON line reports.  Its plan is costed on ``--model`` (rolled out
-             there from the same measured state), so "cost within 1 %" is on today's problem.
+  same       ``CompiledPlanner.plan`` with the baseline's settings, float64, every candidate
+             rolled out in full (``prune=False``: the compiled planner before session 4; its plan
+             must equal the baseline's to rounding: the cost difference is printed);
+  fast       ``CompiledPlanner.plan`` with ``--precision`` (default mixed: the RBF cross kernel
+             in float32), pruned line-search candidates (unless ``--no-prune``), ``--line-search`` (default batched, the baseline's) and ``--alphas``
+             (default: the baseline's 4) on ``--sparse-model`` if given (the same model fitted as
+             a sparse GP, its RBF part on a few hundred inducing windows: ``fit --sparse M``),
+             else on the model itself; the configuration the JSON line reports.  Its plan is
+             costed on ``--model`` in float64 (rolled out there from the same measured state), so
+             "cost within 1 %" is on today's problem.
+
+The cost's own sensitivity is printed next to it: the baseline's plan with its set-points
+multiplied by (1 + 1e-6 N(0, 1)) (seeded), costed the same way; a replan whose cost moves by
+more than 1 % under such a perturbation cannot be told apart from the baseline's by that test.
 
 Prints the profile of each (initial rollout + Jacobians, backward pass, line search, the rest)
 and, with ``--json``, one JSON object as the last line:
@@ -50,6 +57,16 @@ def main(argv=None):
                     help="planning horizon in steps (the budget asks for >= 100; H = 150 costs 1.4x)")
     ap.add_argument("--replans", type=int, default=150, help="closed-loop steps timed")
     ap.add_argument("--alphas", default="1,0.5,0.25,0.1", help="step sizes of the fast replan")
+    ap.add_argument("--line-search", choices=("batched", "backtracking"), default="batched",
+                    help="the fast replan's line search: all step sizes, best kept (the baseline's), "
+                         "or the first acceptable one")
+    ap.add_argument("--precision", choices=("float64", "mixed"), default="mixed",
+                    help="the fast replan's RBF cross kernel: float64, or float32 products and exp (mixed)")
+    ap.add_argument("--no-prune", action="store_true",
+                    help="the fast replan rolls every line-search candidate out in full (default: "
+                         "a candidate stops once it costs more than the plan; the same plans)")
+    ap.add_argument("--z-min", type=float, default=0.0,
+                    help="the fast replan's acceptance ratio (actual / expected reduction)")
     ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -73,13 +90,13 @@ def main(argv=None):
     dyn = PlanningDynamics(model, arx)
     rc, tc = swingup_costs(dyn, SwingupSettings(horizon=Hh), p.dt, p.rate_max, math.pi)
     cp = CompiledPlanner(dyn, rc, tc)
-    fast_cp = cp
+    fast_cp = CompiledPlanner(dyn, rc, tc, precision=args.precision)
     if args.sparse_model:
         sm = DynamicsModel.load(args.sparse_model)
         sdyn = PlanningDynamics(sm, arx)        # the same ARX: only the GP differs
         if sdyn.n != dyn.n:
             raise SystemExit(f"{args.sparse_model}: another history layout than {args.model}")
-        fast_cp = CompiledPlanner(sdyn, rc, tc)
+        fast_cp = CompiledPlanner(sdyn, rc, tc, precision=args.precision)
     base_alphas = [1.0, 0.5, 0.25, 0.1]
     fast_alphas = [float(a) for a in args.alphas.split(",")]
     lo, hi = -p.u_max, p.u_max
@@ -89,10 +106,11 @@ def main(argv=None):
                     alphas=base_alphas, dynamics_jac=dyn.jacobians)
 
     def same(x, U):
-        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas)
+        return cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=base_alphas, prune=False)
 
     def fast(x, U):
-        return fast_cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas)
+        return fast_cp.plan(x, U, lo, hi, max_iter=1, mu_init=1e-6, alphas=fast_alphas,
+                            line_search=args.line_search, z_min=args.z_min, prune=not args.no_prune)
 
     # the initial plan (the swing-up from rest; compiles the kernels on the way)
     t0 = time.perf_counter()
@@ -110,7 +128,9 @@ def main(argv=None):
     m0 = plant.reset(0.0)
     theta, alpha, sent = [m0[1]], [m0[0]], []
     U = plan.U[:, 0].copy()
-    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": []} for name in ("baseline", "same", "fast")}
+    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": [], "rollouts": []} for name in ("baseline", "same", "fast")}
+    pert_rng = np.random.default_rng(args.seed)
+    pert_cost = []
     load0 = os.getloadavg()[0]
     for k in range(args.replans):
         x = dyn.state_from_history(theta, alpha, sent)
@@ -123,15 +143,18 @@ def main(argv=None):
             res[name] = r
             rec[name]["ms"].append(ms)
             rec[name]["cpu_ms"].append(1e3 * (time.thread_time() - c1))
-            if name == "fast" and fast_cp is not cp:   # its plan on today's model
+            if name == "fast":   # its plan costed on today's model (float64) from the same state
                 Xe, Ue = cp.rollout(x, r.U[:, 0])
                 rec[name]["cost"].append(float(cp.costs(Xe, Ue)[0]))
             else:
                 rec[name]["cost"].append(r.cost)
             tm = r.history[0]["time"]
+            rec[name]["rollouts"].append(tm.get("rollouts", len(base_alphas)))
             rec[name]["split"].append([1e3 * tm.get("initial_rollout_s", 0.0) + 1e3 * tm["jacobians_s"],
                                        1e3 * tm["backward_s"], 1e3 * (tm["dynamics_s"] + tm["forward_s"]), ms])
         U = res["baseline"].U[:, 0].copy()          # the loop follows today's plans
+        Up = np.clip(U * (1.0 + 1e-6 * pert_rng.standard_normal(U.shape)), lo, hi)
+        pert_cost.append(float(cp.costs(*cp.rollout(x, Up))[0]))
         meas = plant.step(U[0])
         sent.append(plant.last_u)
         alpha.append(meas[0])
@@ -147,10 +170,13 @@ def main(argv=None):
                      "min": float(ms.min()), "cpu_median": float(np.median(cpu)),
                      "cpu_p99": float(np.percentile(cpu, 99)), "rollout_jacobians_ms": float(sp[0]),
                      "backward_ms": float(sp[1]), "line_search_ms": float(sp[2]),
-                     "rest_ms": float(sp[3] - sp[0] - sp[1] - sp[2])}
+                     "rest_ms": float(sp[3] - sp[0] - sp[1] - sp[2]),
+                     "line_search_rollouts_mean": float(np.mean(r["rollouts"])),
+                     "line_search_rollouts_max": int(np.max(r["rollouts"]))}
     cb, cs, cf = (np.asarray(rec[n]["cost"]) for n in ("baseline", "same", "fast"))
     rel_same = np.abs(cs - cb) / np.abs(cb)
     rel_fast = (cf - cb) / np.abs(cb)
+    rel_pert = np.abs(np.asarray(pert_cost) - cb) / np.abs(cb)
     print(f"{args.replans} closed-loop replans (1 iteration, warm start = shifted plan, measured "
           f"history), one thread, load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} CPUs")
     print(f"{'':9s} {'median':>8s} {'p99':>8s} {'min':>8s} {'cpu med':>8s} {'cpu p99':>8s}   rollout+Jac  "
@@ -160,11 +186,14 @@ def main(argv=None):
         print(f"{name:9s} {o['median']:8.2f} {o['p99']:8.2f} {o['min']:8.2f} {o['cpu_median']:8.2f} "
               f"{o['cpu_p99']:8.2f}   {o['rollout_jacobians_ms']:10.2f}"
               f" {o['backward_ms']:9.2f} {o['line_search_ms']:12.2f} {o['rest_ms']:6.2f}")
-    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast (step sizes "
+    print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast ({args.precision}, "
+          f"{args.line_search} line search, step sizes "
           f"{fast_alphas}{', sparse model' if args.sparse_model else ''}) vs baseline: cost (fast - baseline) / "
           f"baseline median {np.median(rel_fast):+.2e}, max {rel_fast.max():+.2e}, above +1 % in "
-          f"{int((rel_fast > 0.01).sum())} of {rel_fast.size}; speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
-          f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'}")
+          f"{int((rel_fast > 0.01).sum())} of {rel_fast.size} (the baseline's plan perturbed by 1e-6: "
+          f"|change| above 1 % in {int((rel_pert > 0.01).sum())}, max {rel_pert.max():.2e}); speed-up median {out['baseline']['median'] / out['fast']['median']:.1f}x; "
+          f"budget {BUDGET_MS:.2f} ms: p99 {'met' if out['fast']['p99'] <= BUDGET_MS else 'missed'} (wall), "
+          f"{'met' if out['fast']['cpu_p99'] <= BUDGET_MS else 'missed'} (CPU)")
     if args.json:
         print(json.dumps({
             "replan_ms_median": out["fast"]["median"], "replan_ms_p99": out["fast"]["p99"],
@@ -173,11 +202,22 @@ def main(argv=None):
             "baseline_ms_median": out["baseline"]["median"], "baseline_ms_p99": out["baseline"]["p99"],
             "replan_cpu_ms_median": out["fast"]["cpu_median"], "replan_cpu_ms_p99": out["fast"]["cpu_p99"],
             "baseline_cpu_ms_median": out["baseline"]["cpu_median"],
+            "baseline_cpu_ms_p99": out["baseline"]["cpu_p99"],
+            "speedup_cpu_median": out["baseline"]["cpu_median"] / out["fast"]["cpu_median"],
+            "speedup_cpu_p99": out["baseline"]["cpu_p99"] / out["fast"]["cpu_p99"],
+            "fast_over_same_cpu_median": out["fast"]["cpu_median"] / out["same"]["cpu_median"],
+            "same_cpu_ms_median": out["same"]["cpu_median"], "same_cpu_ms_p99": out["same"]["cpu_p99"],
+            "same_ms_p99": out["same"]["p99"], "fast_line_search": args.line_search, "fast_z_min": args.z_min,
+            "fast_precision": args.precision, "fast_prune": not args.no_prune,
+            "fast_rollouts_mean": out["fast"]["line_search_rollouts_mean"],
+            "fast_rollouts_max": out["fast"]["line_search_rollouts_max"],
             "speedup_median": out["baseline"]["median"] / out["fast"]["median"],
             "same_ms_median": out["same"]["median"], "same_cost_rel_diff_max": float(rel_same.max()),
             "fast_cost_rel_diff_median": float(np.median(rel_fast)),
             "fast_cost_rel_diff_max": float(rel_fast.max()), "fast_alphas": fast_alphas,
             "fast_model": args.sparse_model or str(args.model), "fast_cost_above_1pct": int((rel_fast > 0.01).sum()),
+            "baseline_perturbed_1e-6_above_1pct": int((rel_pert > 0.01).sum()),
+            "baseline_perturbed_1e-6_rel_max": float(rel_pert.max()),
             "replans": args.replans, "profile_ms": out, "loadavg_1min": [load0, load1],
             "cpus": os.cpu_count(), "model": str(args.model)}))
 
