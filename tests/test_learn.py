@@ -21,8 +21,9 @@ from dfsb.control.costs import _grad_hess_rows
 from dfsb.experiments import make_model
 from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
 from dfsb.control import PlanningDynamics
-from dfsb.control.mpc import (MPCController, MPCSettings, SetpointLimits, TaskCost, lqr_upright,
-                              nearest_upright)
+from dfsb.control.mpc import (Balance, MPCController, MPCSettings, SetpointLimits, TaskCost,
+                              balance_candidates, lqr_upright, nearest_upright,
+                              upright_errors)
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
 from dfsb.tasks.furuta import SwingupSettings, swingup_costs
@@ -43,7 +44,8 @@ def tiny():
 
 def _controller(dyn, **kw):
     ms = MPCSettings(**{"horizon": 8, "alphas": (1.0, 0.5), **kw})
-    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt), ms)
+    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt), ms,
+                         balance_dyn=balance_candidates(dyn)["physics"])
     H = 20
     U = 0.3 * np.sin(np.arange(H) * 0.2)
     X = dyn.simulate(dyn.rest_state(), U)[0]
@@ -82,11 +84,14 @@ measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
        stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
-       balance=st.sampled_from(["mpc", "lqr"]))
+       balance=st.sampled_from(["mpc", "basin", "angle"]))
 def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
     """Whatever the measurements (noise, garbage, NaN, dropouts that repeat a stale reading
-    for a few steps), every set-point is in the box and within one rate step of the last."""
-    ctrl = _controller(tiny, balance=balance, budget_ms=None)
+    for a few steps), every set-point is in the box and within one rate step of the last
+    (the MPC alone, or with the LQR switched in by its basin or by the angle)."""
+    kw = {"balance": "mpc"} if balance == "mpc" else {"balance": "lqr", "switch": balance}
+    ctrl = _controller(tiny, budget_ms=None, **kw)
+    assert (ctrl._bal is None) == (balance == "mpc")
     prev, last = 0.0, (0.0, 0.0)
     for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
         for _ in range(rep + 1):        # a dropout: the same reading again
@@ -96,6 +101,18 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
             prev = u
         last = (th, al)
     assert ctrl.violations == 0
+
+
+def test_lqr_takes_over_at_upright_rest_and_stays_in_the_limits(tiny):
+    """Measured at upright rest from the start: the basin check switches to the LQR at once."""
+    ctrl = _controller(tiny, budget_ms=None)
+    prev = 0.0
+    for k in range(30):
+        u = ctrl.act(math.pi + 0.01 * math.sin(k), 0.0)
+        assert abs(u) <= P.u_max and abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+        prev = u
+    assert ctrl.phases[0] == "lqr" and set(ctrl.phases) == {"lqr"}
+    assert ctrl.switches[0][0] == 0 and ctrl.basin_ms
 
 
 # ------------------------------------------------------------------ MPC pieces
@@ -166,6 +183,49 @@ def test_lqr_stabilises_the_linearised_model(tiny):
     assert rho < 1.0
     assert nearest_upright(0.1 + 3 * math.pi) == pytest.approx(3 * math.pi)
     assert nearest_upright(-2.9) == pytest.approx(-math.pi)
+
+
+def test_physics_candidate_is_the_physics_part_conditioned_alone(tiny):
+    """The balance LQR's "physics" linearisation is the SP's physics kernel conditioned alone on
+    the SP's data (the PI model inside it): ExactGP.predict of that kernel, noise and data."""
+    from dfsb.gp import ExactGP
+
+    dyn = tiny
+    cands = balance_candidates(dyn)
+    assert set(cands) == {"model", "physics"}
+    gp = dyn.model.gp
+    ref = ExactGP(gp.kernel.physics, noise_var=gp.noise_var, center=gp.center)
+    ref.set_data(gp.X, gp.y * gp.y_scale + gp.y_mean)
+    rng = np.random.default_rng(0)
+    X = dyn.rest_state(theta=math.pi)[None] + 0.3 * rng.standard_normal((6, dyn.n))
+    u = torch.from_numpy(0.2 * rng.standard_normal((6, 1)))
+    Z = dyn.model.prepare(dyn.window(torch.from_numpy(X), u))
+    want, _ = ref.predict(Z, with_var=False)
+    got = cands["physics"].delta_theta(torch.from_numpy(X), u).detach().numpy()
+    assert got == pytest.approx(want.numpy(), rel=1e-6, abs=1e-9)
+    full, _ = gp.predict(Z, with_var=False)
+    assert np.abs(got - full.numpy()).max() > 0          # a different posterior than the SP's
+    tr, _ = run_excitation("sin", 3.0, 5)
+    w = dyn.model.windows([tr])
+    errs = upright_errors(cands, w.X, w.y, tol=4.0)      # hanging data: every window counts
+    assert set(errs) == {"model", "physics"} and all(v > 0 for v in errs.values())
+    assert upright_errors(cands, w.X[:5], w.y[:5]) == {"model": None, "physics": None}
+
+
+def test_basin_check_catches_at_rest_upright_and_not_when_falling_fast(tiny):
+    """The basin of the LQR on the SP model's physics part (what dfsb learn balances with)."""
+    d = balance_candidates(tiny)["physics"]
+    b = Balance(d, math.pi, MPCSettings(), LIM)
+    rho = np.abs(np.linalg.eigvals(b.A - np.outer(b.B, b.K))).max()
+    assert rho < 1.0
+    up = d.rest_state(theta=math.pi)
+    assert b.catches(up, 0.0, math.pi)
+    assert b.catches(d.rest_state(theta=3 * math.pi), 0.0, 3 * math.pi)   # any upright
+    assert b.catches(d.rest_state(theta=math.pi + 0.05), 0.0, math.pi)
+    assert not b.catches(d.rest_state(theta=0.0), 0.0, math.pi)          # hanging
+    fast = up.copy()
+    fast[d.slices["theta"]] += 40.0 * P.dt * np.arange(fast[d.slices["theta"]].size)  # 40 rad/s
+    assert not b.catches(fast, 0.0, math.pi)
 
 
 def test_late_replan_plays_the_previous_plan(tiny):
