@@ -194,7 +194,9 @@ def test_physics_candidate_is_the_physics_part_conditioned_alone(tiny):
     cands = balance_candidates(dyn)
     assert set(cands) == {"model", "physics"}
     gp = dyn.model.gp
-    ref = ExactGP(gp.kernel.physics, noise_var=gp.noise_var, center=gp.center)
+    # a two-stage SP's physics stage has its own noise (ExactGP.physics_log_noise)
+    s2 = float(gp.physics_log_noise.exp()) if gp.two_stage else gp.noise_var
+    ref = ExactGP(gp.kernel.physics, noise_var=s2, center=gp.center)
     ref.set_data(gp.X, gp.y * gp.y_scale + gp.y_mean)
     rng = np.random.default_rng(0)
     X = dyn.rest_state(theta=math.pi)[None] + 0.3 * rng.standard_normal((6, dyn.n))

@@ -272,16 +272,25 @@ class _PartGP:
     noise and hyperparameters, alpha = (K_part + s^2 I)^-1 y (R&W eq. 2.25).  For the SP
     kernel trained physics first, its physics part alone is the PI model of those data."""
 
+    two_stage = False
+
     def __init__(self, gp, kernel):
         self._gp, self.kernel = gp, kernel
+        # a two-stage SP's physics stage has its own noise (gp.physics_log_noise): with it this
+        # is exactly that stage (dfsb.gp.ExactGP.parts)
+        s2 = (float(gp.physics_log_noise.exp()) if getattr(gp, "two_stage", False)
+              else float(gp.noise_var))
         with torch.no_grad():
             K = kernel(gp.X, gp.X)
-            K.diagonal().add_(float(gp.noise_var) + 1e-10 * float(K.diagonal().mean()))
+            K.diagonal().add_(s2 + 1e-10 * float(K.diagonal().mean()))
             L = torch.linalg.cholesky(K)
             self._fac = (L, torch.cholesky_solve(gp.y[:, None], L)[:, 0])
 
     def _factor(self):
         return self._fac
+
+    def parts(self):
+        return [(self.kernel, *self._fac)]
 
     def __getattr__(self, name):
         return getattr(self._gp, name)
