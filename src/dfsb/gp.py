@@ -41,7 +41,9 @@ BLOCK_ELEMENTS = 1 << 16  # kernel entries per row block of the training sweep (
 SWEEP_THREADS: int | None = 1
 SP_POSTERIORS = ("auto", "residual", "joint")   # ExactGP.sp_posterior
 JOINT_NOISE_RATIO = 2.0   # "auto": the joint SP posterior where it lowers PI's noise variance this much
-HYPERPRIOR_WIDTH = 2.0    # std of the log-normal hyperprior around the data-based start (hyperprior)
+HYPERPRIOR_WIDTH: float | None = None   # std of the log-normal hyperprior (hyperprior); None: ML-II,
+# the default: MAP-II at 2.0 fixed the arm test bed's coverage but cost EMPS (real data) SP 16-31 %
+# and the study's SP claims (docs/decisions.md, "The hyperprior's default (session 4, lead)")
 PRIOR_SCALES = ("log_sigma", "log_lengthscale", "log_outputscale", "log_c")   # what it covers
 
 
@@ -312,7 +314,7 @@ class ExactGP(nn.Module):
 
     # ------------------------------------------------------------------ training
     def _vector(self) -> np.ndarray:
-        return torch.cat([p.detach().reshape(-1) for p in self.parameters()]).numpy().copy()
+        return torch.cat([p.detach().reshape(-1) for p in self.parameters()]).cpu().numpy().copy()
 
     def _assign(self, v: np.ndarray) -> None:
         i = 0
@@ -331,7 +333,7 @@ class ExactGP(nn.Module):
         """
         bounds = []
         for name, p in self.named_parameters():
-            start = p.detach().reshape(-1).numpy()
+            start = p.detach().reshape(-1).cpu().numpy()
             for v in start:
                 if name == "log_noise":
                     bounds.append((MIN_LOG_NOISE, max(LOG_BOUND, float(v) + LOG_BOUND)))
@@ -697,7 +699,7 @@ class CompiledMean:
 
     def _to_numpy(self):
         def cv(v):
-            return v.detach().numpy().copy() if torch.is_tensor(v) else v
+            return v.detach().cpu().numpy().copy() if torch.is_tensor(v) else v
         terms = []
         for t in self.terms:
             if t[0] == "poly":
