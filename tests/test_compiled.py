@@ -206,7 +206,7 @@ def test_task_cost_compiled_equals_its_torch_form(problem, risk):
     assert np.abs(gz[:, dyn.n] - (lu - lu0)[:, 0]).max() <= 1e-12 * np.abs(lu).max()
     assert np.abs(gzz[:, :dyn.n, :dyn.n] - (lxx - lxx0)).max() <= 1e-12 * np.abs(lxx).max()
     assert np.abs(gzz[:, dyn.n, :dyn.n] - (lux - lux0)[:, 0]).max() <= 1e-12 * np.abs(lxx).max()
-    from dfsb.control.compiled import risk_terms
+    from dfsb.control.costs import risk_terms
     eps = 1e-6
     Z = np.concatenate([Xs, Us[:, None]], 1)
     for j in (dyn.i_theta, dyn.i_theta + 1, dyn.i_alpha, dyn.n):

@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 
-from .costs import PenaltyCost, QuadraticTerminalCost
+from .costs import PenaltyCost, QuadraticTerminalCost, risk_terms
 from .dynamics import PlanningDynamics
 from .ilqg import ControlError, ILQGResult
 
@@ -734,37 +734,6 @@ def _staged_terms(running):
     if risk > 0 and var is None:
         return None
     return C, r, w, gmax, off, Sw, (risk, var) if risk > 0 else None
-
-
-def risk_terms(var, risk: float, X: np.ndarray, U: np.ndarray, derivatives: bool = False):
-    """c_k = risk log(1 + var_k) of ``TaskCost`` (var: its ``_Variance``, the latent GP variance
-    of Delta theta in units of the noise, R&W eq. 2.26) at X (B, n), U (B,); with
-    ``derivatives`` also its exact gradient gz (B, n + 1) (autograd, no graph through the
-    hyperparameters) and the Gauss-Newton Hessian gz gz' / (2 max(c, 1e-12)) of
-    ``TaskCost.derivatives``."""
-    import torch
-
-    Xt = torch.from_numpy(np.ascontiguousarray(X, dtype=np.float64))
-    Ut = torch.from_numpy(np.ascontiguousarray(U, dtype=np.float64).reshape(-1, 1))
-    if not derivatives:
-        with torch.no_grad():
-            return (risk * torch.log1p(var(Xt, Ut))).numpy()
-    Xt.requires_grad_(True)
-    Ut.requires_grad_(True)
-    params = [q for q in var.gp.parameters() if q.requires_grad]
-    try:
-        for q in params:
-            q.requires_grad_(False)
-        with torch.enable_grad():
-            c = risk * torch.log1p(var(Xt, Ut))
-            gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut), allow_unused=True)
-    finally:
-        for q in params:
-            q.requires_grad_(True)
-    gu = torch.zeros_like(Ut) if gu is None else gu
-    gz = torch.cat([gx, gu], 1).detach().numpy()
-    cv = np.maximum(c.detach().numpy(), 1e-12)
-    return c.detach().numpy(), gz, gz[:, :, None] * gz[:, None, :] / (2.0 * cv[:, None, None])
 
 
 class CompiledPlanner:

@@ -43,7 +43,7 @@ import scipy.linalg
 import torch
 
 from ..errors import DfsbError
-from .costs import PenaltyCost
+from .costs import PenaltyCost, risk_terms
 from .dynamics import wrap_angle
 from .ilqg import ilqg
 
@@ -197,24 +197,10 @@ class TaskCost:
         lz = (w[:, None] * g * self.r) @ self.C                        # (H, n + 1)
         Hz = self.C.T @ (self.r[:, None] * self.C)                     # (n + 1, n + 1)
         lzz = w[:, None, None] * Hz[None]
-        if self.var is not None:
-            Xt = torch.from_numpy(X).requires_grad_(True)
-            Ut = torch.from_numpy(U).requires_grad_(True)
-            params = [q for q in self.var.gp.parameters() if q.requires_grad]
-            try:                          # no graph through the hyperparameters
-                for q in params:
-                    q.requires_grad_(False)
-                with torch.enable_grad():
-                    c = self.risk * torch.log1p(self.var(Xt, Ut))
-                    gx, gu = torch.autograd.grad(c.sum(), (Xt, Ut), allow_unused=True)
-            finally:
-                for q in params:
-                    q.requires_grad_(True)
-            gu = torch.zeros_like(Ut) if gu is None else gu
-            gz = torch.cat([gx, gu], 1).detach().numpy()
-            cv = np.maximum(c.detach().numpy(), 1e-12)
+        if self.var is not None:   # exact gradient, Gauss-Newton Hessian (costs.risk_terms)
+            _, gz, gzz = risk_terms(self.var, self.risk, X, U, derivatives=True)
             lz = lz + gz
-            lzz = lzz + gz[:, :, None] * gz[:, None, :] / (2.0 * cv[:, None, None])  # Gauss-Newton
+            lzz = lzz + gzz
         lx = lx + lz[:, :n]
         lu = lu + lz[:, n:]
         lxx = lxx + lzz[:, :n, :n]
