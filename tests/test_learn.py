@@ -295,6 +295,18 @@ def test_learn_end_to_end_tiny(tmp_path, risk):
     assert (tmp_path / "report.md").read_text().startswith("# dfsb learn")
 
 
+def test_learn_end_to_end_with_a_model_without_a_compiled_form(tmp_path):
+    """pi-der's filtered-derivative kernel has generic parts (no CompiledMean form): the plans
+    from rest and the replans fall back to ilqg instead of stopping the run."""
+    s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=1, lags=4, max_points=150,
+                      fit_iter=8, refit_iter=4, swing=TINY_SWING, risk_plan_iter=2,
+                      mpc=MPCSettings(horizon=6, alphas=(1.0,)), kicks=0, gif=False)
+    env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
+    learn(env, "pi-der", tmp_path, settings=s, seed=1, quiet=True)
+    on_disk = json.loads((tmp_path / "learn.json").read_text())
+    assert on_disk["limit_violations"] == 0 and len(on_disk["episodes"]) == 2
+
+
 def test_learn_cli_errors(tmp_path, capsys):
     assert main(["learn", "--kind", "sp", "--seed", "-1", "--out", str(tmp_path)]) == 2
     assert "seed" in capsys.readouterr().err

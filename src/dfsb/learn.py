@@ -293,7 +293,10 @@ def _plan_from_rest(dyn, p, s: LearnSettings, previous):
     for target in s.swing.targets:
         rc, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, target)
         if cp is None:
-            cp = CompiledPlanner(dyn, rc, tc)
+            try:
+                cp = CompiledPlanner(dyn, rc, tc)
+            except DfsbError:   # no compiled form (generic kernel parts, e.g. pi-der): ilqg plans
+                return plan_swingup(dyn, p, s.swing, guesses=previous)
         else:
             cp.set_costs(rc, tc)
         gc = cp.costs(XG, G)
