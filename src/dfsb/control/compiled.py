@@ -36,7 +36,7 @@ import numpy as np
 
 from .costs import PenaltyCost, QuadraticTerminalCost, risk_terms
 from .dynamics import PlanningDynamics
-from .ilqg import ControlError, ILQGResult
+from .ilqg import ControlError, ILQGResult, line_search_pick
 
 try:  # numba is a runtime dependency (pyproject); the import error is one clear line
     import numba as nb
@@ -998,7 +998,7 @@ class CompiledPlanner:
             cutoff = cost if (prune and z_min >= 0.0) else np.inf
             if line_search == "batched":
                 Xc, Uc, costs = self.search(x0, U, X, k_ff, K_fb, alphas, lo, hi, cutoff)
-                accepted, w, dcost, alpha, expected, z = _line_search_pick(
+                accepted, w, dcost, alpha, expected, z = line_search_pick(
                     cost, costs, Xc, alphas, dV, z_min)
                 timing["rollouts"] = len(alphas)
             else:   # one step size at a time, the first acceptable one (Tassa's serial search)
@@ -1007,7 +1007,7 @@ class CompiledPlanner:
                 for a in alphas:
                     tried += 1
                     Xa, Ua, ca = self.search(x0, U, X, k_ff, K_fb, [a], lo, hi, cutoff)
-                    pick = _line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
+                    pick = line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
                     if best is None or pick[2] > best[0][2]:
                         best = (pick, Xa, Ua, ca)
                     if pick[0]:
@@ -1037,14 +1037,3 @@ class CompiledPlanner:
                           history=history, message=message, k=None if k_ff is None else k_ff[:, None],
                           K=None if K_fb is None else K_fb[:, None, :])
 
-
-def _line_search_pick(cost, costs, Xc, alphas, dV, z_min):
-    """(accepted, index, reduction, alpha, expected, ratio) of the largest cost reduction among
-    the candidates (``ilqg``'s acceptance test: actual / expected reduction > z_min)."""
-    dcosts = cost - costs
-    dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
-    w = int(np.argmax(dcosts))
-    dcost, alpha = float(dcosts[w]), float(alphas[w])
-    expected = -alpha * (dV[0] + alpha * dV[1])
-    z = dcost / expected if expected > 0 else float(np.sign(dcost))
-    return bool(np.isfinite(dcost) and z > z_min), w, dcost, alpha, expected, z

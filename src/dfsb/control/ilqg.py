@@ -443,13 +443,7 @@ def ilqg(
         for cand in ([alphas] if line_search == "batched" else [alphas[i:i + 1] for i in range(len(alphas))]):
             Xa, Ua = rollout(dynamics, x0, U, X, k_ff, K_fb, cand, lo, hi, timing)
             ca = trajectory_costs(running_cost, terminal_cost, Xa, Ua)
-            dcosts = cost - ca
-            dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xa).all(axis=(1, 2))] = -np.inf
-            j = int(np.argmax(dcosts))
-            dcost, alpha = float(dcosts[j]), float(cand[j])
-            expected = -alpha * (dV[0] + alpha * dV[1])
-            z = dcost / expected if expected > 0 else float(np.sign(dcost))
-            accepted = bool(np.isfinite(dcost) and z > z_min)
+            accepted, j, dcost, alpha, expected, z = line_search_pick(cost, ca, Xa, cand, dV, z_min)
             if best is None or dcost > best[0]:
                 best = (dcost, alpha, expected, z, accepted, Xa[j], Ua[j], float(ca[j]))
             if accepted:
@@ -481,3 +475,15 @@ def ilqg(
             break
     return ILQGResult(X=X, U=U, cost=cost, iterations=it, converged=converged,
                       history=history, message=message, k=k_ff, K=K_fb)
+
+
+def line_search_pick(cost, costs, Xc, alphas, dV, z_min):
+    """(accepted, index, reduction, alpha, expected, ratio) of the largest cost reduction among
+    the candidates (``ilqg``'s acceptance test: actual / expected reduction > z_min)."""
+    dcosts = cost - costs
+    dcosts[~np.isfinite(dcosts) | ~np.isfinite(Xc).all(axis=(1, 2))] = -np.inf
+    w = int(np.argmax(dcosts))
+    dcost, alpha = float(dcosts[w]), float(alphas[w])
+    expected = -alpha * (dV[0] + alpha * dV[1])
+    z = dcost / expected if expected > 0 else float(np.sign(dcost))
+    return bool(np.isfinite(dcost) and z > z_min), w, dcost, alpha, expected, z
