@@ -273,49 +273,13 @@ def _task_costs(dyn, swing, p):
     return costs_for
 
 
-def _plan_from_rest(dyn, p, s: LearnSettings, previous):
-    """``plan_swingup`` (the resonant guesses plus the previous plan, the best ``starts`` per
-    direction optimised, the lower model cost kept) with the compiled planner when it applies."""
-    if not s.mpc.compiled:
-        return plan_swingup(dyn, p, s.swing, guesses=previous)
-    from types import SimpleNamespace
-
-    from .control.compiled import CompiledPlanner
-    from .tasks.furuta import initial_guesses
-
-    t0 = time.perf_counter()
-    G = initial_guesses(s.swing.horizon, p.dt, p.u_max, p.rate_max, p.pendulum_period)
-    if previous is not None:
-        G = np.vstack([np.clip(np.atleast_2d(previous), -p.u_max, p.u_max), G])
-    x0 = dyn.rest_state()
-    XG = dyn.simulate(x0, G)
-    cp, best = None, None
-    for target in s.swing.targets:
-        rc, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, target)
-        if cp is None:
-            try:
-                cp = CompiledPlanner(dyn, rc, tc)
-            except DfsbError:   # no compiled form (generic kernel parts, e.g. pi-der): ilqg plans
-                return plan_swingup(dyn, p, s.swing, guesses=previous)
-        else:
-            cp.set_costs(rc, tc)
-        gc = cp.costs(XG, G)
-        for g in np.argsort(gc)[: s.swing.starts]:
-            res = cp.plan(x0, G[g], -p.u_max, p.u_max, max_iter=s.swing.max_iter, tol=1e-7)
-            if best is None or res.cost < best[1].cost:
-                best = (float(target), res)
-    target, res = best
-    return SimpleNamespace(U=res.U[:, 0].copy(), X=res.X.copy(), target=target, cost=float(res.cost),
-                           seconds=time.perf_counter() - t0)
-
-
 def _robust_plan(dyn, phys, p, s: LearnSettings, previous, plan):
     """The plan from rest that is good on the model AND on its physics part: plans optimised
     on each (``plan``: on ``dyn``), the one with the lower worst-case cost of the two kept
     (min over plans of max over models, each model's cost from its own prediction)."""
     from .control import trajectory_costs
 
-    other = _plan_from_rest(phys, p, s, previous)
+    other = plan_swingup(phys, p, s.swing, guesses=previous, compiled=s.mpc.compiled)
     best = None
     for cand in (plan, other):
         U = np.asarray(cand.U, dtype=np.float64)
@@ -428,7 +392,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             bal_name, bal_dyn, bal_err = _balance_dynamics(dyn, wins, s)
             t0 = time.perf_counter()
             pdyn = bal_dyn if (s.plan_model == "physics" and bal_name == "physics") else dyn
-            plan = _plan_from_rest(pdyn, p, s, prev_plan)
+            plan = plan_swingup(pdyn, p, s.swing, guesses=prev_plan, compiled=s.mpc.compiled)
             if s.plan_model == "robust" and bal_name == "physics":
                 plan = _robust_plan(dyn, bal_dyn, p, s, prev_plan, plan)
             U, X = plan.U, plan.X

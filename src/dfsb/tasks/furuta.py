@@ -172,10 +172,13 @@ class SwingupPlan:
 
 
 def plan_swingup(dyn: PlanningDynamics, params=None, settings: SwingupSettings | None = None,
-                 quiet: bool = True, guesses: np.ndarray | None = None) -> SwingupPlan:
+                 quiet: bool = True, guesses: np.ndarray | None = None,
+                 compiled: bool = False) -> SwingupPlan:
     """iLQG from the best ``settings.starts`` guesses towards each target; the plan with the
     lowest model cost wins.  ``guesses`` (G, H): set-point sequences to consider besides the
-    resonant sinusoids (e.g. a previous plan)."""
+    resonant sinusoids (e.g. a previous plan).  ``compiled``: the same iterations by
+    ``CompiledPlanner`` (plans equal to rounding) where the model has a compiled form, ``ilqg``
+    where it has none (generic kernel parts, e.g. pi-der)."""
     from ..plant.params import FurutaParams
 
     p = params or FurutaParams()
@@ -187,14 +190,28 @@ def plan_swingup(dyn: PlanningDynamics, params=None, settings: SwingupSettings |
     if guesses is not None:
         G = np.vstack([np.clip(np.atleast_2d(guesses), -p.u_max, p.u_max), G])
     XG = dyn.simulate(x0, G)
+    planner = None
+    if compiled:
+        from ..control.compiled import CompiledPlanner
+        try:
+            planner = CompiledPlanner(dyn, *swingup_costs(dyn, s, dt, p.rate_max, s.targets[0]))
+        except DfsbError:
+            planner = None
     runs, best = [], None
     for target in s.targets:
         rc, tc = swingup_costs(dyn, s, dt, p.rate_max, target)
-        gc = trajectory_costs(rc, tc, XG, G[:, :, None])
+        if planner is not None:
+            planner.set_costs(rc, tc)
+            gc = planner.costs(XG, G)
+        else:
+            gc = trajectory_costs(rc, tc, XG, G[:, :, None])
         for g in np.argsort(gc)[: s.starts]:
             t1 = time.perf_counter()
-            res = ilqg(dyn, rc, tc, x0, G[g][:, None], -p.u_max, p.u_max, max_iter=s.max_iter,
-                       dynamics_jac=dyn.jacobians, tol=1e-7)
+            if planner is not None:
+                res = planner.plan(x0, G[g], -p.u_max, p.u_max, max_iter=s.max_iter, tol=1e-7)
+            else:
+                res = ilqg(dyn, rc, tc, x0, G[g][:, None], -p.u_max, p.u_max,
+                           max_iter=s.max_iter, dynamics_jac=dyn.jacobians, tol=1e-7)
             runs.append({"guess": int(g), "target": float(target), "guess_cost": float(gc[g]),
                          "cost": float(res.cost), "iterations": res.iterations,
                          "message": res.message, "seconds": time.perf_counter() - t1,
