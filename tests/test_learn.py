@@ -329,3 +329,43 @@ def test_swing_up_retry_from_the_measured_state(tiny):
     assert ctrl.retries == 1
     assert ctrl.k_up == 30 + 25
     assert any(np.allclose(ctrl.U[: len(g)], g) for g in G) or ctrl.plan_k > 30
+
+
+@pytest.mark.parametrize("max_retries, last_step, retries", [(0, None, 0), (None, 40, 0), (None, 60, 1)])
+def test_failed_swing_up_gives_up_when_no_retry_fits(tiny, max_retries, last_step, retries):
+    """Still hanging 20 steps after the planned arrival: a retry (25 steps) is started only
+    while it can arrive by ``last_step`` and ``max_retries`` allows; otherwise the controller
+    gives up (the loop then ends the episode) and its set-points stay in the limits."""
+    dyn = tiny
+    G = np.stack([0.4 * np.sin(np.arange(25) * f) for f in (0.05, 0.1, 0.2)])
+    ms = MPCSettings(horizon=8, alphas=(1.0,), budget_ms=None, max_retries=max_retries)
+    ctrl = MPCController(dyn, LIM, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt),
+                         ms, guesses=lambda: G)
+    U = np.zeros(10)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, 10, last_step=last_step)
+    prev, gave_up_at = 0.0, None
+    for k in range(80):
+        u = ctrl.act(0.0, 0.0)
+        assert not LIM.violates(u, prev)
+        prev = u
+        if ctrl.gave_up and gave_up_at is None:
+            gave_up_at = k
+    assert ctrl.retries == retries
+    # the first failure is seen at step 30 (k_up + 20); a retry there arrives at 55, the next
+    # failure is seen at 75
+    assert gave_up_at == (30 if retries == 0 else 75)
+
+
+def test_learn_gives_up_a_failed_episode_early(tmp_path):
+    """give_up="first": a learning episode whose swing-up fails ends at k_up + 20 steps and the
+    interaction counts only the steps run."""
+    s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=1, lags=4, max_points=150,
+                      fit_iter=8, refit_iter=4, swing=TINY_SWING, give_up="first",
+                      mpc=MPCSettings(horizon=6, alphas=(1.0,)), kicks=0, gif=False)
+    env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
+    res = learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
+    ep = res["episodes"][1]
+    assert not ep["success"] and ep["gave_up"] and ep["retries"] == 0
+    assert ep["duration_s"] == pytest.approx((TINY_SWING.horizon + 21) / 140.0)
+    assert ep["seconds"] == pytest.approx(2.0 + ep["duration_s"])
+    assert res["limit_violations"] == 0

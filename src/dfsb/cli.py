@@ -215,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-model", choices=("model", "physics", "robust"), default=None,
                    help="swing-up on the model (default), its physics part, or the plan of lower "
                         "worst-case cost on both")
+    p.add_argument("--give-up", choices=("never", "late", "first"), default=None,
+                   help="end a failed episode and refit: never (retry to its end), late (when a "
+                        "retry could not arrive within it), first (at the first failed swing-up)")
     p.add_argument("--risk", type=float, default=None, metavar="W",
                    help="weight of the GP-variance risk term in planning (default 0: off)")
     p.add_argument("--budget-ms", type=float, default=None,
@@ -424,6 +427,7 @@ def cmd_learn(args) -> int:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
                              ("kicks", args.kicks), ("plan_model", args.plan_model),
+                             ("give_up", args.give_up),
                              ("excitation_s", args.excitation_s)) if v is not None}
     s = replace(s, mpc=replace(s.mpc, **mpc), gif=not args.no_gif, **top)
     res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,

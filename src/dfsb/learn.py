@@ -59,6 +59,8 @@ class LearnSettings:
     fit_iter: int = 80            # L-BFGS iterations of the first fit
     refit_iter: int = 30          # of each warm-started refit
     risk_plan_iter: int = 20      # iLQG iterations refining the initial plan with the risk term
+    give_up: str = "never"        # end a failed episode: "never" (retry to its end), "late" (when
+    #                               a retry could not arrive within it), "first" (no retry)
     plan_model: str = "model"     # swing-up on: "model", "physics" (its physics part: sp kinds),
     #                               "robust" (the plan from rest of lower worst-case cost on both)
     swing: SwingupSettings = field(default_factory=lambda: SwingupSettings(max_iter=60, starts=1))
@@ -73,6 +75,8 @@ class LearnSettings:
             raise DfsbError(f"excitation must be one of {', '.join(EXCITATIONS)}, not {self.excitation!r}")
         if not 0 < self.excitation_s <= 10 or not 0 < self.episode_s <= 4:
             raise DfsbError("excitation_s must be in (0, 10] s and episode_s in (0, 4] s")
+        if self.give_up not in ("never", "late", "first"):
+            raise DfsbError(f"give_up must be never, late or first, not {self.give_up!r}")
         if self.plan_model not in ("model", "physics", "robust"):
             raise DfsbError(f"plan_model must be model, physics or robust, not {self.plan_model!r}")
         if self.max_episodes < 0 or self.max_points < 10:
@@ -225,6 +229,8 @@ def _run_episode(env, ctrl, lim, s: LearnSettings, seed: int, kicks: bool):
     while True:
         if success_step is None:
             if k >= n_max and (run == 0 or k >= n_max + n_hold):
+                break
+            if getattr(ctrl, "gave_up", False):   # the swing-up failed, no retry fits: refit now
                 break
         else:
             if not kicks or s.kicks == 0:
@@ -404,9 +410,11 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 U, X = res.U[:, 0].copy(), res.X
             plan_s = time.perf_counter() - t0
             prev_plan = U[None]
-            ctrl = MPCController(pdyn, lim, _task_costs(pdyn, s.swing, p), s.mpc,
+            ms = replace(s.mpc, max_retries=0) if s.give_up == "first" else s.mpc
+            ctrl = MPCController(pdyn, lim, _task_costs(pdyn, s.swing, p), ms,
                                  guesses=_retry_guesses(s.swing, p), balance_dyn=bal_dyn)
-            ctrl.start(U, X, plan.target, len(U))
+            ctrl.start(U, X, plan.target, len(U),
+                       last_step=int(round(s.episode_s * hz)) if s.give_up == "late" else None)
             log, applied, summ = _run_episode(env, ctrl, lim, s, ep_seed[e], kicks=True)
             violations += _violations(log.sent, applied, lim) + ctrl.violations
             counted = summ["counted_steps"] / hz
@@ -425,6 +433,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "stale_steps": int(ctrl.stale_steps),
                 "replan_wall_ms_median": _pct(ctrl.replan_wall_ms, 50),
                 "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries),
+                "gave_up": bool(ctrl.gave_up),
                 "balance_model": bal_name, "upright_rmse": bal_err,
                 "switches": [{"step": a, "error": b, "rate": c} for a, b, c in ctrl.switches],
                 "basin_ms_median": _pct(ctrl.basin_ms, 50), "basin_ms_p99": _pct(ctrl.basin_ms, 99),

@@ -97,6 +97,7 @@ class MPCSettings:
     q_alpha: float = 1.0
     risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
     retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
+    max_retries: int | None = None  # swing-up retries per episode (None: any); one more = give up
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
     compiled: bool = True         # replans by CompiledPlanner (else ilqg; the same plans)
     line_search: str = "batched"  # "batched" (best of alphas) or "backtracking" (first acceptable)
@@ -396,7 +397,11 @@ class MPCController:
         self._bal = None
 
     # ---------------------------------------------------------------- episode
-    def start(self, U, X, target: float, k_up: int) -> None:
+    def start(self, U, X, target: float, k_up: int, last_step: int | None = None) -> None:
+        """``last_step``: the episode's last step; a retry that cannot arrive by it (or one
+        past ``max_retries``) is not started and ``gave_up`` is set instead."""
+        self.last_step = last_step
+        self.gave_up = False
         self.U = np.asarray(U, dtype=np.float64).reshape(-1).copy()
         self.X = np.asarray(X, dtype=np.float64).copy()
         self.Kfb = None
@@ -494,7 +499,11 @@ class MPCController:
             self.stale_steps += 1
             return self._send(self._planned(k, x), prev)
         if self.guesses is not None and k >= self.k_up + 20 and abs(err) > self.s.retry_tol:
-            self._retry(k, x)
+            if self._may_retry(k):
+                self._retry(k, x)
+            else:                         # the swing-up failed and no retry fits: give up
+                self.gave_up = True
+                self._replan(k, x)
         else:
             self._replan(k, x)
         if self.pending is not None:      # late: this step from the previous plan
@@ -543,6 +552,12 @@ class MPCController:
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
         self._install(plan, k, time.thread_time() - c0, time.perf_counter() - w0)
+
+    def _may_retry(self, k: int) -> bool:
+        if self.s.max_retries is not None and self.retries >= self.s.max_retries:
+            return False
+        H = np.atleast_2d(self.guesses()).shape[1]
+        return self.last_step is None or k + H <= self.last_step
 
     def _retry(self, k: int, x: np.ndarray) -> None:
         """A new swing-up from the measured state: the guess of lowest model cost."""
