@@ -356,11 +356,14 @@ def test_failed_swing_up_gives_up_when_no_retry_fits(tiny, max_retries, last_ste
     assert gave_up_at == (30 if retries == 0 else 75)
 
 
-def test_learn_gives_up_a_failed_episode_early(tmp_path):
-    """give_up="first": a learning episode whose swing-up fails ends at k_up + 20 steps and the
-    interaction counts only the steps run."""
-    s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=1, lags=4, max_points=150,
-                      fit_iter=8, refit_iter=4, swing=TINY_SWING, give_up="first",
+@pytest.mark.parametrize("give_up, episode_s", [("first", 0.6), (None, 0.5)])
+def test_learn_gives_up_a_failed_episode_early(tmp_path, give_up, episode_s):
+    """A learning episode whose swing-up fails (30 steps planned) ends at k_up + 20 steps when
+    give_up="first", and by default ("late") when a retry (30 steps) could not arrive within
+    the episode (50 + 30 > 70 steps); the interaction counts only the steps run."""
+    kw = {} if give_up is None else {"give_up": give_up}
+    s = LearnSettings(excitation_s=2.0, episode_s=episode_s, max_episodes=1, lags=4, max_points=150,
+                      fit_iter=8, refit_iter=4, swing=TINY_SWING, **kw,
                       mpc=MPCSettings(horizon=6, alphas=(1.0,)), kicks=0, gif=False)
     env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
     res = learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)

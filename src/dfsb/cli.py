@@ -216,8 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="swing-up on the model (default), its physics part, or the plan of lower "
                         "worst-case cost on both")
     p.add_argument("--give-up", choices=("never", "late", "first"), default=None,
-                   help="end a failed episode and refit: never (retry to its end), late (when a "
-                        "retry could not arrive within it), first (at the first failed swing-up)")
+                   help="end a failed episode and refit: late (default: when a retry could not "
+                        "arrive within it), never (retry to its end), first (at the first failed swing-up)")
     p.add_argument("--risk", type=float, default=None, metavar="W",
                    help="weight of the GP-variance risk term in planning (default 0: off)")
     p.add_argument("--budget-ms", type=float, default=None,

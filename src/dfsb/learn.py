@@ -59,8 +59,9 @@ class LearnSettings:
     fit_iter: int = 80            # L-BFGS iterations of the first fit
     refit_iter: int = 30          # of each warm-started refit
     risk_plan_iter: int = 20      # iLQG iterations refining the initial plan with the risk term
-    give_up: str = "never"        # end a failed episode: "never" (retry to its end), "late" (when
-    #                               a retry could not arrive within it), "first" (no retry)
+    give_up: str = "late"         # end a failed episode and refit: "late" (when a retry could not
+    #                               arrive within it; chosen on 20 seeds: docs/learn.md), "never"
+    #                               (retry to its end), "first" (at the first failed swing-up)
     plan_model: str = "model"     # swing-up on: "model", "physics" (its physics part: sp kinds),
     #                               "robust" (the plan from rest of lower worst-case cost on both)
     swing: SwingupSettings = field(default_factory=lambda: SwingupSettings(max_iter=60, starts=1))
