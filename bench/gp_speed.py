@@ -44,7 +44,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dfsb.features import structured_rows
 from dfsb.gp import ExactGP
 from dfsb.physics import PhysicalModel, build_kernel
 

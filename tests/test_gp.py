@@ -12,6 +12,7 @@ from dfsb.gp import ExactGP
 from dfsb.kernels import RBF, Block
 from dfsb.model import DynamicsModel
 from dfsb.physics import PhysicalModel, build_kernel
+from numdiff import central_differences
 
 LAYOUT = {"x": slice(0, 3)}
 
@@ -69,16 +70,7 @@ factors = [{var = "b", fn = "sin"}]
     gp.zero_grad()
     gp.nll().backward()
     grad = torch.cat([p.grad.reshape(-1) for p in gp.parameters()]).numpy()
-    h = 1e-6
-    fd = np.empty_like(v)
-    for i in range(len(v)):
-        e = np.zeros_like(v)
-        e[i] = h
-        gp._assign(v + e)
-        fp = float(gp.nll().detach())
-        gp._assign(v - e)
-        fm = float(gp.nll().detach())
-        fd[i] = (fp - fm) / (2 * h)
+    fd = central_differences(gp, lambda: gp.nll().detach())
     assert np.allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 

@@ -12,6 +12,7 @@ from dfsb.gp import CompiledMean, ExactGP
 from dfsb.kernels import RBF, Block
 from dfsb.model import DynamicsModel
 from dfsb.physics import PhysicalModel, build_kernel
+from numdiff import central_differences
 from dfsb.sparse import PrimalFeatures, SparseGP, select_inducing, split_kernel
 
 PHYSICS = PhysicalModel.from_toml("""
@@ -135,17 +136,7 @@ def test_analytic_gradient_matches_autograd_and_central_differences(kind, method
     v2, g2 = grads(sp, ref)
     assert v1 == pytest.approx(v2, rel=1e-12)
     assert torch.allclose(g1, g2, rtol=1e-9, atol=1e-11)
-    v0, h = sp._vector(), 1e-6
-    fd = []
-    for i in range(len(v0)):
-        e = np.zeros_like(v0)
-        e[i] = h
-        sp._assign(v0 + e)
-        fp = float(sp.nll().detach())
-        sp._assign(v0 - e)
-        fm = float(sp.nll().detach())
-        fd.append((fp - fm) / (2 * h))
-    sp._assign(v0)
+    fd = central_differences(sp, lambda: sp.nll().detach())
     assert np.allclose(g1.numpy(), fd, rtol=1e-4, atol=1e-6)
 
 
@@ -310,18 +301,8 @@ def test_inducing_window_gradient_matches_autograd_and_central_differences(kind)
         g2 = sp.Z.grad.clone()
         assert v1 == pytest.approx(float(v2.detach()), rel=1e-12)
         assert torch.allclose(g1, g2, rtol=1e-8, atol=1e-10)
-        v0, h = joint._vector(), 1e-6
-        k = sp.Z.numel()
-        fd = []
-        for i in range(len(v0) - k, len(v0)):
-            e = np.zeros_like(v0)
-            e[i] = h
-            joint._assign(v0 + e)
-            fp = float(sp.nll().detach())
-            joint._assign(v0 - e)
-            fm = float(sp.nll().detach())
-            fd.append((fp - fm) / (2 * h))
-        joint._assign(v0)
+        n, k = len(joint._vector()), sp.Z.numel()
+        fd = central_differences(joint, lambda: sp.nll().detach(), range(n - k, n))
         assert np.allclose(g1.reshape(-1).numpy(), fd, rtol=1e-4, atol=1e-6)
         assert np.abs(fd).max() > 1e-4          # the bound does depend on Z here
     finally:

@@ -643,17 +643,6 @@ class SparseGP(ExactGP):
         return TrainReport(nll=nll, evaluations=evaluations, seconds=0.0, restarts=finals,
                            message=message)
 
-    def _vector(self) -> np.ndarray:
-        return torch.cat([p.detach().reshape(-1).cpu() for p in self.parameters()]).numpy().copy()
-
-    def _assign(self, v: np.ndarray) -> None:
-        i = 0
-        with torch.no_grad():
-            for p in self.parameters():
-                p.copy_(torch.from_numpy(v[i:i + p.numel()]).reshape(p.shape))
-                i += p.numel()
-        self._cache = None
-
     # ------------------------------------------------------------------ prediction
     @torch.no_grad()
     def _factor(self):
