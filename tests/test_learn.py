@@ -372,3 +372,40 @@ def test_learn_gives_up_a_failed_episode_early(tmp_path, give_up, episode_s):
     assert ep["duration_s"] == pytest.approx((TINY_SWING.horizon + 21) / 140.0)
     assert ep["seconds"] == pytest.approx(2.0 + ep["duration_s"])
     assert res["limit_violations"] == 0
+
+
+def test_rescue_replans_a_swing_up_the_plan_no_longer_reaches(tiny):
+    """A plan of zeros never reaches upright on the model: at the first rescue check (step 20)
+    the swing-up is re-planned from the measured state towards both uprights, and the plan kept
+    costs no more on the model than the old plan from that state (iLQG accepts only descents)
+    towards either upright; set-points stay in the limits."""
+    from dfsb.control import trajectory_costs
+
+    dyn = tiny
+    ms = MPCSettings(horizon=8, alphas=(1.0,), budget_ms=None, rescue_iter=5, rescue_every=20,
+                     rescue_min_steps=20)
+    costs_for = lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt)  # noqa: E731
+    ctrl = MPCController(dyn, LIM, costs_for, ms)
+    H = 70
+    U = np.zeros(H)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, H)
+    prev = 0.0
+    for k in range(21):
+        if k == 20:
+            x = dyn.state_from_history(ctrl.theta + [0.0], ctrl.alpha + [0.0], ctrl.sent)
+            old = np.clip(ctrl.U[20 - ctrl.plan_k:][: H - 20], -LIM.u_max, LIM.u_max)
+
+            def cost(Useq, tgt):
+                rc, tc = costs_for(tgt)
+                X = dyn.simulate(x, Useq[None])
+                return float(trajectory_costs(TaskCost(dyn, rc, H - 20, H - 20, tgt, ms, P.dt), tc, X,
+                                              Useq[None, :, None])[0])
+            old_cost = min(cost(old, math.pi), cost(old, -math.pi))
+        u = ctrl.act(0.0, 0.0)
+        assert not LIM.violates(u, prev)
+        prev = u
+        if k == 19:
+            assert ctrl.rescues == 0          # checks every 20 steps from step 20
+    assert ctrl.rescues == 1 and ctrl.plan_k == 20
+    assert ctrl.target in (math.pi, -math.pi) and ctrl._cost_target == ctrl.target
+    assert cost(ctrl.U, ctrl.target) <= old_cost + 1e-9

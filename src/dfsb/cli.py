@@ -218,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--give-up", choices=("never", "late", "first"), default=None,
                    help="end a failed episode and refit: late (default: when a retry could not "
                         "arrive within it), never (retry to its end), first (at the first failed swing-up)")
+    p.add_argument("--rescue-iter", type=int, default=None, metavar="N",
+                   help="swing-up re-plan from the measured state (N iterations, both uprights) when the "
+                        "plan's predicted arrival misses by 0.5 rad (0: off)")
     p.add_argument("--risk", type=float, default=None, metavar="W",
                    help="weight of the GP-variance risk term in planning (default 0: off)")
     p.add_argument("--budget-ms", type=float, default=None,
@@ -422,7 +425,8 @@ def cmd_learn(args) -> int:
 
     s = LearnSettings()
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
-                             ("balance_model", args.balance_model)) if v is not None}
+                             ("balance_model", args.balance_model),
+                             ("rescue_iter", args.rescue_iter)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),

@@ -433,7 +433,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "deadline_misses": int(ctrl.misses), "replans": len(ctrl.replan_ms),
                 "stale_steps": int(ctrl.stale_steps),
                 "replan_wall_ms_median": _pct(ctrl.replan_wall_ms, 50),
-                "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries),
+                "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries), "rescues": int(ctrl.rescues),
                 "gave_up": bool(ctrl.gave_up),
                 "balance_model": bal_name, "upright_rmse": bal_err,
                 "switches": [{"step": a, "error": b, "rate": c} for a, b, c in ctrl.switches],

@@ -98,6 +98,11 @@ class MPCSettings:
     risk: float = 0.0             # weight of log(1 + var / s_n^2) per stage; 0: off
     retry_tol: float = 1.5        # rad: this far from upright 20 steps after k_up, swing up again
     max_retries: int | None = None  # swing-up retries per episode (None: any); one more = give up
+    rescue_iter: int = 0          # swing-up re-plan from the measured state (both targets, this many
+    #                               iterations) when the plan's predicted arrival misses; 0: off
+    rescue_every: int = 20        # steps between rescue checks
+    rescue_tol: float = 0.5       # rad: predicted |theta(k_up) - target| that calls for a rescue
+    rescue_min_steps: int = 60    # steps to the arrival at least (a shorter swing-up cannot recover)
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
     compiled: bool = True         # replans by CompiledPlanner (else ilqg; the same plans)
     line_search: str = "batched"  # "batched" (best of alphas) or "backtracking" (first acceptable)
@@ -415,6 +420,7 @@ class MPCController:
         self.mode = "mpc"
         self.phases = []                # per step: "mpc", "stale" or "lqr"
         self.retries = 0
+        self.rescues, self._rescue_k = 0, 0
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate)
         if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
@@ -498,7 +504,9 @@ class MPCController:
             self.phases.append("stale")
             self.stale_steps += 1
             return self._send(self._planned(k, x), prev)
-        if self.guesses is not None and k >= self.k_up + 20 and abs(err) > self.s.retry_tol:
+        if self._needs_rescue(k):
+            self._rescue(k, x)
+        elif self.guesses is not None and k >= self.k_up + 20 and abs(err) > self.s.retry_tol:
             if self._may_retry(k):
                 self._retry(k, x)
             else:                         # the swing-up failed and no retry fits: give up
@@ -552,6 +560,58 @@ class MPCController:
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
         self._install(plan, k, time.thread_time() - c0, time.perf_counter() - w0)
+
+    def _needs_rescue(self, k: int) -> bool:
+        """During a swing-up: every ``rescue_every`` steps, while ``rescue_min_steps`` remain,
+        does the current plan (from the last replan) still predict the arrival within
+        ``rescue_tol``?"""
+        s = self.s
+        if s.rescue_iter <= 0 or k >= self.k_up - s.rescue_min_steps or k - self._rescue_k < s.rescue_every:
+            return False
+        j = k - self.plan_k
+        if j < 0 or len(self.X) - 1 - j < 1:
+            return False
+        return abs(float(self.X[-1, self.dyn.i_theta]) - self._cost_target) > s.rescue_tol
+
+    def _rescue(self, k: int, x: np.ndarray) -> None:
+        """Re-plan the rest of the swing-up from the measured state: ``rescue_iter`` iterations
+        towards each upright (warm-started from the current plan), the lower model cost kept.
+        One real-time iteration per step cannot leave a plan the plant has fallen off (measured:
+        docs/learn.md); the compute counts like a replan (a deadline miss: stale steps)."""
+        s, dt = self.s, self.lim.dt
+        self._rescue_k = k
+        Hh = self.k_up - k
+        j0 = k - self.plan_k
+        U0 = np.clip(self.U[j0:j0 + Hh], -self.lim.u_max, self.lim.u_max)
+        U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
+        planner = self._planner() if s.compiled else None
+        c0, w0 = time.thread_time(), time.perf_counter()
+        best = None
+        for tgt in (self._cost_target, self._cost_target - 2 * math.pi * math.copysign(1.0, self._cost_target)):
+            rc0, tc = self.costs_for(tgt)
+            rc = TaskCost(self.dyn, rc0, Hh, Hh, tgt, s, dt)
+            try:
+                with np.errstate(all="ignore"):
+                    if planner is not None and np.abs(x).max() < MAX_ANGLE:
+                        planner.set_costs(rc, tc)
+                        res = planner.plan(x, U0, -self.lim.u_max, self.lim.u_max, max_iter=s.rescue_iter,
+                                           tol=1e-7)
+                    else:
+                        res = ilqg(self.dyn, rc, tc, x, U0[:, None], -self.lim.u_max, self.lim.u_max,
+                                   max_iter=s.rescue_iter, dynamics_jac=self.dyn.jacobians, tol=1e-7)
+            except DfsbError:
+                continue
+            if np.isfinite(res.cost) and (best is None or res.cost < best[0]):
+                best = (float(res.cost), tgt, res)
+        c, wall = time.thread_time() - c0, time.perf_counter() - w0
+        if best is None:
+            self._costs_for(self._cost_target)
+            return self._replan(k, x)
+        _, tgt, res = best
+        self.rescues += 1
+        self.target = tgt
+        self._costs_for(tgt)              # the replans go on towards the chosen upright
+        self._install((k, res.U[:, 0].copy(), res.X, res.K), k, c, wall)
 
     def _may_retry(self, k: int) -> bool:
         if self.s.max_retries is not None and self.retries >= self.s.max_retries:
