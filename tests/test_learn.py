@@ -268,6 +268,24 @@ def test_excitations_respect_the_limits(kind):
     assert np.abs(np.diff(u, prepend=0.0)).max() <= P.rate_max * P.dt * (1 + 1e-9)
 
 
+def test_default_exploration_is_a_short_sweep_within_the_limits(tmp_path):
+    """The default episode 0 (the 1.5 s chirp, docs/learn.md) on the plant: 210 set-points in
+    the box and the rate limit, a sweep that speeds up (zero crossings of its second half closer
+    together than of its first: 0.5 -> 2 Hz), and the loop runs exactly that much of it."""
+    d = LearnSettings().excitation_s
+    u = excitation_setpoints("chirp", d, 0, P)
+    assert len(u) == round(d * 140)
+    assert np.abs(u).max() <= P.u_max
+    assert np.abs(np.diff(u, prepend=0.0)).max() <= P.rate_max * P.dt * (1 + 1e-9)
+    zc = np.flatnonzero(np.diff(np.sign(u[u != 0])) != 0)
+    gaps = np.diff(zc)
+    assert gaps[len(gaps) // 2:].mean() < gaps[: len(gaps) // 2].mean()
+    env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
+    res = learn(env, "sp", tmp_path, settings=LearnSettings(max_episodes=0, gif=False), seed=0, quiet=True)
+    assert res["episodes"][0]["duration_s"] == pytest.approx(d)
+    assert res["limit_violations"] == 0
+
+
 CONTRACT = {"success", "interaction_s", "episodes", "kicks", "limit_violations"}
 EPISODE_KEYS = {"seconds", "success", "balance_s", "replan_ms_median", "replan_ms_p99",
                 "deadline_misses"}

@@ -204,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--excitation", choices=("chirp", "sin", "trw"), default=None,
                    help="episode 0 (default chirp: a resonance sweep)")
     p.add_argument("--excitation-s", type=float, default=None, metavar="S",
-                   help="seconds of episode 0 (default 4, at most 10)")
+                   help="seconds of episode 0 (default 1.5, at most 10)")
     p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
     p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
                    help="near upright: LQR on the model linearised there (default) or the MPC's cost")

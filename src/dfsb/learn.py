@@ -49,7 +49,7 @@ class LearnSettings:
     """Budget and settings of ``learn`` (defaults: docs/learn.md)."""
 
     excitation: str = "chirp"     # episode 0: "sin" (D_sin), "trw" (D_trw), "chirp" (sweep)
-    excitation_s: float = 4.0     # s, episode 0 (<= 10; 4 s chosen over 6 on 20 seeds: docs/learn.md)
+    excitation_s: float = 1.5     # s, episode 0 (<= 10; 1.5 s chosen over 4, 3, 2 on 30 seeds: docs/learn.md)
     episode_s: float = 4.0        # s, each learning episode (<= 4)
     hold_s: float = 3.0           # s within success_tol after the swing-up = success
     success_tol: float = 0.2      # rad
