@@ -119,6 +119,40 @@ def _vexp32(x, n, tb):
 
 
 @_njit(fastmath=_REASSOC)
+def _dots32(t, B, bo, N, ds, out, o0):
+    """out[o0 + j] = sum_i t[i] B[bo + j N + i] for j < ds, float32 products and sums, four
+    rows per pass over t (a function of its own: inside ``_mean`` LLVM did not vectorise it)."""
+    j = 0
+    while j + 4 <= ds:
+        B0 = B[bo + j * N:bo + (j + 1) * N]
+        B1 = B[bo + (j + 1) * N:bo + (j + 2) * N]
+        B2 = B[bo + (j + 2) * N:bo + (j + 3) * N]
+        B3 = B[bo + (j + 3) * N:bo + (j + 4) * N]
+        d0 = np.float32(0.0)
+        d1 = np.float32(0.0)
+        d2 = np.float32(0.0)
+        d3 = np.float32(0.0)
+        for i in range(N):
+            ti = t[i]
+            d0 += ti * B0[i]
+            d1 += ti * B1[i]
+            d2 += ti * B2[i]
+            d3 += ti * B3[i]
+        out[o0 + j] = d0
+        out[o0 + j + 1] = d1
+        out[o0 + j + 2] = d2
+        out[o0 + j + 3] = d3
+        j += 4
+    while j < ds:
+        Bj = B[bo + j * N:bo + (j + 1) * N]
+        d0 = np.float32(0.0)
+        for i in range(N):
+            d0 += t[i] * Bj[i]
+        out[o0 + j] = d0
+        j += 1
+
+
+@_njit(fastmath=_REASSOC)
 def _mean(W, G, want_grad, M, work):
     """m(W) of one prepared window W (D,) = CompiledMean.numpy; dm/dW into G (D,) if want_grad."""
     (P, PT, fcode, fscale, wlin, scale, offset,
@@ -238,25 +272,60 @@ def _mean(W, G, want_grad, M, work):
             q = qv[r]
             mk = mv[r]
             ls2 = rlogs2[fr]
-            if mixed:   # the whole cross kernel in float32, then back to float64
+            if mixed:   # the whole cross kernel in float32 (float64 again for the sums)
                 q32 = qv32[r]
                 h32 = np.float32(half)
                 l32 = np.float32(ls2)
                 cbv32 = rcbc[rcoff[fr]:rcoff[fr] + N]
-                for i in range(N):
-                    q32[i] = cbv32[i] - h32
-                for j in range(ds):
+                # four features per pass over the centres (q32 loaded and stored once per four
+                # products; the first pass also adds cb - |a|^2 / 2): 5.9 -> 4.4 us per call
+                j = 0
+                if ds >= 4:
+                    a0 = np.float32(gacc[g0])
+                    a1 = np.float32(gacc[g0 + 1])
+                    a2 = np.float32(gacc[g0 + 2])
+                    a3 = np.float32(gacc[g0 + 3])
+                    B0 = rB32[bo:bo + N]
+                    B1 = rB32[bo + N:bo + 2 * N]
+                    B2 = rB32[bo + 2 * N:bo + 3 * N]
+                    B3 = rB32[bo + 3 * N:bo + 4 * N]
+                    for i in range(N):
+                        q32[i] = (cbv32[i] - h32) + ((a0 * B0[i] + a1 * B1[i]) + (a2 * B2[i] + a3 * B3[i]))
+                    j = 4
+                else:
+                    for i in range(N):
+                        q32[i] = cbv32[i] - h32
+                while j + 4 <= ds:
+                    a0 = np.float32(gacc[g0 + j])
+                    a1 = np.float32(gacc[g0 + j + 1])
+                    a2 = np.float32(gacc[g0 + j + 2])
+                    a3 = np.float32(gacc[g0 + j + 3])
+                    B0 = rB32[bo + j * N:bo + (j + 1) * N]
+                    B1 = rB32[bo + (j + 1) * N:bo + (j + 2) * N]
+                    B2 = rB32[bo + (j + 2) * N:bo + (j + 3) * N]
+                    B3 = rB32[bo + (j + 3) * N:bo + (j + 4) * N]
+                    for i in range(N):
+                        q32[i] += (a0 * B0[i] + a1 * B1[i]) + (a2 * B2[i] + a3 * B3[i])
+                    j += 4
+                while j < ds:
                     aj32 = np.float32(gacc[g0 + j])
                     Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
                     for i in range(N):
                         q32[i] += aj32 * Bj32[i]
-                for i in range(N):
-                    qi = q32[i]
-                    mk[i] = 1.0 if qi < l32 else 0.0
-                    q32[i] = qi if qi < l32 else l32
+                    j += 1
+                if want_grad:
+                    for i in range(N):
+                        qi = q32[i]
+                        mk[i] = 1.0 if qi < l32 else 0.0
+                        q32[i] = qi if qi < l32 else l32
+                else:           # the mask is for the gradient only
+                    for i in range(N):
+                        qi = q32[i]
+                        q32[i] = qi if qi < l32 else l32
                 _vexp32(q32, N, tb32)
-                for i in range(N):
-                    q[i] = q32[i]
+                if nf > 1:      # one factor reads q32 directly below
+                    for i in range(N):
+                        q[i] = q32[i]
                 continue
             else:
                 cbv = rcb[rcoff[fr]:rcoff[fr] + N]
@@ -273,7 +342,12 @@ def _mean(W, G, want_grad, M, work):
                 q[i] = qi if qi < ls2 else ls2
             _vexp(q, N, tb)
         # c_i = a_i prod_r k_r(x, centre i): one factor needs no product pass
-        if nf == 1:
+        if nf == 1 and mixed:
+            cw32 = qv32[0]
+            acc = 0.0
+            for i in range(N):
+                acc += av[i] * cw32[i]
+        elif nf == 1:
             cw = qv[0]
             acc = 0.0
             for i in range(N):
@@ -297,7 +371,16 @@ def _mean(W, G, want_grad, M, work):
                 bo = rboff[fr]
                 mk = mv[r]
                 csum = 0.0
-                if nf == 1:
+                if nf == 1 and mixed:     # tb32 = a_i k_i (unclamped), straight from q32
+                    cw32 = qv32[0]
+                    for i in range(N):
+                        tv = av[i] * cw32[i] * mk[i]
+                        csum += tv
+                        # below 1e-30 -> 0: float32 subnormals (a_i k_i of far centres) made the
+                        # dot products below ~3x slower (microcode assists); the terms dropped
+                        # change the gradient by < 1e-28
+                        tb32[i] = tv if abs(tv) > 1e-30 else 0.0
+                elif nf == 1:
                     cw = qv[0]
                     for i in range(N):
                         tb[i] = av[i] * cw[i] * mk[i]
@@ -306,15 +389,14 @@ def _mean(W, G, want_grad, M, work):
                     for i in range(N):
                         tb[i] = cv[i] * mk[i]
                         csum += tb[i]
-                if mixed:
+                if mixed and nf > 1:
                     for i in range(N):
-                        tb32[i] = tb[i]
+                        tv = tb[i]
+                        tb32[i] = tv if abs(tv) > 1e-30 else 0.0
+                if mixed:
+                    _dots32(tb32, rB32, bo, N, ds, gacc, g0 + ds)
                     for j in range(ds):
-                        Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
-                        acc32 = np.float32(0.0)
-                        for i in range(N):
-                            acc32 += tb32[i] * Bj32[i]
-                        gF[rfs[fr] + j] += (acc32 - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+                        gF[rfs[fr] + j] += (gacc[g0 + ds + j] - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
                 else:
                     for j in range(ds):
                         Bj = rB[bo + j * N:bo + (j + 1) * N]
