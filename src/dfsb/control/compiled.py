@@ -200,6 +200,36 @@ def _mean(W, G, want_grad, M, work):
         f0 = pfoff[t]
         size = pwoff[t + 1] - pwoff[t]
         w0 = pwoff[t]
+        if not want_grad:
+            # value only: no stack kept; factors of length 1 are a scalar factor, the first
+            # contraction reads the weights in place (1.0 -> 0.5 us per call on the study's PI)
+            scal = 1.0
+            inw = True
+            src = w0
+            sz = size
+            dst = 0
+            for j in range(K - 1, -1, -1):
+                dj = pfl[f0 + j]
+                sj = pfs[f0 + j]
+                if dj == 1:
+                    scal *= F[sj]
+                    continue
+                nsz = sz // dj
+                for a in range(nsz):
+                    acc = 0.0
+                    if inw:
+                        for b in range(dj):
+                            acc += pw[src + a * dj + b] * F[sj + b]
+                    else:
+                        for b in range(dj):
+                            acc += ubuf[src + a * dj + b] * F[sj + b]
+                    ubuf[dst + a] = acc
+                inw = False
+                src = dst
+                dst = 0 if dst > 0 else size   # ping-pong between two halves of the stack
+                sz = nsz
+            out += scal * (pw[src] if inw else ubuf[src])
+            continue
         for i in range(size):
             ubuf[i] = pw[w0 + i]
         uo_j = 0
