@@ -47,6 +47,68 @@ import torch
 BUDGET_MS = 1e3 / 140.0
 
 
+def search_orders(cp, running, x, U0, lo, hi, alphas, prev, mu=1e-6, mu_factor=1.6, tol_z=0.2):
+    """Not timed: one replan's line-search candidates rolled out in full (``cp``'s own parts), their
+    running cost per step (``running``, the cost object itself), and the model steps that each
+    pruning rule would take: the planner's (step sizes in the given order, each candidate stopped
+    once its running cost passes the plan's cost or the cheapest finished candidate's), the same
+    with the cheapest candidate first (an oracle: the best any ordering can do), with the
+    previous replan's accepted step size first, and the planner's order with an early stop once a
+    finished acceptable candidate's actual / expected reduction is within ``tol_z`` of 1 (the
+    cost along the line follows the quadratic model).  Returns a dict (None: no backward pass)."""
+    import torch
+    Xa, Ua, Gz = cp.rollout(x, np.clip(U0, lo, hi), u_min=lo, u_max=hi, gradients=True)
+    X, U = Xa[0], Ua[0]
+    cost = float(cp.costs(Xa, Ua)[0])
+    dmu, bp = 1.0, None
+    while mu <= 1e10:
+        bp = cp.backward(X, U, Gz, lo, hi, mu)
+        if bp is not None:
+            break
+        dmu = max(dmu * mu_factor, mu_factor)
+        mu = mu * dmu
+    if bp is None:
+        return None
+    k, K, dV, _ = bp
+    al = np.asarray(alphas, dtype=float)
+    Xc, Uc, cc = cp.search(x, U, X, k, K, al, lo, hi, np.inf)
+    H = U.shape[0]
+    with torch.no_grad():
+        stage = np.stack([running(torch.from_numpy(Xc[a, :H]), torch.from_numpy(Uc[a][:, None]), 0).numpy()
+                          for a in range(al.size)])
+    cum = np.cumsum(stage, 1)
+    expected = -al * (dV[0] + al * dV[1])
+
+    def run(order, early=False):
+        thr, steps, best = cost, 0, None
+        for a in order:
+            over = np.nonzero(cum[a] > thr)[0]
+            s = int(over[0]) if over.size else H
+            steps += s
+            if s == H and cc[a] < thr:
+                thr, best = cc[a], a
+                z = (cost - cc[a]) / expected[a] if expected[a] > 0 else np.nan
+                if early and abs(z - 1.0) < tol_z:
+                    break
+        return steps, best
+    plain = list(range(al.size))
+    best = int(np.argmin(cc))
+    rules = {"planner": run(plain), "cheapest_first": run([best] + [a for a in plain if a != best]),
+             "previous_first": run([prev] + [a for a in plain if a != prev]),
+             "early_stop": run(plain, early=True)}
+    opt = min(cost, float(cc.min()))
+    out = {name: {"steps": st, "cost_rel_above_best": float(((cost if b is None else cc[b]) - opt) / abs(opt))}
+           for name, (st, b) in rules.items()}
+    # where the candidates that the planner stops lose: their stop step, and the share of their
+    # cost that is running cost (the rest: terminal)
+    stops = [int(np.nonzero(cum[a] > cost)[0][0]) for a in plain if (cum[a] > cost).any()]
+    out["stop_steps"] = stops
+    fin = np.isfinite(cc)
+    out["running_share"] = [float(cum[a, -1] / cc[a]) for a in plain if fin[a] and cc[a] > 0]
+    out["accepted_alpha_index"] = best if cc[best] < cost else None
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True, metavar="PATH",
@@ -67,6 +129,10 @@ def main(argv=None):
                          "a candidate stops once it costs more than the plan; the same plans)")
     ap.add_argument("--z-min", type=float, default=0.0,
                     help="the fast replan's acceptance ratio (actual / expected reduction)")
+    ap.add_argument("--analyse-search", action="store_true",
+                    help="also (not timed) roll every fast line-search candidate out in full and "
+                         "count the model steps of other pruning orders and an early stop "
+                         "(search_orders)")
     ap.add_argument("--seed", type=int, default=0, help="plant noise seed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -128,10 +194,12 @@ def main(argv=None):
     m0 = plant.reset(0.0)
     theta, alpha, sent = [m0[1]], [m0[0]], []
     U = plan.U[:, 0].copy()
-    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": [], "rollouts": []} for name in ("baseline", "same", "fast")}
+    rec = {name: {"ms": [], "cpu_ms": [], "cost": [], "split": [], "rollouts": [], "steps": []}
+           for name in ("baseline", "same", "fast")}
     pert_rng = np.random.default_rng(args.seed)
     pert_cost = []
     load0 = os.getloadavg()[0]
+    analysis, prev_alpha = [], 0
     for k in range(args.replans):
         x = dyn.state_from_history(theta, alpha, sent)
         Us = np.concatenate([U[1:], U[-1:]]) if k > 0 else U
@@ -150,8 +218,15 @@ def main(argv=None):
                 rec[name]["cost"].append(r.cost)
             tm = r.history[0]["time"]
             rec[name]["rollouts"].append(tm.get("rollouts", len(base_alphas)))
+            rec[name]["steps"].append(tm.get("rollout_steps", Hh * rec[name]["rollouts"][-1]))
             rec[name]["split"].append([1e3 * tm.get("initial_rollout_s", 0.0) + 1e3 * tm["jacobians_s"],
                                        1e3 * tm["backward_s"], 1e3 * (tm["dynamics_s"] + tm["forward_s"]), ms])
+        if args.analyse_search:
+            a = search_orders(fast_cp, rc, x, Us, lo, hi, fast_alphas, prev_alpha)
+            if a is not None:
+                analysis.append(a)
+                if a["accepted_alpha_index"] is not None:
+                    prev_alpha = a["accepted_alpha_index"]
         U = res["baseline"].U[:, 0].copy()          # the loop follows today's plans
         Up = np.clip(U * (1.0 + 1e-6 * pert_rng.standard_normal(U.shape)), lo, hi)
         pert_cost.append(float(cp.costs(*cp.rollout(x, Up))[0]))
@@ -173,6 +248,43 @@ def main(argv=None):
                      "rest_ms": float(sp[3] - sp[0] - sp[1] - sp[2]),
                      "line_search_rollouts_mean": float(np.mean(r["rollouts"])),
                      "line_search_rollouts_max": int(np.max(r["rollouts"]))}
+    # where the slow replans spend their time: CPU ms = a + b * (line-search model steps), and
+    # the profile of the replans at or above the fast replan's 95th CPU percentile
+    f_cpu, f_steps = np.asarray(rec["fast"]["cpu_ms"]), np.asarray(rec["fast"]["steps"], dtype=float)
+    fit = np.polyfit(f_steps, f_cpu, 1) if np.ptp(f_steps) > 0 else np.array([0.0, float(np.median(f_cpu))])
+    tail = f_cpu >= np.percentile(f_cpu, 95)
+    tsp = np.median(np.asarray(rec["fast"]["split"])[tail], axis=0)
+    tail_profile = {"replans": int(tail.sum()), "cpu_ms": float(np.median(f_cpu[tail])),
+                    "rollout_jacobians_ms": float(tsp[0]), "backward_ms": float(tsp[1]),
+                    "line_search_ms": float(tsp[2]), "line_search_steps": float(np.median(f_steps[tail])),
+                    "rest_ms": float(tsp[3] - tsp[0] - tsp[1] - tsp[2])}
+    search_summary = None
+    if analysis:
+        search_summary = {}
+        for rule in ("planner", "cheapest_first", "previous_first", "early_stop"):
+            st = np.array([a[rule]["steps"] for a in analysis], dtype=float)
+            rel = np.array([a[rule]["cost_rel_above_best"] for a in analysis])
+            search_summary[rule] = {"steps_mean": float(st.mean()), "steps_p99": float(np.percentile(st, 99)),
+                                    "steps_max": int(st.max()),
+                                    "replans_at_least_95pct_of_full": int((st >= 0.95 * len(fast_alphas) * Hh).sum()),
+                                    "plans_above_best_by_1pct": int((rel > 0.01).sum())}
+        stops = np.concatenate([a["stop_steps"] for a in analysis if a["stop_steps"]] or [np.zeros(0)])
+        share = np.concatenate([a["running_share"] for a in analysis if a["running_share"]] or [np.zeros(0)])
+        search_summary["stopped_candidates"] = {
+            "count": int(stops.size), "stop_step_median": float(np.median(stops)) if stops.size else None,
+            "stopped_in_last_5_steps": int((stops >= Hh - 5).sum())}
+        search_summary["finished_candidates_running_share_median"] = float(np.median(share)) if share.size else None
+        search_summary["replans"] = len(analysis)
+        print(f"line-search orders over {len(analysis)} replans (model steps, mean / p99 / max of "
+              f"{len(fast_alphas) * Hh}; plans > 1 % above the best of the candidates):")
+        for rule in ("planner", "cheapest_first", "previous_first", "early_stop"):
+            r = search_summary[rule]
+            print(f"  {rule:15s} {r['steps_mean']:6.1f} / {r['steps_p99']:5.0f} / {r['steps_max']:3d}, "
+                  f"{r['replans_at_least_95pct_of_full']} replans >= 95 % of full, {r['plans_above_best_by_1pct']} plans worse")
+        sc = search_summary["stopped_candidates"]
+        print(f"  stopped candidates: {sc['count']}, stop step median {sc['stop_step_median']}, "
+              f"{sc['stopped_in_last_5_steps']} in the last 5 steps; finished candidates' running-cost "
+              f"share median {search_summary['finished_candidates_running_share_median']:.3f}")
     cb, cs, cf = (np.asarray(rec[n]["cost"]) for n in ("baseline", "same", "fast"))
     rel_same = np.abs(cs - cb) / np.abs(cb)
     rel_fast = (cf - cb) / np.abs(cb)
@@ -186,6 +298,13 @@ def main(argv=None):
         print(f"{name:9s} {o['median']:8.2f} {o['p99']:8.2f} {o['min']:8.2f} {o['cpu_median']:8.2f} "
               f"{o['cpu_p99']:8.2f}   {o['rollout_jacobians_ms']:10.2f}"
               f" {o['backward_ms']:9.2f} {o['line_search_ms']:12.2f} {o['rest_ms']:6.2f}")
+    print(f"fast line search: {f_steps.mean():.0f} model steps per replan on average, max "
+          f"{int(f_steps.max())} of {len(fast_alphas) * Hh} (pruned candidates stop early); CPU ms = "
+          f"{fit[1]:.2f} + {1e3 * fit[0]:.2f} us x steps; the slowest 5 % ({tail_profile['replans']} "
+          f"replans, CPU median {tail_profile['cpu_ms']:.2f} ms): rollout+Jac "
+          f"{tail_profile['rollout_jacobians_ms']:.2f}, backward {tail_profile['backward_ms']:.2f}, line "
+          f"search {tail_profile['line_search_ms']:.2f} ({tail_profile['line_search_steps']:.0f} steps), rest "
+          f"{tail_profile['rest_ms']:.2f} ms (wall)")
     print(f"same vs baseline: cost relative difference max {rel_same.max():.1e}; fast ({args.precision}, "
           f"{args.line_search} line search, step sizes "
           f"{fast_alphas}{', sparse model' if args.sparse_model else ''}) vs baseline: cost (fast - baseline) / "
@@ -211,6 +330,9 @@ def main(argv=None):
             "fast_precision": args.precision, "fast_prune": not args.no_prune,
             "fast_rollouts_mean": out["fast"]["line_search_rollouts_mean"],
             "fast_rollouts_max": out["fast"]["line_search_rollouts_max"],
+            "fast_line_search_steps_mean": float(f_steps.mean()), "fast_line_search_steps_max": int(f_steps.max()),
+            "fast_cpu_ms_fixed": float(fit[1]), "fast_cpu_us_per_step": float(1e3 * fit[0]),
+            "fast_slowest_5pct_profile_ms": tail_profile,
             "speedup_median": out["baseline"]["median"] / out["fast"]["median"],
             "same_ms_median": out["same"]["median"], "same_cost_rel_diff_max": float(rel_same.max()),
             "fast_cost_rel_diff_median": float(np.median(rel_fast)),
@@ -218,7 +340,7 @@ def main(argv=None):
             "fast_model": args.sparse_model or str(args.model), "fast_cost_above_1pct": int((rel_fast > 0.01).sum()),
             "baseline_perturbed_1e-6_above_1pct": int((rel_pert > 0.01).sum()),
             "baseline_perturbed_1e-6_rel_max": float(rel_pert.max()),
-            "replans": args.replans, "profile_ms": out, "loadavg_1min": [load0, load1],
+            "replans": args.replans, "profile_ms": out, "search_analysis": search_summary, "loadavg_1min": [load0, load1],
             "cpus": os.cpu_count(), "model": str(args.model)}))
 
 

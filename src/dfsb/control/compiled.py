@@ -540,12 +540,12 @@ def _costs(X, U, C, r, w, gmax, off, Sw, Qf, xref, out):
 
 @_njit
 def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w, gmax, off, Sw,
-            Qf, xref, cutoff, adaptive, out):
+            Qf, xref, cutoff, adaptive, out, steps):
     """The line search's candidates (``_rollout`` with gains) with their costs (``_costs``) in one
     pass, each stopped as soon as its running cost so far exceeds ``cutoff`` (out = inf): every
     term is >= 0 (checked by the caller), so such a candidate costs more than the current plan
     and can be neither accepted nor the best.  ``adaptive``: the cutoff falls to the cheapest
-    finished candidate."""
+    finished candidate; steps (A,): the model steps each candidate took."""
     H = Ubar.shape[0]
     n = x0.shape[0]
     J = C.shape[0]
@@ -556,6 +556,7 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
             X[a, 0, j] = x0[j]
         tot = 0.0
         pruned = False
+        steps[a] = 0
         for k in range(H):
             u = Ubar[k] + alphas[a] * kff[k]
             for j in range(n):
@@ -578,6 +579,7 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
                 pruned = True
                 break
             _step(X[a, k], u, X[a, k + 1], Gz[0], False, S, M, work)
+            steps[a] = k + 1
         if pruned:
             out[a] = np.inf
             continue
@@ -983,7 +985,8 @@ class CompiledPlanner:
         """Line-search candidates (X (A, H+1, n), U (A, H), costs (A,)) of
         ``rollout(x0, U, X, k, K, alphas, ...)`` and ``costs``; with a finite ``cutoff`` (and
         every cost term >= 0) a candidate whose running cost passes it (or, without a risk term,
-        passes the cheapest finished candidate) is stopped there: cost inf, its states unset."""
+        passes the cheapest finished candidate) is stopped there: cost inf, its states unset.
+        ``self.search_steps`` (A,): the model steps each candidate took (H if not stopped)."""
         U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
         H, n = U.shape[0], self.n
         alphas = np.ascontiguousarray(alphas, dtype=np.float64).reshape(-1)
@@ -992,12 +995,13 @@ class CompiledPlanner:
         Xc = np.empty((alphas.size, H + 1, n))
         Uc = np.empty((alphas.size, H))
         out = np.empty(alphas.size)
+        self.search_steps = np.zeros(alphas.size, dtype=np.int64)
         _search(np.ascontiguousarray(x0, dtype=np.float64).reshape(-1), U, np.ascontiguousarray(X),
                 np.ascontiguousarray(k, dtype=np.float64).reshape(-1),
                 np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n), alphas,
                 self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work,
                 *self._C, self._stage_weights(H), self._T[0], self._T[2], float(cutoff),
-                self._risk is None, out)
+                self._risk is None, out, self.search_steps)
         if self._risk is not None:
             risk, var = self._risk
             ok = np.isfinite(out)
@@ -1113,12 +1117,14 @@ class CompiledPlanner:
                 accepted, w, dcost, alpha, expected, z = line_search_pick(
                     cost, costs, Xc, alphas, dV, z_min)
                 timing["rollouts"] = len(alphas)
+                timing["rollout_steps"] = int(self.search_steps.sum())
             else:   # one step size at a time, the first acceptable one (Tassa's serial search)
                 best = None
-                tried = 0
+                tried = steps_run = 0
                 for a in alphas:
                     tried += 1
                     Xa, Ua, ca = self.search(x0, U, X, k_ff, K_fb, [a], lo, hi, cutoff)
+                    steps_run += int(self.search_steps[0])
                     pick = line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
                     if best is None or pick[2] > best[0][2]:
                         best = (pick, Xa, Ua, ca)
@@ -1126,6 +1132,7 @@ class CompiledPlanner:
                         break
                 (accepted, w, dcost, alpha, expected, z), Xc, Uc, costs = best
                 timing["rollouts"] = tried
+                timing["rollout_steps"] = steps_run
             timing["dynamics_s"] = time.perf_counter() - t0   # rollouts and costs, fused
             entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
                          accepted=accepted, mu=mu)
