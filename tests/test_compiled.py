@@ -94,6 +94,67 @@ def test_mixed_precision_is_float64_to_single_rounding(problem):
         CompiledPlanner(dyn, rc, tc, precision="half")
 
 
+@pytest.mark.parametrize("spread", [0.3, 1.0, 3.0])
+def test_mixed_gradients_away_from_the_data(problem, spread):
+    """Away from the training windows most centres' a_i k_i are tiny (float32 subnormals, flushed
+    to 0 below 1e-30 in the mixed gradient): the mixed means and gradients still equal float64's
+    to single rounding, and the gradient equals central differences of the float64 mean."""
+    dyn, rc, tc, cp, U = problem
+    mp = CompiledPlanner(dyn, rc, tc, precision="mixed")
+    rng = np.random.default_rng(11)
+    X = dyn.simulate(dyn.rest_state(0.4), U)[0][:-1] + spread * rng.standard_normal((H, dyn.n))
+    Uk = U + spread * rng.standard_normal(H)
+    g64, g32 = cp.gradients(X, Uk), mp.gradients(X, Uk)
+    assert np.abs(g32 - g64).max() <= 1e-5 * np.abs(g64).max()
+    m64 = np.array([cp.rollout(X[k], Uk[k:k + 1])[0][0, 1, dyn.i_theta] for k in range(H)])
+    m32 = np.array([mp.rollout(X[k], Uk[k:k + 1])[0][0, 1, dyn.i_theta] for k in range(H)])
+    assert np.abs(m32 - m64).max() <= 1e-6 * max(np.abs(m64 - X[:, dyn.i_theta]).max(), 1e-12) + 1e-12
+    k, e = 7, 1e-6
+    fd = np.empty(dyn.n + 1)
+    for j in range(dyn.n + 1):
+        zp = np.concatenate([X[k], Uk[k:k + 1]])
+        zm = zp.copy()
+        zp[j] += e
+        zm[j] -= e
+        fp = cp.rollout(zp[:-1], zp[-1:])[0][0, 1, dyn.i_theta]
+        fm = cp.rollout(zm[:-1], zm[-1:])[0][0, 1, dyn.i_theta]
+        fd[j] = (fp - fm) / (2 * e)
+    fx, fu = cp.jacobians(X[k:k + 1], Uk[k:k + 1])
+    exact = np.concatenate([fx[0, dyn.i_theta], fu[0, dyn.i_theta]])
+    assert np.abs(exact - fd).max() <= 1e-5 * np.abs(exact).max()
+    fx32, fu32 = mp.jacobians(X[k:k + 1], Uk[k:k + 1])
+    assert np.abs(np.concatenate([fx32[0, dyn.i_theta], fu32[0, dyn.i_theta]]) - fd).max() <= 1e-4 * np.abs(exact).max()
+
+
+def test_search_steps_are_where_the_running_cost_passes_the_cutoff(problem):
+    """``search_steps``: a stopped candidate stopped at the first step where its running cost
+    (summed from the cost object itself, on the candidate rolled out in full) passes the cutoff
+    (the plan's cost, then the cheapest finished candidate's); a finished one took H steps."""
+    dyn, rc, tc, cp, U = problem
+    x0 = dyn.rest_state(0.6)
+    X, Uo, Gz = cp.rollout(x0, U, u_min=-P.u_max, u_max=P.u_max, gradients=True)
+    c0 = cp.costs(X, Uo)[0]
+    k, K, dV, _ = cp.backward(X[0], Uo[0], Gz, -P.u_max, P.u_max, 1e-6)
+    rng = np.random.default_rng(3)
+    for kk in (k, k + 0.3 * rng.standard_normal(H)):
+        alphas = [1.0, 0.5, 0.25, 0.1, 0.01]
+        Xf, Uf, full = cp.search(x0, Uo[0], X[0], kk, K, alphas, -P.u_max, P.u_max, np.inf)
+        assert np.array_equal(cp.search_steps, np.full(len(alphas), H))
+        with torch.no_grad():
+            stage = np.stack([rc(torch.from_numpy(Xf[a, :H]), torch.from_numpy(Uf[a][:, None]), 0).numpy()
+                              for a in range(len(alphas))])
+        cum = np.cumsum(stage, 1)
+        _, _, cs = cp.search(x0, Uo[0], X[0], kk, K, alphas, -P.u_max, P.u_max, c0)
+        thr, want = c0, []
+        for a in range(len(alphas)):
+            over = np.nonzero(cum[a] > thr)[0]
+            want.append(int(over[0]) if over.size else H)
+            if not over.size:
+                thr = min(thr, full[a])
+        assert cp.search_steps.tolist() == want
+        assert np.all(np.isfinite(cs) == (np.asarray(want) == H))
+
+
 @pytest.mark.parametrize("theta0", [0.1, 3.0 + 4 * math.pi])
 def test_rollout_equals_the_reference_step(problem, theta0):
     dyn, rc, tc, cp, U = problem

@@ -985,7 +985,8 @@ class CompiledPlanner:
         """Line-search candidates (X (A, H+1, n), U (A, H), costs (A,)) of
         ``rollout(x0, U, X, k, K, alphas, ...)`` and ``costs``; with a finite ``cutoff`` (and
         every cost term >= 0) a candidate whose running cost passes it (or, without a risk term,
-        passes the cheapest finished candidate) is stopped there: cost inf, its states unset.
+        passes the cheapest finished candidate) is stopped there: cost inf, its states unset;
+        cutoff inf: every candidate in full.
         ``self.search_steps`` (A,): the model steps each candidate took (H if not stopped)."""
         U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
         H, n = U.shape[0], self.n
@@ -1001,7 +1002,7 @@ class CompiledPlanner:
                 np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n), alphas,
                 self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work,
                 *self._C, self._stage_weights(H), self._T[0], self._T[2], float(cutoff),
-                self._risk is None, out, self.search_steps)
+                self._risk is None and bool(np.isfinite(cutoff)), out, self.search_steps)
         if self._risk is not None:
             risk, var = self._risk
             ok = np.isfinite(out)
