@@ -98,7 +98,7 @@ def test_mixed_precision_is_float64_to_single_rounding(problem):
 def test_mixed_gradients_away_from_the_data(problem, spread):
     """Away from the training windows most centres' a_i k_i are tiny (float32 subnormals, flushed
     to 0 below 1e-30 in the mixed gradient): the mixed means and gradients still equal float64's
-    to single rounding, and the gradient equals central differences of the float64 mean."""
+    to single rounding, and both Jacobians equal central differences of the reference dynamics."""
     dyn, rc, tc, cp, U = problem
     mp = CompiledPlanner(dyn, rc, tc, precision="mixed")
     rng = np.random.default_rng(11)
@@ -109,21 +109,12 @@ def test_mixed_gradients_away_from_the_data(problem, spread):
     m64 = np.array([cp.rollout(X[k], Uk[k:k + 1])[0][0, 1, dyn.i_theta] for k in range(H)])
     m32 = np.array([mp.rollout(X[k], Uk[k:k + 1])[0][0, 1, dyn.i_theta] for k in range(H)])
     assert np.abs(m32 - m64).max() <= 1e-6 * max(np.abs(m64 - X[:, dyn.i_theta]).max(), 1e-12) + 1e-12
-    k, e = 7, 1e-6
-    fd = np.empty(dyn.n + 1)
-    for j in range(dyn.n + 1):
-        zp = np.concatenate([X[k], Uk[k:k + 1]])
-        zm = zp.copy()
-        zp[j] += e
-        zm[j] -= e
-        fp = cp.rollout(zp[:-1], zp[-1:])[0][0, 1, dyn.i_theta]
-        fm = cp.rollout(zm[:-1], zm[-1:])[0][0, 1, dyn.i_theta]
-        fd[j] = (fp - fm) / (2 * e)
-    fx, fu = cp.jacobians(X[k:k + 1], Uk[k:k + 1])
-    exact = np.concatenate([fx[0, dyn.i_theta], fu[0, dyn.i_theta]])
-    assert np.abs(exact - fd).max() <= 1e-5 * np.abs(exact).max()
-    fx32, fu32 = mp.jacobians(X[k:k + 1], Uk[k:k + 1])
-    assert np.abs(np.concatenate([fx32[0, dyn.i_theta], fu32[0, dyn.i_theta]]) - fd).max() <= 1e-4 * np.abs(exact).max()
+    # against central differences of the reference dynamics (PlanningDynamics, torch)
+    gx, gu = finite_difference_jacobians(dyn, torch.from_numpy(X.copy()), torch.from_numpy(Uk[:, None].copy()))
+    for planner, tol in ((cp, 1e-7), (mp, 1e-5)):
+        fx, fu = planner.jacobians(X, Uk)
+        scale = max(np.abs(gx[:, dyn.i_theta]).max(), 1.0)
+        assert np.abs(fx - gx).max() <= tol * scale and np.abs(fu - gu).max() <= tol * scale
 
 
 def test_search_steps_are_where_the_running_cost_passes_the_cutoff(problem):
