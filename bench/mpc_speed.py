@@ -24,8 +24,11 @@ The cost's own sensitivity is printed next to it: the baseline's plan with its s
 multiplied by (1 + 1e-6 N(0, 1)) (seeded), costed the same way; a replan whose cost moves by
 more than 1 % under such a perturbation cannot be told apart from the baseline's by that test.
 
-Prints the profile of each (initial rollout + Jacobians, backward pass, line search, the rest)
-and, with ``--json``, one JSON object as the last line:
+Prints the profile of each (initial rollout + Jacobians, backward pass, line search, the rest),
+the fast replan's line-search model steps (pruned candidates stop early) with the fit CPU ms =
+fixed + per step, and the profile of its slowest 5 %; ``--analyse-search`` also (not timed) rolls
+each replan's candidates out in full and counts the steps that other pruning orders and an early
+stop would take (``search_orders``).  With ``--json``, one JSON object as the last line:
 {"replan_ms_median", "replan_ms_p99", "budget_ms", "horizon", "n_train", "rbf_centres",
 "threads", "baseline_ms_median", ...}.
 

@@ -24,7 +24,11 @@ H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.com
 CasADi's generated C were not measured (both need a compiler at run time).  ``precision="mixed"``
 computes the RBF cross kernel (centred products and exp) in float32: 13.4 -> 7.4 us per GP-mean
 call on the current full-study model (30 RBF features), 9.0 -> 5.1 ms per replan (4.4-4.9 ms
-with the pruned line search; bench/mpc_speed.py, CPU time under load).
+with the pruned line search; bench/mpc_speed.py, CPU time under load).  Session 5: four features
+per pass over the centres, the value-only path without the gradient's mask and copies, the
+polynomial terms without the contraction stack, and the gradient's float32 products freed of
+subnormals (a_i k_i < 1e-30 flushed: they made those dot products ~3x slower): one GP-mean call
+7.7-8.8 -> 5.2-5.8 us, with its gradient 16.8-17.9 -> 9.7-9.9 us (docs/swingup.md).
 """
 
 from __future__ import annotations
