@@ -125,7 +125,7 @@ def _vexp32(x, n, tb):
 @_njit(fastmath=_REASSOC)
 def _dots32(t, B, bo, N, ds, out, o0):
     """out[o0 + j] = sum_i t[i] B[bo + j N + i] for j < ds, float32 products and sums, four
-    rows per pass over t (a function of its own: inside ``_mean`` LLVM did not vectorise it)."""
+    rows per pass over t (the gradient's sums over the centres in ``_mean``'s mixed mode)."""
     j = 0
     while j + 4 <= ds:
         B0 = B[bo + j * N:bo + (j + 1) * N]
@@ -206,7 +206,7 @@ def _mean(W, G, want_grad, M, work):
         w0 = pwoff[t]
         if not want_grad:
             # value only: no stack kept; factors of length 1 are a scalar factor, the first
-            # contraction reads the weights in place (1.0 -> 0.5 us per call on the study's PI)
+            # contraction reads the weights in place (0.7 us less per call on the study's PI)
             scal = 1.0
             inw = True
             src = w0
@@ -312,7 +312,7 @@ def _mean(W, G, want_grad, M, work):
                 l32 = np.float32(ls2)
                 cbv32 = rcbc[rcoff[fr]:rcoff[fr] + N]
                 # four features per pass over the centres (q32 loaded and stored once per four
-                # products; the first pass also adds cb - |a|^2 / 2): 5.9 -> 4.4 us per call
+                # products; the first pass also adds cb - |a|^2 / 2): 4.3 -> 3.4 us for 30 x 2000
                 j = 0
                 if ds >= 4:
                     a0 = np.float32(gacc[g0])
