@@ -24,7 +24,11 @@ H = 100 (bench/mpc_speed.py; docs/swingup.md, docs/decisions.md).  A ``torch.com
 CasADi's generated C were not measured (both need a compiler at run time).  ``precision="mixed"``
 computes the RBF cross kernel (centred products and exp) in float32: 13.4 -> 7.4 us per GP-mean
 call on the current full-study model (30 RBF features), 9.0 -> 5.1 ms per replan (4.4-4.9 ms
-with the pruned line search; bench/mpc_speed.py, CPU time under load).
+with the pruned line search; bench/mpc_speed.py, CPU time under load).  Session 5: four features
+per pass over the centres, the value-only path without the gradient's mask and copies, the
+polynomial terms without the contraction stack, and the gradient's float32 products freed of
+subnormals (a_i k_i < 1e-30 flushed: they made those dot products ~3x slower): one GP-mean call
+7.7-8.8 -> 5.2-5.8 us, with its gradient 16.8-17.9 -> 9.7-9.9 us (docs/swingup.md).
 """
 
 from __future__ import annotations
@@ -119,6 +123,40 @@ def _vexp32(x, n, tb):
 
 
 @_njit(fastmath=_REASSOC)
+def _dots32(t, B, bo, N, ds, out, o0):
+    """out[o0 + j] = sum_i t[i] B[bo + j N + i] for j < ds, float32 products and sums, four
+    rows per pass over t (the gradient's sums over the centres in ``_mean``'s mixed mode)."""
+    j = 0
+    while j + 4 <= ds:
+        B0 = B[bo + j * N:bo + (j + 1) * N]
+        B1 = B[bo + (j + 1) * N:bo + (j + 2) * N]
+        B2 = B[bo + (j + 2) * N:bo + (j + 3) * N]
+        B3 = B[bo + (j + 3) * N:bo + (j + 4) * N]
+        d0 = np.float32(0.0)
+        d1 = np.float32(0.0)
+        d2 = np.float32(0.0)
+        d3 = np.float32(0.0)
+        for i in range(N):
+            ti = t[i]
+            d0 += ti * B0[i]
+            d1 += ti * B1[i]
+            d2 += ti * B2[i]
+            d3 += ti * B3[i]
+        out[o0 + j] = d0
+        out[o0 + j + 1] = d1
+        out[o0 + j + 2] = d2
+        out[o0 + j + 3] = d3
+        j += 4
+    while j < ds:
+        Bj = B[bo + j * N:bo + (j + 1) * N]
+        d0 = np.float32(0.0)
+        for i in range(N):
+            d0 += t[i] * Bj[i]
+        out[o0 + j] = d0
+        j += 1
+
+
+@_njit(fastmath=_REASSOC)
 def _mean(W, G, want_grad, M, work):
     """m(W) of one prepared window W (D,) = CompiledMean.numpy; dm/dW into G (D,) if want_grad."""
     (P, PT, fcode, fscale, wlin, scale, offset,
@@ -166,6 +204,36 @@ def _mean(W, G, want_grad, M, work):
         f0 = pfoff[t]
         size = pwoff[t + 1] - pwoff[t]
         w0 = pwoff[t]
+        if not want_grad:
+            # value only: no stack kept; factors of length 1 are a scalar factor, the first
+            # contraction reads the weights in place (0.7 us less per call on the study's PI)
+            scal = 1.0
+            inw = True
+            src = w0
+            sz = size
+            dst = 0
+            for j in range(K - 1, -1, -1):
+                dj = pfl[f0 + j]
+                sj = pfs[f0 + j]
+                if dj == 1:
+                    scal *= F[sj]
+                    continue
+                nsz = sz // dj
+                for a in range(nsz):
+                    acc = 0.0
+                    if inw:
+                        for b in range(dj):
+                            acc += pw[src + a * dj + b] * F[sj + b]
+                    else:
+                        for b in range(dj):
+                            acc += ubuf[src + a * dj + b] * F[sj + b]
+                    ubuf[dst + a] = acc
+                inw = False
+                src = dst
+                dst = 0 if dst > 0 else size   # ping-pong between two halves of the stack
+                sz = nsz
+            out += scal * (pw[src] if inw else ubuf[src])
+            continue
         for i in range(size):
             ubuf[i] = pw[w0 + i]
         uo_j = 0
@@ -238,25 +306,60 @@ def _mean(W, G, want_grad, M, work):
             q = qv[r]
             mk = mv[r]
             ls2 = rlogs2[fr]
-            if mixed:   # the whole cross kernel in float32, then back to float64
+            if mixed:   # the whole cross kernel in float32 (float64 again for the sums)
                 q32 = qv32[r]
                 h32 = np.float32(half)
                 l32 = np.float32(ls2)
                 cbv32 = rcbc[rcoff[fr]:rcoff[fr] + N]
-                for i in range(N):
-                    q32[i] = cbv32[i] - h32
-                for j in range(ds):
+                # four features per pass over the centres (q32 loaded and stored once per four
+                # products; the first pass also adds cb - |a|^2 / 2): 4.3 -> 3.4 us for 30 x 2000
+                j = 0
+                if ds >= 4:
+                    a0 = np.float32(gacc[g0])
+                    a1 = np.float32(gacc[g0 + 1])
+                    a2 = np.float32(gacc[g0 + 2])
+                    a3 = np.float32(gacc[g0 + 3])
+                    B0 = rB32[bo:bo + N]
+                    B1 = rB32[bo + N:bo + 2 * N]
+                    B2 = rB32[bo + 2 * N:bo + 3 * N]
+                    B3 = rB32[bo + 3 * N:bo + 4 * N]
+                    for i in range(N):
+                        q32[i] = (cbv32[i] - h32) + ((a0 * B0[i] + a1 * B1[i]) + (a2 * B2[i] + a3 * B3[i]))
+                    j = 4
+                else:
+                    for i in range(N):
+                        q32[i] = cbv32[i] - h32
+                while j + 4 <= ds:
+                    a0 = np.float32(gacc[g0 + j])
+                    a1 = np.float32(gacc[g0 + j + 1])
+                    a2 = np.float32(gacc[g0 + j + 2])
+                    a3 = np.float32(gacc[g0 + j + 3])
+                    B0 = rB32[bo + j * N:bo + (j + 1) * N]
+                    B1 = rB32[bo + (j + 1) * N:bo + (j + 2) * N]
+                    B2 = rB32[bo + (j + 2) * N:bo + (j + 3) * N]
+                    B3 = rB32[bo + (j + 3) * N:bo + (j + 4) * N]
+                    for i in range(N):
+                        q32[i] += (a0 * B0[i] + a1 * B1[i]) + (a2 * B2[i] + a3 * B3[i])
+                    j += 4
+                while j < ds:
                     aj32 = np.float32(gacc[g0 + j])
                     Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
                     for i in range(N):
                         q32[i] += aj32 * Bj32[i]
-                for i in range(N):
-                    qi = q32[i]
-                    mk[i] = 1.0 if qi < l32 else 0.0
-                    q32[i] = qi if qi < l32 else l32
+                    j += 1
+                if want_grad:
+                    for i in range(N):
+                        qi = q32[i]
+                        mk[i] = 1.0 if qi < l32 else 0.0
+                        q32[i] = qi if qi < l32 else l32
+                else:           # the mask is for the gradient only
+                    for i in range(N):
+                        qi = q32[i]
+                        q32[i] = qi if qi < l32 else l32
                 _vexp32(q32, N, tb32)
-                for i in range(N):
-                    q[i] = q32[i]
+                if nf > 1:      # one factor reads q32 directly below
+                    for i in range(N):
+                        q[i] = q32[i]
                 continue
             else:
                 cbv = rcb[rcoff[fr]:rcoff[fr] + N]
@@ -273,7 +376,12 @@ def _mean(W, G, want_grad, M, work):
                 q[i] = qi if qi < ls2 else ls2
             _vexp(q, N, tb)
         # c_i = a_i prod_r k_r(x, centre i): one factor needs no product pass
-        if nf == 1:
+        if nf == 1 and mixed:
+            cw32 = qv32[0]
+            acc = 0.0
+            for i in range(N):
+                acc += av[i] * cw32[i]
+        elif nf == 1:
             cw = qv[0]
             acc = 0.0
             for i in range(N):
@@ -297,7 +405,16 @@ def _mean(W, G, want_grad, M, work):
                 bo = rboff[fr]
                 mk = mv[r]
                 csum = 0.0
-                if nf == 1:
+                if nf == 1 and mixed:     # tb32 = a_i k_i (unclamped), straight from q32
+                    cw32 = qv32[0]
+                    for i in range(N):
+                        tv = av[i] * cw32[i] * mk[i]
+                        csum += tv
+                        # below 1e-30 -> 0: float32 subnormals (a_i k_i of far centres) made the
+                        # dot products below ~3x slower (microcode assists); the terms dropped
+                        # change the gradient by < 1e-28
+                        tb32[i] = tv if abs(tv) > 1e-30 else 0.0
+                elif nf == 1:
                     cw = qv[0]
                     for i in range(N):
                         tb[i] = av[i] * cw[i] * mk[i]
@@ -306,15 +423,14 @@ def _mean(W, G, want_grad, M, work):
                     for i in range(N):
                         tb[i] = cv[i] * mk[i]
                         csum += tb[i]
-                if mixed:
+                if mixed and nf > 1:
                     for i in range(N):
-                        tb32[i] = tb[i]
+                        tv = tb[i]
+                        tb32[i] = tv if abs(tv) > 1e-30 else 0.0
+                if mixed:
+                    _dots32(tb32, rB32, bo, N, ds, gacc, g0 + ds)
                     for j in range(ds):
-                        Bj32 = rB32[bo + j * N:bo + (j + 1) * N]
-                        acc32 = np.float32(0.0)
-                        for i in range(N):
-                            acc32 += tb32[i] * Bj32[i]
-                        gF[rfs[fr] + j] += (acc32 - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
+                        gF[rfs[fr] + j] += (gacc[g0 + ds + j] - gacc[g0 + j] * csum) * rinv[rioff[fr] + j]
                 else:
                     for j in range(ds):
                         Bj = rB[bo + j * N:bo + (j + 1) * N]
@@ -428,12 +544,12 @@ def _costs(X, U, C, r, w, gmax, off, Sw, Qf, xref, out):
 
 @_njit
 def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w, gmax, off, Sw,
-            Qf, xref, cutoff, adaptive, out):
+            Qf, xref, cutoff, adaptive, out, steps):
     """The line search's candidates (``_rollout`` with gains) with their costs (``_costs``) in one
     pass, each stopped as soon as its running cost so far exceeds ``cutoff`` (out = inf): every
     term is >= 0 (checked by the caller), so such a candidate costs more than the current plan
     and can be neither accepted nor the best.  ``adaptive``: the cutoff falls to the cheapest
-    finished candidate."""
+    finished candidate; steps (A,): the model steps each candidate took."""
     H = Ubar.shape[0]
     n = x0.shape[0]
     J = C.shape[0]
@@ -444,6 +560,7 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
             X[a, 0, j] = x0[j]
         tot = 0.0
         pruned = False
+        steps[a] = 0
         for k in range(H):
             u = Ubar[k] + alphas[a] * kff[k]
             for j in range(n):
@@ -466,6 +583,7 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
                 pruned = True
                 break
             _step(X[a, k], u, X[a, k + 1], Gz[0], False, S, M, work)
+            steps[a] = k + 1
         if pruned:
             out[a] = np.inf
             continue
@@ -871,7 +989,9 @@ class CompiledPlanner:
         """Line-search candidates (X (A, H+1, n), U (A, H), costs (A,)) of
         ``rollout(x0, U, X, k, K, alphas, ...)`` and ``costs``; with a finite ``cutoff`` (and
         every cost term >= 0) a candidate whose running cost passes it (or, without a risk term,
-        passes the cheapest finished candidate) is stopped there: cost inf, its states unset."""
+        passes the cheapest finished candidate) is stopped there: cost inf, its states unset;
+        cutoff inf: every candidate in full.
+        ``self.search_steps`` (A,): the model steps each candidate took (H if not stopped)."""
         U = np.ascontiguousarray(U, dtype=np.float64).reshape(-1)
         H, n = U.shape[0], self.n
         alphas = np.ascontiguousarray(alphas, dtype=np.float64).reshape(-1)
@@ -880,12 +1000,13 @@ class CompiledPlanner:
         Xc = np.empty((alphas.size, H + 1, n))
         Uc = np.empty((alphas.size, H))
         out = np.empty(alphas.size)
+        self.search_steps = np.zeros(alphas.size, dtype=np.int64)
         _search(np.ascontiguousarray(x0, dtype=np.float64).reshape(-1), U, np.ascontiguousarray(X),
                 np.ascontiguousarray(k, dtype=np.float64).reshape(-1),
                 np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n), alphas,
                 self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work,
                 *self._C, self._stage_weights(H), self._T[0], self._T[2], float(cutoff),
-                self._risk is None, out)
+                self._risk is None and bool(np.isfinite(cutoff)), out, self.search_steps)
         if self._risk is not None:
             risk, var = self._risk
             ok = np.isfinite(out)
@@ -1001,12 +1122,14 @@ class CompiledPlanner:
                 accepted, w, dcost, alpha, expected, z = line_search_pick(
                     cost, costs, Xc, alphas, dV, z_min)
                 timing["rollouts"] = len(alphas)
+                timing["rollout_steps"] = int(self.search_steps.sum())
             else:   # one step size at a time, the first acceptable one (Tassa's serial search)
                 best = None
-                tried = 0
+                tried = steps_run = 0
                 for a in alphas:
                     tried += 1
                     Xa, Ua, ca = self.search(x0, U, X, k_ff, K_fb, [a], lo, hi, cutoff)
+                    steps_run += int(self.search_steps[0])
                     pick = line_search_pick(cost, ca, Xa, np.array([a]), dV, z_min)
                     if best is None or pick[2] > best[0][2]:
                         best = (pick, Xa, Ua, ca)
@@ -1014,6 +1137,7 @@ class CompiledPlanner:
                         break
                 (accepted, w, dcost, alpha, expected, z), Xc, Uc, costs = best
                 timing["rollouts"] = tried
+                timing["rollout_steps"] = steps_run
             timing["dynamics_s"] = time.perf_counter() - t0   # rollouts and costs, fused
             entry.update(alpha=alpha, expected=float(expected), actual=dcost, ratio=float(z),
                          accepted=accepted, mu=mu)
