@@ -134,7 +134,8 @@ def test_example_script_writes_table_json_and_reliability_plot(tmp_path):
 def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprior(arm_bed):
     """arm3 shoulder, quick bed, pi: ML-II leaves 17 % of the test torques outside 2 sigma (a slow,
     systematic extrapolation error: the weights of pruned terms are 'known' to be zero); MAP-II
-    with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate."""
+    with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate; so does the
+    one-sided floor on the physics scales alone (gp.scale_floor, margin 2; measured 0.953)."""
     from dfsb.gp import ExactGP
     from dfsb.plant.arm3 import JOINTS
     spec = WindowSpec(task="inverse", target="tau2", positions=JOINTS, lags=10)
@@ -142,13 +143,14 @@ def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprio
     bed = Bed("arm3-tau2", spec, arm_bed.train, arm_bed.test,
               PhysicalModel.from_toml(arm3_physics_text("tau2")))
     rows = {}
-    for width in (None, 2.0):
-        old = ExactGP.hyperprior_width
-        ExactGP.hyperprior_width = width
+    for name, width, floor in (("ml", None, None), ("map", 2.0, None), ("floor", None, 2.0)):
+        old = ExactGP.hyperprior_width, ExactGP.hyperprior_floor
+        ExactGP.hyperprior_width, ExactGP.hyperprior_floor = width, floor
         try:
-            rows[width] = score_bed(bed, ("pi",), max_points=500, max_iter=80).summary["kinds"]["pi"]
+            rows[name] = score_bed(bed, ("pi",), max_points=500, max_iter=80).summary["kinds"]["pi"]
         finally:
-            ExactGP.hyperprior_width = old
-    assert rows[None]["coverage_2sigma"] < 0.88 and rows[None]["z_rms"] > 1.3
-    assert 0.90 <= rows[2.0]["coverage_2sigma"] <= 0.98 and rows[2.0]["z_rms"] < 1.15
-    assert rows[2.0]["nrmse"] < rows[None]["nrmse"]
+            ExactGP.hyperprior_width, ExactGP.hyperprior_floor = old
+    assert rows["ml"]["coverage_2sigma"] < 0.88 and rows["ml"]["z_rms"] > 1.3
+    for name in ("map", "floor"):
+        assert 0.90 <= rows[name]["coverage_2sigma"] <= 0.98 and rows[name]["z_rms"] < 1.15
+        assert rows[name]["nrmse"] < rows["ml"]["nrmse"]

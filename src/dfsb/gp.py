@@ -28,7 +28,7 @@ from scipy.optimize import minimize
 from torch import nn
 
 from .errors import ModelError
-from .kernels import GramTerm, Kernel, Semiparametric
+from .kernels import GramTerm, Kernel, Semiparametric, Sum
 
 LOG_BOUND = 18.0          # |raw hyperparameter| bound for L-BFGS-B (exp(18) ~ 6.6e7)
 MIN_LOG_NOISE = math.log(1e-6)   # noise variance floor, in standardised units
@@ -45,6 +45,10 @@ HYPERPRIOR_WIDTH: float | None = None   # std of the log-normal hyperprior (hype
 # the default: MAP-II at 2.0 fixed the arm test bed's coverage but cost EMPS (real data) SP 16-31 %
 # and the study's SP claims (docs/decisions.md, "The hyperprior's default (session 4, lead)")
 PRIOR_SCALES = ("log_sigma", "log_lengthscale", "log_outputscale", "log_c")   # what it covers
+HYPERPRIOR_FLOOR: float | None = None   # ExactGP.hyperprior_floor (scale_floor): None, the default: no floor;
+# 2.0 fixed the arm's coverage like the width-2 prior but cost EMPS SP as much (docs/decisions.md,
+# "Coverage by default (session 5, calib2)")
+FLOOR_WIDTH = 1.0                  # std (log units) of scale_floor's one-sided log-normal wall
 
 
 @contextmanager
@@ -196,6 +200,45 @@ def hyperprior(module: nn.Module, centre: np.ndarray, width: float | None, n: in
     return value
 
 
+def physics_terms(kernel: Kernel) -> list[Kernel]:
+    """The basis-function terms of the physics part of ``kernel``: a Semiparametric kernel's
+    physics Sum, or those of a kernel with no RBF in it (PI, pi-der); [] for a nonparametric one."""
+    if isinstance(kernel, Semiparametric):
+        kernel = kernel.physics
+    elif any(hasattr(m, "log_lengthscale") for m in kernel.modules()):
+        return []
+    return list(kernel.parts) if type(kernel) is Sum else [kernel]
+
+
+def scale_floor(module: nn.Module, centre: np.ndarray, margin: float | None, n: int,
+                width: float = FLOOR_WIDTH) -> float:
+    """A one-sided log-normal hyperprior (a soft floor) on the physics terms' log scales, per
+    point, its gradient added to each parameter's .grad:
+
+        sum_j min(0, theta_j - (c_j - margin))^2 / (2 width^2 n)
+
+    over the polynomial and constant scales (log Sigma, log c) of ``physics_terms(module.kernel)``,
+    c the data-based start (``init_from_data``: E[k(x, x)] ~ 1 per factor). Free above c - margin
+    (ML-II there): a term or lag the physics file names may shrink e^margin-fold below the start,
+    not to e^-21 (what ML-II did on the arm, docs/decisions.md "Honest uncertainty"). Parameters
+    are matched to ``centre`` in ``module.parameters()`` order. ``margin`` None: no floor (0)."""
+    if margin is None:
+        return 0.0
+    covered = {id(p) for t in physics_terms(module.kernel) for name, p in t.named_parameters()
+               if name.rsplit(".", 1)[-1] in ("log_sigma", "log_c")}
+    value, i = 0.0, 0
+    for p in module.parameters():
+        k = p.numel()
+        if id(p) in covered and p.requires_grad:
+            c = torch.from_numpy(centre[i:i + k]).to(p.dtype) - margin
+            d = (p.detach().reshape(-1) - c).clamp(max=0.0)
+            value += float(d @ d) / (2.0 * width * width * n)
+            g = (d / (width * width * n)).reshape(p.shape)
+            p.grad = g if p.grad is None else p.grad + g
+        i += k
+    return value
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -214,6 +257,9 @@ class ExactGP(nn.Module):
     (the physics visibly misses an effect), else residual (`_fit_auto`)."""
     hyperprior_width: float | None = HYPERPRIOR_WIDTH
     """Std (log units) of the log-normal hyperprior around the start (``hyperprior``); None: ML-II."""
+    hyperprior_floor: float | None = HYPERPRIOR_FLOOR
+    """Margin (log units) of the one-sided floor below the start on the physics terms' scales
+    (``scale_floor``); None: no floor."""
 
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
@@ -411,14 +457,18 @@ class ExactGP(nn.Module):
         # residual std) is no prior belief, and switching the RBF off where the physics is
         # complete is what keeps SP at PI (docs/decisions.md, "SP never worse ... (session 4)")
         width = None if self.two_stage else self.hyperprior_width
+        floor = None if self.two_stage else self.hyperprior_floor
+
+        def prior():
+            return hyperprior(self, start, width, n) + scale_floor(self, start, floor, n)
 
         def objective():   # MAP-II: the NLL plus the hyperprior around the start
-            return self.nll_and_grad(buffer) + hyperprior(self, start, width, n)
+            return self.nll_and_grad(buffer) + prior()
         nll, evaluations, finals, message = lbfgs_restarts(
             self, objective, start, bounds, max_iter=max_iter,
             restarts=restarts, seed=seed, progress=progress,
             evaluations=first.evaluations if first else 0, what="marginal likelihood")
-        nll -= hyperprior(self, start, width, n)   # report the NLL itself (no .grad use after)
+        nll -= prior()   # report the NLL itself (no .grad use after)
         self.zero_grad(set_to_none=True)
         seconds = time.perf_counter() - t0 + (first.seconds if first else 0.0)
         if self.two_stage:
@@ -433,6 +483,9 @@ class ExactGP(nn.Module):
         residual noise std, standardised units). `init=False`: a warm refit of a two-stage SP
         (physics and nonparametric hyperparameters from where they are)."""
         physics = ExactGP(self.kernel.physics, center=self.center)
+        # an instance's prior settings hold for its physics stage too
+        physics.hyperprior_width = self.hyperprior_width
+        physics.hyperprior_floor = self.hyperprior_floor
         if not init:
             with torch.no_grad():
                 physics.log_noise.copy_(self.physics_log_noise)
