@@ -1,9 +1,10 @@
 """Exact Gaussian process regression in float64, trained by maximising the marginal likelihood.
 
 y = f(x) + eps, f ~ GP(0, k), eps ~ N(0, s^2) (eq. 1). Targets are standardised internally.
-Training: L-BFGS-B (scipy) on the negative log marginal likelihood per point plus a log-normal
-hyperprior on the kernel scales around their data-based start (MAP-II, `hyperprior`); a few seeded
-restarts; Cholesky jitter that escalates when a factorisation fails; the best finite
+Training: L-BFGS-B (scipy) on the negative log marginal likelihood per point (ML-II, the default),
+optionally plus a log-normal hyperprior on the kernel scales around their data-based start
+(MAP-II, `hyperprior`) or a one-sided floor below it on the physics scales (`scale_floor`); a
+few seeded restarts; Cholesky jitter that escalates when a factorisation fails; the best finite
 hyperparameters are always the ones kept (DESIGN.md: L-BFGS on the exact MLL beat Adam).
 
 Gradients (`nll_and_grad`) by the trace formula, not by autograd through the Cholesky:
