@@ -11,6 +11,7 @@ from scipy.stats import norm
 
 from dfsb.gp import PRIOR_SCALES, ExactGP, hyperprior
 from dfsb.kernels import RBF, Block, Poly, Sum
+from numdiff import central_differences
 
 LAYOUT = {"x": slice(0, 2), "u": slice(2, 3)}
 
@@ -40,16 +41,8 @@ def test_hyperprior_is_the_lognormal_log_density_per_point_over_the_kernel_scale
     assert value == pytest.approx(-(logpdf + const) / n, rel=1e-12)
     grad = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
                       for p in gp.parameters()]).numpy()
-    h = 1e-6
-    for j in range(v.size):
-        e = np.zeros_like(v)
-        e[j] = h
-        gp._assign(v + e)
-        up = hyperprior(gp, start, width, n)
-        gp._assign(v - e)
-        down = hyperprior(gp, start, width, n)
-        assert grad[j] == pytest.approx((up - down) / (2 * h), rel=1e-6, abs=1e-12)
-    gp._assign(v)
+    fd = central_differences(gp, lambda: hyperprior(gp, start, width, n))
+    assert grad == pytest.approx(fd, rel=1e-6, abs=1e-12)
     assert hyperprior(gp, start, None, n) == 0.0
 
 
@@ -117,16 +110,9 @@ def test_scale_floor_is_a_one_sided_lognormal_below_start_minus_margin():
     grad = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
                       for p in gp.parameters()]).numpy()
     assert np.all(grad[~below] == 0.0)
-    h = 1e-6
-    for j in np.flatnonzero(covered):
-        e = np.zeros_like(v)
-        e[j] = h
-        gp._assign(v + e)
-        up = scale_floor(gp, start, margin, n)
-        gp._assign(v - e)
-        down = scale_floor(gp, start, margin, n)
-        assert grad[j] == pytest.approx((up - down) / (2 * h), rel=1e-6, abs=1e-12)
-    gp._assign(v)
+    idx = np.flatnonzero(covered)
+    fd = central_differences(gp, lambda: scale_floor(gp, start, margin, n), idx)
+    assert grad[idx] == pytest.approx(fd, rel=1e-6, abs=1e-12)
     assert scale_floor(gp, start, None, n) == 0.0
 
 
