@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rescue-iter", type=int, default=None, metavar="N",
                    help="swing-up re-plan from the measured state (N iterations, both uprights) when the "
                         "plan's predicted arrival misses by 0.5 rad (0: off)")
+    p.add_argument("--rescue-spread", type=int, default=None, metavar="STEPS",
+                   help="run the rescue in the background over STEPS control steps, within each "
+                        "step's budget, adopted when it halves the plan's cost (default 0: all at once)")
     p.add_argument("--risk", type=float, default=None, metavar="W",
                    help="weight of the GP-variance risk term in planning (default 0: off)")
     p.add_argument("--budget-ms", type=float, default=None,
@@ -426,7 +429,8 @@ def cmd_learn(args) -> int:
     s = LearnSettings()
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
                              ("balance_model", args.balance_model),
-                             ("rescue_iter", args.rescue_iter)) if v is not None}
+                             ("rescue_iter", args.rescue_iter),
+                             ("rescue_spread", args.rescue_spread)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),

@@ -434,6 +434,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "stale_steps": int(ctrl.stale_steps),
                 "replan_wall_ms_median": _pct(ctrl.replan_wall_ms, 50),
                 "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries), "rescues": int(ctrl.rescues),
+                "rescue_log": [{k: (float(v) if isinstance(v, float) else v) for k, v in r.items()}
+                               for r in ctrl.rescue_log],
                 "gave_up": bool(ctrl.gave_up),
                 "balance_model": bal_name, "upright_rmse": bal_err,
                 "switches": [{"step": a, "error": b, "rate": c} for a, b, c in ctrl.switches],

@@ -103,6 +103,9 @@ class MPCSettings:
     rescue_every: int = 20        # steps between rescue checks
     rescue_tol: float = 0.5       # rad: predicted |theta(k_up) - target| that calls for a rescue
     rescue_min_steps: int = 60    # steps to the arrival at least (a shorter swing-up cannot recover)
+    rescue_spread: int = 0        # > 0: the rescue runs in the background over this many steps (its
+    #                               iterations fitted into each step's budget), from the predicted state
+    rescue_margin: float = 0.5    # spread rescue: adopted when its cost < margin x the running plan's
     mu_init: float = 1.0          # iLQG's initial regularisation per replan (1e-6 in bench/mpc_speed.py)
     compiled: bool = True         # replans by CompiledPlanner (else ilqg; the same plans)
     line_search: str = "batched"  # "batched" (best of alphas) or "backtracking" (first acceptable)
@@ -134,6 +137,8 @@ class MPCSettings:
             raise DfsbError(f"precision must be 'float64' or 'mixed', not {self.precision!r}")
         if self.line_search not in ("batched", "backtracking"):
             raise DfsbError(f"line_search must be 'batched' or 'backtracking', not {self.line_search!r}")
+        if self.rescue_spread < 0 or not 0 < self.rescue_margin <= 1:
+            raise DfsbError("rescue_spread must be >= 0 and rescue_margin in (0, 1]")
         if self.horizon < 2 or self.iterations < 1:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
 
@@ -421,6 +426,7 @@ class MPCController:
         self.phases = []                # per step: "mpc", "stale" or "lqr"
         self.retries = 0
         self.rescues, self._rescue_k = 0, 0
+        self._bg, self.rescue_log = None, []   # spread rescue in progress; per rescue: a dict
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate)
         if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
@@ -498,14 +504,21 @@ class MPCController:
             if abs(err) > 1.0:          # fell: back to MPC on the balance cost
                 self.mode = "mpc"
             else:
+                self._bg = None
                 self.phases.append("lqr")
                 return self._send(self._bal.u(x, nearest_upright(self.theta[-1])), prev)
         if k < self.busy_until:
             self.phases.append("stale")
             self.stale_steps += 1
             return self._send(self._planned(k, x), prev)
+        if self._bg is not None:
+            self._rescue_advance(k, x)
         if self._needs_rescue(k):
-            self._rescue(k, x)
+            if self.s.rescue_spread > 0:
+                self._rescue_begin(k, x)
+                self._replan(k, x)
+            else:
+                self._rescue(k, x)
         elif self.guesses is not None and k >= self.k_up + 20 and abs(err) > self.s.retry_tol:
             if self._may_retry(k):
                 self._retry(k, x)
@@ -566,6 +579,8 @@ class MPCController:
         does the current plan (from the last replan) still predict the arrival within
         ``rescue_tol``?"""
         s = self.s
+        if self._bg is not None:
+            return False
         if s.rescue_iter <= 0 or k >= self.k_up - s.rescue_min_steps or k - self._rescue_k < s.rescue_every:
             return False
         j = k - self.plan_k
@@ -613,6 +628,135 @@ class MPCController:
         self._costs_for(tgt)              # the replans go on towards the chosen upright
         self._install((k, res.U[:, 0].copy(), res.X, res.K), k, c, wall)
 
+    # ------------------------------------------------- spread rescue (within the budget)
+    def _rescue_begin(self, k: int, x: np.ndarray) -> None:
+        """Start a background rescue adopted at step ks = k + ``rescue_spread``: from the state
+        the model predicts at ks under the running plan, one warm start (the running plan's
+        rest) per upright; ``_rescue_advance`` runs their iterations between replans, as many
+        as fit in each step's budget (the compute counts into that step)."""
+        s, dt = self.s, self.lim.dt
+        planner = self._planner() if s.compiled else None
+        if planner is None or not np.abs(x).max() < MAX_ANGLE:
+            return
+        c0, w0 = time.thread_time(), time.perf_counter()
+        self._rescue_k = k
+        D = s.rescue_spread
+        ks = k + D
+        Hh = self.k_up - ks
+        j0 = k - self.plan_k
+        U = np.clip(self.U[j0:j0 + Hh + D], -self.lim.u_max, self.lim.u_max)
+        U = np.concatenate([U, np.full(max(Hh + D - len(U), 0), U[-1])])
+        with np.errstate(all="ignore"):
+            xs = planner.rollout(x, U[:D], u_min=-self.lim.u_max, u_max=self.lim.u_max)[0][0, -1]
+        if Hh >= 20 and np.isfinite(xs).all():
+            cands = []
+            for tgt in (self._cost_target,
+                        self._cost_target - 2 * math.pi * math.copysign(1.0, self._cost_target)):
+                rc0, tc = self.costs_for(tgt)
+                cands.append({"target": tgt, "rc": TaskCost(self.dyn, rc0, Hh, Hh, tgt, s, dt), "tc": tc,
+                              "U": U[D:].copy(), "cost": None, "mu": 1.0, "iters": 0, "done": False})
+            self._bg = {"k": k, "ks": ks, "x": xs, "cands": cands, "iter_ms": [], "turn": 0}
+        self._pre_c += time.thread_time() - c0
+        self._pre_w += time.perf_counter() - w0
+
+    def _rescue_advance(self, k: int, x: np.ndarray) -> None:
+        """At ks: adopt the background plan of lowest cost when, rolled out from the measured
+        state, it costs under ``rescue_margin`` x the running plan's rest (each on its own
+        upright's cost); before ks: its next iterations, while the step's compute (this, the
+        basin check and the replan, estimated by the last one) stays under 90 % of the budget."""
+        s, bg = self.s, self._bg
+        planner = self._planner()
+        c0, w0 = time.thread_time(), time.perf_counter()
+        if k >= bg["ks"]:
+            self._bg = None
+            self._rescue_k = k
+            self._rescue_adopt(k, x, bg, planner)
+        else:
+            est_rep = max(self.replan_ms[-3:] or [1.0])
+            budget = s.budget_ms if s.budget_ms is not None else math.inf
+            left = [c for c in bg["cands"] if not c["done"]]
+            n = 0
+            while left:
+                used = 1e3 * (time.thread_time() - c0 + self._pre_c)
+                est_it = float(np.median(bg["iter_ms"])) if bg["iter_ms"] else est_rep
+                if math.isinf(budget):
+                    if n >= 2:
+                        break
+                elif used + est_it + est_rep > 0.9 * budget:
+                    break
+                cand = left[bg["turn"] % len(left)]
+                bg["turn"] += 1
+                t1 = time.thread_time()
+                self._rescue_iterate(cand, bg["x"], planner)
+                bg["iter_ms"].append(1e3 * (time.thread_time() - t1))
+                n += 1
+                left = [c for c in bg["cands"] if not c["done"]]
+            self._bg_iters_step = n
+        self._pre_c += time.thread_time() - c0
+        self._pre_w += time.perf_counter() - w0
+
+    def _rescue_iterate(self, cand: dict, xs: np.ndarray, planner) -> None:
+        """One iLQG iteration of a background candidate (mu carried between steps)."""
+        s = self.s
+        try:
+            with np.errstate(all="ignore"):
+                planner.set_costs(cand["rc"], cand["tc"])
+                res = planner.plan(xs, cand["U"], -self.lim.u_max, self.lim.u_max, max_iter=1,
+                                   tol=1e-7, mu_init=cand["mu"], alphas=s.alphas)
+        except DfsbError:
+            cand["done"] = True
+            return
+        cand["iters"] += 1
+        if not np.isfinite(res.cost):
+            cand["done"] = True
+            return
+        h = res.history[-1] if res.history else {}
+        mu = float(h.get("mu", cand["mu"]))
+        mu = mu / 1.6 if h.get("accepted") else mu * 1.6
+        cand["mu"] = min(max(mu, 1e-6), 1e10)
+        cand["U"], cand["cost"] = res.U[:, 0].copy(), float(res.cost)
+        if res.converged or cand["iters"] >= s.rescue_iter or cand["mu"] >= 1e10:
+            cand["done"] = True
+
+    def _rescue_adopt(self, k: int, x: np.ndarray, bg: dict, planner) -> None:
+        s, dt = self.s, self.lim.dt
+        Hh = self.k_up - k
+        if Hh < 2:
+            return
+        lo, hi = -self.lim.u_max, self.lim.u_max
+
+        def cost(U, tgt):
+            rc0, tc = self.costs_for(tgt)
+            planner.set_costs(TaskCost(self.dyn, rc0, len(U), len(U), tgt, s, dt), tc)
+            with np.errstate(all="ignore"):
+                X, Uo = planner.rollout(x, U, u_min=lo, u_max=hi)
+                c = float(planner.costs(X, Uo)[0])
+            return (c if np.isfinite(c) else math.inf), X[0], Uo[0]
+
+        j0 = k - self.plan_k
+        Ur = np.clip(self.U[j0:j0 + Hh], lo, hi)
+        Ur = np.concatenate([Ur, np.full(max(Hh - len(Ur), 0), Ur[-1])])
+        c_run = cost(Ur, self._cost_target)[0]
+        best = None
+        for cand in bg["cands"]:
+            if cand["cost"] is None:
+                continue
+            Uc = cand["U"][:Hh]
+            c, X, Uo = cost(Uc, cand["target"])
+            if best is None or c < best[0]:
+                best = (c, cand, X, Uo)
+        entry = {"k": bg["k"], "ks": k, "running": c_run, "iters": [c["iters"] for c in bg["cands"]],
+                 "adopted": False}
+        if best is not None:
+            entry.update(rescue=best[0], target=best[1]["target"])
+            if best[0] < s.rescue_margin * c_run:
+                entry["adopted"] = True
+                self.rescues += 1
+                self.target = best[1]["target"]
+                self.plan_k, self.U, self.X, self.Kfb = k, best[3].copy(), best[2], None
+        self.rescue_log.append(entry)
+        self._costs_for(self.target if entry["adopted"] else self._cost_target)
+
     def _may_retry(self, k: int) -> bool:
         if self.s.max_retries is not None and self.retries >= self.s.max_retries:
             return False
@@ -635,6 +779,7 @@ class MPCController:
         if not np.isfinite(cost).any():
             return self._replan(k, x)
         b = int(np.argmin(cost))
+        self._bg = None
         self.k_up, self.target, self.retries = k + G.shape[1], tgt, self.retries + 1
         self._install((k, G[b].copy(), X[b], None), k, time.thread_time() - c0,
                       time.perf_counter() - w0)
