@@ -427,3 +427,48 @@ def test_rescue_replans_a_swing_up_the_plan_no_longer_reaches(tiny):
     assert ctrl.rescues == 1 and ctrl.plan_k == 20
     assert ctrl.target in (math.pi, -math.pi) and ctrl._cost_target == ctrl.target
     assert cost(ctrl.U, ctrl.target) <= old_cost + 1e-9
+
+
+@pytest.mark.parametrize("margin", [0.5, 1.0])
+def test_spread_rescue_runs_in_the_background_and_is_adopted_at_its_step(tiny, margin):
+    """``rescue_spread``: the rescue check at step 20 starts a background re-plan from the state
+    the model predicts at step 20 + 10; until then each step runs at most two of its iterations
+    (no budget: two) beside its own replan, and at step 30 it is adopted exactly when, rolled out
+    from the measured state, it costs under ``rescue_margin`` x the running plan (recomputed here
+    on the model; with margin 1 any descent is adopted, and this one descends); set-points stay
+    in the limits."""
+    from dfsb.control import trajectory_costs
+
+    dyn = tiny
+    ms = MPCSettings(horizon=8, alphas=(1.0, 0.5, 0.2), budget_ms=None, rescue_iter=20, rescue_every=20,
+                     rescue_min_steps=20, rescue_spread=10, rescue_margin=margin)
+    costs_for = lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt)  # noqa: E731
+    ctrl = MPCController(dyn, LIM, costs_for, ms)
+    H = 70
+    U = np.clip(np.random.default_rng(0).normal(0.0, 0.3, H), -LIM.u_max, LIM.u_max)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, H)
+    prev, iters = 0.0, []
+    for k in range(31):
+        if k == 30:
+            x = dyn.state_from_history(ctrl.theta + [0.0], ctrl.alpha + [0.0], ctrl.sent)
+            old = np.clip(ctrl.U[30 - ctrl.plan_k:][: H - 30], -LIM.u_max, LIM.u_max)
+            rc, tc = costs_for(ctrl._cost_target)
+            rc = TaskCost(dyn, rc, H - 30, H - 30, ctrl._cost_target, ms, P.dt)
+            old_cost = float(trajectory_costs(rc, tc, dyn.simulate(x, old[None]), old[None, :, None])[0])
+        u = ctrl.act(0.0, 0.0)
+        assert not LIM.violates(u, prev)
+        prev = u
+        if 20 < k < 30:
+            assert ctrl._bg is not None and ctrl._bg["ks"] == 30
+            iters.append(ctrl._bg_iters_step)
+    assert all(0 < n <= 2 for n in iters)
+    (entry,) = ctrl.rescue_log
+    assert entry["k"] == 20 and entry["ks"] == 30 and sum(entry["iters"]) == sum(iters)
+    assert entry["running"] == pytest.approx(old_cost, rel=1e-9)
+    assert entry["adopted"] == (entry["rescue"] < margin * entry["running"])
+    assert entry["rescue"] < entry["running"]
+    if entry["adopted"]:
+        assert ctrl.rescues == 1 and ctrl.plan_k == 30
+        assert ctrl.target == entry["target"] and ctrl._cost_target == ctrl.target
+    else:
+        assert ctrl.rescues == 0 and margin < 1.0
