@@ -715,6 +715,7 @@ class MPCController:
         mu = mu / 1.6 if h.get("accepted") else mu * 1.6
         cand["mu"] = min(max(mu, 1e-6), 1e10)
         cand["U"], cand["cost"] = res.U[:, 0].copy(), float(res.cost)
+        cand["X"], cand["K"] = res.X, (None if res.K is None else res.K.reshape(res.K.shape[0], -1))
         if res.converged or cand["iters"] >= s.rescue_iter or cand["mu"] >= 1e10:
             cand["done"] = True
 
@@ -725,24 +726,30 @@ class MPCController:
             return
         lo, hi = -self.lim.u_max, self.lim.u_max
 
-        def cost(U, tgt):
+        def cost(U, tgt, Xb=None, K=None):
             rc0, tc = self.costs_for(tgt)
             planner.set_costs(TaskCost(self.dyn, rc0, len(U), len(U), tgt, s, dt), tc)
+            fb = K is not None and len(K) >= len(U) and len(Xb) >= len(U)
             with np.errstate(all="ignore"):
-                X, Uo = planner.rollout(x, U, u_min=lo, u_max=hi)
+                if fb:   # closed loop under the model: the plan's gains around its states
+                    X, Uo = planner.rollout(x, U, Xb[:len(U)], np.zeros(len(U)), K[:len(U)],
+                                            u_min=lo, u_max=hi)
+                else:
+                    X, Uo = planner.rollout(x, U, u_min=lo, u_max=hi)
                 c = float(planner.costs(X, Uo)[0])
             return (c if np.isfinite(c) else math.inf), X[0], Uo[0]
 
         j0 = k - self.plan_k
         Ur = np.clip(self.U[j0:j0 + Hh], lo, hi)
         Ur = np.concatenate([Ur, np.full(max(Hh - len(Ur), 0), Ur[-1])])
-        c_run = cost(Ur, self._cost_target)[0]
+        Kr = None if self.Kfb is None else self.Kfb[j0:].reshape(-1, self.dyn.n)
+        c_run = cost(Ur, self._cost_target, self.X[j0:], Kr)[0]
         best = None
         for cand in bg["cands"]:
             if cand["cost"] is None:
                 continue
             Uc = cand["U"][:Hh]
-            c, X, Uo = cost(Uc, cand["target"])
+            c, X, Uo = cost(Uc, cand["target"], cand.get("X"), cand.get("K"))
             if best is None or c < best[0]:
                 best = (c, cand, X, Uo)
         entry = {"k": bg["k"], "ks": k, "running": c_run, "iters": [c["iters"] for c in bg["cands"]],
@@ -753,7 +760,9 @@ class MPCController:
                 entry["adopted"] = True
                 self.rescues += 1
                 self.target = best[1]["target"]
-                self.plan_k, self.U, self.X, self.Kfb = k, best[3].copy(), best[2], None
+                K = best[1].get("K")
+                self.plan_k, self.U, self.X = k, best[3].copy(), best[2]
+                self.Kfb = None if K is None else K[:Hh, None, :]
         self.rescue_log.append(entry)
         self._costs_for(self.target if entry["adopted"] else self._cost_target)
 
