@@ -434,8 +434,8 @@ def test_spread_rescue_runs_in_the_background_and_is_adopted_at_its_step(tiny, m
     """``rescue_spread``: the rescue check at step 20 starts a background re-plan from the state
     the model predicts at step 20 + 10; until then each step runs at most two of its iterations
     (no budget: two) beside its own replan, and at step 30 it is adopted exactly when, rolled out
-    from the measured state, it costs under ``rescue_margin`` x the running plan (recomputed here
-    on the model; with margin 1 any descent is adopted, and this one descends); set-points stay
+    from the measured state closed loop (each plan's iLQG gains), it costs under ``rescue_margin``
+    x the running plan (recomputed here step by step on the model; with margin 1 any descent is adopted, and this one descends); set-points stay
     in the limits."""
     from dfsb.control import trajectory_costs
 
@@ -451,10 +451,16 @@ def test_spread_rescue_runs_in_the_background_and_is_adopted_at_its_step(tiny, m
     for k in range(31):
         if k == 30:
             x = dyn.state_from_history(ctrl.theta + [0.0], ctrl.alpha + [0.0], ctrl.sent)
-            old = np.clip(ctrl.U[30 - ctrl.plan_k:][: H - 30], -LIM.u_max, LIM.u_max)
+            j0 = 30 - ctrl.plan_k          # the running plan closed loop (its iLQG gains) on the model
+            Xs, Us = [x], []
+            for j in range(H - 30):
+                u = ctrl.U[j0 + j] + float(ctrl.Kfb[j0 + j, 0] @ (Xs[-1] - ctrl.X[j0 + j]))
+                Us.append(min(max(u, -LIM.u_max), LIM.u_max))
+                Xs.append(dyn.simulate(Xs[-1], np.array([[Us[-1]]]))[0, 1])
             rc, tc = costs_for(ctrl._cost_target)
             rc = TaskCost(dyn, rc, H - 30, H - 30, ctrl._cost_target, ms, P.dt)
-            old_cost = float(trajectory_costs(rc, tc, dyn.simulate(x, old[None]), old[None, :, None])[0])
+            Us = np.array(Us)
+            old_cost = float(trajectory_costs(rc, tc, np.array(Xs)[None], Us[None, :, None])[0])
         u = ctrl.act(0.0, 0.0)
         assert not LIM.violates(u, prev)
         prev = u
@@ -464,7 +470,7 @@ def test_spread_rescue_runs_in_the_background_and_is_adopted_at_its_step(tiny, m
     assert all(0 < n <= 2 for n in iters)
     (entry,) = ctrl.rescue_log
     assert entry["k"] == 20 and entry["ks"] == 30 and sum(entry["iters"]) == sum(iters)
-    assert entry["running"] == pytest.approx(old_cost, rel=1e-9)
+    assert entry["running"] == pytest.approx(old_cost, rel=1e-6)
     assert entry["adopted"] == (entry["rescue"] < margin * entry["running"])
     assert entry["rescue"] < entry["running"]
     if entry["adopted"]:
