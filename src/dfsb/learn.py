@@ -531,6 +531,7 @@ def _figure(episodes, logs, dt, s, path, kind, seed) -> None:
     ax.plot(ep, [e["cost"] for e in episodes], "o-", color="C3", label="cost: mean (1 + cos theta) / 2")
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("episode (0 = excitation)")
+    ax.set_xticks(ep)   # whole episodes, not fractions of one
     ax.set_ylabel("cost (0 upright, 1 hanging)", color="C3")
     ax2 = ax.twinx()
     ax2.plot(ep, [e["balance_s"] for e in episodes], "s--", color="C0", label="longest balance")
