@@ -137,3 +137,47 @@ def test_threads_option_sets_torch_threads(tmp_path, capsys):
         assert exc.value.code == 2 and "positive integer" in capsys.readouterr().err
     finally:
         torch.set_num_threads(before)
+
+
+def test_physics_floor_and_hyperprior_reach_the_fit(tmp_path, files, capsys):
+    """`dfsb fit --physics-floor M --hyperprior W` trains what the Python API trains with
+    ExactGP.hyperprior_floor / hyperprior_width set (the same hyperparameters), unlike ML-II."""
+    import torch
+
+    from dfsb.data import WindowSpec, load_trajectory
+    from dfsb.model import DynamicsModel
+    from dfsb.physics import PhysicalModel
+
+    train, _, _ = files
+    phys = tmp_path / "inv.toml"
+    phys.write_text(PHYSICS.replace('target = "q"', 'target = "f"'))
+    common = ["fit", "--data", train, "--task", "inverse", "--target", "f", "--positions", "q",
+              "--model", "pi", "--physics", phys, "--lags", 5, "--max-points", 150,
+              "--max-iter", 30, "--quiet"]
+    vectors = {}
+    for name, extra in (("ml2", []), ("floor", ["--physics-floor", 0.5, "--hyperprior", 1.0])):
+        out = tmp_path / f"{name}.pt"
+        code, _, err = run(capsys, *common, *extra, "--out", out)
+        assert code == 0, err
+        vectors[name] = DynamicsModel.load(out).gp._vector()
+    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=5)
+    tr = load_trajectory(train)
+    model = DynamicsModel.create("pi", spec, tr.dt, physics=PhysicalModel.load(phys))
+    model.gp.hyperprior_floor, model.gp.hyperprior_width = 0.5, 1.0
+    torch.manual_seed(0)
+    model.fit([tr], max_points=150, max_iter=30)
+    assert np.allclose(model.gp._vector(), vectors["floor"], rtol=1e-8, atol=1e-10)
+    assert not np.allclose(vectors["ml2"], vectors["floor"], rtol=1e-3, atol=1e-3)
+
+
+def test_physics_floor_errors_are_one_line(tmp_path, files, capsys):
+    train, _, phys = files
+    base = ["fit", "--data", train, "--task", "forward", "--target", "q", "--positions", "q",
+            "--input", "f", "--lags", 5, "--max-points", 100, "--quiet", "--out", tmp_path / "x.pt"]
+    cases = [(["--model", "np", "--physics-floor", 2], "--physics"),
+             (["--model", "sp", "--physics", phys, "--physics-floor", 0], "> 0"),
+             (["--model", "sp", "--physics", phys, "--hyperprior", 2, "--sparse", 8], "sparse")]
+    for extra, needle in cases:
+        code, _, err = run(capsys, *base, *extra)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (extra, err)
+        assert not (tmp_path / "x.pt").exists()

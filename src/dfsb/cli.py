@@ -144,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimise-inducing", action="store_true",
                    help="--sparse: also optimise the inducing windows by the bound's gradient "
                         "(off by default: docs/decisions.md, ## Sparse on EMPS (session 4))")
+    p.add_argument("--physics-floor", type=float, default=None, metavar="M",
+                   help="exact pi/sp fits: a one-sided floor M log units below each physics scale's "
+                        "data-based start, so ML-II cannot prune a term to certainty (2 measured; "
+                        "default off: docs/decisions.md, ## Coverage by default (session 5, calib2))")
+    p.add_argument("--hyperprior", type=float, default=None, metavar="W",
+                   help="exact fits: MAP-II, a log-normal prior of std W (log units) on every kernel "
+                        "scale around its data-based start (default off: ML-II)")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -293,6 +300,14 @@ def cmd_fit(args) -> int:
             raise DfsbError("--device cuda runs the sparse engine only: add --sparse M")
     if args.optimise_inducing and not sparse:
         raise DfsbError("--optimise-inducing needs the sparse engine: add --sparse M")
+    for flag, value in (("--physics-floor", args.physics_floor), ("--hyperprior", args.hyperprior)):
+        if value is not None and not value > 0:
+            raise DfsbError(f"{flag} must be > 0 (log units), got {value:g}")
+        if value is not None and sparse:
+            raise DfsbError(f"{flag} shapes the exact GP's marginal likelihood; the sparse engine "
+                            f"(--sparse, or more than {AUTO_SPARSE_ABOVE} windows) does not use it")
+    if args.physics_floor is not None and physics is None:
+        raise DfsbError("--physics-floor acts on the physics terms' scales: give --physics FILE.toml")
     model = DynamicsModel.create(
         args.model, spec, trajs[0].dt, physics=physics, r_kind=args.r_kind,
         der_pole=DEFAULT_DER_POLE if args.der_pole is None else args.der_pole,
@@ -305,6 +320,10 @@ def cmd_fit(args) -> int:
         for tr in trajs:
             tr.column(pos), tr.column(inp)
         model.attach_arx(ARXModel.select(trajs, pos, inp))
+    if args.physics_floor is not None:      # training settings only: prediction does not read them
+        model.gp.hyperprior_floor = args.physics_floor
+    if args.hyperprior is not None:
+        model.gp.hyperprior_width = args.hyperprior
     progress = Progress(f"fit {args.model}", args.quiet)
     try:
         report = model.fit(trajs, max_points=max_points, max_iter=args.max_iter,
