@@ -515,31 +515,45 @@ def _costs(X, U, C, r, w, gmax, off, Sw, Qf, xref, out):
     """Running cost sum_k sum_j Sw_kj (0.5 r_j g_j^2 + 0.5 w_j max(|g_j| - g_j^max, 0)^2),
     g_j = c_j'[x_k; u_k] - off_j (``PenaltyCost``: Sw = 1, off = 0; the balance stage terms of
     ``TaskCost``: Sw_kj its stage weights, w_j = 0) + QuadraticTerminalCost, per trajectory (A,)."""
-    A, H, n = X.shape[0], U.shape[1], X.shape[2]
-    J = C.shape[0]
+    A, H = X.shape[0], U.shape[1]
     for a in range(A):
         tot = 0.0
         for k in range(H):
-            for j in range(J):
-                s = Sw[k, j]
-                if s == 0.0:
-                    continue
-                g = C[j, n] * U[a, k] - off[j]
-                for c in range(n):
-                    g += C[j, c] * X[a, k, c]
-                over = abs(g) - gmax[j]
-                v = 0.5 * r[j] * g * g
-                if over > 0.0:
-                    v += 0.5 * w[j] * over * over
-                tot += s * v
-        term = 0.0
-        for i in range(n):
-            di = X[a, H, i] - xref[i]
-            acc = 0.0
-            for j in range(n):
-                acc += Qf[i, j] * (X[a, H, j] - xref[j])
-            term += di * acc
-        out[a] = tot + 0.5 * term
+            tot = _add_stage_cost(tot, X[a, k], U[a, k], k, C, r, w, gmax, off, Sw)
+        out[a] = tot + 0.5 * _terminal_quadratic(X[a, H], Qf, xref)
+
+
+@_njit
+def _add_stage_cost(tot, x, u, k, C, r, w, gmax, off, Sw):
+    """tot + stage k's running cost of ``_costs`` at (x, u), its terms added in order."""
+    n = x.shape[0]
+    for j in range(C.shape[0]):
+        s = Sw[k, j]
+        if s == 0.0:
+            continue
+        g = C[j, n] * u - off[j]
+        for c in range(n):
+            g += C[j, c] * x[c]
+        over = abs(g) - gmax[j]
+        v = 0.5 * r[j] * g * g
+        if over > 0.0:
+            v += 0.5 * w[j] * over * over
+        tot += s * v
+    return tot
+
+
+@_njit
+def _terminal_quadratic(x, Qf, xref):
+    """(x - xref)' Qf (x - xref), twice QuadraticTerminalCost."""
+    n = x.shape[0]
+    term = 0.0
+    for i in range(n):
+        di = x[i] - xref[i]
+        acc = 0.0
+        for j in range(n):
+            acc += Qf[i, j] * (x[j] - xref[j])
+        term += di * acc
+    return term
 
 
 @_njit
@@ -552,7 +566,6 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
     finished candidate; steps (A,): the model steps each candidate took."""
     H = Ubar.shape[0]
     n = x0.shape[0]
-    J = C.shape[0]
     thr = cutoff
     Gz = np.empty((1, n + 1))             # unused (no gradients)
     for a in range(alphas.shape[0]):
@@ -567,18 +580,7 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
                 u += Kfb[k, j] * (X[a, k, j] - Xbar[k, j])
             u = min(max(u, lo[k]), hi[k])
             Uo[a, k] = u
-            for j in range(J):
-                sw = Sw[k, j]
-                if sw == 0.0:
-                    continue
-                g = C[j, n] * u - off[j]
-                for c in range(n):
-                    g += C[j, c] * X[a, k, c]
-                over = abs(g) - gmax[j]
-                v = 0.5 * r[j] * g * g
-                if over > 0.0:
-                    v += 0.5 * w[j] * over * over
-                tot += sw * v
+            tot = _add_stage_cost(tot, X[a, k], u, k, C, r, w, gmax, off, Sw)
             if tot > thr:
                 pruned = True
                 break
@@ -587,14 +589,7 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
         if pruned:
             out[a] = np.inf
             continue
-        term = 0.0
-        for i in range(n):
-            di = X[a, H, i] - xref[i]
-            acc = 0.0
-            for j in range(n):
-                acc += Qf[i, j] * (X[a, H, j] - xref[j])
-            term += di * acc
-        out[a] = tot + 0.5 * term
+        out[a] = tot + 0.5 * _terminal_quadratic(X[a, H], Qf, xref)
         if adaptive and out[a] < thr:
             thr = out[a]
 
