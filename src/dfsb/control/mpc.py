@@ -596,13 +596,11 @@ class MPCController:
         s, dt = self.s, self.lim.dt
         self._rescue_k = k
         Hh = self.k_up - k
-        j0 = k - self.plan_k
-        U0 = np.clip(self.U[j0:j0 + Hh], -self.lim.u_max, self.lim.u_max)
-        U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
+        U0 = self._plan_rest(k, Hh)
         planner = self._planner() if s.compiled else None
         c0, w0 = time.thread_time(), time.perf_counter()
         best = None
-        for tgt in (self._cost_target, self._cost_target - 2 * math.pi * math.copysign(1.0, self._cost_target)):
+        for tgt in self._uprights():
             rc0, tc = self.costs_for(tgt)
             rc = TaskCost(self.dyn, rc0, Hh, Hh, tgt, s, dt)
             try:
@@ -643,15 +641,12 @@ class MPCController:
         D = s.rescue_spread
         ks = k + D
         Hh = self.k_up - ks
-        j0 = k - self.plan_k
-        U = np.clip(self.U[j0:j0 + Hh + D], -self.lim.u_max, self.lim.u_max)
-        U = np.concatenate([U, np.full(max(Hh + D - len(U), 0), U[-1])])
+        U = self._plan_rest(k, Hh + D)
         with np.errstate(all="ignore"):
             xs = planner.rollout(x, U[:D], u_min=-self.lim.u_max, u_max=self.lim.u_max)[0][0, -1]
         if Hh >= 20 and np.isfinite(xs).all():
             cands = []
-            for tgt in (self._cost_target,
-                        self._cost_target - 2 * math.pi * math.copysign(1.0, self._cost_target)):
+            for tgt in self._uprights():
                 rc0, tc = self.costs_for(tgt)
                 cands.append({"target": tgt, "rc": TaskCost(self.dyn, rc0, Hh, Hh, tgt, s, dt), "tc": tc,
                               "U": U[D:].copy(), "cost": None, "mu": 1.0, "iters": 0, "done": False})
@@ -740,8 +735,7 @@ class MPCController:
             return (c if np.isfinite(c) else math.inf), X[0], Uo[0]
 
         j0 = k - self.plan_k
-        Ur = np.clip(self.U[j0:j0 + Hh], lo, hi)
-        Ur = np.concatenate([Ur, np.full(max(Hh - len(Ur), 0), Ur[-1])])
+        Ur = self._plan_rest(k, Hh)
         Kr = None if self.Kfb is None else self.Kfb[j0:].reshape(-1, self.dyn.n)
         c_run = cost(Ur, self._cost_target, self.X[j0:], Kr)[0]
         best = None
@@ -765,6 +759,17 @@ class MPCController:
                 self.Kfb = None if K is None else K[:Hh, None, :]
         self.rescue_log.append(entry)
         self._costs_for(self.target if entry["adopted"] else self._cost_target)
+
+    def _plan_rest(self, k: int, length: int) -> np.ndarray:
+        """The running plan's set-points from step k on, in the box, held at the last one to
+        ``length`` steps (a rescue's warm start and its comparison)."""
+        U = np.clip(self.U[k - self.plan_k:k - self.plan_k + length], -self.lim.u_max, self.lim.u_max)
+        return np.concatenate([U, np.full(max(length - len(U), 0), U[-1])])
+
+    def _uprights(self) -> tuple[float, float]:
+        """The swing-up's upright target and the other one, 2 pi away (a rescue tries both)."""
+        t = self._cost_target
+        return t, t - 2 * math.pi * math.copysign(1.0, t)
 
     def _may_retry(self, k: int) -> bool:
         if self.s.max_retries is not None and self.retries >= self.s.max_retries:
