@@ -189,11 +189,26 @@ def hyperprior(module: nn.Module, centre: np.ndarray, width: float | None, n: in
     Parameters are matched to ``centre`` in ``module.parameters()`` order (``_vector``)."""
     if width is None:
         return 0.0
+    return _log_normal_penalty(module, centre, lambda name, p: name.rsplit(".", 1)[-1] in PRIOR_SCALES,
+                               width, n)
+
+
+def _log_normal_penalty(module: nn.Module, centre: np.ndarray, covers, width: float, n: int,
+                        margin: float | None = None) -> float:
+    """sum_j d_j^2 / (2 width^2 n) over the parameters ``covers(name, p)`` selects, d = theta - c
+    (``hyperprior``) or, with ``margin``, min(0, theta - (c - margin)) (``scale_floor``); the
+    gradient d / (width^2 n) is added to each parameter's .grad. ``centre`` is matched to the
+    parameters in ``module.parameters()`` order (``_vector``)."""
     value, i = 0.0, 0
     for name, p in module.named_parameters():
         k = p.numel()
-        if name.rsplit(".", 1)[-1] in PRIOR_SCALES and p.requires_grad:
-            d = p.detach().reshape(-1) - torch.from_numpy(centre[i:i + k]).to(p.dtype)
+        if covers(name, p) and p.requires_grad:
+            c = torch.from_numpy(centre[i:i + k]).to(p.dtype)
+            if margin is not None:
+                c = c - margin
+            d = p.detach().reshape(-1) - c
+            if margin is not None:
+                d = d.clamp(max=0.0)
             value += float(d @ d) / (2.0 * width * width * n)
             g = (d / (width * width * n)).reshape(p.shape)
             p.grad = g if p.grad is None else p.grad + g
@@ -227,17 +242,7 @@ def scale_floor(module: nn.Module, centre: np.ndarray, margin: float | None, n: 
         return 0.0
     covered = {id(p) for t in physics_terms(module.kernel) for name, p in t.named_parameters()
                if name.rsplit(".", 1)[-1] in ("log_sigma", "log_c")}
-    value, i = 0.0, 0
-    for p in module.parameters():
-        k = p.numel()
-        if id(p) in covered and p.requires_grad:
-            c = torch.from_numpy(centre[i:i + k]).to(p.dtype) - margin
-            d = (p.detach().reshape(-1) - c).clamp(max=0.0)
-            value += float(d @ d) / (2.0 * width * width * n)
-            g = (d / (width * width * n)).reshape(p.shape)
-            p.grad = g if p.grad is None else p.grad + g
-        i += k
-    return value
+    return _log_normal_penalty(module, centre, lambda name, p: id(p) in covered, width, n, margin)
 
 
 class ExactGP(nn.Module):
