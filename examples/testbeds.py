@@ -5,8 +5,9 @@
 Writes DIR/testbeds.json (per bed: n, the reference, per kind nRMSE, RMSE, NLPD, 2-sigma coverage,
 fit time, and how far the test run leaves the training region), DIR/testbeds.md (the table) and
 DIR/reliability_<bed>.png (per kind: predicted std against the observed error, binned, with the
-ideal line) and DIR/predictions_<bed>.npz (per kind the test targets, means and stds: KIND__y,
-KIND__mean, KIND__std). --quick: shorter arm3/Furuta runs and fewer training windows.
+ideal line; dotted: before the held-out calibration) and DIR/predictions_<bed>.npz (per kind the
+test targets, means and stds: KIND__y, KIND__mean, KIND__std (calibrated), KIND__std_uncalibrated).
+The table shows each kind's calibration scale c and NLPD / coverage with c = 1 (the same fit). --quick: shorter arm3/Furuta runs and fewer training windows.
 """
 
 from __future__ import annotations
@@ -32,17 +33,21 @@ QUICK_BEDS = ("arm3-tau2", "arm3-tau3", "furuta-whirl", "emps")
 
 def table(results: list[dict]) -> str:
     """Markdown: one row per bed and kind."""
-    lines = ["| bed | n | kind | nRMSE | reference | NLPD | coverage 2σ | z rms | fit s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| bed | n | kind | nRMSE | reference | NLPD | coverage 2σ | z rms | c | "
+             "NLPD (c = 1) | coverage (c = 1) | fit s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         ref = f"{r['reference']['nrmse']:.3f} ({r['reference']['kind'].replace('_', ' ')})"
         for kind, row in r["kinds"].items():
             if "error" in row:
-                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | | |")
+                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | | | | | |")
                 continue
             lines.append(f"| {r['bed']} | {r['n']} | {kind} | {row['nrmse']:.3f} | {ref} | "
                          f"{row['nlpd']:.3f} | {row['coverage_2sigma']:.3f} | "
-                         f"{row.get('z_rms', float('nan')):.2f} | {row['fit_s']:.0f} |")
+                         f"{row.get('z_rms', float('nan')):.2f} | "
+                         f"{row.get('calibration_scale', 1.0):.2f} | "
+                         f"{row.get('uncalibrated', row)['nlpd']:.3f} | "
+                         f"{row.get('uncalibrated', row)['coverage_2sigma']:.3f} | {row['fit_s']:.0f} |")
     return "\n".join(lines)
 
 
@@ -84,14 +89,18 @@ def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
     lo, hi = np.inf, 0.0
     for kind, p in predictions.items():
         rel = reliability(p["std"], np.abs(p["y"] - p["mean"]))
-        ax.plot(rel["std"], rel["rms_error"], "o-", ms=3, label=kind)
+        line, = ax.plot(rel["std"], rel["rms_error"], "o-", ms=3, label=kind)
         lo = min(lo, rel["std"].min(), rel["rms_error"].min())
         hi = max(hi, rel["std"].max(), rel["rms_error"].max())
+        if "std_uncalibrated" in p and not np.allclose(p["std_uncalibrated"], p["std"]):
+            raw = reliability(p["std_uncalibrated"], np.abs(p["y"] - p["mean"]))
+            ax.plot(raw["std"], raw["rms_error"], ":", lw=1, color=line.get_color(), alpha=0.7)
+            lo = min(lo, raw["std"].min())
     lo, hi = max(lo, hi * 1e-6) * 0.8, hi * 1.25
     ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="ideal (rms error = std)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("predicted std (noise included), bin mean")
+    ax.set_xlabel("predicted std (noise included, calibrated; dotted: c = 1), bin mean")
     ax.set_ylabel("observed RMS error in the bin")
     ax.set_title(f"reliability: {bed}")
     ax.legend(fontsize=8)
@@ -109,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default=",".join(MODEL_KINDS))
     ap.add_argument("--max-points", type=int, default=None, help="training windows (default 1000; quick 500)")
     ap.add_argument("--max-iter", type=int, default=None, help="L-BFGS iterations (default 200; quick 80)")
+    ap.add_argument("--floor", type=float, default=None, metavar="M",
+                    help="ExactGP.hyperprior_floor of the physics kinds (as dfsb fit --physics-floor)")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)
@@ -128,7 +139,7 @@ def main(argv=None) -> int:
     for name in beds:
         bed = make_bed(name, seed=args.seed, quick=args.quick)
         scores = score_bed(bed, kinds, max_points=max_points, max_iter=max_iter, seed=args.seed,
-                           progress=lambda m: print(f"[testbeds] {m}", file=sys.stderr, flush=True))
+                           floor=args.floor, progress=lambda m: print(f"[testbeds] {m}", file=sys.stderr, flush=True))
         results.append(scores.summary)
         if scores.predictions:
             plot_reliability(name, scores.predictions, args.out / f"reliability_{name}.png")
@@ -137,7 +148,7 @@ def main(argv=None) -> int:
                                    for a, v in p.items()})
     import dfsb
     meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
-            "max_iter": max_iter, "dfsb_version": dfsb.__version__,
+            "max_iter": max_iter, "floor": args.floor, "dfsb_version": dfsb.__version__,
             "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
     return write(args.out, results, meta)
 

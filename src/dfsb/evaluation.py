@@ -186,21 +186,22 @@ def reference_prediction(model: DynamicsModel, traj: Trajectory, steps: np.ndarr
     return "training_mean", None if mean is None else np.full(len(steps), mean)
 
 
-def one_step_scores(model: DynamicsModel, traj: Trajectory) -> dict:
+def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool = True) -> dict:
     """nRMSE, RMSE, NLPD and 2-sigma coverage of the one-step predictive distribution
-    N(mean, latent var + noise var), and the reference's nRMSE, on the scored windows of `traj`
-    (steps >= `scoring_first_step`). Warns when the model is worse than the reference."""
+    N(mean, c^2 (latent var + noise var)) (c: the model's held-out ``calibration_scale``, 1 with
+    ``calibrated`` False; ``DynamicsModel.predictive``), and the reference's nRMSE, on the scored
+    windows of `traj` (steps >= `scoring_first_step`). Warns when the model is worse than the
+    reference."""
     w = model.windows([traj], max_points=None)
     keep = w.origin[:, 1] >= scoring_first_step(model)
     if not keep.any():
         raise DataError(f"{traj.source}: no window to score: the file has {len(traj)} samples, "
                         f"scoring starts at step {scoring_first_step(model)}")
     X, y, steps = w.X[keep], w.y[keep], w.origin[keep, 1]
-    mean, latent = model.predict(X)
-    mean = mean.numpy()
-    var = latent.numpy() + model.gp.noise_var * float(model.gp.y_scale) ** 2
+    mean, var = model.predictive(X, calibrated=calibrated)
     out = {"nrmse": nrmse(mean, y), "rmse": rmse(mean, y), "n": int(len(y)),
-           "nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y)}
+           "nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y),
+           "calibration_scale": model.calibration.scale if calibrated else 1.0}
     kind, ref = reference_prediction(model, traj, steps)
     out["reference"] = {"kind": kind, "nrmse": None if ref is None else nrmse(ref, y)}
     if ref is None:
@@ -217,7 +218,8 @@ def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Seq
                   budget: int | None = None, policy: str = "window",
                   retrain_every: int | None = None,
                   retrain_iter: int = DEFAULT_RETRAIN_ITER) -> dict:
-    """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "reference"} of one-step predictions on
+    """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale", "reference"} of
+    one-step predictions on
     the scored windows (`one_step_scores`: the same windows for every kind), plus "kstep_rmse"
     (K floats) with kstep, plus with `online` the prequential "online_nrmse", "online_rmse" (on
     the same windows; every window is learned) and the mean costs per sample

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from . import __version__
+from . import calibration as cal
 from .data import DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows
 from .errors import ModelError
 from .gp import ExactGP, TrainReport
@@ -148,13 +149,34 @@ class DynamicsModel:
     def fit(self, trajs: Sequence[Trajectory], *, max_points: int | None = DEFAULT_MAX_POINTS,
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
             progress: Callable[[int, float], None] | None = None,
-            device: str = "cpu", optimise_inducing: bool = False) -> TrainReport:
+            device: str = "cpu", optimise_inducing: bool = False,
+            calibrate: bool | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
-        (the trained model comes back to the CPU) and optimise its inducing windows."""
+        (the trained model comes back to the CPU) and optimise its inducing windows.
+        `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
+        predictive std (``dfsb.calibration``; ``calibration``, ``predictive``)."""
         w = self.windows(trajs, max_points=max_points)
-        return self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
-                                progress=progress, device=device,
-                                optimise_inducing=optimise_inducing, _caller_depth=2)
+        report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
+                                  progress=progress, device=device,
+                                  optimise_inducing=optimise_inducing, _caller_depth=2)
+        if cal.CALIBRATE if calibrate is None else calibrate:
+            self.calibrate(w.origin)
+        return report
+
+    def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE) -> cal.Calibration:
+        """Measure and store the held-out scale of the predictive std (``dfsb.calibration``)
+        for the fitted GP, whose training windows came from (file, step) ``origin``."""
+        if len(origin) != self.gp.X.shape[0]:
+            raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
+                             f"training windows")
+        result = cal.calibrate(self.gp, origin, self.spec.first_step + 2, rule)
+        self.config.extra["calibration"] = result.to_json()
+        return result
+
+    @property
+    def calibration(self) -> cal.Calibration:
+        """The stored calibration (scale 1 for a model fitted without, or an older file)."""
+        return cal.Calibration.from_json(self.config.extra.get("calibration"))
 
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,
@@ -165,6 +187,7 @@ class DynamicsModel:
         y = np.asarray(y, dtype=np.float64)
         self._check_offset(y, stacklevel=2 + _caller_depth)  # the warning names the user's line
         self.config.extra["target_mean"] = float(np.mean(y))   # the inverse models' reference
+        self.config.extra.pop("calibration", None)   # measured for a fit (``fit``), not kept over one
         torch.manual_seed(seed)
         options = {"device": device} if device != "cpu" else {}
         if options and not self.config.sparse:
@@ -200,8 +223,18 @@ class DynamicsModel:
         return float(self.gp.y_mean + self.gp.y_scale * y.mean())
 
     def predict(self, X, *, with_var: bool = True):
-        """Mean and latent variance of y at windows X (numpy in, torch out)."""
+        """Mean and latent variance of y at windows X (numpy in, torch out); uncalibrated (what
+        rollouts and control read; one-step predictive distributions: ``predictive``)."""
         return self.gp.predict(self.prepare(X), with_var=with_var)
+
+    def predictive(self, X, *, calibrated: bool = True):
+        """Mean and variance of an observed y at windows X (numpy in, numpy out): latent plus
+        noise variance, times c^2 (``calibration.scale``) unless ``calibrated`` is False."""
+        mean, latent = self.predict(X)
+        var = latent.numpy() + self.gp.noise_var * float(self.gp.y_scale) ** 2
+        if calibrated:
+            var = var * self.calibration.scale ** 2
+        return mean.numpy(), var
 
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:

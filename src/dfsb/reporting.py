@@ -1,7 +1,8 @@
 """What a user takes away from a model: per-sample predictions, the evaluation figure, a summary.
 
 * `one_step(model, traj)`: the one-step predictions of every window of a file with the
-  predictive standard deviation of a measurement, std = sqrt(latent variance + noise variance),
+  predictive standard deviation of a measurement, std = c sqrt(latent variance + noise variance)
+  (c: the model's held-out calibration scale, dfsb.calibration),
   as `dfsb predict` writes them. Forward models predict the next position,
   target_{k+1} = target_k + Delta (at t_{k+1}); inverse models the target at t_k.
 * `plot_evaluation(...)`: measurement vs mean with the 2-sigma band, residuals, and RMSE^k.
@@ -41,7 +42,8 @@ class OneStep:
 
 
 def one_step(model: DynamicsModel, traj: Trajectory) -> OneStep:
-    """Predictive mean and std (noise included) of every window of `traj`."""
+    """Predictive mean and std (noise included, times the held-out calibration scale c:
+    ``DynamicsModel.predictive``) of every window of `traj`."""
     spec = model.spec
     has_target = spec.target in traj.columns
     if not has_target:
@@ -51,10 +53,8 @@ def one_step(model: DynamicsModel, traj: Trajectory) -> OneStep:
         traj = Trajectory(t=traj.t, columns={**traj.columns, spec.target: np.zeros(len(traj))},
                           source=traj.source, meta=traj.meta)
     w = model.windows([traj], max_points=None)
-    mean, var = model.predict(w.X)
-    noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
-    y_mean = mean.numpy()
-    std = np.sqrt(var.numpy() + noise)
+    y_mean, var = model.predictive(w.X)
+    std = np.sqrt(var)
     k = w.origin[:, 1]
     if spec.task == "forward":
         q = traj.column(spec.target)
@@ -157,6 +157,7 @@ def model_info(model: DynamicsModel) -> dict:
         "evaluations": report.evaluations if report else None,
         "physics": physics,
         "arx": sorted(cfg.extra.get("arx", {})),
+        "calibration": model.calibration.to_json(),
     }
 
 
@@ -171,6 +172,12 @@ def format_info(info: dict) -> str:
         lines.append(f"fit         NLL/n {info['nll']:.4f}, {info['fit_seconds']:.1f} s, "
                      f"{info['evaluations']} evaluations")
     lines.append(f"noise var   {info['noise_var']:.4g}")
+    c = info.get("calibration") or {}
+    if c.get("n"):
+        lines.append(f"calibration predictive std x {c['scale']:.3g} (held out: {c['folds']}, "
+                     f"{c['n']} windows, {100 * c['coverage_2sigma']:.1f} % within 2 std before)")
+    else:
+        lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():
         vals = v if isinstance(v, list) else [v]
         text = ", ".join(f"{x:.4g}" for x in vals[:8]) + (", ..." if len(vals) > 8 else "")

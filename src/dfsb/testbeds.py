@@ -12,7 +12,9 @@ model kind on them (issue 11, item 6).
 ``dfsb evaluate --json`` does (``dfsb.evaluation.one_step_scores``: the same windows for every
 kind, der's longer filters do not change ``n``): nRMSE, the trivial reference's nRMSE
 (constant-velocity guess for forward models, the training mean for inverse ones), NLPD (noise
-included) and the share of targets within mean +- 2 std; plus z_rms = RMS of (y - mean) / std
+included) and the share of targets within mean +- 2 std, with the predictive std scaled by the
+model's held-out calibration c (``dfsb.calibration``), and the same without (``uncalibrated``);
+plus z_rms = RMS of (y - mean) / std
 (1 for an honest Gaussian; 10: errors ten times the predicted std). ``outside_share`` measures
 how far a test run leaves the training region: per position, the share of test samples outside the training range.
 """
@@ -180,11 +182,14 @@ class Scores:
 
 
 def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
-              max_iter: int = 200, seed: int = 0,
+              max_iter: int = 200, seed: int = 0, floor: float | None = None,
               progress: Callable[[str], None] | None = None) -> Scores:
     """Fit every kind on ``bed.train`` and score it on the test file as ``dfsb evaluate --json``
     does (``evaluation.one_step_scores``: the same windows for every kind, the reference, NLPD
-    and 2-sigma coverage with the noise), plus z_rms and the predictions for the reliability plot.
+    and 2-sigma coverage with the noise and the held-out calibration scale c, dfsb.calibration),
+    plus z_rms, the same scores with c = 1 (``uncalibrated``: the same fit, so the same means)
+    and the predictions for the reliability plot. ``floor``: ``ExactGP.hyperprior_floor`` of the
+    physics kinds (None: the default, none).
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
@@ -198,16 +203,19 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             model = DynamicsModel.create(
                 kind, bed.spec, bed.dt, physics=bed.physics if kind in PHYSICS_KINDS else None,
                 periodic=bed.periodic)
+            if floor is not None and kind in PHYSICS_KINDS:
+                model.gp.hyperprior_floor = floor
             report = model.fit(bed.train, max_points=max_points, max_iter=max_iter, seed=seed)
             fit_s = time.perf_counter() - t0
             with warnings.catch_warnings():   # "worse than the reference": the table says it
                 warnings.simplefilter("ignore")
                 scores = one_step_scores(model, bed.test)
+                raw = one_step_scores(model, bed.test, calibrated=False)
             w = model.windows([bed.test], max_points=None)
             keep = w.origin[:, 1] >= scoring_first_step(model)
-            mean, latent = model.predict(w.X[keep])
-            std = np.sqrt(latent.numpy() + model.gp.noise_var * float(model.gp.y_scale) ** 2)
-            y, mean = w.y[keep], mean.numpy()
+            mean, var = model.predictive(w.X[keep], calibrated=False)
+            std, y = np.sqrt(var), w.y[keep]
+            calib = model.calibration
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
@@ -218,10 +226,14 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             raise AssertionError(f"{bed.name}: {kind} was scored on {scores['n']} windows, not {n}")
         rows[kind] = {"nrmse": scores["nrmse"], "rmse": scores["rmse"], "nlpd": scores["nlpd"],
                       "coverage_2sigma": scores["coverage_2sigma"],
-                      "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2))),
+                      "z_rms": float(np.sqrt(np.mean(((y - mean) / (calib.scale * std)) ** 2))),
+                      "calibration_scale": calib.scale,
+                      "calibration": calib.to_json(),
+                      "uncalibrated": {"nlpd": raw["nlpd"], "coverage_2sigma": raw["coverage_2sigma"],
+                                       "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
                       "windows": int(model.gp.X.shape[0])}
-        predictions[kind] = {"y": y, "mean": mean, "std": std}
+        predictions[kind] = {"y": y, "mean": mean, "std": calib.scale * std, "std_uncalibrated": std}
         say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
     if reference is None:
         raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
