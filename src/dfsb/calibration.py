@@ -2,15 +2,21 @@
 
 ML-II point estimates of the hyperparameters are overconfident where a test run leaves the
 training region (docs/decisions.md, "Honest uncertainty"). After a fit, the training windows
-are split the way a test file leaves them (``holdout_folds``): with two or more recordings, one
-recording is held out at a time (each in turn, pooled); with one recording, its last
-``HOLDOUT_SHARE`` in time, with a gap of one window span so that no held-out window shares a
-sample with the conditioning windows. The GP is conditioned with its *fitted* hyperparameters
-(no refit: one Cholesky of the rest, ``condition``) on the remaining windows and predicts the
-held-out ones: z = (y - mean) / std, std of an observation (latent + noise).
+are held out in two designs, each the way a test file can leave them:
 
-The variance scale (``scale_from_z``, rule "quantile", the default) is the coverage-matching
-c = quantile_0.95(|z|) / 1.96, floored at 1 (never below the model's own variance): the
+* "recording" (``holdout_folds``): with two or more recordings, one recording at a time (each in
+  turn, pooled); with one recording, its last ``HOLDOUT_SHARE`` in time;
+* "edge" (``edge_folds``): the ``HOLDOUT_SHARE`` of windows at the edges of the training region
+  (the most outlying newest positions, by empirical rank), conditioned on the interior;
+
+always with a gap of one window span, so that no held-out window shares a sample with the
+conditioning windows. The GP is conditioned with its *fitted* hyperparameters (no refit: one
+Cholesky of the rest, ``condition``) on the remaining windows and predicts the held-out ones:
+z = (y - mean) / std, std of an observation (latent + noise). Each design gives a scale; c is
+the larger (a test may leave the data either way), floored at 1.
+
+A design's scale (``scale_from_z``, rule "quantile", the default) is the coverage-matching
+quantile_0.95(|z|) / 1.96; c is floored at 1 (never below the model's own variance): the
 one-step predictive std becomes c * sqrt(latent + noise), so 95 % of the held-out |z| fall
 inside +-1.96 c. A quantile, not rms(z): the few large errors of real data (EMPS's
 external-force pulse edges) would inflate rms(z) everywhere. Rule "rms" (c = max(1, rms z))
@@ -28,7 +34,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -40,34 +46,41 @@ Z_COVERAGE = 1.959963984540054   # the standard normal's 0.975 quantile
 RULES = ("quantile", "rms")
 DEFAULT_RULE = "quantile"
 CALIBRATE = True          # DynamicsModel.fit calibrates by default (docs/decisions.md, session 6)
+FOLD_DESIGNS = ("recording", "edge")   # c = the larger of the two designs' scales
 
 
 @dataclass
 class Calibration:
-    """A model's predictive-std scale ``scale`` (>= 1) and how it was measured: ``raw`` (the
-    rule's value before the floor at 1), ``z_rms``, ``coverage_2sigma`` of the held-out windows
-    before scaling, ``n`` held-out windows, ``folds`` (how they were held out), ``rule``."""
+    """A model's predictive-std scale ``scale`` = max(1, ``raw``) and how it was measured:
+    ``raw`` the largest of the fold designs' scales (``by_fold``: per design its ``raw`` scale,
+    ``z_rms``, ``coverage_2sigma`` of the held-out windows before scaling, ``n`` held-out
+    windows and ``how`` they were held out), ``rule``. ``n``, ``folds``: over the designs used."""
 
     scale: float = 1.0
     raw: float = 1.0
-    z_rms: float = math.nan
-    coverage_2sigma: float = math.nan
-    n: int = 0
-    folds: str = "none"
     rule: str = DEFAULT_RULE
+    by_fold: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(sum(f["n"] for f in self.by_fold.values()))
+
+    @property
+    def folds(self) -> str:
+        return "; ".join(f["how"] for f in self.by_fold.values()) or "none"
 
     def to_json(self) -> dict:
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in asdict(self).items()}
+        d = asdict(self)
+        d.update(n=self.n, folds=self.folds)
+        return d
 
     @classmethod
     def from_json(cls, d: dict | None) -> "Calibration":
         """A stored calibration; None (files written before it): scale 1."""
         if not d:
             return cls()
-        known = {k: (math.nan if v is None else v) for k, v in d.items()
-                 if k in cls.__dataclass_fields__}
-        return cls(**known)
+        return cls(scale=float(d["scale"]), raw=float(d["raw"]), rule=d.get("rule", DEFAULT_RULE),
+                   by_fold=dict(d.get("by_fold", {})))
 
 
 def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -99,6 +112,37 @@ def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
     if len(cond) < min_windows:
         return [], "none (too few windows)"
     return [(held, cond)], f"last {share:.0%} of the recording, gap {span} steps"
+
+
+def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: float = HOLDOUT_SHARE,
+               min_windows: int = MIN_WINDOWS) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+    """One fold that leaves the training region's edges, the way an off-region test does:
+    the ``share`` of windows whose values in ``columns`` of X (e.g. each position's newest
+    sample) are the most outlying (max over columns of the two-sided empirical rank), conditioned
+    on the windows that share no sample with any of them (same file, steps >= ``span`` apart)."""
+    X, origin = np.asarray(X), np.asarray(origin)
+    n = len(X)
+    ranks = np.argsort(np.argsort(X[:, list(columns)], axis=0, kind="stable"), axis=0) / max(n - 1, 1)
+    out = np.max(np.abs(ranks - 0.5), axis=1)
+    n_held = int(math.ceil(share * n))
+    held = np.sort(np.argsort(-out, kind="stable")[:n_held])
+    keep = np.ones(n, dtype=bool)
+    keep[held] = False
+    for f in np.unique(origin[held, 0]):
+        hk = np.sort(origin[held[origin[held, 0] == f], 1])
+        same = np.flatnonzero((origin[:, 0] == f) & keep)
+        k = origin[same, 1]
+        pos = np.searchsorted(hk, k)
+        near = np.full(len(k), np.iinfo(np.int64).max)
+        has_right = pos < len(hk)
+        near[has_right] = hk[pos[has_right]] - k[has_right]
+        has_left = pos > 0
+        near[has_left] = np.minimum(near[has_left], k[has_left] - hk[pos[has_left] - 1])
+        keep[same[near < span]] = False
+    cond = np.flatnonzero(keep)
+    if n_held < min_windows or len(cond) < min_windows:
+        return [], "none (too few windows)"
+    return [(held, cond)], f"range edges ({share:.0%} most outlying), gap {span} steps"
 
 
 def condition(gp, idx: np.ndarray):
@@ -140,17 +184,35 @@ def scale_from_z(z: np.ndarray, rule: str = DEFAULT_RULE) -> float:
     return float(np.quantile(np.abs(z), COVERAGE) / Z_COVERAGE)
 
 
-def calibrate(gp, origin: np.ndarray, span: int, rule: str = DEFAULT_RULE) -> Calibration:
-    """The held-out calibration of a fitted ``gp`` whose training windows have ``origin``."""
-    folds, how = holdout_folds(origin, span)
+def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE) -> dict | None:
+    """{raw, z_rms, coverage_2sigma, n, how} of one fold design; None without finite z."""
     if not folds:
-        return Calibration(folds=how, rule=rule)
+        return None
     with torch.no_grad():
         z = held_out_z(gp, folds)
     z = z[np.isfinite(z)]
     if len(z) == 0:
-        return Calibration(folds=how + ", no finite z", rule=rule)
-    raw = scale_from_z(z, rule)
-    return Calibration(scale=max(1.0, raw), raw=raw, z_rms=float(np.sqrt(np.mean(z * z))),
-                       coverage_2sigma=float(np.mean(np.abs(z) <= 2.0)), n=int(len(z)),
-                       folds=how, rule=rule)
+        return None
+    return {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
+            "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)), "how": how}
+
+
+def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAULT_RULE,
+              designs=FOLD_DESIGNS) -> Calibration:
+    """The held-out calibration of a fitted ``gp`` whose training windows have ``origin``:
+    c = max(1, the largest scale of the fold ``designs``), "recording" (``holdout_folds``) and
+    "edge" (``edge_folds`` on the window columns ``columns``, e.g. each position's newest
+    sample; skipped when None)."""
+    by_fold = {}
+    if "recording" in designs:
+        out = fold_summary(gp, *holdout_folds(origin, span), rule)
+        if out:
+            by_fold["recording"] = out
+    if "edge" in designs and columns is not None and len(columns):
+        out = fold_summary(gp, *edge_folds(gp.X.cpu().numpy(), origin, columns, span), rule)
+        if out:
+            by_fold["edge"] = out
+    if not by_fold:
+        return Calibration(rule=rule)
+    raw = max(f["raw"] for f in by_fold.values())
+    return Calibration(scale=max(1.0, raw), raw=raw, rule=rule, by_fold=by_fold)

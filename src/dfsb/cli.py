@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hyperprior", type=float, default=None, metavar="W",
                    help="exact fits: MAP-II, a log-normal prior of std W (log units) on every kernel "
                         "scale around its data-based start (default off: ML-II)")
+    p.add_argument("--no-calibration", action="store_true",
+                   help="keep the model's own predictive std (default: scaled by c >= 1 measured "
+                        "on held-out training windows, dfsb.calibration)")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -328,7 +331,8 @@ def cmd_fit(args) -> int:
     try:
         report = model.fit(trajs, max_points=max_points, max_iter=args.max_iter,
                            restarts=args.restarts, seed=args.seed, progress=progress,
-                           device=args.device, optimise_inducing=args.optimise_inducing)
+                           device=args.device, optimise_inducing=args.optimise_inducing,
+                           calibrate=False if args.no_calibration else None)
     finally:
         progress.close()
     model.save(args.out)

@@ -169,7 +169,8 @@ class DynamicsModel:
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
-        result = cal.calibrate(self.gp, origin, self.spec.first_step + 2, rule)
+        newest = [self.layout[p].start for p in self.spec.positions]   # each position's newest sample
+        result = cal.calibrate(self.gp, origin, self.spec.first_step + 2, newest, rule)
         self.config.extra["calibration"] = result.to_json()
         return result
 

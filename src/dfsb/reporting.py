@@ -174,8 +174,10 @@ def format_info(info: dict) -> str:
     lines.append(f"noise var   {info['noise_var']:.4g}")
     c = info.get("calibration") or {}
     if c.get("n"):
-        lines.append(f"calibration predictive std x {c['scale']:.3g} (held out: {c['folds']}, "
-                     f"{c['n']} windows, {100 * c['coverage_2sigma']:.1f} % within 2 std before)")
+        held = "; ".join(f"{f['how']}: {f['n']} windows, scale {f['raw']:.3g}, "
+                         f"{100 * f['coverage_2sigma']:.1f} % within 2 std"
+                         for f in c["by_fold"].values())
+        lines.append(f"calibration predictive std x {c['scale']:.3g} (held out: {held})")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():
