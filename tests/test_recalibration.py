@@ -282,6 +282,11 @@ def test_evaluate_json_and_info_reflect_the_scale(tmp_path, capsys):
     assert res["coverage_2sigma"] >= raw["coverage_2sigma"]
     assert main(["info", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["calibration"]["scale"] == 3.0
+    assert main(["predict", "--model", str(path), "--data", str(test), "--out", str(tmp_path / "p.csv")]) == 0
+    capsys.readouterr()
+    std = np.loadtxt(tmp_path / "p.csv", delimiter=",", skiprows=2)[:, 2]     # columns t, mean, std, f
+    _, var_all = model.predictive(w.X, calibrated=False)
+    assert np.allclose(std, 3.0 * np.sqrt(var_all), rtol=1e-6)
     assert main(["fit", "--data", str(train), "--task", "inverse", "--target", "f",
                  "--positions", "q", "--model", "np", "--lags", "4", "--max-points", "150",
                  "--max-iter", "15", "--quiet", "--out", str(path), "--no-calibration"]) == 0

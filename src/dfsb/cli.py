@@ -413,7 +413,8 @@ def cmd_predict(args) -> int:
     quantity = (f"{spec.target} at t_(k+1) from the window at t_k" if spec.task == "forward"
                 else f"{spec.target} at t_k")
     write_predictions(pred, args.out, meta={"model": str(args.model), "data": str(args.data),
-                                            "quantity": quantity, "std": "noise included"})
+                                            "quantity": quantity, "std": "noise included, times the held-out "
+                                            f"calibration scale {model.calibration.scale:.4g}"})
     if not args.quiet:
         print(f"dfsb: wrote {len(pred.t)} predictions of {quantity} to {args.out}",
               file=sys.stderr)
