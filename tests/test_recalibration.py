@@ -252,6 +252,13 @@ def test_fit_stores_the_scale_and_the_file_round_trips_it(tmp_path):
     del model.config.extra["calibration"]                 # a file written before calibration
     model.save(tmp_path / "old.pt")
     assert DynamicsModel.load(tmp_path / "old.pt").calibration.scale == 1.0
+    cal_designs = cal.FOLD_DESIGNS
+    try:      # the module setting chooses the designs at fit time
+        cal.FOLD_DESIGNS = ("recording",)
+        model.fit([toy(seed=0), toy(seed=1)], max_points=200, max_iter=20)
+        assert list(model.calibration.by_fold) == ["recording"]
+    finally:
+        cal.FOLD_DESIGNS = cal_designs
     off = DynamicsModel.create("np", spec, 0.01)
     off.fit([toy(seed=0)], max_points=200, max_iter=20, calibrate=False)
     assert off.calibration.scale == 1.0 and off.calibration.n == 0

@@ -198,11 +198,12 @@ def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE) -> dict | None:
 
 
 def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAULT_RULE,
-              designs=FOLD_DESIGNS) -> Calibration:
+              designs=None) -> Calibration:
     """The held-out calibration of a fitted ``gp`` whose training windows have ``origin``:
     c = max(1, the largest scale of the fold ``designs``), "recording" (``holdout_folds``) and
     "edge" (``edge_folds`` on the window columns ``columns``, e.g. each position's newest
-    sample; skipped when None)."""
+    sample; skipped when None); ``designs`` None: ``FOLD_DESIGNS`` as set when called."""
+    designs = FOLD_DESIGNS if designs is None else designs
     by_fold = {}
     if "recording" in designs:
         out = fold_summary(gp, *holdout_folds(origin, span), rule)
