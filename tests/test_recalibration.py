@@ -170,7 +170,7 @@ def test_a_gp_with_the_true_prior_is_calibrated_at_the_region_edges_too():
 def test_conditioning_is_the_gp_posterior_of_the_subset_with_the_fitted_hyperparameters():
     gp, X, _ = fitted_gp(n=120)
     idx = np.arange(0, 120, 3)
-    sub = cal.condition(gp, idx)
+    sub = gp.conditioned_on(idx)
     Xs = torch.linspace(-2, 2, 25, dtype=torch.float64)[:, None]
     mean, var = sub.predict(Xs)
     with torch.no_grad():   # R&W 2.25-2.26 by hand, the fitted standardisation kept
@@ -184,7 +184,7 @@ def test_conditioning_is_the_gp_posterior_of_the_subset_with_the_fitted_hyperpar
     assert np.allclose(mean.numpy(), m_np, rtol=1e-8, atol=1e-10)
     assert np.allclose(var.numpy(), v_np, rtol=1e-6, atol=1e-12)
     full_mean, _ = gp.predict(Xs)          # the fitted GP itself is untouched
-    again = cal.condition(gp, np.arange(120)).predict(Xs)[0]
+    again = gp.conditioned_on(np.arange(120)).predict(Xs)[0]
     assert torch.allclose(again, full_mean, rtol=1e-10, atol=1e-12)
 
 
@@ -214,9 +214,9 @@ def test_conditioning_on_every_window_reproduces_the_fitted_posterior(engine):
     assert engine == "sparse" or gp.two_stage
     Xs = X[:40] + 0.1
     m, v = gp.predict(Xs)
-    m2, v2 = cal.condition(gp, np.arange(150)).predict(Xs)
+    m2, v2 = gp.conditioned_on(np.arange(150)).predict(Xs)
     assert torch.allclose(m, m2, rtol=1e-9, atol=1e-12) and torch.allclose(v, v2, rtol=1e-7, atol=1e-14)
-    m3, _ = cal.condition(gp, np.arange(100)).predict(Xs)   # fewer windows: another posterior
+    m3, _ = gp.conditioned_on(np.arange(100)).predict(Xs)   # fewer windows: another posterior
     assert not torch.allclose(m, m3)
     assert np.isfinite(cal.held_out_z(gp, [(np.arange(120, 150), np.arange(100))])).all()
 

@@ -11,7 +11,7 @@ are held out in two designs, each the way a test file can leave them:
 
 always with a gap of one window span, so that no held-out window shares a sample with the
 conditioning windows. The GP is conditioned with its *fitted* hyperparameters (no refit: one
-Cholesky of the rest, ``condition``) on the remaining windows and predicts the held-out ones:
+Cholesky of the rest, ``ExactGP.conditioned_on``) on the remaining windows and predicts the held-out ones:
 z = (y - mean) / std, std of an observation (latent + noise). Each design gives a scale; c is
 the larger (a test may leave the data either way), floored at 1.
 
@@ -32,7 +32,6 @@ compound, and the risk term's weight was tuned on the uncalibrated variance
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -145,26 +144,12 @@ def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: flo
     return [(held, cond)], f"range edges ({share:.0%} most outlying), gap {span} steps"
 
 
-def condition(gp, idx: np.ndarray):
-    """A copy of ``gp`` (exact, two-stage SP or sparse) with the same hyperparameters and
-    standardisation, conditioned on its training windows ``idx`` only (no refit)."""
-    sub = copy.deepcopy(gp)
-    idx_t = torch.as_tensor(np.asarray(idx), dtype=torch.long, device=gp.X.device)
-    sub.X, sub.y = gp.X[idx_t], gp.y[idx_t]
-    sub._cache = None
-    if hasattr(sub, "_stats"):
-        sub._stats = None
-    if hasattr(sub, "_residual_cache"):
-        del sub._residual_cache
-    return sub
-
-
 def held_out_z(gp, folds) -> np.ndarray:
     """z = (y - mean) / sqrt(latent + noise) of every held-out window, pooled over ``folds``
     (standardised units: the fitted standardisation is kept, so it cancels)."""
     out = []
     for held, cond in folds:
-        sub = condition(gp, cond)
+        sub = gp.conditioned_on(cond)
         idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
         mean, latent = sub.predict(gp.X[idx])
         y = gp.y[idx] * gp.y_scale + gp.y_mean

@@ -16,6 +16,7 @@ plain autograd reference, kept for tests and for users who want a differentiable
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import warnings
@@ -508,6 +509,18 @@ class ExactGP(nn.Module):
                 self.physics_log_noise.fill_(math.nan)
         self._cache = None
         return report
+
+    def conditioned_on(self, idx) -> "ExactGP":
+        """A copy with the same hyperparameters and standardisation, conditioned on the training
+        windows ``idx`` only (no refit: held-out calibration, dfsb.calibration)."""
+        sub = copy.deepcopy(self)
+        sub._restrict(torch.as_tensor(np.asarray(idx), dtype=torch.long, device=self.X.device))
+        return sub
+
+    def _restrict(self, idx: torch.Tensor) -> None:
+        self.X, self.y = self.X[idx], self.y[idx]
+        self._cache = None
+        self.__dict__.pop("_residual_cache", None)
 
     def residuals(self) -> torch.Tensor:
         """r = y - m_PI(X): what a two-stage SP's physics stage leaves on the training windows

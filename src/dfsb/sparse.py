@@ -317,6 +317,10 @@ class SparseGP(ExactGP):
                          torch.as_tensor(y, dtype=torch.float64).to(device))
         self._stats = None
 
+    def _restrict(self, idx: torch.Tensor) -> None:
+        super()._restrict(idx)
+        self._stats = None
+
     def set_inducing(self, Z) -> None:
         self.Z = torch.as_tensor(Z, dtype=torch.float64, device=self.X.device)
         self._cache = None
