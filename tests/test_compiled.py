@@ -461,3 +461,75 @@ def test_kernels_stay_in_bounds(tmp_path):
                                            os.environ.get("PYTHONPATH", "")]))
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0 and "in bounds" in r.stdout, r.stderr[-2000:]
+
+
+# ------------------------------------------------------------------ anytime iterations
+
+
+class _IterationClock:
+    """A fake clock for ``plan(stop_at=..., clock=...)``: the planner reads it at its start and
+    before every iteration after the first, so call j returns the end of iteration j: the sum of
+    the first j of ``durations`` (each iteration "takes" its duration)."""
+
+    def __init__(self, durations):
+        self.ends = np.concatenate([[0.0], np.cumsum(durations)])
+        self.calls = 0
+
+    def __call__(self):
+        t = float(self.ends[min(self.calls, len(self.ends) - 1)])
+        self.calls += 1
+        return t
+
+
+@settings(max_examples=25, deadline=None)
+@given(d=st.floats(1e-4, 5e-3), ratio=st.floats(0.2, 9.5), min_iter=st.integers(1, 3))
+def test_anytime_iterations_stop_at_the_budget(problem, d, ratio, min_iter):
+    """Iterations of a predictable time d and a budget of ratio x d: exactly the iterations that
+    end within it, floor(ratio) (at least min_iter; at most max_iter, or fewer when it converges),
+    and the plan is the one of max_iter = that number."""
+    dyn, rc, tc, cp, U = problem
+    x0 = dyn.rest_state(0.05)
+    frac = ratio - math.floor(ratio)
+    if min(frac, 1 - frac) < 1e-6:       # no ties at an iteration's end
+        return
+    max_iter = 8
+    got = cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, max_iter=max_iter, min_iter=min_iter,
+                  stop_at=ratio * d, clock=_IterationClock([d] * (max_iter + 1)))
+    ref = cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, max_iter=max_iter)
+    want = min(max(math.floor(ratio), min_iter), max_iter)
+    if ref.iterations < want:            # converged (or mu ran out) before the budget did
+        assert got.iterations == ref.iterations and got.message == ref.message
+    else:
+        assert got.iterations == want
+        if want < max_iter:
+            assert got.message == "time budget reached"
+    same = cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, max_iter=got.iterations)
+    assert got.cost == same.cost and np.array_equal(got.U, same.U)
+
+
+@settings(max_examples=25, deadline=None)
+@given(durations=st.lists(st.floats(1e-4, 5e-3), min_size=9, max_size=9), ratio=st.floats(1.0, 12.0))
+def test_anytime_iterations_never_run_late_when_they_get_no_slower(problem, durations, ratio):
+    """Iteration times that never grow (the longest so far predicts the next): whenever more
+    than the one forced iteration runs, the last one ends by ``stop_at``."""
+    dyn, rc, tc, cp, U = problem
+    durations = sorted(durations, reverse=True)
+    stop = ratio * durations[0]
+    got = cp.plan(dyn.rest_state(0.05), U, -P.u_max, P.u_max, tol=1e-7, max_iter=8, stop_at=stop,
+                  clock=_IterationClock(durations))
+    if got.iterations > 1:
+        assert sum(durations[:got.iterations]) <= stop * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("theta0", [0.05, 1.0, 2.6])
+def test_more_iterations_never_cost_more_on_the_model(problem, theta0):
+    """From the same start and warm start, n iterations (anytime or fixed) end at a model cost
+    no higher than n - 1 (each accepted step lowers it): 8 <= 3 <= 1 <= the warm start."""
+    dyn, rc, tc, cp, U = problem
+    x0 = dyn.rest_state(theta0)
+    X, Uo = cp.rollout(x0, np.clip(U, -P.u_max, P.u_max), u_min=-P.u_max, u_max=P.u_max)
+    c = [float(cp.costs(X, Uo)[0])]
+    for n in (1, 3, 8):
+        c.append(cp.plan(x0, U, -P.u_max, P.u_max, tol=1e-7, max_iter=n, alphas=(1.0, 0.5, 0.2)).cost)
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(c, c[1:]))
+    assert c[-1] < c[0]

@@ -478,3 +478,53 @@ def test_spread_rescue_runs_in_the_background_and_is_adopted_at_its_step(tiny, m
         assert ctrl.target == entry["target"] and ctrl._cost_target == ctrl.target
     else:
         assert ctrl.rescues == 0 and margin < 1.0
+
+
+# ------------------------------------------------------------------ anytime iterations
+
+
+class _TickClock:
+    """A fake compute clock: every reading advances ``tick`` s (the controller reads it at the
+    start and end of each replan, the planner before each iteration after the first)."""
+
+    def __init__(self, tick):
+        self.t, self.tick = 0.0, tick
+
+    def __call__(self):
+        self.t += self.tick
+        return self.t
+
+
+@pytest.mark.parametrize("frac", [0.3, 0.75, 0.85])
+def test_anytime_replans_fill_the_budget_fraction_and_never_miss(tiny, frac):
+    """``anytime``: with every iteration taking 1 ms of (fake) compute, each replan runs the
+    iterations that fit ``frac`` x 7.14 ms (the replan's own overhead counted), never fewer than
+    one, and no replan is late (the fraction leaves room for the 1 ms after the last iteration);
+    the set-points stay in the limits.  Off (0), one iteration."""
+    budget = 1e3 / 140
+    ctrl = _controller(tiny, budget_ms=budget, anytime=frac, anytime_max=50)
+    ctrl.clock = _TickClock(1e-3)
+    prev = 0.0
+    for k in range(12):
+        u = ctrl.act(0.2 * math.sin(0.3 * k), 0.0)
+        assert not LIM.violates(u, prev)
+        prev = u
+    assert ctrl.misses == 0 and len(ctrl.replan_iters) == 12
+    assert max(ctrl.replan_ms) <= frac * budget + 1.0 + 1e-9    # the end-of-replan reading
+    # readings: start, planner start, one per further iteration, end -> iterations + 2 ms;
+    # the next iteration starts only if (now + 1 ms) <= start + frac * budget
+    want = max(1, math.floor(frac * budget) - 1)
+    assert all(n <= want for n in ctrl.replan_iters)
+    assert max(ctrl.replan_iters) == want
+    off = _controller(tiny, budget_ms=budget)
+    off.clock = _TickClock(1e-3)
+    for k in range(5):
+        off.act(0.2 * math.sin(0.3 * k), 0.0)
+    assert off.replan_iters == [1] * 5 and off.misses == 0
+
+
+def test_anytime_settings_are_checked():
+    with pytest.raises(Exception, match="anytime"):
+        MPCSettings(anytime=1.5)
+    with pytest.raises(Exception, match="anytime"):
+        MPCSettings(anytime=0.5, anytime_max=0)

@@ -233,6 +233,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "step's budget, adopted when it halves the plan's cost (default 0: all at once)")
     p.add_argument("--risk", type=float, default=None, metavar="W",
                    help="weight of the GP-variance risk term in planning (default 0: off)")
+    p.add_argument("--iterations", type=_positive_int, default=None, metavar="N",
+                   help="iLQG iterations per replan (default 1; with --anytime: at least)")
+    p.add_argument("--anytime", type=float, default=None, metavar="F",
+                   help="more iterations per replan while the step's compute stays under F x the "
+                        "budget (default 0: off)")
+    p.add_argument("--anytime-max", type=_positive_int, default=None, metavar="N",
+                   help="--anytime: iterations per replan at most (default 10)")
+    p.add_argument("--precision", choices=("float64", "mixed"), default=None,
+                   help="the replans' GP mean: float64 (default) or mixed (float32 RBF cross kernel)")
     p.add_argument("--budget-ms", type=float, default=None,
                    help="control budget per step (default 7.14 = 1/140 s; 0: compute counted as instant)")
     p.add_argument("--kicks", type=int, default=None, help="kicks after the success (default 5)")
@@ -449,7 +458,9 @@ def cmd_learn(args) -> int:
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
                              ("balance_model", args.balance_model),
                              ("rescue_iter", args.rescue_iter),
-                             ("rescue_spread", args.rescue_spread)) if v is not None}
+                             ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
+                             ("anytime", args.anytime), ("anytime_max", args.anytime_max),
+                             ("precision", args.precision)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),

@@ -1043,14 +1043,22 @@ class CompiledPlanner:
              mu_init: float = 1.0, alphas=10.0 ** -np.linspace(0, 3, 11), tol_grad: float = 1e-4,
              mu_min: float = 1e-6, mu_max: float = 1e10, mu_factor: float = 1.6,
              z_min: float = 0.0, reg: str = "control", line_search: str = "batched",
-             prune: bool = True) -> ILQGResult:
+             prune: bool = True, stop_at: float | None = None, clock=time.thread_time,
+             min_iter: int = 1) -> ILQGResult:
         """``ilqg(dyn, running, terminal, x0, U0, u_min, u_max, dynamics_jac=dyn.jacobians, ...)``
         compiled: same arguments and result (x0 (n,); U0 (H,) or (H, 1)).  A warm-started MPC
         replan is ``plan(x_measured, shifted_plan, ..., max_iter=1, mu_init=1e-6, alphas=...)``;
         ``line_search="backtracking"`` rolls the step sizes out one at a time and takes the
         first acceptable one (``ilqg``'s option).  ``prune``: line-search candidates stop once
         they cost more than the current plan (``search``): the same plan, accepted or not, as
-        without; only a rejected step's reported alpha and ratio can differ."""
+        without; only a rejected step's reported alpha and ratio can differ.
+
+        Anytime iterations (``stop_at``, a time on ``clock``, default thread CPU time): after
+        ``min_iter`` iterations, the next one starts only when ``clock() + t_next <= stop_at``,
+        t_next the longest iteration so far (the first counted from the call, its initial
+        rollout with the Jacobians standing in for the next one's); ``max_iter`` still caps them.
+        The result is the plan of the iterations run, identical to ``max_iter`` = that number
+        (``message`` says "time budget reached")."""
         if reg not in ("control", "state"):
             raise ControlError(f"reg must be 'control' or 'state', not {reg!r}")
         if line_search not in ("batched", "backtracking"):
@@ -1063,6 +1071,8 @@ class CompiledPlanner:
             raise ControlError("u_min must be <= u_max everywhere")
         self._stage_weights(H)
         alphas = np.asarray(alphas, dtype=np.float64).reshape(-1)
+        t_call = clock() if stop_at is not None else 0.0
+        t_longest = 0.0
         t0 = time.perf_counter()
         Xa, Ua, Gz = self.rollout(x0, np.clip(U0, lo, hi), u_min=lo, u_max=hi, gradients=True)
         X, U = Xa[0], Ua[0]
@@ -1077,6 +1087,14 @@ class CompiledPlanner:
         converged, message = False, "maximum iterations reached"
         it = 0
         for it in range(1, max_iter + 1):
+            if stop_at is not None and it > 1:
+                now = clock()
+                t_longest = max(t_longest, now - t_call)
+                if it > min_iter and now + t_longest > stop_at:
+                    it -= 1
+                    message = "time budget reached"
+                    break
+                t_call = now
             timing = {"dynamics_s": 0.0, "jacobians_s": 0.0, "backward_s": 0.0, "forward_s": 0.0}
             if it == 1:
                 timing["initial_rollout_s"] = t_init   # includes the fused Jacobians

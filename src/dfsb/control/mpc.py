@@ -86,7 +86,11 @@ class MPCSettings:
     """Replanning, balance and risk settings of ``MPCController`` (docs/learn.md)."""
 
     horizon: int = 40             # receding horizon in the balance phase (steps of dt)
-    iterations: int = 1           # iLQG iterations per replan (real-time iteration)
+    iterations: int = 1           # iLQG iterations per replan (real-time iteration); with anytime: at least
+    anytime: float = 0.0          # > 0: further iterations on the same replan while the step's compute
+    #                               (CPU, the basin check included) plus the longest iteration so far stays
+    #                               under this fraction of budget_ms (compiled planner only); 0: off
+    anytime_max: int = 10         # anytime: iterations per replan at most
     alphas: tuple = (1.0, 0.5, 0.2)
     budget_ms: float | None = 1e3 / 140.0   # None: compute counted as instant (no misses)
     feedback: bool = True         # late steps: previous plan + its iLQG feedback gains
@@ -141,6 +145,8 @@ class MPCSettings:
             raise DfsbError("rescue_spread must be >= 0 and rescue_margin in (0, 1]")
         if self.horizon < 2 or self.iterations < 1:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
+        if not 0 <= self.anytime <= 1 or self.anytime_max < 1:
+            raise DfsbError("anytime must be a fraction of the budget in [0, 1] and anytime_max >= 1")
 
 
 def nearest_upright(theta: float) -> float:
@@ -405,6 +411,7 @@ class MPCController:
         self.balance_dyn = balance_dyn if balance_dyn is not None else dyn
         self.penalty, self.terminal = None, None
         self._bal = None
+        self.clock = time.thread_time   # the compute clock of the deadline count (a test may fake it)
 
     # ---------------------------------------------------------------- episode
     def start(self, U, X, target: float, k_up: int, last_step: int | None = None) -> None:
@@ -421,6 +428,7 @@ class MPCController:
         self.busy_until = 0             # a late replan occupies steps < busy_until
         self.pending = None             # (plan_k, U, X, K) taking over at busy_until
         self.replan_ms, self.replan_wall_ms, self.misses, self.stale_steps = [], [], 0, 0
+        self.replan_iters = []          # per (regular) replan: the iLQG iterations it ran
         self.violations = 0
         self.mode = "mpc"
         self.phases = []                # per step: "mpc", "stale" or "lqr"
@@ -489,9 +497,9 @@ class MPCController:
             if self.s.switch == "angle":
                 catch = k >= self.k_up // 2 and abs(err) < self.s.switch_tol
             elif abs(err) < self.s.basin_stay:
-                c0, w0 = time.thread_time(), time.perf_counter()
+                c0, w0 = self.clock(), time.perf_counter()
                 catch = self._bal.catches(x, prev, tgt)
-                self._pre_c, self._pre_w = time.thread_time() - c0, time.perf_counter() - w0
+                self._pre_c, self._pre_w = self.clock() - c0, time.perf_counter() - w0
                 self.basin_ms.append(1e3 * self._pre_c)
             else:
                 catch = False
@@ -555,7 +563,12 @@ class MPCController:
         U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
         rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
         planner = self._planner() if s.compiled else None      # built before the clock starts
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
+        max_iter, stop_at = s.iterations, None
+        if s.anytime > 0:     # anytime: this step's compute (basin check included) up to anytime x budget
+            max_iter = max(s.iterations, s.anytime_max)
+            if s.budget_ms is not None:
+                stop_at = c0 - self._pre_c + s.anytime * s.budget_ms / 1e3
         # every TaskCost (penalty, balance stages, risk) plans compiled: the same iterations as ilqg
         fast = planner is not None and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all()
         try:
@@ -563,16 +576,18 @@ class MPCController:
                 if fast:
                     planner.set_costs(rc, self.terminal)
                     res = planner.plan(x, U0, -self.lim.u_max, self.lim.u_max,
-                                       max_iter=s.iterations, tol=1e-7, alphas=s.alphas,
-                                       mu_init=s.mu_init, line_search=s.line_search)
+                                       max_iter=max_iter, tol=1e-7, alphas=s.alphas,
+                                       mu_init=s.mu_init, line_search=s.line_search,
+                                       stop_at=stop_at, clock=self.clock, min_iter=s.iterations)
                 else:
                     res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max,
                                self.lim.u_max, max_iter=s.iterations, dynamics_jac=self.dyn.jacobians,
                                tol=1e-7, alphas=s.alphas, mu_init=s.mu_init, line_search=s.line_search)
             plan = (k, res.U[:, 0].copy(), res.X, res.K)
+            self.replan_iters.append(int(res.iterations))
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
-        self._install(plan, k, time.thread_time() - c0, time.perf_counter() - w0)
+        self._install(plan, k, self.clock() - c0, time.perf_counter() - w0)
 
     def _needs_rescue(self, k: int) -> bool:
         """During a swing-up: every ``rescue_every`` steps, while ``rescue_min_steps`` remain,
@@ -598,7 +613,7 @@ class MPCController:
         Hh = self.k_up - k
         U0 = self._plan_rest(k, Hh)
         planner = self._planner() if s.compiled else None
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         best = None
         for tgt in self._uprights():
             rc0, tc = self.costs_for(tgt)
@@ -616,7 +631,7 @@ class MPCController:
                 continue
             if np.isfinite(res.cost) and (best is None or res.cost < best[0]):
                 best = (float(res.cost), tgt, res)
-        c, wall = time.thread_time() - c0, time.perf_counter() - w0
+        c, wall = self.clock() - c0, time.perf_counter() - w0
         if best is None:
             self._costs_for(self._cost_target)
             return self._replan(k, x)
@@ -636,7 +651,7 @@ class MPCController:
         planner = self._planner() if s.compiled else None
         if planner is None or not np.abs(x).max() < MAX_ANGLE:
             return
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         self._rescue_k = k
         D = s.rescue_spread
         ks = k + D
@@ -651,7 +666,7 @@ class MPCController:
                 cands.append({"target": tgt, "rc": TaskCost(self.dyn, rc0, Hh, Hh, tgt, s, dt), "tc": tc,
                               "U": U[D:].copy(), "cost": None, "mu": 1.0, "iters": 0, "done": False})
             self._bg = {"k": k, "ks": ks, "x": xs, "cands": cands, "iter_ms": [], "turn": 0}
-        self._pre_c += time.thread_time() - c0
+        self._pre_c += self.clock() - c0
         self._pre_w += time.perf_counter() - w0
 
     def _rescue_advance(self, k: int, x: np.ndarray) -> None:
@@ -661,7 +676,7 @@ class MPCController:
         basin check and the replan, estimated by the last one) stays under 90 % of the budget."""
         s, bg = self.s, self._bg
         planner = self._planner()
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         if k >= bg["ks"]:
             self._bg = None
             self._rescue_k = k
@@ -672,7 +687,7 @@ class MPCController:
             left = [c for c in bg["cands"] if not c["done"]]
             n = 0
             while left:
-                used = 1e3 * (time.thread_time() - c0 + self._pre_c)
+                used = 1e3 * (self.clock() - c0 + self._pre_c)
                 est_it = float(np.median(bg["iter_ms"])) if bg["iter_ms"] else est_rep
                 if math.isinf(budget):
                     if n >= 2:
@@ -681,13 +696,13 @@ class MPCController:
                     break
                 cand = left[bg["turn"] % len(left)]
                 bg["turn"] += 1
-                t1 = time.thread_time()
+                t1 = self.clock()
                 self._rescue_iterate(cand, bg["x"], planner)
-                bg["iter_ms"].append(1e3 * (time.thread_time() - t1))
+                bg["iter_ms"].append(1e3 * (self.clock() - t1))
                 n += 1
                 left = [c for c in bg["cands"] if not c["done"]]
             self._bg_iters_step = n
-        self._pre_c += time.thread_time() - c0
+        self._pre_c += self.clock() - c0
         self._pre_w += time.perf_counter() - w0
 
     def _rescue_iterate(self, cand: dict, xs: np.ndarray, planner) -> None:
@@ -781,7 +796,7 @@ class MPCController:
         """A new swing-up from the measured state: the guess of lowest model cost."""
         from .costs import trajectory_costs
 
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         tgt = nearest_upright(self.theta[-1])
         self._costs_for(tgt)
         G = np.clip(np.atleast_2d(self.guesses()), -self.lim.u_max, self.lim.u_max)
@@ -795,7 +810,7 @@ class MPCController:
         b = int(np.argmin(cost))
         self._bg = None
         self.k_up, self.target, self.retries = k + G.shape[1], tgt, self.retries + 1
-        self._install((k, G[b].copy(), X[b], None), k, time.thread_time() - c0,
+        self._install((k, G[b].copy(), X[b], None), k, self.clock() - c0,
                       time.perf_counter() - w0)
 
     def _install(self, plan, k: int, c: float, wall: float) -> None:
