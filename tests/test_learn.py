@@ -528,3 +528,48 @@ def test_anytime_settings_are_checked():
         MPCSettings(anytime=1.5)
     with pytest.raises(Exception, match="anytime"):
         MPCSettings(anytime=0.5, anytime_max=0)
+
+
+@pytest.mark.parametrize("margin", [0.5, 1.0])
+def test_alternate_plan_through_the_other_upright_takes_over_only_when_cheaper(tiny, margin):
+    """``alternate``: a swing-up planned towards +pi whose set-points swing the pendulum the other
+    way; each step a second plan towards -pi is iterated from the measured state within the
+    (fake-clock) budget fraction, no step is late, and it takes over exactly when its model cost
+    is under ``margin`` x the replan's: the switch's recorded cost is the torch TaskCost of the
+    installed plan rolled out on the model from that step's state, and the replans go on towards
+    that upright."""
+    from dfsb.control import trajectory_costs
+
+    dyn = tiny
+    ms = MPCSettings(horizon=8, alphas=(1.0, 0.5, 0.2), anytime=0.75, anytime_max=6, alternate=True,
+                     alternate_margin=margin, alternate_min_steps=10)
+    costs_for = lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt)  # noqa: E731
+    ctrl = MPCController(dyn, LIM, costs_for, ms)
+    ctrl.clock = _TickClock(1e-3)
+    H = 60
+    U = np.clip(-0.6 * np.sin(np.arange(H) * 2 * math.pi / 45), -LIM.u_max, LIM.u_max)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, H)
+    prev, checked = 0.0, 0
+    for k in range(30):
+        x = dyn.state_from_history(ctrl.theta + [0.0], ctrl.alpha + [0.0], ctrl.sent)
+        n_sw, before = len(ctrl.alt_switches), ctrl.target
+        u = ctrl.act(0.0, 0.0)
+        assert not LIM.violates(u, prev)
+        prev = u
+        if len(ctrl.alt_switches) > n_sw:
+            step, cost, alt = ctrl.alt_switches[-1]
+            assert step == k and alt < margin * cost
+            other = -before                # the uprights +-pi
+            assert ctrl.target == other and ctrl._cost_target == other and ctrl.plan_k == k
+            Hh = H - k
+            Ua = np.clip(ctrl.U, -LIM.u_max, LIM.u_max)
+            X = dyn.simulate(x, Ua[None])
+            rc, tc = costs_for(other)
+            rc = TaskCost(dyn, rc, Hh, Hh, other, ms, P.dt)
+            ref = float(trajectory_costs(rc, tc, X, Ua[None, :, None])[0])
+            assert ref == pytest.approx(alt, rel=1e-6)
+            checked += 1
+    assert ctrl.misses == 0
+    assert len(ctrl.alt_iters) > 0 and max(ctrl.alt_iters) >= 1
+    if margin == 1.0:            # any lower cost takes over (and back): this case has some
+        assert checked >= 1

@@ -240,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "budget (default 0: off)")
     p.add_argument("--anytime-max", type=_positive_int, default=None, metavar="N",
                    help="--anytime: iterations per replan at most (default 10)")
+    p.add_argument("--alternate", action="store_true", default=None,
+                   help="swing-up: also iterate a plan through the other upright from the measured state "
+                        "in the time --anytime leaves; it takes over at under half the replan's model cost")
     p.add_argument("--precision", choices=("float64", "mixed"), default=None,
                    help="the replans' GP mean: float64 (default) or mixed (float32 RBF cross kernel)")
     p.add_argument("--budget-ms", type=float, default=None,
@@ -460,7 +463,7 @@ def cmd_learn(args) -> int:
                              ("rescue_iter", args.rescue_iter),
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),
-                             ("precision", args.precision)) if v is not None}
+                             ("precision", args.precision), ("alternate", args.alternate)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),

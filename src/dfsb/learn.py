@@ -432,6 +432,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "replan_ms_median": _pct(ctrl.replan_ms, 50), "replan_ms_p99": _pct(ctrl.replan_ms, 99),
                 "deadline_misses": int(ctrl.misses), "replans": len(ctrl.replan_ms),
                 "replan_iterations_mean": (float(np.mean(ctrl.replan_iters)) if ctrl.replan_iters else None),
+                "alternate_iterations_mean": (float(np.mean(ctrl.alt_iters)) if ctrl.alt_iters else None),
+                "alternate_switches": [{"step": a, "cost": b, "alternate": c} for a, b, c in ctrl.alt_switches],
                 "stale_steps": int(ctrl.stale_steps),
                 "replan_wall_ms_median": _pct(ctrl.replan_wall_ms, 50),
                 "lqr_steps": int(sum(ph == "lqr" for ph in ctrl.phases)), "retries": int(ctrl.retries), "rescues": int(ctrl.rescues),

@@ -91,6 +91,10 @@ class MPCSettings:
     #                               (CPU, the basin check included) plus the longest iteration so far stays
     #                               under this fraction of budget_ms (compiled planner only); 0: off
     anytime_max: int = 10         # anytime: iterations per replan at most
+    alternate: bool = False       # swing-up: a second plan through the other upright, iterated from the
+    #                               measured state in each step's time left under anytime x budget
+    alternate_margin: float = 0.5 # it becomes the plan when its model cost < margin x the replan's
+    alternate_min_steps: int = 30 # ... while this many steps remain to the arrival at least
     alphas: tuple = (1.0, 0.5, 0.2)
     budget_ms: float | None = 1e3 / 140.0   # None: compute counted as instant (no misses)
     feedback: bool = True         # late steps: previous plan + its iLQG feedback gains
@@ -147,6 +151,8 @@ class MPCSettings:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
         if not 0 <= self.anytime <= 1 or self.anytime_max < 1:
             raise DfsbError("anytime must be a fraction of the budget in [0, 1] and anytime_max >= 1")
+        if self.alternate and (not self.anytime > 0 or not 0 < self.alternate_margin <= 1):
+            raise DfsbError("alternate needs anytime > 0 (its share of the budget) and alternate_margin in (0, 1]")
 
 
 def nearest_upright(theta: float) -> float:
@@ -429,6 +435,7 @@ class MPCController:
         self.pending = None             # (plan_k, U, X, K) taking over at busy_until
         self.replan_ms, self.replan_wall_ms, self.misses, self.stale_steps = [], [], 0, 0
         self.replan_iters = []          # per (regular) replan: the iLQG iterations it ran
+        self._alt, self.alt_iters, self.alt_switches = None, [], []   # alternate: candidate, per step, (k, costs)
         self.violations = 0
         self.mode = "mpc"
         self.phases = []                # per step: "mpc", "stale" or "lqr"
@@ -565,12 +572,14 @@ class MPCController:
         planner = self._planner() if s.compiled else None      # built before the clock starts
         c0, w0 = self.clock(), time.perf_counter()
         max_iter, stop_at = s.iterations, None
-        if s.anytime > 0:     # anytime: this step's compute (basin check included) up to anytime x budget
-            max_iter = max(s.iterations, s.anytime_max)
-            if s.budget_ms is not None:
-                stop_at = c0 - self._pre_c + s.anytime * s.budget_ms / 1e3
-        # every TaskCost (penalty, balance stages, risk) plans compiled: the same iterations as ilqg
+        t_end = (c0 - self._pre_c + s.anytime * s.budget_ms / 1e3
+                 if s.anytime > 0 and s.budget_ms is not None else math.inf)
         fast = planner is not None and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all()
+        alt = s.alternate and fast and k < self.k_up - s.alternate_min_steps
+        if s.anytime > 0 and not alt:   # anytime: this step's compute (basin check included) up to anytime x budget
+            max_iter = max(s.iterations, s.anytime_max)
+            stop_at = None if math.isinf(t_end) else t_end
+        # every TaskCost (penalty, balance stages, risk) plans compiled: the same iterations as ilqg
         try:
             with np.errstate(all="ignore"):   # garbage measurements: non-finite rollouts
                 if fast:
@@ -587,7 +596,51 @@ class MPCController:
             self.replan_iters.append(int(res.iterations))
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
+        if not alt:
+            self._alt = None
+        elif plan is not None:
+            plan = self._alternate(k, x, U0, plan, float(res.cost), planner, c0, t_end)
         self._install(plan, k, self.clock() - c0, time.perf_counter() - w0)
+
+    def _alternate(self, k, x, U0, plan, cost, planner, c0, t_end):
+        """The second swing-up candidate (``alternate``): a plan of the same horizon towards the
+        other upright, warm-started from its own last plan shifted (first: this replan's warm
+        start), iterated from the measured state while this step's compute plus its longest
+        iteration stays under ``t_end`` (none when even one is not predicted to fit: the main
+        replan's time stands in for it).  Returns the plan this step installs: the candidate's,
+        with its target taken over, when its model cost is under ``alternate_margin`` x the
+        replan's ``cost`` (both from the measured state, each towards its own upright)."""
+        s, dt = self.s, self.lim.dt
+        Hh = self.k_up - k
+        other = self._uprights()[1]
+        a = self._alt
+        if a is None or a["target"] != other or a["k_up"] != self.k_up:
+            a = self._alt = {"target": other, "k_up": self.k_up, "k": k, "U": U0.copy(), "cost": None}
+        Ua = a["U"][min(k - a["k"], len(a["U"]) - 1):]
+        Ua = np.concatenate([Ua, np.full(max(Hh - len(Ua), 0), Ua[-1])])[:Hh]
+        now = self.clock()
+        if now + (now - c0) > t_end:     # no time left this step
+            self.alt_iters.append(0)
+            return plan
+        rc0, tc = self.costs_for(other)
+        try:
+            with np.errstate(all="ignore"):
+                planner.set_costs(TaskCost(self.dyn, rc0, Hh, Hh, other, s, dt), tc)
+                res = planner.plan(x, Ua, -self.lim.u_max, self.lim.u_max, max_iter=s.anytime_max,
+                                   tol=1e-7, alphas=s.alphas, mu_init=s.mu_init,
+                                   line_search=s.line_search, stop_at=t_end, clock=self.clock)
+        except DfsbError:
+            self._alt = None
+            return plan
+        self.alt_iters.append(int(res.iterations))
+        a.update(k=k, U=res.U[:, 0].copy(), cost=float(res.cost))
+        if not (np.isfinite(res.cost) and res.cost < s.alternate_margin * cost):
+            return plan
+        self.alt_switches.append((k, cost, float(res.cost)))
+        self.target = other
+        self._costs_for(other)            # the replans go on towards the other upright
+        self._alt = None
+        return (k, res.U[:, 0].copy(), res.X, res.K)
 
     def _needs_rescue(self, k: int) -> bool:
         """During a swing-up: every ``rescue_every`` steps, while ``rescue_min_steps`` remain,
