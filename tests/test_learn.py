@@ -330,6 +330,10 @@ def test_learn_cli_errors(tmp_path, capsys):
     assert "seed" in capsys.readouterr().err
     assert main(["learn", "--kind", "sp", "--risk", "-1", "--out", str(tmp_path)]) == 2
     assert "risk" in capsys.readouterr().err
+    assert main(["learn", "--kind", "sp", "--anytime", "1.5", "--out", str(tmp_path)]) == 2
+    assert "anytime" in capsys.readouterr().err
+    assert main(["learn", "--kind", "sp", "--alternate", "--out", str(tmp_path)]) == 2
+    assert "alternate needs anytime" in capsys.readouterr().err
 
 
 def test_swing_up_retry_from_the_measured_state(tiny):
