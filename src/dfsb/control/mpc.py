@@ -11,6 +11,11 @@ dedicated core would need; wall time is recorded too).  A replan that takes c > 
 come from the previous plan (its next set-points, with its iLQG feedback gains when
 ``feedback``), each such replan counts one deadline miss, and the new plan takes over at
 step k + j at its own index j, as an asynchronous real controller would.
+With ``anytime`` = F > 0 a replan iterates further while the step's compute plus its longest
+iteration so far stays under F x budget (``CompiledPlanner.plan(stop_at=...)``); with
+``alternate`` a swing-up also iterates a plan towards the other upright from the measured state
+in the time left, taken over when it costs under ``alternate_margin`` x the replan (both off:
+measured, docs/learn.md "anytime iterations and the alternate plan").
 
 Cost (``TaskCost``): the task's running ``PenaltyCost`` and terminal cost (``costs_for(target)``,
 e.g. the swing-up costs of ``dfsb.tasks.furuta``: set-point effort, rate and acceleration, the
