@@ -11,6 +11,11 @@ dedicated core would need; wall time is recorded too).  A replan that takes c > 
 come from the previous plan (its next set-points, with its iLQG feedback gains when
 ``feedback``), each such replan counts one deadline miss, and the new plan takes over at
 step k + j at its own index j, as an asynchronous real controller would.
+With ``anytime`` = F > 0 a replan iterates further while the step's compute plus its longest
+iteration so far stays under F x budget (``CompiledPlanner.plan(stop_at=...)``); with
+``alternate`` a swing-up also iterates a plan towards the other upright from the measured state
+in the time left, taken over when it costs under ``alternate_margin`` x the replan (both off:
+measured, docs/learn.md "anytime iterations and the alternate plan").
 
 Cost (``TaskCost``): the task's running ``PenaltyCost`` and terminal cost (``costs_for(target)``,
 e.g. the swing-up costs of ``dfsb.tasks.furuta``: set-point effort, rate and acceleration, the
@@ -86,7 +91,15 @@ class MPCSettings:
     """Replanning, balance and risk settings of ``MPCController`` (docs/learn.md)."""
 
     horizon: int = 40             # receding horizon in the balance phase (steps of dt)
-    iterations: int = 1           # iLQG iterations per replan (real-time iteration)
+    iterations: int = 1           # iLQG iterations per replan (real-time iteration); with anytime: at least
+    anytime: float = 0.0          # > 0: further iterations on the same replan while the step's compute
+    #                               (CPU, the basin check included) plus the longest iteration so far stays
+    #                               under this fraction of budget_ms (compiled planner only); 0: off
+    anytime_max: int = 10         # anytime: iterations per replan at most
+    alternate: bool = False       # swing-up: a second plan through the other upright, iterated from the
+    #                               measured state in each step's time left under anytime x budget
+    alternate_margin: float = 0.5 # it becomes the plan when its model cost < margin x the replan's
+    alternate_min_steps: int = 30 # ... while this many steps remain to the arrival at least
     alphas: tuple = (1.0, 0.5, 0.2)
     budget_ms: float | None = 1e3 / 140.0   # None: compute counted as instant (no misses)
     feedback: bool = True         # late steps: previous plan + its iLQG feedback gains
@@ -141,6 +154,10 @@ class MPCSettings:
             raise DfsbError("rescue_spread must be >= 0 and rescue_margin in (0, 1]")
         if self.horizon < 2 or self.iterations < 1:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
+        if not 0 <= self.anytime <= 1 or self.anytime_max < 1:
+            raise DfsbError("anytime must be a fraction of the budget in [0, 1] and anytime_max >= 1")
+        if self.alternate and (not self.anytime > 0 or not 0 < self.alternate_margin <= 1):
+            raise DfsbError("alternate needs anytime > 0 (its share of the budget) and alternate_margin in (0, 1]")
 
 
 def nearest_upright(theta: float) -> float:
@@ -405,6 +422,7 @@ class MPCController:
         self.balance_dyn = balance_dyn if balance_dyn is not None else dyn
         self.penalty, self.terminal = None, None
         self._bal = None
+        self.clock = time.thread_time   # the compute clock of the deadline count (a test may fake it)
 
     # ---------------------------------------------------------------- episode
     def start(self, U, X, target: float, k_up: int, last_step: int | None = None) -> None:
@@ -421,6 +439,8 @@ class MPCController:
         self.busy_until = 0             # a late replan occupies steps < busy_until
         self.pending = None             # (plan_k, U, X, K) taking over at busy_until
         self.replan_ms, self.replan_wall_ms, self.misses, self.stale_steps = [], [], 0, 0
+        self.replan_iters = []          # per (regular) replan: the iLQG iterations it ran
+        self._alt, self.alt_iters, self.alt_switches = None, [], []   # alternate: candidate, per step, (k, costs)
         self.violations = 0
         self.mode = "mpc"
         self.phases = []                # per step: "mpc", "stale" or "lqr"
@@ -489,9 +509,9 @@ class MPCController:
             if self.s.switch == "angle":
                 catch = k >= self.k_up // 2 and abs(err) < self.s.switch_tol
             elif abs(err) < self.s.basin_stay:
-                c0, w0 = time.thread_time(), time.perf_counter()
+                c0, w0 = self.clock(), time.perf_counter()
                 catch = self._bal.catches(x, prev, tgt)
-                self._pre_c, self._pre_w = time.thread_time() - c0, time.perf_counter() - w0
+                self._pre_c, self._pre_w = self.clock() - c0, time.perf_counter() - w0
                 self.basin_ms.append(1e3 * self._pre_c)
             else:
                 catch = False
@@ -555,24 +575,77 @@ class MPCController:
         U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
         rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
         planner = self._planner() if s.compiled else None      # built before the clock starts
-        c0, w0 = time.thread_time(), time.perf_counter()
-        # every TaskCost (penalty, balance stages, risk) plans compiled: the same iterations as ilqg
+        c0, w0 = self.clock(), time.perf_counter()
+        max_iter, stop_at = s.iterations, None
+        t_end = (c0 - self._pre_c + s.anytime * s.budget_ms / 1e3
+                 if s.anytime > 0 and s.budget_ms is not None else math.inf)
         fast = planner is not None and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all()
+        alt = s.alternate and fast and k < self.k_up - s.alternate_min_steps
+        if s.anytime > 0 and not alt:   # anytime: this step's compute (basin check included) up to anytime x budget
+            max_iter = max(s.iterations, s.anytime_max)
+            stop_at = None if math.isinf(t_end) else t_end
+        # every TaskCost (penalty, balance stages, risk) plans compiled: the same iterations as ilqg
         try:
             with np.errstate(all="ignore"):   # garbage measurements: non-finite rollouts
                 if fast:
                     planner.set_costs(rc, self.terminal)
                     res = planner.plan(x, U0, -self.lim.u_max, self.lim.u_max,
-                                       max_iter=s.iterations, tol=1e-7, alphas=s.alphas,
-                                       mu_init=s.mu_init, line_search=s.line_search)
+                                       max_iter=max_iter, tol=1e-7, alphas=s.alphas,
+                                       mu_init=s.mu_init, line_search=s.line_search,
+                                       stop_at=stop_at, clock=self.clock, min_iter=s.iterations)
                 else:
                     res = ilqg(self.dyn, rc, self.terminal, x, U0[:, None], -self.lim.u_max,
                                self.lim.u_max, max_iter=s.iterations, dynamics_jac=self.dyn.jacobians,
                                tol=1e-7, alphas=s.alphas, mu_init=s.mu_init, line_search=s.line_search)
             plan = (k, res.U[:, 0].copy(), res.X, res.K)
+            self.replan_iters.append(int(res.iterations))
         except DfsbError:                 # a non-finite rollout: keep the previous plan
             plan = None
-        self._install(plan, k, time.thread_time() - c0, time.perf_counter() - w0)
+        if not alt:
+            self._alt = None
+        elif plan is not None:
+            plan = self._alternate(k, x, U0, plan, float(res.cost), planner, c0, t_end)
+        self._install(plan, k, self.clock() - c0, time.perf_counter() - w0)
+
+    def _alternate(self, k, x, U0, plan, cost, planner, c0, t_end):
+        """The second swing-up candidate (``alternate``): a plan of the same horizon towards the
+        other upright, warm-started from its own last plan shifted (first: this replan's warm
+        start), iterated from the measured state while this step's compute plus its longest
+        iteration stays under ``t_end`` (none when even one is not predicted to fit: the main
+        replan's time stands in for it).  Returns the plan this step installs: the candidate's,
+        with its target taken over, when its model cost is under ``alternate_margin`` x the
+        replan's ``cost`` (both from the measured state, each towards its own upright)."""
+        s, dt = self.s, self.lim.dt
+        Hh = self.k_up - k
+        other = self._uprights()[1]
+        a = self._alt
+        if a is None or a["target"] != other or a["k_up"] != self.k_up:
+            a = self._alt = {"target": other, "k_up": self.k_up, "k": k, "U": U0.copy(), "cost": None}
+        Ua = a["U"][min(k - a["k"], len(a["U"]) - 1):]
+        Ua = np.concatenate([Ua, np.full(max(Hh - len(Ua), 0), Ua[-1])])[:Hh]
+        now = self.clock()
+        if now + (now - c0) > t_end:     # no time left this step
+            self.alt_iters.append(0)
+            return plan
+        rc0, tc = self.costs_for(other)
+        try:
+            with np.errstate(all="ignore"):
+                planner.set_costs(TaskCost(self.dyn, rc0, Hh, Hh, other, s, dt), tc)
+                res = planner.plan(x, Ua, -self.lim.u_max, self.lim.u_max, max_iter=s.anytime_max,
+                                   tol=1e-7, alphas=s.alphas, mu_init=s.mu_init,
+                                   line_search=s.line_search, stop_at=t_end, clock=self.clock)
+        except DfsbError:
+            self._alt = None
+            return plan
+        self.alt_iters.append(int(res.iterations))
+        a.update(k=k, U=res.U[:, 0].copy(), cost=float(res.cost))
+        if not (np.isfinite(res.cost) and res.cost < s.alternate_margin * cost):
+            return plan
+        self.alt_switches.append((k, cost, float(res.cost)))
+        self.target = other
+        self._costs_for(other)            # the replans go on towards the other upright
+        self._alt = None
+        return (k, res.U[:, 0].copy(), res.X, res.K)
 
     def _needs_rescue(self, k: int) -> bool:
         """During a swing-up: every ``rescue_every`` steps, while ``rescue_min_steps`` remain,
@@ -598,7 +671,7 @@ class MPCController:
         Hh = self.k_up - k
         U0 = self._plan_rest(k, Hh)
         planner = self._planner() if s.compiled else None
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         best = None
         for tgt in self._uprights():
             rc0, tc = self.costs_for(tgt)
@@ -616,7 +689,7 @@ class MPCController:
                 continue
             if np.isfinite(res.cost) and (best is None or res.cost < best[0]):
                 best = (float(res.cost), tgt, res)
-        c, wall = time.thread_time() - c0, time.perf_counter() - w0
+        c, wall = self.clock() - c0, time.perf_counter() - w0
         if best is None:
             self._costs_for(self._cost_target)
             return self._replan(k, x)
@@ -636,7 +709,7 @@ class MPCController:
         planner = self._planner() if s.compiled else None
         if planner is None or not np.abs(x).max() < MAX_ANGLE:
             return
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         self._rescue_k = k
         D = s.rescue_spread
         ks = k + D
@@ -651,7 +724,7 @@ class MPCController:
                 cands.append({"target": tgt, "rc": TaskCost(self.dyn, rc0, Hh, Hh, tgt, s, dt), "tc": tc,
                               "U": U[D:].copy(), "cost": None, "mu": 1.0, "iters": 0, "done": False})
             self._bg = {"k": k, "ks": ks, "x": xs, "cands": cands, "iter_ms": [], "turn": 0}
-        self._pre_c += time.thread_time() - c0
+        self._pre_c += self.clock() - c0
         self._pre_w += time.perf_counter() - w0
 
     def _rescue_advance(self, k: int, x: np.ndarray) -> None:
@@ -661,7 +734,7 @@ class MPCController:
         basin check and the replan, estimated by the last one) stays under 90 % of the budget."""
         s, bg = self.s, self._bg
         planner = self._planner()
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         if k >= bg["ks"]:
             self._bg = None
             self._rescue_k = k
@@ -672,7 +745,7 @@ class MPCController:
             left = [c for c in bg["cands"] if not c["done"]]
             n = 0
             while left:
-                used = 1e3 * (time.thread_time() - c0 + self._pre_c)
+                used = 1e3 * (self.clock() - c0 + self._pre_c)
                 est_it = float(np.median(bg["iter_ms"])) if bg["iter_ms"] else est_rep
                 if math.isinf(budget):
                     if n >= 2:
@@ -681,13 +754,13 @@ class MPCController:
                     break
                 cand = left[bg["turn"] % len(left)]
                 bg["turn"] += 1
-                t1 = time.thread_time()
+                t1 = self.clock()
                 self._rescue_iterate(cand, bg["x"], planner)
-                bg["iter_ms"].append(1e3 * (time.thread_time() - t1))
+                bg["iter_ms"].append(1e3 * (self.clock() - t1))
                 n += 1
                 left = [c for c in bg["cands"] if not c["done"]]
             self._bg_iters_step = n
-        self._pre_c += time.thread_time() - c0
+        self._pre_c += self.clock() - c0
         self._pre_w += time.perf_counter() - w0
 
     def _rescue_iterate(self, cand: dict, xs: np.ndarray, planner) -> None:
@@ -781,7 +854,7 @@ class MPCController:
         """A new swing-up from the measured state: the guess of lowest model cost."""
         from .costs import trajectory_costs
 
-        c0, w0 = time.thread_time(), time.perf_counter()
+        c0, w0 = self.clock(), time.perf_counter()
         tgt = nearest_upright(self.theta[-1])
         self._costs_for(tgt)
         G = np.clip(np.atleast_2d(self.guesses()), -self.lim.u_max, self.lim.u_max)
@@ -795,7 +868,7 @@ class MPCController:
         b = int(np.argmin(cost))
         self._bg = None
         self.k_up, self.target, self.retries = k + G.shape[1], tgt, self.retries + 1
-        self._install((k, G[b].copy(), X[b], None), k, time.thread_time() - c0,
+        self._install((k, G[b].copy(), X[b], None), k, self.clock() - c0,
                       time.perf_counter() - w0)
 
     def _install(self, plan, k: int, c: float, wall: float) -> None:
