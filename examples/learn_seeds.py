@@ -81,6 +81,9 @@ def summary(root: Path) -> str:
 
 
 def main(argv):
+    modes = argv[1:2] in (["--table"], ["--summary"])
+    if not argv or argv[0].startswith("-") or not (modes or len(argv) >= 3):
+        sys.exit(__doc__.strip())   # usage: --help or too few arguments (nothing created)
     root = Path(argv[0])
     root.mkdir(parents=True, exist_ok=True)
     if argv[1:2] == ["--table"]:
