@@ -282,7 +282,7 @@ def bench_model(path, Hh, max_iter, repeat, replans):
           f"backward {per['backward_ms']:.2f} + line search rest {per['forward_ms']:.2f}")
 
     # one MPC replan: shifted plan as a pre-rolled x0, one iteration, 4 step sizes
-    x, U, X = r.X[1], np.vstack([r.U[1:], r.U[-1:]]), r.X
+    U, X = np.vstack([r.U[1:], r.U[-1:]]), r.X
     times, splits = [], []
     for _ in range(replans):
         t0 = time.perf_counter()

@@ -5,7 +5,7 @@ and the rms rule, the test file's coverage and NLPD under each c (the means are 
     python bench/recal_rules.py --beds arm3-tau1,arm3-tau2,arm3-tau3 [--quick] [--seed S] > out.jsonl
     python bench/recal_rules.py --beds study     # the study's quick D_sin fit, D_sin/D_trw tests
 """
-import json, sys, warnings, argparse
+import json, warnings, argparse
 import numpy as np, torch
 from dfsb import calibration as cal
 from dfsb.testbeds import make_bed, Bed

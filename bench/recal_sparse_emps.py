@@ -3,7 +3,7 @@ and the exact sp for comparison: fit and calibration CPU time, coverage and NLPD
 
     python bench/recal_sparse_emps.py > out.jsonl      (EMPS data: $DFSB_EMPS or ../shared/data/emps)
 """
-import time, warnings, json, numpy as np, torch
+import time, warnings, json, torch
 from dfsb.testbeds import make_bed
 from dfsb.model import DynamicsModel
 from dfsb.evaluation import one_step_scores

@@ -1,8 +1,6 @@
 """The command line contracts of DESIGN.md: fit / evaluate on any system, one-line errors."""
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest

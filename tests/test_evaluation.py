@@ -2,7 +2,6 @@
 same scored windows for every kind of model."""
 
 import json
-import warnings
 
 import numpy as np
 import pytest

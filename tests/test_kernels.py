@@ -10,7 +10,7 @@ import torch
 from dfsb.errors import ModelError
 from dfsb.features import (DiagonalR, IdentityR, LowRankR, StructuredR, filtered_derivative_rows,
                            structured_rows)
-from dfsb.kernels import RBF, Block, Concat, Poly, Projected, Transform
+from dfsb.kernels import RBF, Block, Concat, Transform
 from dfsb.physics import MODEL_KINDS, PhysicalModel, build_kernel, derivative_free_kernel
 
 M = 4

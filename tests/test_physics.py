@@ -6,7 +6,6 @@ term, the constant term, several terms) and fits each with the physics kinds on 
 """
 
 import itertools
-import math
 import warnings
 from collections import Counter
 
@@ -16,7 +15,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dfsb.data import Trajectory, WindowSpec, make_windows
+from dfsb.data import Trajectory, WindowSpec
 from dfsb.errors import DfsbError, ModelError
 from dfsb.gp import CompiledMean, ExactGP
 from dfsb.kernels import TRANSFORMS, LinearCombination

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from dfsb.data import WindowSpec
 from dfsb.gp import CompiledMean, ExactGP
 from dfsb.model import DynamicsModel
 from dfsb.online import OnlineGP, TwoStageOnlineGP

@@ -223,7 +223,7 @@ def _run_episode(env, ctrl, lim, s: LearnSettings, seed: int, kicks: bool):
     hz = 1.0 / lim.dt
     n_max = int(round(s.episode_s * hz))
     n_hold = int(round(s.hold_s * hz))
-    run, best, swung, success_step = 0, 0, False, None
+    run, best, success_step = 0, 0, None
     k = 0
     kick_at, kick_log = [], []
     rng = np.random.default_rng(seed)

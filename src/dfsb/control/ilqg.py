@@ -355,7 +355,6 @@ def ilqg(
             raise ControlError(f"a pre-rolled x0 needs H + 1 = {Hh + 1} states, not {x0.shape[0]}")
         X_pre, x0 = x0, x0[0]
     x0 = x0.reshape(-1)
-    n = x0.shape[0]
     lo, hi = _box(u_min, Hh, m, "u_min"), _box(u_max, Hh, m, "u_max")
     if np.any(lo > hi) or np.isnan(lo).any() or np.isnan(hi).any():
         raise ControlError("u_min must be <= u_max everywhere")
