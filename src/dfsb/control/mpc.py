@@ -160,6 +160,13 @@ class MPCSettings:
             raise DfsbError("alternate needs anytime > 0 (its share of the budget) and alternate_margin in (0, 1]")
 
 
+def _held_rest(U: np.ndarray, shift: int, length: int) -> np.ndarray:
+    """``length`` set-points of plan U from index ``shift`` on (at least its last one), held at
+    the last one past its end: a plan shifted to a later step as a warm start."""
+    rest = U[min(shift, len(U) - 1):shift + length]
+    return np.concatenate([rest, np.full(max(length - len(rest), 0), rest[-1])])
+
+
 def nearest_upright(theta: float) -> float:
     """The upright angle pi + 2 pi n nearest to theta."""
     return float(theta - wrap_angle(theta - math.pi))
@@ -621,8 +628,7 @@ class MPCController:
         a = self._alt
         if a is None or a["target"] != other or a["k_up"] != self.k_up:
             a = self._alt = {"target": other, "k_up": self.k_up, "k": k, "U": U0.copy(), "cost": None}
-        Ua = a["U"][min(k - a["k"], len(a["U"]) - 1):]
-        Ua = np.concatenate([Ua, np.full(max(Hh - len(Ua), 0), Ua[-1])])[:Hh]
+        Ua = _held_rest(a["U"], k - a["k"], Hh)
         now = self.clock()
         if now + (now - c0) > t_end:     # no time left this step
             self.alt_iters.append(0)
@@ -836,8 +842,7 @@ class MPCController:
     def _plan_rest(self, k: int, length: int) -> np.ndarray:
         """The running plan's set-points from step k on, in the box, held at the last one to
         ``length`` steps (a rescue's warm start and its comparison)."""
-        U = np.clip(self.U[k - self.plan_k:k - self.plan_k + length], -self.lim.u_max, self.lim.u_max)
-        return np.concatenate([U, np.full(max(length - len(U), 0), U[-1])])
+        return np.clip(_held_rest(self.U, k - self.plan_k, length), -self.lim.u_max, self.lim.u_max)
 
     def _uprights(self) -> tuple[float, float]:
         """The swing-up's upright target and the other one, 2 pi away (a rescue tries both)."""
