@@ -33,6 +33,7 @@ import numpy as np
 from .data import Trajectory, WindowSpec, load_trajectory
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
+from .metrics import coverage, nlpd
 from .model import DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
 
@@ -210,11 +211,12 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             with warnings.catch_warnings():   # "worse than the reference": the table says it
                 warnings.simplefilter("ignore")
                 scores = one_step_scores(model, bed.test)
-                raw = one_step_scores(model, bed.test, calibrated=False)
             w = model.windows([bed.test], max_points=None)
             keep = w.origin[:, 1] >= scoring_first_step(model)
             mean, var = model.predictive(w.X[keep], calibrated=False)
             std, y = np.sqrt(var), w.y[keep]
+            # c = 1 scores of the same windows (one_step_scores(calibrated=False) without predicting again)
+            raw = {"nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y)}
             calib = model.calibration
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
