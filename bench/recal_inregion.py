@@ -4,8 +4,9 @@ evaluate --json`` does, with the calibration scale c and with c = 1 (the same fi
 
     python bench/recal_inregion.py --seeds 0-2 [--kinds der,np,pi,sp] [--full] > out.jsonl
 
-One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma, the same with c = 1
-(nlpd_c1, coverage_c1), c and its held-out fold. The study's settings (quick: 800 windows, 80
+One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
+the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
+"latent"; the same fit, ``Calibration.with_method``), c, the latent correction and its folds. The study's settings (quick: 800 windows, 80
 iterations, M = 10).
 """
 
@@ -18,6 +19,7 @@ import warnings
 
 import torch
 
+from dfsb import calibration as cal
 from dfsb import experiments as ex
 from dfsb.evaluation import one_step_scores
 from dfsb.plant import standard_datasets
@@ -50,9 +52,16 @@ def main(argv=None) -> int:
                     warnings.simplefilter("ignore")
                     s = one_step_scores(model, data[name])
                     r = one_step_scores(model, data[name], calibrated=False)
+                    by_method = {}
+                    for m in cal.METHODS:
+                        model.config.extra["calibration"] = c.with_method(m).to_json()
+                        sm = one_step_scores(model, data[name])
+                        by_method[m] = {"nlpd": sm["nlpd"], "coverage_2sigma": sm["coverage_2sigma"]}
+                    model.config.extra["calibration"] = c.to_json()
                 print(json.dumps({"seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                                   "nlpd_c1": r["nlpd"], "coverage_c1": r["coverage_2sigma"],
+                                  "by_method": by_method, "method": c.method, "latent": c.latent,
                                   "c": c.scale, "c_raw": c.raw, "folds": c.folds}), flush=True)
     return 0
 

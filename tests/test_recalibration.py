@@ -300,3 +300,185 @@ def test_evaluate_json_and_info_reflect_the_scale(tmp_path, capsys):
     capsys.readouterr()
     assert main(["info", str(path)]) == 0
     assert "calibration none" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ the latent correction c(x)
+def latent_z(n, alpha, rho, seed):
+    """Held-out z whose true variance is alpha (1 + rho r) / (1 + r) at a latent / noise ratio r
+    (log-uniform 0.01 .. 100): the noise part off by alpha, the latent part by alpha rho."""
+    rng = np.random.default_rng(seed)
+    r = np.exp(rng.uniform(np.log(0.01), np.log(100.0), size=n))
+    return rng.normal(size=n) * np.sqrt(alpha * (1 + rho * r) / (1 + r)), r
+
+
+@pytest.mark.parametrize("alpha, rho", [(1.0, 1.0), (1.0, 6.0), (2.0, 4.0), (1.5, 1.0)])
+def test_latent_correction_recovers_the_two_parts_of_known_z(alpha, rho):
+    z, r = latent_z(40_000, alpha, rho, seed=1)
+    fit = cal.latent_correction(z, r)
+    assert fit["n"] == 40_000
+    assert fit["alpha"] == pytest.approx(alpha, rel=0.1)
+    assert fit["rho"] == pytest.approx(rho, rel=0.25)
+    # fresh z of the same law: 95 % within 1.96 c(r) in every decade of r, which no single scale
+    # gives where rho != 1
+    zf, rf = latent_z(40_000, alpha, rho, seed=2)
+    c_lat = cal.Calibration(scale=1.0, raw=1.0, method="latent", latent=fit).scales(rf)
+    c_one = max(1.0, cal.scale_from_z(z))
+    for lo in (0.01, 1.0, 10.0):
+        b = (rf >= lo) & (rf < 10 * lo)
+        assert 0.93 < np.mean(np.abs(zf[b]) <= 1.96 * c_lat[b]) < 0.97
+        if rho > 2:
+            cov_one = np.mean(np.abs(zf[b]) <= 1.96 * c_one)
+            assert cov_one > 0.975 if lo == 0.01 else (lo == 1.0 or cov_one < 0.93)
+
+
+def test_latent_scales_never_go_below_the_single_scale_and_default_to_it():
+    r = np.geomspace(1e-4, 1e4, 50)
+    for latent in ({"alpha": 0.5, "rho": 1.0, "n": 100}, {"alpha": 1.2, "rho": 8.0, "n": 100}):
+        c = cal.Calibration(scale=1.3, raw=1.3, method="latent", latent=latent)
+        s = c.scales(r)
+        assert s.shape == r.shape and np.all(s >= 1.3) and np.all(np.diff(s) >= -1e-12)
+        want = np.maximum(1.3, np.sqrt(latent["alpha"] * (1 + latent["rho"] * r) / (1 + r)))
+        assert np.allclose(s, want, rtol=1e-12)
+        assert np.all(c.with_method("scale").scales(r) == 1.3)
+    assert np.all(cal.Calibration(scale=1.3, method="latent", latent=None).scales(r) == 1.3)
+    with pytest.raises(ValueError):
+        cal.Calibration().with_method("distance")
+    assert cal.latent_correction(np.ones(5), np.ones(5)) is None        # too few z
+    assert cal.DEFAULT_METHOD in cal.METHODS
+
+
+def test_a_well_specified_gp_gets_no_latent_correction(gp1000):
+    c = cal.calibrate(gp1000, one_recording(1000), span=1, columns=[0], method="latent")
+    assert c.method == "latent" and c.latent["n"] == c.n == 400
+    Xf, _ = sine_data(5000, seed=8)
+    mean, latent = gp1000.predict(torch.as_tensor(Xf))
+    r = latent.numpy() / (gp1000.noise_var * float(gp1000.y_scale) ** 2)
+    assert 0.8 < c.latent["alpha"] < 1.25, c.latent
+    s = c.scales(r)
+    assert np.all(s >= c.scale) and np.quantile(s, 0.99) < 1.3, (c.scale, np.quantile(s, 0.99))
+
+
+def test_a_gp_with_the_true_prior_gets_no_latent_correction_at_the_edges_either():
+    gp = ExactGP(RBF(Block("x", {"x": slice(0, 1)})))
+    rng = np.random.default_rng(4)
+    z, ratio = [], []
+    for draw in range(60):
+        x = np.sort(rng.uniform(-2, 2, size=(200, 1)), axis=0)
+        with torch.no_grad():
+            gp.kernel.log_lengthscale.fill_(math.log(0.4))
+            gp.kernel.log_outputscale.fill_(0.0)
+            K = gp.kernel(torch.as_tensor(x), torch.as_tensor(x)).numpy()
+        y = np.linalg.cholesky(K + 1e-9 * np.eye(200)) @ rng.normal(size=200) + 0.1 * rng.normal(size=200)
+        gp.set_data(x, y)
+        with torch.no_grad():
+            s = float(gp.y_scale)
+            gp.kernel.log_outputscale.fill_(-math.log(s))
+            gp.log_noise.fill_(math.log(0.01 / s ** 2))
+            gp.y_mean.zero_()
+            gp.y.copy_(torch.as_tensor(y) / s)
+        gp._cache = None
+        folds, _ = cal.edge_folds(x, one_recording(200), [0], 1)
+        zi, ri = cal.held_out_z(gp, folds, with_ratio=True)
+        z.append(zi)
+        ratio.append(ri)
+    z, ratio = np.concatenate(z), np.concatenate(ratio)
+    assert np.quantile(ratio, 0.9) > 1       # the edges reach where the latent part dominates
+    fit = cal.latent_correction(z, ratio)
+    c = np.sqrt(fit["alpha"] * (1 + fit["rho"] * ratio) / (1 + ratio))
+    # (alpha alone, the r -> 0 end, is loosely fixed here: few edge windows have r < 1)
+    assert 0.85 < np.median(c) < 1.15 and 0.8 < np.quantile(c, 0.1) and np.quantile(c, 0.9) < 1.3, fit
+
+
+def test_an_underestimated_latent_variance_off_the_data_is_corrected_where_one_scale_is_not(gp1000):
+    # the model's prior std (outputscale) 4 times too small, its noise right: in the data its std
+    # is nearly right, off the data (x beyond the training range +-2) its mean falls back to 0
+    # while its latent variance stops at the small prior: the error grows with the latent / noise
+    # ratio. The edge design's single c covers the moderately outlying held-out windows, not
+    # the fresh windows further out; c(x) extrapolates along r.
+    gp = copy.deepcopy(gp1000)
+    with torch.no_grad():
+        gp.kernel.log_outputscale.sub_(math.log(4.0))
+    gp._cache = None
+    c = cal.calibrate(gp, one_recording(1000), span=1, columns=[0], method="latent")
+    rng = np.random.default_rng(9)
+    xf = rng.uniform(-2.5, 2.5, size=(20000, 1))
+    yf = np.sin(3 * xf[:, 0]) + NOISE * rng.normal(size=20000)
+    mean, latent = gp.predict(torch.as_tensor(xf))
+    mean, latent = mean.numpy(), latent.numpy()
+    noise = gp.noise_var * float(gp.y_scale) ** 2
+    std = np.sqrt(latent + noise)
+    off = np.abs(xf[:, 0]) > 2.0
+    cov = {m: (np.abs(yf - mean) <= 2 * c.with_method(m).scales(latent / noise) * std)
+           for m in cal.METHODS}
+    assert c.latent["rho"] > 3 and c.scale > 1.1, (c.scale, c.latent)
+    assert np.mean(np.abs(yf - mean)[off] <= 2 * std[off]) < 0.85         # c = 1
+    assert cov["scale"][off].mean() < 0.93
+    assert 0.935 < cov["latent"][off].mean() < 0.975
+    assert cov["latent"][off].mean() > cov["scale"][off].mean() + 0.02
+    # in the data both over-cover (c(x) >= c: the correction only widens)
+    assert cov["latent"][~off].mean() == pytest.approx(cov["scale"][~off].mean(), abs=0.005)
+    assert cov["scale"][~off].mean() > 0.98
+
+
+def test_the_method_is_stored_switched_and_read_back(tmp_path):
+    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
+    model = DynamicsModel.create("np", spec, 0.01)
+    model.fit([toy(seed=0), toy(seed=1)], max_points=200, max_iter=20, calibration_method="latent")
+    c = model.calibration
+    assert c.method == "latent" and c.latent["n"] == c.n and c.latent["rho"] >= 1
+    X = model.windows([toy(seed=3)]).X
+    model.config.extra["calibration"]["latent"] = {"alpha": 1.0, "rho": 9.0, "n": 240}
+    model.save(tmp_path / "m.pt")
+    back = DynamicsModel.load(tmp_path / "m.pt")
+    assert back.calibration == model.calibration and back.calibration.method == "latent"
+    m1, v1 = back.predictive(X)
+    m0, v0 = back.predictive(X, calibrated=False)
+    _, lat = back.predict(X)
+    noise = back.gp.noise_var * float(back.gp.y_scale) ** 2
+    assert np.array_equal(m1, m0)
+    assert np.allclose(v1, back.calibration.scales(lat.numpy() / noise) ** 2 * v0, rtol=1e-12)
+    assert np.all(v1 >= c.scale ** 2 * v0 * (1 - 1e-12))
+    # a file written before the method: read as "scale" (c everywhere)
+    del model.config.extra["calibration"]["method"], model.config.extra["calibration"]["latent"]
+    model.save(tmp_path / "old.pt")
+    old = DynamicsModel.load(tmp_path / "old.pt")
+    assert old.calibration.method == "scale" and old.calibration.latent is None
+    assert np.allclose(old.predictive(X)[1], c.scale ** 2 * v0, rtol=1e-12)
+    with pytest.raises(ValueError):
+        model.fit([toy(seed=0)], max_points=100, max_iter=5, calibration_method="distance")
+
+
+def test_fit_calibration_latent_and_evaluate_json_reflect_the_method(tmp_path, capsys):
+    train, test = tmp_path / "train.csv", tmp_path / "test.csv"
+    save_trajectory(toy(seed=0), train)
+    save_trajectory(toy(seed=5), test)
+    path = tmp_path / "m.pt"
+    fit = ["fit", "--data", str(train), "--task", "inverse", "--target", "f", "--positions", "q",
+           "--model", "np", "--lags", "4", "--max-points", "150", "--max-iter", "15", "--quiet",
+           "--out", str(path)]
+    assert main(fit + ["--calibration", "latent"]) == 0
+    capsys.readouterr()
+    model = DynamicsModel.load(path)
+    assert model.calibration.method == "latent" and model.calibration.latent is not None
+    model.config.extra["calibration"]["latent"] = {"alpha": 2.0, "rho": 5.0, "n": 30}
+    model.save(path)
+    assert main(["evaluate", "--model", str(path), "--data", str(test), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["calibration_method"] == "latent"
+    w = model.windows([toy(seed=5)], max_points=None)
+    keep = w.origin[:, 1] >= scoring_first_step(model)
+    mean, var = model.predictive(w.X[keep])
+    assert res["coverage_2sigma"] == pytest.approx(coverage(mean, var, w.y[keep]))
+    raw = one_step_scores(model, toy(seed=5), calibrated=False)
+    assert res["coverage_2sigma"] >= raw["coverage_2sigma"] and raw["calibration_method"] == "none"
+    assert main(["info", str(path)]) == 0
+    assert "method latent" in capsys.readouterr().out
+    assert main(fit) == 0
+    capsys.readouterr()
+    assert DynamicsModel.load(path).calibration.method == cal.DEFAULT_METHOD
+    assert main(["evaluate", "--model", str(path), "--data", str(test), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["calibration_method"] == cal.DEFAULT_METHOD
+    for method in cal.METHODS:     # the option offers exactly the module's methods
+        assert main(fit + ["--calibration", method]) == 0
+    with pytest.raises(SystemExit):
+        main(fit + ["--calibration", "distance"])

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from dfsb import calibration as cal
 from dfsb.data import Trajectory, WindowSpec
 from dfsb.plant.arm3 import JOINTS, TORQUES, arm3_physics_text, run_arm3
 from dfsb.physics import PhysicalModel
@@ -94,6 +95,17 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
     for kind, p in scores.predictions.items():
         assert nrmse(p["mean"], p["y"]) == pytest.approx(s["kinds"][kind]["nrmse"], rel=1e-12)
         assert coverage(p["mean"], p["std"] ** 2, p["y"]) == s["kinds"][kind]["coverage_2sigma"]
+        # each calibration method from the same fit: c = 1 std times c(x) at the window's r
+        row = s["kinds"][kind]
+        assert set(row["by_method"]) == set(cal.METHODS) and row["calibration_method"] == cal.DEFAULT_METHOD
+        calib = cal.Calibration.from_json(row["calibration"])
+        for m in cal.METHODS:
+            c = calib.with_method(m).scales(p["ratio"])
+            np.testing.assert_allclose(p[f"std_{m}"], c * p["std_uncalibrated"], rtol=1e-12)
+            assert row["by_method"][m]["coverage_2sigma"] == coverage(p["mean"], p[f"std_{m}"] ** 2, p["y"])
+            assert row["by_method"][m]["c_median"] >= calib.scale
+        np.testing.assert_array_equal(p["std"], p[f"std_{cal.DEFAULT_METHOD}"])
+        assert row["by_method"]["latent"]["coverage_2sigma"] >= row["by_method"]["scale"]["coverage_2sigma"]
     # the reference of an inverse model: a constant, the training targets' mean
     y = scores.predictions["np"]["y"]
     mean = np.mean(np.concatenate([t.column("tau3") for t in train]))

@@ -33,7 +33,7 @@ compound, and the risk term's weight was tuned on the uncalibrated variance
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -46,6 +46,13 @@ RULES = ("quantile", "rms")
 DEFAULT_RULE = "quantile"
 CALIBRATE = True          # DynamicsModel.fit calibrates by default (docs/decisions.md, session 6)
 FOLD_DESIGNS = ("recording", "edge")   # c = the larger of the two designs' scales
+# "scale": one c for every window; "latent": c(x) = max(c, the latent correction at x's
+# latent / noise ratio) (``latent_correction``; docs/decisions.md, "Distance-aware calibration
+# (session 7, varcal)")
+METHODS = ("scale", "latent")
+DEFAULT_METHOD = "scale"
+RHO_MAX = 10.0            # the latent part's scale is at most RHO_MAX times the noise part's
+RHO_GRID = np.concatenate([[1.0], np.geomspace(1.05, RHO_MAX, 60)])
 
 
 @dataclass
@@ -59,6 +66,26 @@ class Calibration:
     raw: float = 1.0
     rule: str = DEFAULT_RULE
     by_fold: dict = field(default_factory=dict)
+    method: str = "scale"
+    latent: dict | None = None    # {alpha, rho, n} (``latent_correction``), used by method "latent"
+
+    def with_method(self, method: str) -> "Calibration":
+        """The same measurement, applied by ``method`` ("scale" or "latent")."""
+        if method not in METHODS:
+            raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
+        return replace(self, method=method)
+
+    def scales(self, ratio) -> np.ndarray:
+        """Per window the std scale c(x) for the GP's latent / noise variance ratio ``ratio``
+        at x: ``scale`` everywhere (method "scale"), or max(``scale``, sqrt(alpha (1 + rho r) /
+        (1 + r))) (method "latent": the noise part scaled by alpha, the latent part by alpha rho,
+        never below the single scale)."""
+        ratio = np.asarray(ratio, dtype=np.float64)
+        c = np.full(ratio.shape, self.scale)
+        if self.method == "latent" and self.latent:
+            a, rho = float(self.latent["alpha"]), float(self.latent["rho"])
+            c = np.maximum(c, np.sqrt(a * (1.0 + rho * ratio) / (1.0 + ratio)))
+        return c
 
     @property
     def n(self) -> int:
@@ -79,7 +106,8 @@ class Calibration:
         if not d:
             return cls()
         return cls(scale=float(d["scale"]), raw=float(d["raw"]), rule=d.get("rule", DEFAULT_RULE),
-                   by_fold=dict(d.get("by_fold", {})))
+                   by_fold=dict(d.get("by_fold", {})), method=d.get("method", "scale"),
+                   latent=dict(d["latent"]) if d.get("latent") else None)
 
 
 def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -144,18 +172,46 @@ def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: flo
     return [(held, cond)], f"range edges ({share:.0%} most outlying), gap {span} steps"
 
 
-def held_out_z(gp, folds) -> np.ndarray:
+def held_out_z(gp, folds, with_ratio: bool = False):
     """z = (y - mean) / sqrt(latent + noise) of every held-out window, pooled over ``folds``
-    (standardised units: the fitted standardisation is kept, so it cancels)."""
-    out = []
+    (standardised units: the fitted standardisation is kept, so it cancels); ``with_ratio``:
+    (z, latent / noise of the conditioned GP at each held-out window)."""
+    out, ratio = [], []
     for held, cond in folds:
         sub = gp.conditioned_on(cond)
         idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
         mean, latent = sub.predict(gp.X[idx])
         y = gp.y[idx] * gp.y_scale + gp.y_mean
-        var = latent + gp.noise_var * gp.y_scale ** 2
-        out.append(((y - mean) / var.sqrt()).cpu().numpy())
-    return np.concatenate(out) if out else np.zeros(0)
+        noise = gp.noise_var * gp.y_scale ** 2
+        out.append(((y - mean) / (latent + noise).sqrt()).cpu().numpy())
+        ratio.append((latent / noise).cpu().numpy())
+    z = np.concatenate(out) if out else np.zeros(0)
+    if with_ratio:
+        return z, np.concatenate(ratio) if ratio else np.zeros(0)
+    return z
+
+
+def latent_correction(z: np.ndarray, ratio: np.ndarray, grid=None) -> dict | None:
+    """The two-part correction of held-out z: c(r)^2 = alpha (1 + rho r) / (1 + r), r = latent /
+    noise at the window (the noise part's variance scaled by alpha, the latent part's by alpha
+    rho, rho in ``grid``, default ``RHO_GRID``: 1 .. ``RHO_MAX``), fitted as the 0.95 quantile
+    regression of log|z| on log c(r): for each rho, sqrt(alpha) = q95(|z| / shape) / 1.96 (the
+    "quantile" rule on the reshaped z), and the rho of least pinball loss (a quantile fit, so a
+    few large errors do not dominate). {alpha, rho, n}; None without 20 finite z."""
+    z, ratio = np.asarray(z, dtype=np.float64), np.asarray(ratio, dtype=np.float64)
+    ok = np.isfinite(z) & np.isfinite(ratio) & (ratio >= 0)
+    if ok.sum() < MIN_WINDOWS:
+        return None
+    lz, r = np.log(np.maximum(np.abs(z[ok]), 1e-300)), ratio[ok]
+    best = None
+    for rho in RHO_GRID if grid is None else grid:
+        e = lz - 0.5 * np.log((1.0 + rho * r) / (1.0 + r))
+        a = np.quantile(e, COVERAGE)
+        loss = float(np.mean(np.where(e > a, COVERAGE * (e - a), (1 - COVERAGE) * (a - e))))
+        if best is None or loss < best[0] - 1e-12:
+            best = (loss, a, float(rho))
+    return {"alpha": float(np.exp(2 * best[1]) / Z_COVERAGE ** 2), "rho": best[2],
+            "n": int(ok.sum())}
 
 
 def scale_from_z(z: np.ndarray, rule: str = DEFAULT_RULE) -> float:
@@ -169,36 +225,49 @@ def scale_from_z(z: np.ndarray, rule: str = DEFAULT_RULE) -> float:
     return float(np.quantile(np.abs(z), COVERAGE) / Z_COVERAGE)
 
 
-def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE) -> dict | None:
-    """{raw, z_rms, coverage_2sigma, n, how} of one fold design; None without finite z."""
+def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE, _zr: list | None = None) -> dict | None:
+    """{raw, z_rms, coverage_2sigma, n, how} of one fold design; None without finite z.
+    ``_zr``: a list to which the design's (z, latent / noise ratio) is appended."""
     if not folds:
         return None
     with torch.no_grad():
-        z = held_out_z(gp, folds)
-    z = z[np.isfinite(z)]
+        z, ratio = held_out_z(gp, folds, with_ratio=True)
+    keep = np.isfinite(z)
+    z, ratio = z[keep], ratio[keep]
     if len(z) == 0:
         return None
+    if _zr is not None:
+        _zr.append((z, ratio))
     return {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
             "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)), "how": how}
 
 
 def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAULT_RULE,
-              designs=None) -> Calibration:
+              designs=None, method: str | None = None) -> Calibration:
     """The held-out calibration of a fitted ``gp`` whose training windows have ``origin``:
     c = max(1, the largest scale of the fold ``designs``), "recording" (``holdout_folds``) and
     "edge" (``edge_folds`` on the window columns ``columns``, e.g. each position's newest
-    sample; skipped when None); ``designs`` None: ``FOLD_DESIGNS`` as set when called."""
+    sample; skipped when None); ``designs`` None: ``FOLD_DESIGNS`` as set when called.
+    Also the ``latent_correction`` of the designs' pooled held-out z, used where ``method``
+    (None: ``DEFAULT_METHOD``) is "latent" (``Calibration.scales``)."""
     designs = FOLD_DESIGNS if designs is None else designs
-    by_fold = {}
+    method = DEFAULT_METHOD if method is None else method
+    if method not in METHODS:
+        raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
+    by_fold, zr = {}, []
     if "recording" in designs:
-        out = fold_summary(gp, *holdout_folds(origin, span), rule)
+        out = fold_summary(gp, *holdout_folds(origin, span), rule, _zr=zr)
         if out:
             by_fold["recording"] = out
     if "edge" in designs and columns is not None and len(columns):
-        out = fold_summary(gp, *edge_folds(gp.X.cpu().numpy(), origin, columns, span), rule)
+        out = fold_summary(gp, *edge_folds(gp.X.cpu().numpy(), origin, columns, span), rule, _zr=zr)
         if out:
             by_fold["edge"] = out
     if not by_fold:
-        return Calibration(rule=rule)
+        return Calibration(rule=rule, method=method)
     raw = max(f["raw"] for f in by_fold.values())
-    return Calibration(scale=max(1.0, raw), raw=raw, rule=rule, by_fold=by_fold)
+    # measured for either method (a few ms), so a stored model can switch (``with_method``)
+    latent = latent_correction(np.concatenate([z for z, _ in zr]), np.concatenate([r for _, r in zr]))
+    return Calibration(scale=max(1.0, raw), raw=raw, rule=rule, by_fold=by_fold, method=method,
+                       latent=latent)
+

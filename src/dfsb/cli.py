@@ -154,6 +154,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-calibration", action="store_true",
                    help="keep the model's own predictive std (default: scaled by c >= 1 measured "
                         "on held-out training windows, dfsb.calibration)")
+    p.add_argument("--calibration", choices=("scale", "latent"), default=None,
+                   help="how the held-out calibration scales the predictive std: 'scale', one c "
+                        "for every window; 'latent', per window c(x) >= c, the noise and latent "
+                        "variances scaled apart (grows where the GP's latent / noise ratio is "
+                        "high); default: dfsb.calibration.DEFAULT_METHOD (docs/decisions.md, "
+                        "## Distance-aware calibration (session 7, varcal))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -344,7 +350,8 @@ def cmd_fit(args) -> int:
         report = model.fit(trajs, max_points=max_points, max_iter=args.max_iter,
                            restarts=args.restarts, seed=args.seed, progress=progress,
                            device=args.device, optimise_inducing=args.optimise_inducing,
-                           calibrate=False if args.no_calibration else None)
+                           calibrate=False if args.no_calibration else None,
+                           calibration_method=args.calibration)
     finally:
         progress.close()
     model.save(args.out)
@@ -426,7 +433,9 @@ def cmd_predict(args) -> int:
                 else f"{spec.target} at t_k")
     write_predictions(pred, args.out, meta={"model": str(args.model), "data": str(args.data),
                                             "quantity": quantity, "std": "noise included, times the held-out "
-                                            f"calibration scale {model.calibration.scale:.4g}"})
+                                            f"calibration scale {model.calibration.scale:.4g}"
+                                            + (" (method latent: per window c(x) >= it)"
+                                               if model.calibration.method == "latent" else "")})
     if not args.quiet:
         print(f"dfsb: wrote {len(pred.t)} predictions of {quantity} to {args.out}",
               file=sys.stderr)

@@ -188,8 +188,9 @@ def reference_prediction(model: DynamicsModel, traj: Trajectory, steps: np.ndarr
 
 def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool = True) -> dict:
     """nRMSE, RMSE, NLPD and 2-sigma coverage of the one-step predictive distribution
-    N(mean, c^2 (latent var + noise var)) (c: the model's held-out ``calibration_scale``, 1 with
-    ``calibrated`` False; ``DynamicsModel.predictive``), and the reference's nRMSE, on the scored
+    N(mean, c(x)^2 (latent var + noise var)) (c: the model's held-out ``calibration_scale``, per
+    window c(x) >= c with ``calibration_method`` "latent"; 1 and "none" with ``calibrated``
+    False; ``DynamicsModel.predictive``), and the reference's nRMSE, on the scored
     windows of `traj` (steps >= `scoring_first_step`). Warns when the model is worse than the
     reference."""
     w = model.windows([traj], max_points=None)
@@ -201,7 +202,8 @@ def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool 
     mean, var = model.predictive(X, calibrated=calibrated)
     out = {"nrmse": nrmse(mean, y), "rmse": rmse(mean, y), "n": int(len(y)),
            "nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y),
-           "calibration_scale": model.calibration.scale if calibrated else 1.0}
+           "calibration_scale": model.calibration.scale if calibrated else 1.0,
+           "calibration_method": model.calibration.method if calibrated else "none"}
     kind, ref = reference_prediction(model, traj, steps)
     out["reference"] = {"kind": kind, "nrmse": None if ref is None else nrmse(ref, y)}
     if ref is None:
@@ -218,7 +220,8 @@ def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Seq
                   budget: int | None = None, policy: str = "window",
                   retrain_every: int | None = None,
                   retrain_iter: int = DEFAULT_RETRAIN_ITER) -> dict:
-    """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale", "reference"} of
+    """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale",
+    "calibration_method", "reference"} of
     one-step predictions on
     the scored windows (`one_step_scores`: the same windows for every kind), plus "kstep_rmse"
     (K floats) with kstep, plus with `online` the prequential "online_nrmse", "online_rmse" (on

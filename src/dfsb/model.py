@@ -150,27 +150,29 @@ class DynamicsModel:
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
             progress: Callable[[int, float], None] | None = None,
             device: str = "cpu", optimise_inducing: bool = False,
-            calibrate: bool | None = None) -> TrainReport:
+            calibrate: bool | None = None, calibration_method: str | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
-        predictive std (``dfsb.calibration``; ``calibration``, ``predictive``)."""
+        predictive std (``dfsb.calibration``; ``calibration``, ``predictive``) by
+        `calibration_method` (None: ``calibration.DEFAULT_METHOD``; "scale" or "latent")."""
         w = self.windows(trajs, max_points=max_points)
         report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
                                   progress=progress, device=device,
                                   optimise_inducing=optimise_inducing, _caller_depth=2)
         if cal.CALIBRATE if calibrate is None else calibrate:
-            self.calibrate(w.origin)
+            self.calibrate(w.origin, method=calibration_method)
         return report
 
-    def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE) -> cal.Calibration:
+    def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
+                  method: str | None = None) -> cal.Calibration:
         """Measure and store the held-out scale of the predictive std (``dfsb.calibration``)
         for the fitted GP, whose training windows came from (file, step) ``origin``."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
         newest = [self.layout[p].start for p in self.spec.positions]   # each position's newest sample
-        result = cal.calibrate(self.gp, origin, self.spec.first_step + 2, newest, rule)
+        result = cal.calibrate(self.gp, origin, self.spec.first_step + 2, newest, rule, method=method)
         self.config.extra["calibration"] = result.to_json()
         return result
 
@@ -230,11 +232,14 @@ class DynamicsModel:
 
     def predictive(self, X, *, calibrated: bool = True):
         """Mean and variance of an observed y at windows X (numpy in, numpy out): latent plus
-        noise variance, times c^2 (``calibration.scale``) unless ``calibrated`` is False."""
+        noise variance, times c(x)^2 (``calibration.scales``: the single scale c, or with method
+        "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False."""
         mean, latent = self.predict(X)
-        var = latent.numpy() + self.gp.noise_var * float(self.gp.y_scale) ** 2
+        latent = latent.numpy()
+        noise = self.gp.noise_var * float(self.gp.y_scale) ** 2
+        var = latent + noise
         if calibrated:
-            var = var * self.calibration.scale ** 2
+            var = var * self.calibration.scales(latent / noise) ** 2
         return mean.numpy(), var
 
     # ------------------------------------------------------------------ persistence

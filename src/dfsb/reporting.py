@@ -178,6 +178,10 @@ def format_info(info: dict) -> str:
                          f"{100 * f['coverage_2sigma']:.1f} % within 2 std"
                          for f in c["by_fold"].values())
         lines.append(f"calibration predictive std x {c['scale']:.3g} (held out: {held})")
+        lat = c.get("latent")
+        if c.get("method") == "latent" and lat:
+            lines.append(f"            method latent: std x max({c['scale']:.3g}, sqrt({lat['alpha']:.3g} "
+                         f"(1 + {lat['rho']:.3g} r) / (1 + r))), r = latent / noise variance")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():

@@ -13,7 +13,8 @@ model kind on them (issue 11, item 6).
 kind, der's longer filters do not change ``n``): nRMSE, the trivial reference's nRMSE
 (constant-velocity guess for forward models, the training mean for inverse ones), NLPD (noise
 included) and the share of targets within mean +- 2 std, with the predictive std scaled by the
-model's held-out calibration c (``dfsb.calibration``), and the same without (``uncalibrated``);
+model's held-out calibration c (``dfsb.calibration``, its default method), the same without
+(``uncalibrated``) and with each method (``by_method``: "scale", "latent"; the same fit);
 plus z_rms = RMS of (y - mean) / std
 (1 for an honest Gaussian; 10: errors ten times the predicted std). ``outside_share`` measures
 how far a test run leaves the training region: per position, the share of test samples outside the training range.
@@ -30,6 +31,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from . import calibration as cal
 from .data import Trajectory, WindowSpec, load_trajectory
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
@@ -213,11 +215,20 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 scores = one_step_scores(model, bed.test)
             w = model.windows([bed.test], max_points=None)
             keep = w.origin[:, 1] >= scoring_first_step(model)
-            mean, var = model.predictive(w.X[keep], calibrated=False)
-            std, y = np.sqrt(var), w.y[keep]
-            # c = 1 scores of the same windows (one_step_scores(calibrated=False) without predicting again)
-            raw = {"nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y)}
+            mean, latent = (a.numpy() for a in model.predict(w.X[keep]))
+            noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
+            var, y = latent + noise, w.y[keep]
+            std = np.sqrt(var)
             calib = model.calibration
+            # c = 1 and each calibration method's scores of the same windows, from the same fit
+            # (one_step_scores(calibrated=False) / another method without predicting again)
+            raw = {"nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y)}
+            scale_x = {m: calib.with_method(m).scales(latent / noise) for m in cal.METHODS}
+            by_method = {m: {"nlpd": nlpd(mean, c * c * var, y),
+                             "coverage_2sigma": coverage(mean, c * c * var, y),
+                             "z_rms": float(np.sqrt(np.mean(((y - mean) / (c * std)) ** 2))),
+                             "c_median": float(np.median(c)), "c_max": float(np.max(c))}
+                         for m, c in scale_x.items()}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
@@ -228,14 +239,18 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             raise AssertionError(f"{bed.name}: {kind} was scored on {scores['n']} windows, not {n}")
         rows[kind] = {"nrmse": scores["nrmse"], "rmse": scores["rmse"], "nlpd": scores["nlpd"],
                       "coverage_2sigma": scores["coverage_2sigma"],
-                      "z_rms": float(np.sqrt(np.mean(((y - mean) / (calib.scale * std)) ** 2))),
+                      "z_rms": by_method[calib.method]["z_rms"],
                       "calibration_scale": calib.scale,
+                      "calibration_method": calib.method,
                       "calibration": calib.to_json(),
                       "uncalibrated": {"nlpd": raw["nlpd"], "coverage_2sigma": raw["coverage_2sigma"],
                                        "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
+                      "by_method": by_method,
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
                       "windows": int(model.gp.X.shape[0])}
-        predictions[kind] = {"y": y, "mean": mean, "std": calib.scale * std, "std_uncalibrated": std}
+        predictions[kind] = {"y": y, "mean": mean, "std": scale_x[calib.method] * std,
+                             "std_uncalibrated": std, "ratio": latent / noise,
+                             **{f"std_{m}": scale_x[m] * std for m in cal.METHODS}}
         say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
     if reference is None:
         raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
