@@ -22,6 +22,13 @@ inside +-1.96 c. A quantile, not rms(z): the few large errors of real data (EMPS
 external-force pulse edges) would inflate rms(z) everywhere. Rule "rms" (c = max(1, rms z))
 is kept for comparison. The means are untouched.
 
+Method "latent" (``latent_correction``, ``Calibration.scales``; not the default, docs/decisions.md,
+"Distance-aware calibration (session 7, varcal)"): per window c(x) = max(c, sqrt(alpha (1 + rho
+r) / (1 + r))), r = the GP's latent / noise variance ratio at x, alpha and rho a 0.95-quantile
+fit on the same held-out z (both designs pooled): the latent part may need more inflation than
+the noise part where a window lies off the data. Measured at every fit, so a stored model can
+switch (``Calibration.with_method``).
+
 Where c acts (``DynamicsModel.predictive``): one-step predictive distributions, i.e. ``dfsb
 evaluate`` (NLPD, coverage_2sigma), ``dfsb predict``'s std, the test beds. Where it does not:
 ``DynamicsModel.predict`` (latent variance) and everything built on it, rollouts' particles and
