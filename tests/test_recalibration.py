@@ -140,27 +140,34 @@ def test_edge_fold_holds_out_the_most_outlying_windows_and_no_shared_sample():
     assert len(cond) == len(free)
 
 
+def true_prior_draw(gp, rng, n: int = 200):
+    """Set ``gp``'s data to a draw of its own prior (lengthscale 0.4, output scale 1, noise std
+    0.1) at n sorted inputs on [-2, 2], the hyperparameters held at that prior in the standardised
+    units of set_data: its posterior is then exact, extrapolation included. Returns the inputs."""
+    x = np.sort(rng.uniform(-2, 2, size=(n, 1)), axis=0)
+    with torch.no_grad():
+        gp.kernel.log_lengthscale.fill_(math.log(0.4))
+        gp.kernel.log_outputscale.fill_(0.0)
+        K = gp.kernel(torch.as_tensor(x), torch.as_tensor(x)).numpy()
+    y = np.linalg.cholesky(K + 1e-9 * np.eye(n)) @ rng.normal(size=n) + 0.1 * rng.normal(size=n)
+    gp.set_data(x, y)
+    with torch.no_grad():
+        s = float(gp.y_scale)
+        gp.kernel.log_outputscale.fill_(-math.log(s))
+        gp.log_noise.fill_(math.log(0.01 / s ** 2))
+        gp.y_mean.zero_()
+        gp.y.copy_(torch.as_tensor(y) / s)
+    gp._cache = None
+    return x
+
+
 def test_a_gp_with_the_true_prior_is_calibrated_at_the_region_edges_too():
     # f drawn from the GP prior the model uses: the posterior is exact, extrapolation included
     gp = ExactGP(RBF(Block("x", {"x": slice(0, 1)})))
     rng = np.random.default_rng(3)
     z = []
     for draw in range(100):
-        x = np.sort(rng.uniform(-2, 2, size=(200, 1)), axis=0)
-        with torch.no_grad():
-            gp.kernel.log_lengthscale.fill_(math.log(0.4))
-            gp.kernel.log_outputscale.fill_(0.0)
-            K = gp.kernel(torch.as_tensor(x), torch.as_tensor(x)).numpy()
-        f = np.linalg.cholesky(K + 1e-9 * np.eye(200)) @ rng.normal(size=200)
-        y = f + 0.1 * rng.normal(size=200)
-        gp.set_data(x, y)
-        with torch.no_grad():   # the same prior in the standardised units of set_data
-            s = float(gp.y_scale)
-            gp.kernel.log_outputscale.fill_(-math.log(s))
-            gp.log_noise.fill_(math.log(0.01 / s ** 2))
-            gp.y_mean.zero_()
-            gp.y.copy_(torch.as_tensor(y) / s)
-        gp._cache = None
+        x = true_prior_draw(gp, rng)
         folds, _ = cal.edge_folds(x, one_recording(200), [0], 1)
         z.append(cal.held_out_z(gp, folds))
     z = np.concatenate(z)
@@ -363,20 +370,7 @@ def test_a_gp_with_the_true_prior_gets_no_latent_correction_at_the_edges_either(
     rng = np.random.default_rng(4)
     z, ratio = [], []
     for draw in range(60):
-        x = np.sort(rng.uniform(-2, 2, size=(200, 1)), axis=0)
-        with torch.no_grad():
-            gp.kernel.log_lengthscale.fill_(math.log(0.4))
-            gp.kernel.log_outputscale.fill_(0.0)
-            K = gp.kernel(torch.as_tensor(x), torch.as_tensor(x)).numpy()
-        y = np.linalg.cholesky(K + 1e-9 * np.eye(200)) @ rng.normal(size=200) + 0.1 * rng.normal(size=200)
-        gp.set_data(x, y)
-        with torch.no_grad():
-            s = float(gp.y_scale)
-            gp.kernel.log_outputscale.fill_(-math.log(s))
-            gp.log_noise.fill_(math.log(0.01 / s ** 2))
-            gp.y_mean.zero_()
-            gp.y.copy_(torch.as_tensor(y) / s)
-        gp._cache = None
+        x = true_prior_draw(gp, rng)
         folds, _ = cal.edge_folds(x, one_recording(200), [0], 1)
         zi, ri = cal.held_out_z(gp, folds, with_ratio=True)
         z.append(zi)
