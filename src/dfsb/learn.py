@@ -312,6 +312,38 @@ def _retry_guesses(swing, p):
     return lambda: G
 
 
+def _plan_episode(dyn, bal_name, bal_dyn, p, s: LearnSettings, prev_plan):
+    """A learning episode's swing-up from rest: (the MPC's dynamics, the plan, its set-points U,
+    its states X, seconds).  On ``dyn`` (or its physics part, ``plan_model``), warm-started
+    with ``prev_plan`` (G, H) as extra guesses; refined with the risk term when ``mpc.risk``."""
+    t0 = time.perf_counter()
+    pdyn = bal_dyn if (s.plan_model == "physics" and bal_name == "physics") else dyn
+    plan = plan_swingup(pdyn, p, s.swing, guesses=prev_plan, compiled=s.mpc.compiled)
+    if s.plan_model == "robust" and bal_name == "physics":
+        plan = _robust_plan(dyn, bal_dyn, p, s, prev_plan, plan)
+    U, X = plan.U, plan.X
+    if s.mpc.risk > 0 and s.risk_plan_iter > 0:   # the initial plan with the risk term too
+        rc0, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)
+        rc = TaskCost(dyn, rc0, len(U), len(U), plan.target, s.mpc, p.dt)
+        res = ilqg(dyn, rc, tc, dyn.rest_state(), U[:, None], -p.u_max, p.u_max,
+                   max_iter=s.risk_plan_iter, dynamics_jac=dyn.jacobians, tol=1e-7)
+        U, X = res.U[:, 0].copy(), res.X
+    return pdyn, plan, U, X, time.perf_counter() - t0
+
+
+def _play_episode(env, pdyn, bal_dyn, target, U, X, p, lim, s: LearnSettings, seed: int, kicks: bool):
+    """One MPC episode from the env's reset(seed): the controller on ``pdyn`` (balance LQR on
+    ``bal_dyn``) started with the swing-up plan (U, X) towards ``target``; returns the
+    controller, the log, the set-points the plant applied and ``_run_episode``'s summary."""
+    ms = replace(s.mpc, max_retries=0) if s.give_up == "first" else s.mpc
+    ctrl = MPCController(pdyn, lim, _task_costs(pdyn, s.swing, p), ms,
+                         guesses=_retry_guesses(s.swing, p), balance_dyn=bal_dyn)
+    ctrl.start(U, X, target, len(U),
+               last_step=int(round(s.episode_s * p.sample_rate)) if s.give_up == "late" else None)
+    log, applied, summ = _run_episode(env, ctrl, lim, s, seed, kicks=kicks)
+    return ctrl, log, applied, summ
+
+
 def _episode_cost(theta, n):
     """Mean of (1 + cos theta) / 2 over the first n steps: 0 upright, 1 hanging at rest."""
     th = np.asarray(theta[1:n + 1])
@@ -397,26 +429,10 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             fit_s = time.perf_counter() - t0
             dyn = PlanningDynamics(model, arx)
             bal_name, bal_dyn, bal_err = _balance_dynamics(dyn, wins, s)
-            t0 = time.perf_counter()
-            pdyn = bal_dyn if (s.plan_model == "physics" and bal_name == "physics") else dyn
-            plan = plan_swingup(pdyn, p, s.swing, guesses=prev_plan, compiled=s.mpc.compiled)
-            if s.plan_model == "robust" and bal_name == "physics":
-                plan = _robust_plan(dyn, bal_dyn, p, s, prev_plan, plan)
-            U, X = plan.U, plan.X
-            if s.mpc.risk > 0 and s.risk_plan_iter > 0:   # the initial plan with the risk term too
-                rc0, tc = swingup_costs(dyn, s.swing, p.dt, p.rate_max, plan.target)
-                rc = TaskCost(dyn, rc0, len(U), len(U), plan.target, s.mpc, p.dt)
-                res = ilqg(dyn, rc, tc, dyn.rest_state(), U[:, None], -p.u_max, p.u_max,
-                           max_iter=s.risk_plan_iter, dynamics_jac=dyn.jacobians, tol=1e-7)
-                U, X = res.U[:, 0].copy(), res.X
-            plan_s = time.perf_counter() - t0
+            pdyn, plan, U, X, plan_s = _plan_episode(dyn, bal_name, bal_dyn, p, s, prev_plan)
             prev_plan = U[None]
-            ms = replace(s.mpc, max_retries=0) if s.give_up == "first" else s.mpc
-            ctrl = MPCController(pdyn, lim, _task_costs(pdyn, s.swing, p), ms,
-                                 guesses=_retry_guesses(s.swing, p), balance_dyn=bal_dyn)
-            ctrl.start(U, X, plan.target, len(U),
-                       last_step=int(round(s.episode_s * hz)) if s.give_up == "late" else None)
-            log, applied, summ = _run_episode(env, ctrl, lim, s, ep_seed[e], kicks=True)
+            ctrl, log, applied, summ = _play_episode(env, pdyn, bal_dyn, plan.target, U, X, p, lim,
+                                                     s, ep_seed[e], kicks=True)
             violations += _violations(log.sent, applied, lim) + ctrl.violations
             counted = summ["counted_steps"] / hz
             ok = summ["success_step"] is not None

@@ -1,0 +1,301 @@
+"""Controller ceiling of `dfsb learn`: the loop's MPC episodes on a FIXED model, and where the
+closed loop's failed episodes fail.
+
+    python examples/learn_ceiling.py ceiling OUT.json RUN_DIR [RUN_DIR ...] [--episodes all|0,1]
+        [--max-points 800] [--fit-iter 80] [--seeds 0-19] [--mpc KEY=VALUE ...] [--swing KEY=VALUE ...]
+    python examples/learn_ceiling.py loop OUT SEEDS --label TAG [--episodes 5] [--mpc|--swing|--learn KEY=VALUE ...]
+    python examples/learn_ceiling.py phases RUN_DIR [RUN_DIR ...]
+    python examples/learn_ceiling.py table OUT.json [OUT.json ...]
+
+ceiling: pool the measured traces of ``--episodes`` (``all``: every stored episode; a successful
+episode up to its first kick, as the loop keeps it) of the runs' episodes.npz, fit the loop's
+model on them (`dfsb.learn._make_model` / `_fit`, the first fit's L-BFGS iterations, at most
+``--max-points`` windows spread evenly; the ARX re-selected), choose the balance linearisation
+(`_balance_dynamics`), plan the swing-up from rest once (`_plan_episode`) and play one MPC
+episode from rest per env seed (`_play_episode`: the loop's own controller, retries and
+give-up, success = swing-up + 3 s within 0.2 rad), the model never refitted.  Env seeds are
+1_000_000 + the given seeds (not the loop's own episode seeds).  ``--mpc`` / ``--swing``
+override `MPCSettings` / `SwingupSettings` fields (e.g. ``--mpc budget_ms=None``).
+
+loop: `dfsb learn` (sp, --no-gif, one thread) per seed with any settings field overridden.
+
+phases: of each run's MPC episodes (learn.json + episodes.npz), the failure phase (`phase`).
+
+table: one markdown row per ceiling result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ARRIVE_TOL = 0.5     # rad: a swing-up "arrives" when |wrap(theta - pi)| gets below this
+K_UP = 180           # the loop's swing-up horizon (SwingupSettings.horizon)
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TOL) -> dict:
+    """Where an MPC episode failed, from its measured theta (steps 0..n) and per-step controller
+    phases (0 MPC, 1 stale, 2 LQR; step k's set-point):
+
+    - ``success``: the loop's success;
+    - ``no arrival``: |wrap(theta - pi)| never below ``tol`` in the whole episode (no swing-up,
+      first or retry, came near upright);
+    - ``arrived, no catch``: it came within ``tol`` but the LQR never took over (the basin check
+      refused every state, or the MPC's balance stages alone did not hold it);
+    - ``caught, fell``: the LQR took over and the pendulum left it (or the episode ended).
+
+    Also: whether the FIRST swing-up arrived (within ``tol`` by step k_up + 20), the closest
+    approach to upright and its step, the first LQR step."""
+    th = np.asarray(theta, dtype=float)
+    err = np.abs(wrap(th - np.pi))
+    rate = np.abs(np.gradient(th)) * 140.0          # rad/s, central differences
+    ph = np.asarray(phases)
+    lqr = np.flatnonzero(ph == 2)
+    first = err[:k_up + 21]
+    near = err < tol
+    out = {"first_arrived": bool(first.size and first.min() < tol),
+           "first_min": float(first.min()) if first.size else math.nan,
+           "min_err": float(err.min()), "k_min": int(err.argmin()),
+           "arrive_speed": float(rate[near].min()) if near.any() else None,
+           "first_lqr": int(lqr[0]) if lqr.size else None, "lqr_steps": int(lqr.size)}
+    if success:
+        out["phase"] = "success"
+    elif not (err < tol).any():
+        out["phase"] = "no arrival"
+    elif not lqr.size:
+        out["phase"] = "arrived, no catch"
+    else:
+        out["phase"] = "caught, fell"
+    return out
+
+
+# --------------------------------------------------------------------------- data and model
+
+
+def _episodes_of(run: Path, which) -> list:
+    """The run's stored episodes as Trajectories (the kicks phase cut off: not training data)."""
+    from dfsb.data import Trajectory
+
+    d = np.load(run / "episodes.npz")
+    meta = json.loads((run / "learn.json").read_text())
+    n_ep = len(meta["episodes"])
+    idx = range(n_ep) if which == "all" else [int(e) for e in which.split(",") if int(e) < n_ep]
+    out = []
+    for e in idx:
+        th, al, u = d[f"ep{e}_theta"], d[f"ep{e}_alpha"], d[f"ep{e}_u"]
+        kicks = meta["episodes"][e].get("kicks") or []
+        n = min(int(kicks[0]["step"]), len(u)) if kicks else len(u)
+        out.append(Trajectory(t=np.arange(n + 1) / 140.0, source=f"{run.name} episode {e}",
+                              columns={"alpha": al[:n + 1], "theta": th[:n + 1], "u": np.r_[u[:n], u[n - 1]]}))
+    return out
+
+
+def _settings(args, base=None):
+    from dfsb.control.mpc import MPCSettings
+    from dfsb.learn import LearnSettings
+    from dfsb.tasks.furuta import SwingupSettings
+
+    def parse(pairs, cls):
+        names = {f.name for f in dataclasses.fields(cls)}
+        kw = {}
+        for pair in pairs or []:
+            k, v = pair.split("=", 1)
+            if k not in names:
+                sys.exit(f"{cls.__name__} has no field {k!r}")
+            try:
+                kw[k] = ast.literal_eval(v)     # numbers, True/False, None, tuples
+            except (ValueError, SyntaxError):
+                kw[k] = v                       # a word: "mpc", "angle", ...
+        return kw
+
+    if base is None:                      # ceiling: the fit's budget from the command line
+        s = LearnSettings(gif=False, kicks=0)
+        s = replace(s, max_points=args.max_points, fit_iter=args.fit_iter)
+    else:
+        s = replace(base, **parse(args.learn, LearnSettings))
+    return replace(s, mpc=replace(s.mpc, **parse(args.mpc, MPCSettings)),
+                   swing=replace(s.swing, **parse(args.swing, SwingupSettings)))
+
+
+def _seeds(text: str) -> list:
+    out = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def ceiling(args) -> dict:
+    import gymnasium as gym
+    import torch
+
+    import dfsb.plant  # noqa: F401  (registers the env)
+    from dfsb.arx import ARXModel
+    from dfsb.control import PlanningDynamics
+    from dfsb.control.mpc import SetpointLimits
+    from dfsb.experiments import furuta_physics
+    from dfsb.learn import _balance_dynamics, _fit, _make_model, _params_of, _plan_episode, _play_episode
+
+    from dfsb.cli import bound_threads
+
+    bound_threads(1)
+    torch.set_num_threads(1)
+    s = _settings(args)
+    runs = [Path(r) for r in args.runs]
+    trajs = [t for r in runs for t in _episodes_of(r, args.episodes)]
+    env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 9)
+    p = _params_of(env)
+    lim = SetpointLimits.from_params(p)
+    t0 = time.perf_counter()
+    model = _make_model(args.kind, s.lags, p.dt, furuta_physics())
+    rep, wins = _fit(model, trajs, s, first=True, seed=args.fit_seed)
+    dyn = PlanningDynamics(model, ARXModel.select(trajs, "alpha", "u"))
+    fit_s = time.perf_counter() - t0
+    bal_name, bal_dyn, bal_err = _balance_dynamics(dyn, wins, s)
+    pdyn, plan, U, X, plan_s = _plan_episode(dyn, bal_name, bal_dyn, p, s, None)
+    print(f"fit {fit_s:.0f} s on {int(model.gp.X.shape[0])} of {sum(len(t.t) for t in trajs)} steps "
+          f"({len(trajs)} episodes of {len(runs)} runs), nll {float(rep.nll):.3f}; balance on {bal_name}; "
+          f"plan {plan_s:.0f} s, cost {float(plan.cost):.3g}, theta_H {float(X[-1, 0]):+.2f} -> {plan.target:+.2f}",
+          flush=True)
+    eps = []
+    for sd in _seeds(args.seeds):
+        ctrl, log, applied, summ = _play_episode(env, pdyn, bal_dyn, plan.target, U, X, p, lim, s,
+                                                 1_000_000 + sd, kicks=False)
+        ok = summ["success_step"] is not None
+        code = {"mpc": 0, "stale": 1, "lqr": 2}
+        ph = phase(log.theta, [code.get(c, 3) for c in ctrl.phases], ok)
+        eps.append({"seed": sd, "success": ok, "steps": summ["steps"], "balance_s": summ["balance_s"],
+                    "retries": int(ctrl.retries), "gave_up": bool(ctrl.gave_up),
+                    "misses": int(ctrl.misses), "replans": len(ctrl.replan_ms),
+                    "switches": [list(w) for w in ctrl.switches], **ph})
+        print(f"seed {sd}: {'SUCCESS' if ok else ph['phase']}, balance {summ['balance_s']:.2f} s, first swing-up "
+              f"min {ph['first_min']:.2f} rad, retries {ctrl.retries}, misses {ctrl.misses}/{len(ctrl.replan_ms)}",
+              flush=True)
+    env.close()
+    res = {"runs": [str(r) for r in runs], "episodes": args.episodes, "kind": args.kind,
+           "max_points": s.max_points, "fit_iter": s.fit_iter, "n_train": int(model.gp.X.shape[0]),
+           "steps_pooled": sum(len(t.t) for t in trajs), "fit_s": fit_s, "fit_nll": float(rep.nll),
+           "balance_model": bal_name, "plan_cost": float(plan.cost), "plan_theta_end": float(X[-1, 0]),
+           "target": float(plan.target), "mpc": args.mpc or [], "swing": args.swing or [],
+           "label": args.label, "results": eps,
+           "success": sum(e["success"] for e in eps), "played": len(eps)}
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    print(f"{res['success']} / {res['played']} episodes succeeded; {args.out}")
+    return res
+
+
+def loop(args) -> None:
+    """`dfsb learn --kind KIND --episodes N --no-gif --threads 1` per seed with settings overrides
+    (``--mpc`` / ``--swing`` / ``--learn KEY=VALUE``), into OUT/<label>_s<seed>/ (skipped when
+    its learn.json exists), so that learn_seeds.py --summary / --table and ``phases`` read them."""
+    from dfsb.cli import bound_threads
+    from dfsb.learn import LearnSettings, learn_command
+
+    restore = bound_threads(1)
+    try:
+        s = _settings(args, base=LearnSettings(gif=False))
+        for sd in _seeds(args.seeds):
+            out = Path(args.out) / f"{args.label}_s{sd}"
+            if (out / "learn.json").exists():
+                continue
+            r = learn_command(args.kind, out, episodes=args.episodes, seed=sd, quiet=True, settings=s)
+            n = len(r["episodes"]) - 1
+            print(f"seed {sd}: {'success' if r['success'] else 'no success'} after {n} episodes, "
+                  f"interaction {r['interaction_s']}", flush=True)
+    finally:
+        restore()
+
+
+# --------------------------------------------------------------------------- tables
+
+
+PHASES = ("success", "no arrival", "arrived, no catch", "caught, fell")
+
+
+def phases(args) -> None:
+    """Per learning-episode number and over all: the failure phases of the runs' MPC episodes."""
+    rows = {}
+    for run in map(Path, args.runs):
+        meta = json.loads((run / "learn.json").read_text())
+        d = np.load(run / "episodes.npz")
+        for e in meta["episodes"]:
+            if e["episode"] == 0:
+                continue
+            i = e["episode"]
+            ph = phase(d[f"ep{i}_theta"], d[f"ep{i}_phase"], e["success"])
+            rows.setdefault(i, []).append(ph)
+            rows.setdefault("all", []).append(ph)
+    print("| learning episode | played | " + " | ".join(PHASES) + " | first swing-up arrived "
+          "(within 0.5 rad by step 200) | of the successes: first swing-up arrived |")
+    print("| --- " * (len(PHASES) + 4) + "|")
+    for key in sorted((k for k in rows if k != "all")) + ["all"]:
+        r = rows[key]
+        cnt = [sum(x["phase"] == ph for x in r) for ph in PHASES]
+        ok = [x for x in r if x["phase"] == "success"]
+        print(f"| {key} | {len(r)} | " + " | ".join(str(c) for c in cnt)
+              + f" | {sum(x['first_arrived'] for x in r)} | {sum(x['first_arrived'] for x in ok)} of {len(ok)} |")
+
+
+def table(args) -> None:
+    print("| model | data | windows | balance on | plan theta_H | success / played | "
+          + " | ".join(PHASES[1:]) + " | first swing-up arrived | deadline misses / replans |")
+    print("| --- " * (8 + len(PHASES) - 1) + "|")
+    for f in args.results:
+        r = json.loads(Path(f).read_text())
+        eps = r["results"]
+        cnt = [sum(e["phase"] == ph for e in eps) for ph in PHASES[1:]]
+        print(f"| {r.get('label') or Path(f).stem} | {len(r['runs'])} runs, episodes {r['episodes']} "
+              f"({r['steps_pooled']} steps) | {r['n_train']} | {r['balance_model']} | {r['plan_theta_end']:+.2f} "
+              f"| {r['success']} / {r['played']} ({r['success'] / max(r['played'], 1):.2f}) | "
+              + " | ".join(str(c) for c in cnt)
+              + f" | {sum(e['first_arrived'] for e in eps)} | {sum(e['misses'] for e in eps)} / "
+              f"{sum(e['replans'] for e in eps)} |")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("ceiling")
+    c.add_argument("out")
+    c.add_argument("runs", nargs="+")
+    c.add_argument("--kind", default="sp")
+    c.add_argument("--episodes", default="all")
+    c.add_argument("--max-points", type=int, default=800)
+    c.add_argument("--fit-iter", type=int, default=80)
+    c.add_argument("--fit-seed", type=int, default=0)
+    c.add_argument("--seeds", default="0-19")
+    c.add_argument("--mpc", action="append", metavar="KEY=VALUE")
+    c.add_argument("--swing", action="append", metavar="KEY=VALUE")
+    c.add_argument("--label", default=None)
+    lp = sub.add_parser("loop")
+    lp.add_argument("out")
+    lp.add_argument("seeds")
+    lp.add_argument("--label", required=True)
+    lp.add_argument("--kind", default="sp")
+    lp.add_argument("--episodes", type=int, default=5)
+    lp.add_argument("--mpc", action="append", metavar="KEY=VALUE")
+    lp.add_argument("--swing", action="append", metavar="KEY=VALUE")
+    lp.add_argument("--learn", action="append", metavar="KEY=VALUE")
+    ph = sub.add_parser("phases")
+    ph.add_argument("runs", nargs="+")
+    t = sub.add_parser("table")
+    t.add_argument("results", nargs="+")
+    a = ap.parse_args(argv)
+    {"ceiling": ceiling, "loop": loop, "phases": phases, "table": table}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
