@@ -8,7 +8,7 @@ closed loop's failed episodes fail.
     python examples/learn_ceiling.py table OUT.json [OUT.json ...]
 
 ceiling: pool the measured traces of ``--episodes`` (``all``: every stored episode; a successful
-episode up to its first kick, as the loop keeps it) of the runs' episodes.npz, fit the loop's
+episode up to its success, as the loop keeps it) of the runs' episodes.npz, fit the loop's
 model on them (`dfsb.learn._make_model` / `_fit`, the first fit's L-BFGS iterations, at most
 ``--max-points`` windows spread evenly; the ARX re-selected), choose the balance linearisation
 (`_balance_dynamics`), plan the swing-up from rest once (`_plan_episode`) and play one MPC
@@ -86,7 +86,8 @@ def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TO
 
 
 def _episodes_of(run: Path, which) -> list:
-    """The run's stored episodes as Trajectories (the kicks phase cut off: not training data)."""
+    """The run's stored episodes as Trajectories, as the loop keeps them (a success up to its
+    success step: the balance after it and the kicks are not training data)."""
     from dfsb.data import Trajectory
 
     d = np.load(run / "episodes.npz")
@@ -96,8 +97,10 @@ def _episodes_of(run: Path, which) -> list:
     out = []
     for e in idx:
         th, al, u = d[f"ep{e}_theta"], d[f"ep{e}_alpha"], d[f"ep{e}_u"]
-        kicks = meta["episodes"][e].get("kicks") or []
-        n = min(int(kicks[0]["step"]), len(u)) if kicks else len(u)
+        ep = meta["episodes"][e]
+        n = len(u)
+        if ep["success"]:        # the loop keeps a successful episode up to its success
+            n = min(n, int(round((ep["seconds"] - meta["episodes"][e - 1]["seconds"]) * 140.0)))
         out.append(Trajectory(t=np.arange(n + 1) / 140.0, source=f"{run.name} episode {e}",
                               columns={"alpha": al[:n + 1], "theta": th[:n + 1], "u": np.r_[u[:n], u[n - 1]]}))
     return out
@@ -238,6 +241,21 @@ def phases(args) -> None:
             ph = phase(d[f"ep{i}_theta"], d[f"ep{i}_phase"], e["success"])
             rows.setdefault(i, []).append(ph)
             rows.setdefault("all", []).append(ph)
+    if args.detail:
+        print("| run | episode | phase | first swing-up: closest (rad) | slowest within 0.5 rad (rad/s) "
+              "| LQR switches: step, rad, rad/s | LQR steps | retries | balance s |")
+        print("| --- " * 9 + "|")
+        for run in map(Path, args.runs):
+            meta = json.loads((run / "learn.json").read_text())
+            d = np.load(run / "episodes.npz")
+            for e in meta["episodes"][1:]:
+                i = e["episode"]
+                ph = phase(d[f"ep{i}_theta"], d[f"ep{i}_phase"], e["success"])
+                sw = " ".join(f"{w['step']}:{w['error']:.2f}/{w['rate']:+.1f}" for w in e["switches"]) or "-"
+                sp = "-" if ph["arrive_speed"] is None else f"{ph['arrive_speed']:.1f}"
+                print(f"| {run.name.split('_')[-1]} | {i} | {ph['phase']} | {ph['first_min']:.2f} | {sp} | {sw} "
+                      f"| {ph['lqr_steps']} | {e['retries']} | {e['balance_s']:.2f} |")
+        print()
     print("| learning episode | played | " + " | ".join(PHASES) + " | first swing-up arrived "
           "(within 0.5 rad by step 200) | of the successes: first swing-up arrived |")
     print("| --- " * (len(PHASES) + 4) + "|")
@@ -291,6 +309,7 @@ def main(argv=None):
     lp.add_argument("--learn", action="append", metavar="KEY=VALUE")
     ph = sub.add_parser("phases")
     ph.add_argument("runs", nargs="+")
+    ph.add_argument("--detail", action="store_true", help="also one row per episode")
     t = sub.add_parser("table")
     t.add_argument("results", nargs="+")
     a = ap.parse_args(argv)
