@@ -85,6 +85,42 @@ def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TO
 # --------------------------------------------------------------------------- data and model
 
 
+def theta_errors(dyn, theta, alpha, u, H: int = 20, every: int = 10, last: int = 200) -> list:
+    """The model's H-step theta errors (rad, predicted - measured at k + H) from the measured
+    states at k = every, 2 every, ... while k + H <= last, with the set-points applied: what
+    `examples/learn_errors.py` measures (there 0.40 rad RMS for the loop's episode-1 model)."""
+    th, al, u = np.asarray(theta), np.asarray(alpha), np.asarray(u)
+    out = []
+    for k in range(every, min(len(u), last) - H + 1, every):
+        x = dyn.state_from_history(th[:k + 1], al[:k + 1], u[:k])
+        out.append(float(dyn.simulate(x, u[k:k + H])[0][-1, dyn.i_theta] - th[k + H]))
+    return out
+
+
+def openloop(env, U, X, lim, dyn, seed: int = 999_999) -> dict:
+    """The swing-up plan's set-points played open loop on the plant from rest: how far the plant
+    leaves the planned theta (X[:, 0]), and the model's 20-step error along what it did."""
+    from dfsb.learn import _Log
+
+    obs, _ = env.reset(seed=seed)
+    lg = _Log(obs)
+    for u in U:
+        u = lim.clamp(float(u), lg.sent[-1] if lg.sent else 0.0)
+        obs, *_ = env.step(np.array([u]))
+        lg.add(u, obs, None)
+    th = np.asarray(lg.theta)
+    dev = np.abs(th - X[:len(th), 0])
+    over = np.flatnonzero(dev > 0.3)
+    err = theta_errors(dyn, lg.theta, lg.alpha, lg.sent, last=len(U))
+    return {"theta_end": float(th[-1]), "max_dev": float(dev.max()),
+            "dev_03_step": int(over[0]) if over.size else None, "err20_rms": _rms(err),
+            "theta": th.tolist()}
+
+
+def _rms(v) -> float | None:
+    return float(np.sqrt(np.mean(np.square(v)))) if len(v) else None
+
+
 def _episodes_of(run: Path, which) -> list:
     """The run's stored episodes as Trajectories, as the loop keeps them (a success up to its
     success step: the balance after it and the kicks are not training data)."""
@@ -173,6 +209,18 @@ def ceiling(args) -> dict:
           f"({len(trajs)} episodes of {len(runs)} runs), nll {float(rep.nll):.3f}; balance on {bal_name}; "
           f"plan {plan_s:.0f} s, cost {float(plan.cost):.3g}, theta_H {float(X[-1, 0]):+.2f} -> {plan.target:+.2f}",
           flush=True)
+    ol = openloop(env, U, X, lim, dyn)
+    print(f"the plan played open loop on the plant (env seed 999999): theta at k_up {ol['theta_end']:+.2f} "
+          f"(planned {float(X[-1, 0]):+.2f}), |plant - plan| max {ol['max_dev']:.2f} rad (first above 0.3 rad "
+          f"at step {ol['dev_03_step']}); the model's 20-step theta RMS along it {ol['err20_rms']:.3f} rad",
+          flush=True)
+    held = {}          # the fixed model's 20-step error on other runs' episode 1 (held-out data)
+    for r in args.errors_on or []:
+        d = np.load(Path(r) / "episodes.npz")
+        held[r] = theta_errors(dyn, d["ep1_theta"], d["ep1_alpha"], d["ep1_u"])
+    if held:
+        print(f"20-step theta RMS error on episode 1 of {len(held)} held-out runs (first 200 steps): "
+              f"{_rms(sum(held.values(), [])):.3f} rad", flush=True)
     eps = []
     for sd in _seeds(args.seeds):
         ctrl, log, applied, summ = _play_episode(env, pdyn, bal_dyn, plan.target, U, X, p, lim, s,
@@ -180,12 +228,15 @@ def ceiling(args) -> dict:
         ok = summ["success_step"] is not None
         code = {"mpc": 0, "stale": 1, "lqr": 2}
         ph = phase(log.theta, [code.get(c, 3) for c in ctrl.phases], ok)
+        err = theta_errors(dyn, log.theta, log.alpha, log.sent)
         eps.append({"seed": sd, "success": ok, "steps": summ["steps"], "balance_s": summ["balance_s"],
+                    "theta_err20": err, "theta_err20_rms": _rms(err),
                     "retries": int(ctrl.retries), "gave_up": bool(ctrl.gave_up),
                     "misses": int(ctrl.misses), "replans": len(ctrl.replan_ms),
                     "switches": [list(w) for w in ctrl.switches], **ph})
         print(f"seed {sd}: {'SUCCESS' if ok else ph['phase']}, balance {summ['balance_s']:.2f} s, first swing-up "
-              f"min {ph['first_min']:.2f} rad, retries {ctrl.retries}, misses {ctrl.misses}/{len(ctrl.replan_ms)}",
+              f"min {ph['first_min']:.2f} rad, retries {ctrl.retries}, misses {ctrl.misses}/{len(ctrl.replan_ms)}, "
+              f"20-step theta error {_rms(err):.2f} rad RMS",
               flush=True)
     env.close()
     res = {"runs": [str(r) for r in runs], "episodes": args.episodes, "kind": args.kind,
@@ -193,7 +244,10 @@ def ceiling(args) -> dict:
            "steps_pooled": sum(len(t.t) for t in trajs), "fit_s": fit_s, "fit_nll": float(rep.nll),
            "balance_model": bal_name, "plan_cost": float(plan.cost), "plan_theta_end": float(X[-1, 0]),
            "target": float(plan.target), "mpc": args.mpc or [], "swing": args.swing or [],
-           "label": args.label, "results": eps,
+           "label": args.label, "results": eps, "openloop": ol,
+           "theta_err20_rms_played": _rms(sum((e["theta_err20"] for e in eps), [])),
+           "theta_err20_rms_held_out": _rms(sum(held.values(), [])) if held else None,
+           "held_out_runs": list(held),
            "success": sum(e["success"] for e in eps), "played": len(eps)}
     Path(args.out).write_text(json.dumps(res, indent=1))
     print(f"{res['success']} / {res['played']} episodes succeeded; {args.out}")
@@ -268,19 +322,25 @@ def phases(args) -> None:
 
 
 def table(args) -> None:
-    print("| model | data | windows | balance on | plan theta_H | success / played | "
-          + " | ".join(PHASES[1:]) + " | first swing-up arrived | deadline misses / replans |")
-    print("| --- " * (8 + len(PHASES) - 1) + "|")
+    def f2(v):
+        return "-" if v is None else f"{v:.2f}"
+
+    print("| model | data | windows | overrides | balance on | plan theta_H | success / played | "
+          + " | ".join(PHASES[1:]) + " | first swing-up arrived | deadline misses / replans "
+          "| 20-step theta RMS: played / held-out (rad) |")
+    print("| --- " * (10 + len(PHASES) - 1) + "|")
     for f in args.results:
         r = json.loads(Path(f).read_text())
         eps = r["results"]
         cnt = [sum(e["phase"] == ph for e in eps) for ph in PHASES[1:]]
+        over = " ".join(r.get("mpc", []) + r.get("swing", [])) or "-"
         print(f"| {r.get('label') or Path(f).stem} | {len(r['runs'])} runs, episodes {r['episodes']} "
-              f"({r['steps_pooled']} steps) | {r['n_train']} | {r['balance_model']} | {r['plan_theta_end']:+.2f} "
+              f"({r['steps_pooled']} steps) | {r['n_train']} | {over} | {r['balance_model']} | {r['plan_theta_end']:+.2f} "
               f"| {r['success']} / {r['played']} ({r['success'] / max(r['played'], 1):.2f}) | "
               + " | ".join(str(c) for c in cnt)
               + f" | {sum(e['first_arrived'] for e in eps)} | {sum(e['misses'] for e in eps)} / "
-              f"{sum(e['replans'] for e in eps)} |")
+              f"{sum(e['replans'] for e in eps)} | {f2(r.get('theta_err20_rms_played'))} / "
+              f"{f2(r.get('theta_err20_rms_held_out'))} |")
 
 
 def main(argv=None):
@@ -298,6 +358,8 @@ def main(argv=None):
     c.add_argument("--mpc", action="append", metavar="KEY=VALUE")
     c.add_argument("--swing", action="append", metavar="KEY=VALUE")
     c.add_argument("--label", default=None)
+    c.add_argument("--errors-on", nargs="+", metavar="RUN_DIR",
+                   help="also the fixed model's 20-step theta error on these runs' episode 1")
     lp = sub.add_parser("loop")
     lp.add_argument("out")
     lp.add_argument("seeds")
