@@ -6,6 +6,7 @@ closed loop's failed episodes fail.
     python examples/learn_ceiling.py loop OUT SEEDS --label TAG [--episodes 5] [--mpc|--swing|--learn KEY=VALUE ...]
     python examples/learn_ceiling.py phases RUN_DIR [RUN_DIR ...]
     python examples/learn_ceiling.py table OUT.json [OUT.json ...]
+    python examples/learn_ceiling.py loop-errors RUN_DIR [RUN_DIR ...]
 
 ceiling: pool the measured traces of ``--episodes`` (``all``: every stored episode; a successful
 episode up to its success, as the loop keeps it) of the runs' episodes.npz, fit the loop's
@@ -19,9 +20,13 @@ override `MPCSettings` / `SwingupSettings` fields (e.g. ``--mpc budget_ms=None``
 
 loop: `dfsb learn` (sp, --no-gif, one thread) per seed with any settings field overridden.
 
-phases: of each run's MPC episodes (learn.json + episodes.npz), the failure phase (`phase`).
+phases: of each run's MPC episodes (learn.json + episodes.npz), the failure phase (`phase`), and
+of the LQR catches, how many held and how many fell after the set-point reached its box.
 
 table: one markdown row per ceiling result.
+
+loop-errors: the loop's own episode-1 model's 20-step theta error on the windows ``ceiling
+--errors-on`` uses (the reference for a fixed model's held-out error).
 """
 
 from __future__ import annotations
@@ -79,6 +84,21 @@ def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TO
         out["phase"] = "arrived, no catch"
     else:
         out["phase"] = "caught, fell"
+    return out
+
+
+def lqr_catches(phases, u, success: bool, u_max: float = 1.2) -> list:
+    """The episode's LQR stretches (consecutive steps in phase 2): per stretch its length, whether
+    it held (the success's last stretch) and the steps from its start to the first set-point at
+    the box |u| = u_max (None: never there)."""
+    ph, u = np.asarray(phases), np.asarray(u)
+    lqr = np.flatnonzero(ph == 2)
+    segs = np.split(lqr, np.flatnonzero(np.diff(lqr) > 1) + 1) if lqr.size else []
+    out = []
+    for j, sg in enumerate(segs):
+        at_box = sg[np.abs(u[sg]) >= u_max - 1e-9]
+        out.append({"steps": int(sg.size), "held": bool(success and j == len(segs) - 1),
+                    "box_after": int(at_box[0] - sg[0]) if at_box.size else None})
     return out
 
 
@@ -227,10 +247,12 @@ def ceiling(args) -> dict:
                                                  1_000_000 + sd, kicks=False)
         ok = summ["success_step"] is not None
         code = {"mpc": 0, "stale": 1, "lqr": 2}
-        ph = phase(log.theta, [code.get(c, 3) for c in ctrl.phases], ok)
+        codes = [code.get(c, 3) for c in ctrl.phases]
+        ph = phase(log.theta, codes, ok)
         err = theta_errors(dyn, log.theta, log.alpha, log.sent)
         eps.append({"seed": sd, "success": ok, "steps": summ["steps"], "balance_s": summ["balance_s"],
                     "theta_err20": err, "theta_err20_rms": _rms(err),
+                    "catches": lqr_catches(codes, log.sent, ok, p.u_max),
                     "retries": int(ctrl.retries), "gave_up": bool(ctrl.gave_up),
                     "misses": int(ctrl.misses), "replans": len(ctrl.replan_ms),
                     "switches": [list(w) for w in ctrl.switches], **ph})
@@ -276,6 +298,26 @@ def loop(args) -> None:
         restore()
 
 
+def loop_errors(args) -> None:
+    """The loop's own episode-1 model (refitted on episode 0 as `dfsb learn` does, by
+    `examples/learn_errors.py`'s ``fitted``) and its 20-step theta error on episode 1's first 200
+    steps, the same windows ``ceiling --errors-on`` scores a fixed model on."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("learn_errors", Path(__file__).with_name("learn_errors.py"))
+    le = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(le)
+    allerr = []
+    for run in args.runs:
+        d = np.load(Path(run) / "episodes.npz")
+        dyn = le.fitted(d, args.kind, (0,))
+        err = theta_errors(dyn, d["ep1_theta"], d["ep1_alpha"], d["ep1_u"])
+        allerr += err
+        print(f"{run}: {_rms(err):.3f} rad RMS (n = {len(err)})", flush=True)
+    print(f"{len(args.runs)} runs, the loop's episode-1 model: 20-step theta RMS error {_rms(allerr):.3f} rad "
+          f"(n = {len(allerr)})")
+
+
 # --------------------------------------------------------------------------- tables
 
 
@@ -284,7 +326,7 @@ PHASES = ("success", "no arrival", "arrived, no catch", "caught, fell")
 
 def phases(args) -> None:
     """Per learning-episode number and over all: the failure phases of the runs' MPC episodes."""
-    rows = {}
+    rows, catches = {}, []
     for run in map(Path, args.runs):
         meta = json.loads((run / "learn.json").read_text())
         d = np.load(run / "episodes.npz")
@@ -295,6 +337,7 @@ def phases(args) -> None:
             ph = phase(d[f"ep{i}_theta"], d[f"ep{i}_phase"], e["success"])
             rows.setdefault(i, []).append(ph)
             rows.setdefault("all", []).append(ph)
+            catches += lqr_catches(d[f"ep{i}_phase"], d[f"ep{i}_u"], e["success"])
     if args.detail:
         print("| run | episode | phase | first swing-up: closest (rad) | slowest within 0.5 rad (rad/s) "
               "| LQR switches: step, rad, rad/s | LQR steps | retries | balance s |")
@@ -319,6 +362,13 @@ def phases(args) -> None:
         ok = [x for x in r if x["phase"] == "success"]
         print(f"| {key} | {len(r)} | " + " | ".join(str(c) for c in cnt)
               + f" | {sum(x['first_arrived'] for x in r)} | {sum(x['first_arrived'] for x in ok)} of {len(ok)} |")
+    held = [c for c in catches if c["held"]]
+    fell = [c for c in catches if not c["held"]]
+    print(f"\nLQR catches (stretches of LQR steps): {len(catches)}; held to the success {len(held)} "
+          f"({sum(c['box_after'] is not None for c in held)} of them touched the set-point box); fell {len(fell)}, "
+          f"{sum(c['box_after'] is not None for c in fell)} of them after the set-point reached the box "
+          f"(median {np.median([c['box_after'] for c in fell if c['box_after'] is not None] or [math.nan]):.0f} "
+          f"steps after the switch)")
 
 
 def table(args) -> None:
@@ -327,8 +377,8 @@ def table(args) -> None:
 
     print("| model | data | windows | overrides | balance on | plan theta_H | success / played | "
           + " | ".join(PHASES[1:]) + " | first swing-up arrived | deadline misses / replans "
-          "| 20-step theta RMS: played / held-out (rad) |")
-    print("| --- " * (10 + len(PHASES) - 1) + "|")
+          "| 20-step theta RMS: played / held-out (rad) | LQR catches: held / fell (of them after the box) |")
+    print("| --- " * (11 + len(PHASES) - 1) + "|")
     for f in args.results:
         r = json.loads(Path(f).read_text())
         eps = r["results"]
@@ -340,7 +390,15 @@ def table(args) -> None:
               + " | ".join(str(c) for c in cnt)
               + f" | {sum(e['first_arrived'] for e in eps)} | {sum(e['misses'] for e in eps)} / "
               f"{sum(e['replans'] for e in eps)} | {f2(r.get('theta_err20_rms_played'))} / "
-              f"{f2(r.get('theta_err20_rms_held_out'))} |")
+              f"{f2(r.get('theta_err20_rms_held_out'))} | {_catch_cell(eps)} |")
+
+
+def _catch_cell(eps) -> str:
+    if not all("catches" in e for e in eps):
+        return "-"
+    c = [x for e in eps for x in e["catches"]]
+    fell = [x for x in c if not x["held"]]
+    return f"{sum(x['held'] for x in c)} / {len(fell)} ({sum(x['box_after'] is not None for x in fell)})"
 
 
 def main(argv=None):
@@ -372,10 +430,13 @@ def main(argv=None):
     ph = sub.add_parser("phases")
     ph.add_argument("runs", nargs="+")
     ph.add_argument("--detail", action="store_true", help="also one row per episode")
+    le = sub.add_parser("loop-errors")
+    le.add_argument("runs", nargs="+")
+    le.add_argument("--kind", default="sp")
     t = sub.add_parser("table")
     t.add_argument("results", nargs="+")
     a = ap.parse_args(argv)
-    {"ceiling": ceiling, "loop": loop, "phases": phases, "table": table}[a.cmd](a)
+    {"ceiling": ceiling, "loop": loop, "phases": phases, "table": table, "loop-errors": loop_errors}[a.cmd](a)
 
 
 if __name__ == "__main__":

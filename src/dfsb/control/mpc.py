@@ -129,6 +129,8 @@ class MPCSettings:
     basin_stay: float = 0.8       # rad: |theta - upright| bound along the simulated catch
     basin_end: float = 0.1        # rad: where the simulated catch must end ...
     basin_end_speed: float = 1.0  # rad/s: ... and how slow
+    basin_box: float = 1.0        # the simulated catch's set-point must stay below this x u_max
+    #                               (1.0: only the box itself clamps it, the default)
     balance_model: str = "auto"   # LQR linearisation: "auto" (the physics part where the model has
     #                               one, else the model), "model", "physics"
     lqr_q_theta: float = 10.0
@@ -152,6 +154,8 @@ class MPCSettings:
             raise DfsbError(f"line_search must be 'batched' or 'backtracking', not {self.line_search!r}")
         if self.rescue_spread < 0 or not 0 < self.rescue_margin <= 1:
             raise DfsbError("rescue_spread must be >= 0 and rescue_margin in (0, 1]")
+        if not 0 < self.basin_box <= 1:
+            raise DfsbError(f"basin_box must be in (0, 1], got {self.basin_box!r}")
         if self.horizon < 2 or self.iterations < 1:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
         if not 0 <= self.anytime <= 1 or self.anytime_max < 1:
@@ -374,7 +378,8 @@ class Balance:
     s*, and its basin on that model: ``catches(x, u_prev)`` simulates the affine model
     s_{j+1} = s* + c + A (s_j - s*) + B u_j under the LQR with the set-point limits (box and
     rate: the nonlinearity that bounds the basin) for ``steps`` steps and says whether theta
-    stays within ``stay_tol`` of upright and ends within ``end_tol`` at speed below ``end_speed``."""
+    stays within ``stay_tol`` of upright and ends within ``end_tol`` at speed below ``end_speed``
+    (with ``basin_box`` < 1: and its set-point stays below basin_box x u_max)."""
 
     def __init__(self, dyn, target: float, s: "MPCSettings", limits: "SetpointLimits"):
         self.K, self.xs = lqr_upright(dyn, target, s, limits.dt)
@@ -400,6 +405,8 @@ class Balance:
         for _ in range(s.basin_steps):
             v = float(-(self.K @ d)[0])
             u = min(max(u + min(max(v - u, -step), step), -um), um)
+            if s.basin_box < 1.0 and abs(u) >= s.basin_box * um:
+                return False
             d = self.c + self.A @ d + self.B * u
             if not abs(d[it]) < s.basin_stay or not np.isfinite(d[it]):
                 return False
