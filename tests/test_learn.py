@@ -19,6 +19,7 @@ from dfsb.arx import ARXModel
 from dfsb.cli import main
 from dfsb.control.costs import _grad_hess_rows
 from dfsb.experiments import make_model
+from dfsb.errors import DfsbError
 from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
 from dfsb.control import PlanningDynamics
 from dfsb.control.mpc import (Balance, MPCController, MPCSettings, SetpointLimits, TaskCost,
@@ -228,6 +229,27 @@ def test_basin_check_catches_at_rest_upright_and_not_when_falling_fast(tiny):
     fast = up.copy()
     fast[d.slices["theta"]] += 40.0 * P.dt * np.arange(fast[d.slices["theta"]].size)  # 40 rad/s
     assert not b.catches(fast, 0.0, math.pi)
+
+
+def test_basin_box_refuses_catches_whose_simulated_setpoint_reaches_it(tiny):
+    """basin_box < 1: the catch is refused when the simulated LQR set-point reaches that fraction
+    of u_max; the same catch is accepted with a box fraction above the simulation's largest |u|."""
+    d = balance_candidates(tiny)["physics"]
+    x = d.rest_state(theta=math.pi + 0.15)
+    b = Balance(d, math.pi, MPCSettings(), LIM)
+    assert b.catches(x, 0.0, math.pi)
+    z, u, umax = x - b.xs, 0.0, 0.0                        # the check's own simulation, |u| largest
+    for _ in range(MPCSettings().basin_steps):
+        v = float(-(b.K @ z)[0])
+        u = min(max(u + min(max(v - u, -LIM.rate_max * LIM.dt), LIM.rate_max * LIM.dt), -LIM.u_max), LIM.u_max)
+        umax = max(umax, abs(u))
+        z = b.c + b.A @ z + b.B * u
+    assert 0 < umax < LIM.u_max
+    frac = umax / LIM.u_max
+    assert not Balance(d, math.pi, MPCSettings(basin_box=0.9 * frac), LIM).catches(x, 0.0, math.pi)
+    assert Balance(d, math.pi, MPCSettings(basin_box=min(1.0, 1.1 * frac)), LIM).catches(x, 0.0, math.pi)
+    with pytest.raises(DfsbError):
+        MPCSettings(basin_box=0.0)
 
 
 def test_late_replan_plays_the_previous_plan(tiny):
