@@ -142,6 +142,19 @@ def test_penalty_cost_derivatives_match_autograd(tiny):
         assert np.allclose(a, b, rtol=1e-9, atol=1e-6)
 
 
+def test_terminal_arm_weight_adds_alpha_squared_only(tiny):
+    """q_alpha_end > 0: the terminal cost grows by q_alpha_end alpha_H^2 / 2 (QuadraticTerminalCost's
+    one half), nothing else; 0 (the default) is the old cost."""
+    model, arx, _ = tiny
+    dyn = PlanningDynamics(model, arx)
+    _, t0 = swingup_costs(dyn, SwingupSettings(acc_max=50.0), P.dt, P.rate_max, math.pi)
+    _, t1 = swingup_costs(dyn, SwingupSettings(acc_max=50.0, q_alpha_end=40.0), P.dt, P.rate_max, math.pi)
+    d = t1.Qf - t0.Qf
+    assert d[dyn.i_alpha, dyn.i_alpha] == 40.0
+    d[dyn.i_alpha, dyn.i_alpha] = 0.0
+    assert not d.any() and np.array_equal(t0.x_ref, t1.x_ref) and t1.x_ref[dyn.i_alpha] == 0.0
+
+
 def test_plan_respects_the_box_and_guesses_the_rate(tiny):
     model, arx, _ = tiny
     G = initial_guesses(100, P.dt, P.u_max, P.rate_max, P.pendulum_period)

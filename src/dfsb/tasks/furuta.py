@@ -66,6 +66,7 @@ class SwingupSettings:
     tail: int = 70                # steps played after the plan (set-point held), figure only
     q_theta: float = 200.0        # terminal weight on (theta_H - target)^2, rad^-2
     q_speed: float = 2.0          # terminal weight on ((theta_H - theta_{H-1}) / dt)^2, (rad/s)^-2
+    q_alpha_end: float = 0.0      # terminal weight on alpha_H^2 (the arm centred at the arrival), rad^-2
     r_u: float = 1e-3             # running weight on u_k^2
     r_du: float = 2e-5            # on the set-point rate^2, (rad/s)^-2
     r_ddu: float = 1e-7           # on the set-point acceleration^2, (rad/s^2)^-2
@@ -96,7 +97,8 @@ def swingup_costs(dyn: "PlanningDynamics", settings: SwingupSettings, dt: float,
     Running: set-point effort, rate (+ a hinge above ``rate_fraction`` of the plant's limit),
     acceleration, and a hinge on the wrist acceleration that the ARX predicts, above the largest
     one in the training data (keeps the plan where the ARX and GP models were identified).
-    Terminal: (theta_H - target)^2 and ((theta_H - theta_{H-1}) / dt)^2 (near-zero speed).
+    Terminal: (theta_H - target)^2 and ((theta_H - theta_{H-1}) / dt)^2 (near-zero speed), and
+    with ``q_alpha_end`` > 0 alpha_H^2 (the arm near its centre at the arrival).
     """
     s = settings
     n, iu, ia = dyn.n, dyn.i_u, dyn.i_alpha
@@ -121,6 +123,10 @@ def swingup_costs(dyn: "PlanningDynamics", settings: SwingupSettings, dt: float,
     e1[dyn.i_theta] = 1.0
     e1[dyn.i_theta + 1] = -1.0
     Qf = s.q_theta * np.outer(e0, e0) + s.q_speed / dt ** 2 * np.outer(e1, e1)
+    if s.q_alpha_end > 0:
+        ea = np.zeros(n)
+        ea[ia] = 1.0
+        Qf = Qf + s.q_alpha_end * np.outer(ea, ea)
     x_ref = np.zeros(n)
     x_ref[dyn.i_theta:dyn.i_theta + 2] = target
     return running, QuadraticTerminalCost(Qf, x_ref)
