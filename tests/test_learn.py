@@ -330,7 +330,13 @@ def test_learn_end_to_end_tiny(tmp_path, risk):
     assert len(eps) == 3 and all(EPISODE_KEYS <= set(e) for e in eps)
     assert eps[1]["replan_ms_median"] > 0 and eps[1]["replan_ms_p99"] >= eps[1]["replan_ms_median"]
     assert [e["seconds"] for e in eps] == sorted(e["seconds"] for e in eps)
-    assert eps[-1]["seconds"] == pytest.approx(2.0 + 2 * 0.6, abs=0.05) or res["success"]
+    # each MPC episode lasts episode_s, unless it succeeds or its controller gives up (the
+    # swing-up failed and no retry fits: "give_up" late), which ends it early to refit
+    assert eps[0]["seconds"] == pytest.approx(2.0, abs=0.01)
+    for prev, e in zip(eps, eps[1:]):
+        played = e["seconds"] - prev["seconds"]
+        assert (played == pytest.approx(0.6, abs=0.01) or e["success"]
+                or (e["gave_up"] and 0 < played < 0.6)), eps
     assert (tmp_path / "fig_learning.png").stat().st_size > 0
     assert (tmp_path / "report.md").read_text().startswith("# dfsb learn")
 
