@@ -459,6 +459,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "balance_model": bal_name, "upright_rmse": bal_err,
                 "switches": [{"step": a, "error": b, "rate": c} for a, b, c in ctrl.switches],
                 "basin_ms_median": _pct(ctrl.basin_ms, 50), "basin_ms_p99": _pct(ctrl.basin_ms, 99),
+                "balance_qp_ms_median": _pct(getattr(ctrl, "balance_qp_ms", []), 50),
+                "balance_qp_ms_p99": _pct(getattr(ctrl, "balance_qp_ms", []), 99),
                 "cost": _episode_cost(log.theta, n_steps), "n_train": int(model.gp.X.shape[0]),
                 "fit_s": fit_s, "fit_nll": float(rep.nll), "plan_s": plan_s,
                 "plan_theta_end": float(plan.X[-1, 0]), "target": plan.target,

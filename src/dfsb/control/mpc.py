@@ -52,7 +52,7 @@ from .costs import PenaltyCost, risk_terms
 from .dynamics import wrap_angle
 from .ilqg import ilqg
 
-__all__ = ["Balance", "MPCController", "MPCSettings", "SetpointLimits", "TaskCost",
+__all__ = ["Balance", "BalanceQP", "MPCController", "MPCSettings", "SetpointLimits", "TaskCost",
            "balance_candidates", "lqr_upright", "nearest_upright", "upright_errors"]
 
 
@@ -131,6 +131,10 @@ class MPCSettings:
     basin_end_speed: float = 1.0  # rad/s: ... and how slow
     basin_box: float = 1.0        # the simulated catch's set-point must stay below this x u_max
     #                               (1.0: only the box itself clamps it, the default)
+    balance_qp_horizon: int = 0   # > 0: the balance plans its set-points over this many steps by a
+    #                               constrained linear MPC on the LQR's linearisation (stage cost the
+    #                               LQR's Q / R / N, terminal the DARE's P, box and rate as hard
+    #                               constraints, OSQP) instead of clamping u = -K (s - s*); 0: off
     balance_model: str = "auto"   # LQR linearisation: "auto" (the physics part where the model has
     #                               one, else the model), "model", "physics"
     lqr_q_theta: float = 10.0
@@ -156,6 +160,8 @@ class MPCSettings:
             raise DfsbError("rescue_spread must be >= 0 and rescue_margin in (0, 1]")
         if not 0 < self.basin_box <= 1:
             raise DfsbError(f"basin_box must be in (0, 1], got {self.basin_box!r}")
+        if self.balance_qp_horizon < 0:
+            raise DfsbError(f"balance_qp_horizon must be >= 0, got {self.balance_qp_horizon!r}")
         if self.horizon < 2 or self.iterations < 1:
             raise DfsbError("MPC horizon must be >= 2 and iterations >= 1")
         if not 0 <= self.anytime <= 1 or self.anytime_max < 1:
@@ -249,11 +255,19 @@ class TaskCost:
 
 
 def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K, s*) of ``lqr_terms``: u = -K (s - s*)."""
+    t = lqr_terms(dyn, target, s, dt)
+    return t["K"], t["xs"]
+
+
+def lqr_terms(dyn, target: float, s: MPCSettings, dt: float) -> dict:
     """(K (1, n), s* (n,)): infinite-horizon LQR of the model linearised at the upright rest
     state s* (theta histories at ``target``, alpha and set-points 0), u = -K (s - s*);
     stage cost on z = [s, u]: q_theta (theta - target)^2 + q_speed theta_rate^2 + q_alpha alpha^2
     + r_rate ((u_k - u_{k-1}) / dt)^2 + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u^2
-    (the set-point terms give the Riccati equation's cross term N)."""
+    (the set-point terms give the Riccati equation's cross term N).  Returned as a dict: K, xs,
+    A, B (the linearisation at s*), Q, R, N (the stage cost s'Qs + 2 s'N u + u'R u) and P (the
+    DARE's solution)."""
     xs = dyn.rest_state(theta=target)
     fx, fu = dyn.jacobians(torch.from_numpy(xs[None]), torch.zeros(1, 1, dtype=torch.float64))
     A, B = fx[0], fu[0]
@@ -273,7 +287,7 @@ def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarr
     K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
     if not np.isfinite(K).all() or np.abs(np.linalg.eigvals(A - B @ K)).max() >= 1.0:
         raise DfsbError("no stabilising LQR on the model at upright")
-    return K, xs
+    return {"K": K, "xs": xs, "A": A, "B": B, "Q": Q, "R": R, "N": N, "P": P}
 
 
 def _riccati_iteration(A, B, Q, R, N, iters: int = 20000, tol: float = 1e-10):
@@ -373,6 +387,85 @@ def upright_errors(candidates: dict, W: np.ndarray, y: np.ndarray, tol: float = 
     return out
 
 
+class BalanceQP:
+    """Constrained linear MPC of the balance: on the affine model d_{j+1} = A d_j + B u_j + c
+    (d = s - s*, the LQR's linearisation) it minimises
+    sum_{j<H} (d_j'Q d_j + 2 d_j'N u_j + R u_j^2) + d_H'P d_H (the LQR's stage cost, the DARE's P
+    as terminal cost: with the constraints inactive and c = 0 its first set-point is the LQR's
+    -K d_0) over the set-points u_0..u_{H-1}, subject to |u_j| <= u_max and
+    |u_j - u_{j-1}| <= rate_max dt (u_{-1} the last sent), both hard: a condensed QP in H
+    variables with 2H linear constraints solved by OSQP (boxqp's box cannot hold both), warm-
+    started from the previous plan shifted by one step.  The plan is then passed through the
+    rate-and-box clamp in order, so that the solver's tolerance never leaves the limits."""
+
+    def __init__(self, A, B, c, Q, R, N, P, limits: "SetpointLimits", horizon: int,
+                 eps: float = 1e-5, max_iter: int = 2000):
+        import osqp
+        import scipy.sparse as sp
+
+        A, B, c = (np.asarray(a, dtype=np.float64) for a in (A, B, c))
+        B = B.reshape(-1)
+        n, H = A.shape[0], int(horizon)
+        Q, P = np.asarray(Q, dtype=np.float64), np.asarray(P, dtype=np.float64)
+        Nv, R = np.asarray(N, dtype=np.float64).reshape(-1), float(np.asarray(R).reshape(-1)[0])
+        Sx, Su, Sc = np.eye(n), np.zeros((n, H)), np.zeros(n)     # d_j = Sx d_0 + Su U + Sc
+        Hq, Gx, gc = np.zeros((H, H)), np.zeros((H, n)), np.zeros(H)
+        for j in range(H + 1):
+            W = Q if j < H else P
+            Hq += Su.T @ W @ Su
+            Gx += Su.T @ W @ Sx
+            gc += Su.T @ W @ Sc
+            if j == H:
+                break
+            nu = Su.T @ Nv                                       # cross term 2 d_j' N u_j
+            Hq[:, j] += nu
+            Hq[j, :] += nu
+            Hq[j, j] += R
+            Gx[j] += Nv @ Sx
+            gc[j] += Nv @ Sc
+            Sx, Su, Sc = A @ Sx, A @ Su, A @ Sc + c
+            Su[:, j] += B
+        self.Hq, self.Gx, self.gc = 0.5 * (Hq + Hq.T), Gx, gc   # cost U'Hq U + 2 U'(Gx d0 + gc)
+        self.H, self.lim = H, limits
+        self.step = limits.rate_max * limits.dt
+        D = sp.eye(H, format="csc") - sp.eye(H, k=-1, format="csc")
+        self._Ac = sp.vstack([sp.eye(H, format="csc"), D], format="csc")
+        self._lo = np.r_[-limits.u_max * np.ones(H), -self.step * np.ones(H)]
+        self._hi = -self._lo.copy()
+        self._prob = osqp.OSQP()
+        self._prob.setup(sp.triu(sp.csc_matrix(2.0 * self.Hq), format="csc"), np.zeros(H), self._Ac,
+                         self._lo.copy(), self._hi.copy(), eps_abs=eps, eps_rel=eps, polishing=False,
+                         max_iter=max_iter, verbose=False, warm_starting=True)
+        self.U = None                    # the last plan (for the warm start and a late step)
+        self.failures = 0
+
+    def reset(self) -> None:
+        self.U = None
+
+    def solve(self, d0: np.ndarray, u_prev: float) -> np.ndarray | None:
+        """The plan U (H,) from the deviation d0 with u_{-1} = u_prev, or None when OSQP fails."""
+        um = self.lim.u_max
+        up = min(max(float(u_prev), -um), um)
+        lo, hi = self._lo.copy(), self._hi.copy()
+        lo[self.H], hi[self.H] = up - self.step, up + self.step
+        q = 2.0 * (self.Gx @ d0 + self.gc)
+        self._prob.update(q=q, l=lo, u=hi)
+        if self.U is not None:
+            self._prob.warm_start(x=np.r_[self.U[1:], self.U[-1]])
+        res = self._prob.solve()
+        x = res.x
+        if x is None or not np.all(np.isfinite(x)) or res.info.status_val not in (1, 2):
+            self.failures += 1           # 1 solved, 2 solved inaccurate (OSQP's codes)
+            self.U = None
+            return None
+        U = np.empty(self.H)
+        prev = up
+        for j in range(self.H):          # the limits exactly (OSQP's tolerance is eps)
+            prev = U[j] = self.lim.clamp(float(x[j]), prev)
+        self.U = U
+        return U
+
+
 class Balance:
     """The LQR balance u = -K (s - s*) of a linearisation (A, B, c) at the upright rest state
     s*, and its basin on that model: ``catches(x, u_prev)`` simulates the affine model
@@ -382,18 +475,32 @@ class Balance:
     (with ``basin_box`` < 1: and its set-point stays below basin_box x u_max)."""
 
     def __init__(self, dyn, target: float, s: "MPCSettings", limits: "SetpointLimits"):
-        self.K, self.xs = lqr_upright(dyn, target, s, limits.dt)
-        fx, fu = dyn.jacobians(torch.from_numpy(self.xs[None]), torch.zeros(1, 1, dtype=torch.float64))
-        self.A, self.B = fx[0], fu[0][:, 0]
+        t = lqr_terms(dyn, target, s, limits.dt)
+        self.K, self.xs = t["K"], t["xs"]
+        self.A, self.B = t["A"], t["B"][:, 0]
         self.c = dyn.step_numpy(self.xs[None], np.zeros((1, 1)))[0] - self.xs
         self.dyn, self.lim, self.s = dyn, limits, s
         self.it = dyn.i_theta
         self.target = float(target)
+        # balance_qp_horizon > 0: the constrained linear MPC on the same linearisation and cost
+        self.qp = (BalanceQP(self.A, self.B, self.c, t["Q"], t["R"], t["N"], t["P"], limits,
+                             s.balance_qp_horizon) if s.balance_qp_horizon > 0 else None)
 
-    def u(self, x: np.ndarray, target: float) -> float:
+    def _deviation(self, x: np.ndarray, target: float) -> np.ndarray:
         xs = self.xs.copy()
         xs[self.dyn.slices["theta"]] = target
-        return float(-(self.K @ (x - xs))[0])
+        return np.asarray(x, dtype=np.float64) - xs
+
+    def u(self, x: np.ndarray, target: float) -> float:
+        return float(-(self.K @ self._deviation(x, target))[0])
+
+    def u_constrained(self, x: np.ndarray, target: float, u_prev: float) -> float:
+        """The first set-point of the constrained plan from x (``BalanceQP.solve``), within the
+        box and one rate step of ``u_prev``; the clamped LQR's when there is no QP or it fails."""
+        if self.qp is None:
+            return self.lim.clamp(self.u(x, target), u_prev)
+        U = self.qp.solve(self._deviation(x, target), u_prev)
+        return float(U[0]) if U is not None else self.lim.clamp(self.u(x, target), u_prev)
 
     def catches(self, x: np.ndarray, u_prev: float, target: float) -> bool:
         s, lim, it = self.s, self.lim, self.it
@@ -462,6 +569,7 @@ class MPCController:
         self.rescues, self._rescue_k = 0, 0
         self._bg, self.rescue_log = None, []   # spread rescue in progress; per rescue: a dict
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
+        self.balance_qp_ms = []         # balance_qp_horizon > 0: per constrained balance step, CPU ms
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate)
         if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
             try:
@@ -531,6 +639,8 @@ class MPCController:
                 catch = False
             if catch:
                 self.mode = "lqr"
+                if self._bal.qp is not None:
+                    self._bal.qp.reset()
                 self.switches.append((k, float(abs(err)),
                                       float((self.theta[-1] - self.theta[-2]) / self.lim.dt)
                                       if len(self.theta) > 1 else 0.0))
@@ -540,7 +650,9 @@ class MPCController:
             else:
                 self._bg = None
                 self.phases.append("lqr")
-                return self._send(self._bal.u(x, nearest_upright(self.theta[-1])), prev)
+                if self._bal.qp is None:
+                    return self._send(self._bal.u(x, nearest_upright(self.theta[-1])), prev)
+                return self._send(self._balance_qp(x, prev), prev)
         if k < self.busy_until:
             self.phases.append("stale")
             self.stale_steps += 1
@@ -567,6 +679,22 @@ class MPCController:
             return self._send(self._planned(k, x), prev)
         self.phases.append("mpc")
         return self._send(self._planned(k, x), prev)
+
+    def _balance_qp(self, x: np.ndarray, prev: float) -> float:
+        """balance_qp_horizon > 0: this step's constrained balance set-point, its compute (with
+        this step's basin check) timed; over budget it is a deadline miss and the step sends the
+        previous plan's next set-point (held when there is none)."""
+        qp = self._bal.qp
+        old = qp.U
+        c0, w0 = self.clock(), time.perf_counter()
+        u = self._bal.u_constrained(x, nearest_upright(self.theta[-1]), prev)
+        c = self.clock() - c0 + self._pre_c
+        self.balance_qp_ms.append(1e3 * c)
+        self._pre_c = self._pre_w = 0.0
+        if self.s.budget_ms is not None and 1e3 * c > self.s.budget_ms:
+            self.misses += 1
+            return float(old[1]) if old is not None and len(old) > 1 else prev
+        return u
 
     def _send(self, u: float, prev: float) -> float:
         out = self.lim.clamp(u, prev)
