@@ -22,8 +22,8 @@ from dfsb.experiments import make_model
 from dfsb.errors import DfsbError
 from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
 from dfsb.control import PlanningDynamics
-from dfsb.control.mpc import (Balance, MPCController, MPCSettings, SetpointLimits, TaskCost,
-                              balance_candidates, lqr_upright, nearest_upright,
+from dfsb.control.mpc import (Balance, BalanceQP, MPCController, MPCSettings, SetpointLimits, TaskCost,
+                              balance_candidates, lqr_terms, lqr_upright, nearest_upright,
                               upright_errors)
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
@@ -250,6 +250,107 @@ def test_basin_box_refuses_catches_whose_simulated_setpoint_reaches_it(tiny):
     assert Balance(d, math.pi, MPCSettings(basin_box=min(1.0, 1.1 * frac)), LIM).catches(x, 0.0, math.pi)
     with pytest.raises(DfsbError):
         MPCSettings(basin_box=0.0)
+
+
+def _upright_state(d, th0, rate, alpha, u_past):
+    """A state near upright: theta = pi + th0 moving at ``rate`` rad/s (its history back in
+    time), the arm's history at ``alpha``, the set-point history at ``u_past``."""
+    x = d.rest_state(theta=math.pi)
+    j = np.arange(x[d.slices["theta"]].size)
+    x[d.slices["theta"]] = math.pi + th0 - rate * P.dt * j
+    x[d.slices["alpha"]] = alpha
+    x[d.slices["u_past"]] = u_past
+    return x
+
+
+@pytest.mark.parametrize("H", [20, 40])
+def test_balance_qp_unconstrained_first_setpoint_is_the_lqrs(tiny, H):
+    """With the box and rate inactive (limits far away) and the drift c = 0, the finite-horizon
+    QP with the LQR's stage cost and the DARE's P as terminal cost gives the LQR's first move
+    u_0 = -K d_0 (Bellman: P is the cost-to-go of the infinite-horizon problem)."""
+    d = balance_candidates(tiny)["physics"]
+    b = Balance(d, math.pi, MPCSettings(), LIM)
+    t = lqr_terms(d, math.pi, MPCSettings(), P.dt)
+    far = SetpointLimits(1e6, 1e9, P.dt)
+    qp = BalanceQP(b.A, b.B, np.zeros_like(b.c), t["Q"], t["R"], t["N"], t["P"], far, H, eps=1e-10,
+                   max_iter=20000)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        x = d.rest_state(theta=math.pi) + 0.05 * rng.standard_normal(d.n)
+        dev = b._deviation(x, math.pi)
+        U = qp.solve(dev, float(x[d.i_u]))
+        assert U is not None
+        assert U[0] == pytest.approx(b.u(x, math.pi), abs=1e-6)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(th0=st.floats(-0.8, 0.8), rate=st.floats(-15, 15), alpha=st.floats(-1.2, 1.2),
+       u_prev=st.floats(-1.5, 1.5))
+def test_balance_qp_plans_within_box_and_rate(tiny, th0, rate, alpha, u_prev):
+    """Every set-point of the constrained plan is within the box and one rate step of the one
+    before it (the first from the last sent, clipped to the box), whatever the state."""
+    b = _balance_qp(tiny)
+    x = _upright_state(b.dyn, th0, rate, alpha, u_prev)
+    U = b.qp.solve(b._deviation(x, math.pi), u_prev)
+    prev = min(max(u_prev, -LIM.u_max), LIM.u_max)
+    plan = U if U is not None else [b.u_constrained(x, math.pi, u_prev)]
+    for u in plan:
+        assert abs(u) <= LIM.u_max + 1e-12
+        assert abs(u - prev) <= LIM.rate_max * LIM.dt * (1 + 1e-9) + 1e-12
+        prev = u
+    u0 = b.u_constrained(x, math.pi, u_prev)
+    assert not LIM.violates(u0, min(max(u_prev, -LIM.u_max), LIM.u_max))
+
+
+_BQP = {}
+
+
+def _balance_qp(tiny, H=40):
+    if H not in _BQP:
+        _BQP[H] = Balance(balance_candidates(tiny)["physics"], math.pi, MPCSettings(balance_qp_horizon=H), LIM)
+    return _BQP[H]
+
+
+def test_balance_qp_holds_a_catch_the_clamped_lqr_loses(tiny):
+    """On the linear model itself (A, B, c at upright): from theta 0.12 rad past upright moving
+    away at 11.2 rad/s, the arm at +0.99 rad and its set-point at -0.99, the clamped LQR
+    (u = clamp(-K d)) loses the pendulum; the constrained plan (horizon 40) brings it back."""
+    b = _balance_qp(tiny)
+    d = b.dyn
+    x = _upright_state(d, 0.12, 11.2, 0.99, -0.99)
+
+    def run(qp):
+        dev, u = b._deviation(x, math.pi), -0.99
+        b.qp.reset()
+        for _ in range(300):
+            nxt = b.qp.solve(dev, u)[0] if qp else LIM.clamp(float(-(b.K @ dev)[0]), u)
+            assert not LIM.violates(nxt, u)
+            u = nxt
+            dev = b.c + b.A @ dev + b.B * u
+            if abs(dev[d.i_theta]) > 1.0:
+                return False
+        return abs(dev[d.i_theta]) < 0.05
+
+    assert not run(False)
+    assert run(True)
+
+
+def test_controller_balances_with_the_qp_and_times_it(tiny):
+    """balance_qp_horizon > 0: the LQR steps send the constrained plan's first set-point (timed
+    per step); over budget a step is a miss and sends the previous plan's next set-point."""
+    ctrl = _controller(tiny, balance_qp_horizon=20, budget_ms=None)
+    assert ctrl._bal is not None and ctrl._bal.qp is not None
+    ctrl.mode = "lqr"
+    for k in range(5):
+        ctrl.act(math.pi + 0.05, 0.0)
+    assert ctrl.phases[-5:] == ["lqr"] * 5 and len(ctrl.balance_qp_ms) == 5
+    assert ctrl.violations == 0 and ctrl.misses == 0
+    plan = ctrl._bal.qp.U.copy()
+    ctrl.s = MPCSettings(**{**ctrl.s.__dict__, "budget_ms": 1e-9})
+    u = ctrl.act(math.pi + 0.05, 0.0)
+    assert ctrl.misses == 1 and u == pytest.approx(LIM.clamp(plan[1], ctrl.sent[-2]))
+    with pytest.raises(DfsbError):
+        MPCSettings(balance_qp_horizon=-1)
 
 
 def test_late_replan_plays_the_previous_plan(tiny):

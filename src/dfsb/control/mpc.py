@@ -452,7 +452,7 @@ class BalanceQP:
         self._prob.update(q=q, l=lo, u=hi)
         if self.U is not None:
             self._prob.warm_start(x=np.r_[self.U[1:], self.U[-1]])
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         x = res.x
         if x is None or not np.all(np.isfinite(x)) or res.info.status_val not in (1, 2):
             self.failures += 1           # 1 solved, 2 solved inaccurate (OSQP's codes)
