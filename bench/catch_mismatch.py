@@ -6,7 +6,7 @@ the rest (docs/learn.md, "A box-respecting balance (session 7, cbal)").
 
     OMP_NUM_THREADS=1 PYTHONPATH=src python bench/catch_mismatch.py OUT.json SEEDS RUN [RUN ...] [-- --mpc KEY=VALUE ...]
 """
-import sys, json, math
+import sys, json
 from pathlib import Path
 import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))

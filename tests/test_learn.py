@@ -420,7 +420,7 @@ def test_learn_end_to_end_tiny(tmp_path, risk):
                       fit_iter=8, refit_iter=4, swing=TINY_SWING, risk_plan_iter=2,
                       mpc=MPCSettings(horizon=6, alphas=(1.0,), risk=risk), kicks=0, gif=False)
     env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
-    res = learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
+    learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
     on_disk = json.loads((tmp_path / "learn.json").read_text())
     assert CONTRACT <= set(on_disk)
     assert on_disk["limit_violations"] == 0

@@ -686,7 +686,7 @@ class MPCController:
         previous plan's next set-point (held when there is none)."""
         qp = self._bal.qp
         old = qp.U
-        c0, w0 = self.clock(), time.perf_counter()
+        c0 = self.clock()
         u = self._bal.u_constrained(x, nearest_upright(self.theta[-1]), prev)
         c = self.clock() - c0 + self._pre_c
         self.balance_qp_ms.append(1e3 * c)
