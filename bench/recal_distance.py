@@ -27,10 +27,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dfsb import calibration as cal
-from dfsb.evaluation import scoring_first_step
-from dfsb.model import DynamicsModel
-from dfsb.physics import PHYSICS_KINDS
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from recal_inregion import seeds_arg  # noqa: E402  (the in-region study's --seeds parser)
+
+from dfsb import calibration as cal  # noqa: E402
+from dfsb.evaluation import scoring_first_step  # noqa: E402
+from dfsb.model import DynamicsModel  # noqa: E402
+from dfsb.physics import PHYSICS_KINDS  # noqa: E402
 
 
 # ------------------------------------------------- distance to the data (studied, not adopted: docs/decisions.md)
@@ -66,14 +69,6 @@ def nn_distance(Q: np.ndarray, R: np.ndarray, scale: np.ndarray, chunk: int = 20
     Rt = torch.as_tensor(R / scale, dtype=torch.float64)
     out = [torch.cdist(q, Rt).min(dim=1).values for q in torch.split(Qt, chunk)]
     return (torch.cat(out) / math.sqrt(Q.shape[1])).numpy()
-
-
-def seeds_arg(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    return out
 
 
 def dump(model: DynamicsModel, train, tests: dict, max_points: int, path: Path, fit_s: float) -> None:

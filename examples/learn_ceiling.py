@@ -43,12 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-ARRIVE_TOL = 0.5     # rad: a swing-up "arrives" when |wrap(theta - pi)| gets below this
+ARRIVE_TOL = 0.5     # rad: a swing-up "arrives" when |wrap_angle(theta - pi)| gets below this
 K_UP = 180           # the loop's swing-up horizon (SwingupSettings.horizon)
-
-
-def wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TOL) -> dict:
@@ -56,7 +52,7 @@ def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TO
     phases (0 MPC, 1 stale, 2 LQR; step k's set-point):
 
     - ``success``: the loop's success;
-    - ``no arrival``: |wrap(theta - pi)| never below ``tol`` in the whole episode (no swing-up,
+    - ``no arrival``: |wrap_angle(theta - pi)| never below ``tol`` in the whole episode (no swing-up,
       first or retry, came near upright);
     - ``arrived, no catch``: it came within ``tol`` but the LQR never took over (the basin check
       refused every state, or the MPC's balance stages alone did not hold it);
@@ -64,8 +60,10 @@ def phase(theta, phases, success: bool, k_up: int = K_UP, tol: float = ARRIVE_TO
 
     Also: whether the FIRST swing-up arrived (within ``tol`` by step k_up + 20), the closest
     approach to upright and its step, the first LQR step."""
+    from dfsb.control.dynamics import wrap_angle
+
     th = np.asarray(theta, dtype=float)
-    err = np.abs(wrap(th - np.pi))
+    err = np.abs(wrap_angle(th - np.pi))
     rate = np.abs(np.gradient(th)) * 140.0          # rad/s, central differences
     ph = np.asarray(phases)
     lqr = np.flatnonzero(ph == 2)
