@@ -347,3 +347,24 @@ def test_sparse_sp_is_trained_physics_first_and_holds_it():
         SparseGP.physics_first = True
     assert not all(torch.allclose(p1, p2) for p1, p2 in
                    zip(pi.kernel.parameters(), joint.kernel.physics.parameters()))
+
+
+def test_a_bound_that_lost_its_precision_is_refused_not_kept():
+    """-F/n >= log(2 pi s^2) / 2 in exact arithmetic (F <= log p(y) and C >= s^2 I). Far out in
+    the box (windows 1e4 from the origin, lengthscales e^-12 of the data's, output scale e^12) the
+    trace term's rounding once gave NLL/n -1.9e15, which the fit kept as its best (EMPS, m = 64):
+    such an evaluation must raise (L-BFGS then scores it 1e10), and a sane one must stand."""
+    X, y = data(200)
+    X = X + 1e4
+    sp = SparseGP(kernel("np", X=X), m=40, center=True)
+    sp.set_data(X, y)
+    sp.choose_inducing(0)
+    floor = 0.5 * math.log(2 * math.pi * 1e-6)
+    with torch.no_grad():
+        sp.log_noise.fill_(math.log(1e-6))
+    assert float(sp.nll_and_grad()) >= floor
+    with torch.no_grad():
+        sp.rbf.log_lengthscale.add_(-12.0)
+        sp.rbf.log_outputscale.add_(12.0)
+    with pytest.raises(np.linalg.LinAlgError, match="lost its precision"):
+        sp.nll_and_grad()

@@ -383,11 +383,15 @@ class SparseGP(ExactGP):
             half_logdet, half_quad = LB.diagonal().log().sum(), 0.5 * (c @ c)
         else:
             half_logdet, half_quad = _LogdetQuad.apply(eye + Bm / s2, rhs / s2)
-        value = 0.5 * n * torch.log(2 * math.pi * s2) + half_logdet + 0.5 * yy / s2 - half_quad
+        quad = 0.5 * yy / s2 - half_quad
+        value = 0.5 * n * torch.log(2 * math.pi * s2) + half_logdet + quad
+        trace = 0.0
         if m and self.method == "titsias":
-            value = value + 0.5 * (tr_kff - T.diagonal().sum()) / s2
+            trace = 0.5 * (tr_kff - T.diagonal().sum()) / s2
+            value = value + trace
         if with_factors:
             return value, (LB, Luu, sg, c)
+        _check_bound_terms(half_logdet, quad, 0.5 * yy / s2, trace, 0.5 * tr_kff / s2)
         return value
 
     def _sums(self, fx, fz, log_s2f, Phi, y):
@@ -792,6 +796,23 @@ class _WithInducing:
     def release(self) -> None:
         self.gp.Z = self.gp.Z.detach().clone()
         self.gp._cache = None
+
+
+def _check_bound_terms(half_logdet, quad, quad_scale, trace, trace_scale, rtol: float = 1e-7):
+    """Raise where the bound's algebra lost its precision. In exact arithmetic each of its three
+    terms is >= 0: log|B| / 2 (B = I + ... >= I), y^T C^-1 y / 2 (C >= s^2 I; ``quad_scale`` =
+    y^T y / (2 s^2) is its size) and the Titsias trace tr(K_ff - Q_ff) / (2 s^2) (``trace_scale``
+    = tr(K_ff) / (2 s^2)), so -F / n >= log(2 pi s^2) / 2. Far out in the hyperparameter box (RBF
+    output scale 1e13 x the noise, lengthscales 1e-7: EMPS, m = 64) the Cholesky of B still
+    succeeds but its solve is rounding: the fit reported NLL/n -1.9e15 and kept it as its best
+    (validation nRMSE 0.1765 against 0.1576). Raising here makes L-BFGS-B score the step 1e10
+    and back off (``gp.lbfgs_restarts``)."""
+    checks = ((half_logdet, 1.0), (quad, quad_scale), (trace, trace_scale))
+    for term, scale in checks:
+        t, sc = float(term.detach() if torch.is_tensor(term) else term), abs(float(scale.detach() if torch.is_tensor(scale) else scale))
+        if not math.isfinite(t) or t < -rtol * max(sc, 1.0) - 1e-9:
+            raise np.linalg.LinAlgError("the sparse bound lost its precision (a term that "
+                                        f"cannot be negative is {t:.3g})")
 
 
 class _LogdetQuad(torch.autograd.Function):
