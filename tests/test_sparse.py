@@ -368,3 +368,86 @@ def test_a_bound_that_lost_its_precision_is_refused_not_kept():
         sp.rbf.log_outputscale.add_(12.0)
     with pytest.raises(np.linalg.LinAlgError, match="lost its precision"):
         sp.nll_and_grad()
+
+
+def test_rbf_off_is_the_pi_part_fitted_alone():
+    """``SparseGP.rbf_off`` after a physics-first fit predicts as the PI model fitted alone
+    (the same hyperparameters and noise): Bayesian linear regression on its features."""
+    from test_gp import _sp_toy
+    make, X, y = _sp_toy(missing=0.4)
+    pi, sp = SparseGP(make("pi"), center=False), SparseGP(make("sp"), m=20, center=False)
+    pi.fit(X, y, max_iter=60)
+    sp.fit(X, y, max_iter=60)
+    off = sp.rbf_off()
+    m_pi, v_pi = pi.predict(X)
+    m_off, v_off = off.predict(X)
+    assert torch.allclose(m_off, m_pi, rtol=1e-6, atol=1e-8 * float(y.std()))
+    assert torch.allclose(v_off, v_pi, rtol=1e-5, atol=1e-10)
+    assert not torch.allclose(sp.predict(X)[0], m_pi, atol=1e-3)    # the fitted SP differs
+
+
+def _two_recordings(effect: float):
+    """Two recordings of q'' = u (the physics file's one term is exact) plus ``effect`` x
+    sin(4 q), a position-dependent torque the physics file misses."""
+    trajs = []
+    for k, (f1, f2) in enumerate(((1.3, 3.1), (1.7, 2.3))):
+        rng = np.random.default_rng(k)
+        t = np.arange(700) * 0.01
+        q = np.sin(f1 * t) + 0.5 * np.sin(f2 * t + 1)
+        u = -f1 ** 2 * np.sin(f1 * t) - 0.5 * f2 ** 2 * np.sin(f2 * t + 1)      # q''
+        tau = u + effect * np.sin(3 * q) + 0.01 * rng.normal(size=t.size)
+        trajs.append(Trajectory(t=t, columns={"q": q, "u": tau}, source=f"rec{k}"))
+    phys = PhysicalModel.from_toml('target = "u"\n[[term]]\nfactors = [{var = "q", order = 2}]\n')
+    spec = WindowSpec(task="inverse", target="u", positions=("q",), lags=4)
+    return trajs, phys, spec
+
+
+def test_rbf_guard_keeps_an_rbf_that_predicts_held_out_windows_better():
+    trajs, phys, spec = _two_recordings(effect=0.5)
+    model = DynamicsModel.create("sp", spec, 0.01, physics=phys, sparse=30)
+    model.fit(trajs, max_points=None, max_iter=40, calibrate=False)
+    g = model.config.extra["rbf_guard"]
+    assert g["kept"] and set(g) >= {"recording", "kept"}
+    assert g["recording"]["sp"] < g["recording"]["pi"]
+
+
+def test_rbf_guard_switches_off_an_rbf_that_predicts_held_out_windows_worse():
+    """The physics file is complete; an RBF forced to fit the noise of the training windows
+    (short lengthscale, output scale 100x the noise) predicts the held-out windows worse than
+    the PI part, and the guard makes the model that PI part."""
+    trajs, phys, spec = _two_recordings(effect=0.0)
+    model = DynamicsModel.create("sp", spec, 0.01, physics=phys, sparse=30)
+    model.fit(trajs, max_points=None, max_iter=40, calibrate=False)
+    gp = model.gp
+    with torch.no_grad():
+        gp.rbf.log_lengthscale.add_(-3.0)
+        gp.rbf.log_outputscale.fill_(0.5 * (float(gp.log_noise) + math.log(100.0)))
+    gp._cache = None
+    w = model.windows(trajs, max_points=None)
+    expected = gp.rbf_off().predict(model.prepare(w.X))[0]
+    g = model.guard_rbf(w.origin)
+    assert not g["kept"] and any(r["sp"] > 1.02 * r["pi"] for r in g.values() if isinstance(r, dict))
+    assert torch.allclose(model.predict(w.X)[0], expected, rtol=1e-10, atol=1e-12)
+
+
+def test_cli_fit_keeps_every_window_for_pi_and_sp_by_default(tmp_path, monkeypatch):
+    """Without --sparse and --max-points: pi and sp above DEFAULT_MAX_POINTS windows go sparse
+    with AUTO_INDUCING inducing windows on every window (docs/decisions.md, "Every window by
+    default (session 8)"); the other kinds keep the exact GP's cap."""
+    import dfsb.cli as cli
+    from dfsb.data import save_trajectory
+    monkeypatch.setattr(cli, "AUTO_INDUCING", 12)
+    monkeypatch.setattr("dfsb.data.DEFAULT_MAX_POINTS", 300)
+    trajs, phys, _ = _two_recordings(effect=0.5)
+    files = []
+    for k, tr in enumerate(trajs):
+        save_trajectory(tr, tmp_path / f"d{k}.npz")
+        files.append(str(tmp_path / f"d{k}.npz"))
+    (tmp_path / "p.toml").write_text(phys.text)
+    base = ["fit", "--data", files[0], "--data", files[1], "--task", "inverse", "--target", "u", "--positions", "q",
+            "--lags", "4", "--max-iter", "5", "--quiet", "--out", str(tmp_path / "m.pt")]
+    for kind, sparse, n in (("sp", 12, 2 * (700 - 1 - 3)), ("pi", 12, 2 * (700 - 1 - 3)), ("np", 0, 300)):
+        extra = ["--physics", str(tmp_path / "p.toml")] if kind != "np" else []
+        assert cli.main(base + ["--model", kind] + extra) == 0
+        model = DynamicsModel.load(tmp_path / "m.pt")
+        assert model.config.sparse == sparse and model.gp.X.shape[0] == n, kind

@@ -179,17 +179,25 @@ def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: flo
     return [(held, cond)], f"range edges ({share:.0%} most outlying), gap {span} steps"
 
 
+def held_out_predictions(gp, folds):
+    """Per fold: (y, mean, latent) of its held-out windows in the targets' units, the GP
+    conditioned on the fold's other windows with its fitted hyperparameters (no refit)."""
+    out = []
+    for held, cond in folds:
+        sub = gp.conditioned_on(cond)
+        idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
+        mean, latent = sub.predict(gp.X[idx])
+        out.append((gp.y[idx] * gp.y_scale + gp.y_mean, mean, latent))
+    return out
+
+
 def held_out_z(gp, folds, with_ratio: bool = False):
     """z = (y - mean) / sqrt(latent + noise) of every held-out window, pooled over ``folds``
     (standardised units: the fitted standardisation is kept, so it cancels); ``with_ratio``:
     (z, latent / noise of the conditioned GP at each held-out window)."""
     out, ratio = [], []
-    for held, cond in folds:
-        sub = gp.conditioned_on(cond)
-        idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
-        mean, latent = sub.predict(gp.X[idx])
-        y = gp.y[idx] * gp.y_scale + gp.y_mean
-        noise = gp.noise_var * gp.y_scale ** 2
+    noise = gp.noise_var * gp.y_scale ** 2
+    for y, mean, latent in held_out_predictions(gp, folds):
         out.append(((y - mean) / (latent + noise).sqrt()).cpu().numpy())
         ratio.append((latent / noise).cpu().numpy())
     z = np.concatenate(out) if out else np.zeros(0)
@@ -249,6 +257,19 @@ def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE, _zr: list | None
             "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)), "how": how}
 
 
+def design_folds(gp, origin: np.ndarray, span: int, columns=None, designs=None) -> dict:
+    """{design: (folds, how)} of the fold ``designs`` (None: ``FOLD_DESIGNS``): "recording"
+    (``holdout_folds``) and "edge" (``edge_folds`` on the window columns ``columns`` of the
+    GP's training windows; skipped when None)."""
+    designs = FOLD_DESIGNS if designs is None else designs
+    out = {}
+    if "recording" in designs:
+        out["recording"] = holdout_folds(origin, span)
+    if "edge" in designs and columns is not None and len(columns):
+        out["edge"] = edge_folds(gp.X.cpu().numpy(), origin, columns, span)
+    return out
+
+
 def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAULT_RULE,
               designs=None, method: str | None = None) -> Calibration:
     """The held-out calibration of a fitted ``gp`` whose training windows have ``origin``:
@@ -262,14 +283,10 @@ def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAU
     if method not in METHODS:
         raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
     by_fold, zr = {}, []
-    if "recording" in designs:
-        out = fold_summary(gp, *holdout_folds(origin, span), rule, _zr=zr)
+    for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
+        out = fold_summary(gp, folds, how, rule, _zr=zr)
         if out:
-            by_fold["recording"] = out
-    if "edge" in designs and columns is not None and len(columns):
-        out = fold_summary(gp, *edge_folds(gp.X.cpu().numpy(), origin, columns, span), rule, _zr=zr)
-        if out:
-            by_fold["edge"] = out
+            by_fold[name] = out
     if not by_fold:
         return Calibration(rule=rule, method=method)
     raw = max(f["raw"] for f in by_fold.values())

@@ -27,7 +27,13 @@ DEFAULT_THREADS = 1
 # GP's O(n^3) passes a minute per fit there, the sparse one fits all of EMPS in seconds
 # (docs/decisions.md, ## sparse).
 AUTO_SPARSE_ABOVE = 4000
-AUTO_INDUCING = 256
+# The automatic sparse fit's inducing windows; and the kinds that keep every window without
+# --max-points (sparse above DEFAULT_MAX_POINTS windows): over EMPS, the Furuta whirl bed and
+# arm3 tau2 / tau3, every window with m = 128 (the RBF guard on) scored 0.1585 / 0.0216 / 0.0565 /
+# 0.0377 nRMSE against 0.2157 / 0.0217 / 0.0594 / 0.1772 with m = 256 and, exact on 1000 windows,
+# 0.154 / 0.021 / 0.067 / 0.042 (docs/decisions.md, "Every window by default (session 8)")
+AUTO_INDUCING = 128
+EVERY_WINDOW_KINDS = ("pi", "sp")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -81,6 +87,7 @@ class Progress:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .data import DEFAULT_MAX_POINTS
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     common.add_argument("--quiet", action="store_true", help="no progress output")
@@ -132,11 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--der-pole", type=float, default=None,
                    help="pole of the filtered differences of the derivative baselines")
     p.add_argument("--max-points", type=int, default=None,
-                   help="cap on training windows, spread evenly over the files (default 2000; 0: none)")
+                   help="cap on training windows, spread evenly over the files (default: every "
+                        "window for pi and sp, sparse above 2000; 2000 for the other kinds; 0: none)")
     p.add_argument("--sparse", type=_positive_int, default=None, metavar="M",
                    help="the RBF part by M inducing windows, the PI part exact in weight space "
-                        "(keeps every window unless --max-points; default: exact up to "
-                        f"{AUTO_SPARSE_ABOVE} windows, sparse with {AUTO_INDUCING} above)")
+                        "(keeps every window unless --max-points; default: pi and sp exact up to "
+                        f"{DEFAULT_MAX_POINTS} windows and sparse with {AUTO_INDUCING} above, the other "
+                        f"kinds exact on {DEFAULT_MAX_POINTS} and sparse above {AUTO_SPARSE_ABOVE})")
     p.add_argument("--sparse-method", choices=("titsias", "fitc"), default="titsias",
                    help="--sparse objective: Titsias' variational bound (default) or FITC")
     p.add_argument("--device", default="cpu", metavar="DEV",
@@ -303,15 +312,17 @@ def cmd_fit(args) -> int:
     trajs += [load(f, needed, resample=rate) for f in args.data[1:]]
     if args.max_points is not None and args.max_points < 0:
         raise DfsbError(f"--max-points must be >= 0 (0: every window), got {args.max_points}")
+    windows = sum(max(0, len(tr) - 1 - spec.first_step) for tr in trajs)
+    sparse = args.sparse
+    if sparse is None and args.max_points is None and args.model in EVERY_WINDOW_KINDS \
+            and windows > DEFAULT_MAX_POINTS:
+        sparse = AUTO_INDUCING       # every window by default where it was measured to pay
     if args.max_points is None:      # the exact GP keeps the cap, the sparse one every window
-        max_points = None if args.sparse else DEFAULT_MAX_POINTS
+        max_points = None if sparse else DEFAULT_MAX_POINTS
     else:
         max_points = args.max_points or None
-    sparse = args.sparse
-    if sparse is None:
-        windows = sum(max(0, len(tr) - 1 - spec.first_step) for tr in trajs)
-        if min(windows, max_points or windows) > AUTO_SPARSE_ABOVE:
-            sparse = AUTO_INDUCING
+    if sparse is None and min(windows, max_points or windows) > AUTO_SPARSE_ABOVE:
+        sparse = AUTO_INDUCING
     if args.device != "cpu":
         import torch
         if not args.device.startswith("cuda") or not torch.cuda.is_available():
@@ -360,6 +371,12 @@ def cmd_fit(args) -> int:
     print(f"dfsb: trained {args.model}{how} on {model.gp.X.shape[0]} windows in "
           f"{report.seconds:.1f} s ({report.evaluations} evaluations, NLL/n {report.nll:.4f}); "
           f"wrote {args.out}", file=sys.stderr)
+    guard = model.config.extra.get("rbf_guard")
+    if guard and not guard["kept"]:
+        worse = ", ".join(f"{d} {r['sp']:.4g} vs {r['pi']:.4g}" for d, r in guard.items()
+                          if isinstance(r, dict))
+        print(f"dfsb: the RBF part is switched off: it predicted held-out training windows worse "
+              f"than the physics part alone (RMSE sp vs pi: {worse})", file=sys.stderr)
     if args.json:
         from .reporting import model_info
         print(json.dumps(model_info(model)))

@@ -30,6 +30,10 @@ FORMAT = "dfsb-model"
 FORMAT_VERSION = 1
 # |mean| / spread of the training targets above which a physics model without a constant warns
 OFFSET_WARNING = 0.5
+# A sparse SP whose RBF part predicts held-out training windows worse than its PI part alone
+# becomes that PI part (``DynamicsModel.guard_rbf``; docs/decisions.md, "The RBF guard (session 8)")
+RBF_GUARD = True
+GUARD_TOLERANCE = 1.02   # kept where held-out RMSE sp <= this x pi's on every design (issue 11's 2 %)
 
 
 @dataclass
@@ -160,9 +164,45 @@ class DynamicsModel:
         report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
                                   progress=progress, device=device,
                                   optimise_inducing=optimise_inducing, _caller_depth=2)
+        if RBF_GUARD:
+            self.guard_rbf(w.origin)
         if cal.CALIBRATE if calibrate is None else calibrate:
             self.calibrate(w.origin, method=calibration_method)
         return report
+
+    def guard_rbf(self, origin: np.ndarray) -> dict | None:
+        """A sparse SP keeps its RBF part only where it predicts held-out training windows no
+        worse (within ``GUARD_TOLERANCE``) than its PI part alone (``SparseGP.rbf_off``), on every fold design of the
+        calibration (``calibration.design_folds``: another recording / the last fifth in time,
+        and the range edges; each with its fitted hyperparameters, no refit); else the model
+        becomes that PI part. The record (held-out RMSE per design of both, ``kept``) is stored
+        as ``config.extra["rbf_guard"]``. Why (docs/decisions.md, "The RBF guard (session 8)"):
+        on every window of arm3-tau3 the sparse SP scored 2.5-4.7x PI's test nRMSE off the
+        training postures, on EMPS m = 256 1.2x; the held-out designs saw both. None where
+        there is nothing to guard (not a sparse SP, or no fold design)."""
+        gp = self.gp
+        if not self.config.sparse or getattr(gp, "rbf", None) is None or self.physics is None:
+            return None
+        newest = [self.layout[p].start for p in self.spec.positions]
+        designs = cal.design_folds(gp, origin, self.spec.first_step + 2, newest)
+        off = gp.rbf_off()
+        record = {}
+        with torch.no_grad():
+            for name, (folds, _how) in designs.items():
+                if not folds:
+                    continue
+                rmse = {}
+                for label, model in (("sp", gp), ("pi", off)):
+                    err = [(y - mean).cpu().numpy() for y, mean, _ in cal.held_out_predictions(model, folds)]
+                    rmse[label] = float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
+                record[name] = rmse
+        if not record:
+            return None
+        record["kept"] = all(r["sp"] <= GUARD_TOLERANCE * r["pi"] for r in record.values())
+        if not record["kept"]:
+            self.gp = off
+        self.config.extra["rbf_guard"] = record
+        return record
 
     def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
                   method: str | None = None) -> cal.Calibration:

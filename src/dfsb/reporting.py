@@ -158,6 +158,7 @@ def model_info(model: DynamicsModel) -> dict:
         "physics": physics,
         "arx": sorted(cfg.extra.get("arx", {})),
         "calibration": model.calibration.to_json(),
+        "rbf_guard": cfg.extra.get("rbf_guard"),
     }
 
 
@@ -172,6 +173,12 @@ def format_info(info: dict) -> str:
         lines.append(f"fit         NLL/n {info['nll']:.4f}, {info['fit_seconds']:.1f} s, "
                      f"{info['evaluations']} evaluations")
     lines.append(f"noise var   {info['noise_var']:.4g}")
+    guard = info.get("rbf_guard")
+    if guard:
+        held = "; ".join(f"{d} sp {r['sp']:.4g} / pi {r['pi']:.4g}" for d, r in guard.items()
+                         if isinstance(r, dict))
+        lines.append(f"rbf guard   {'kept' if guard['kept'] else 'switched off (the PI part alone)'}"
+                     f" (held-out RMSE: {held})")
     c = info.get("calibration") or {}
     if c.get("n"):
         held = "; ".join(f"{f['how']}: {f['n']} windows, scale {f['raw']:.3g}, "

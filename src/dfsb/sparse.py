@@ -38,6 +38,7 @@ w_Z = L_uu^-T v_u; var(x) = k(x, x) - |L_uu^-1 k_Z(x)|^2 + |L_B^-1 Lp^-1 k_all(x
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 import time
@@ -57,6 +58,7 @@ DEFAULT_INDUCING = 500
 HYPER_POINTS = 30_000
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
 CHUNK = 8192            # samples per column block of K_uf
+RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 
 
@@ -567,8 +569,24 @@ class SparseGP(ExactGP):
         with torch.no_grad():
             self.log_noise.copy_(physics.log_noise)
             self.rbf.log_outputscale.fill_(0.5 * float(physics.log_noise))
+        self.pi_log_noise = float(physics.log_noise.detach())   # the PI part's own fit (``rbf_off``)
         self._stats = self._cache = None
         return report
+
+    @torch.no_grad()
+    def rbf_off(self) -> "SparseGP":
+        """A copy whose RBF part is switched off: output scale RBF_OFF x the noise variance (so
+        the posterior is the PI part's, to rounding) and, after a physics-first fit, the PI
+        stage's own noise: the PI model inside this SP (``DynamicsModel.guard_rbf``). Same
+        structure, so prediction, rollouts, control and the model file need nothing new."""
+        off = copy.deepcopy(self)
+        if off.rbf is None:
+            return off
+        if math.isfinite(getattr(self, "pi_log_noise", math.nan)):
+            off.log_noise.fill_(self.pi_log_noise)
+        off.rbf.log_outputscale.fill_(0.5 * (float(off.log_noise) + math.log(RBF_OFF)))
+        off._cache = None
+        return off
 
     @torch.no_grad()
     def _refit_noise(self) -> None:
