@@ -476,3 +476,14 @@ def test_fit_calibration_latent_and_evaluate_json_reflect_the_method(tmp_path, c
         assert main(fit + ["--calibration", method]) == 0
     with pytest.raises(SystemExit):
         main(fit + ["--calibration", "distance"])
+
+
+def test_fold_with_gap_drops_only_same_file_windows_within_the_span():
+    # windows (file, step): file 0 steps 0..99, file 1 steps 0..99; hold out file 0's steps 40..44
+    origin = np.array([(f, k) for f in (0, 1) for k in range(100)])
+    held = np.flatnonzero((origin[:, 0] == 0) & (origin[:, 1] >= 40) & (origin[:, 1] <= 44))
+    h, cond = cal.fold_with_gap(held[::-1], origin, span=5)
+    assert np.array_equal(h, np.sort(held))
+    kept = {tuple(origin[i]) for i in cond}
+    # file 0: steps 36..48 share a sample (|k - held| < 5), the rest is kept; file 1 untouched
+    assert kept == {(0, k) for k in range(100) if k <= 35 or k >= 49} | {(1, k) for k in range(100)}

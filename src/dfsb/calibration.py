@@ -148,19 +148,12 @@ def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
     return [(held, cond)], f"last {share:.0%} of the recording, gap {span} steps"
 
 
-def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: float = HOLDOUT_SHARE,
-               min_windows: int = MIN_WINDOWS) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
-    """One fold that leaves the training region's edges, the way an off-region test does:
-    the ``share`` of windows whose values in ``columns`` of X (e.g. each position's newest
-    sample) are the most outlying (max over columns of the two-sided empirical rank), conditioned
-    on the windows that share no sample with any of them (same file, steps >= ``span`` apart)."""
-    X, origin = np.asarray(X), np.asarray(origin)
-    n = len(X)
-    ranks = np.argsort(np.argsort(X[:, list(columns)], axis=0, kind="stable"), axis=0) / max(n - 1, 1)
-    out = np.max(np.abs(ranks - 0.5), axis=1)
-    n_held = int(math.ceil(share * n))
-    held = np.sort(np.argsort(-out, kind="stable")[:n_held])
-    keep = np.ones(n, dtype=bool)
+def fold_with_gap(held: np.ndarray, origin: np.ndarray, span: int) -> tuple[np.ndarray, np.ndarray]:
+    """(held, conditioning) index arrays: the windows ``held`` and every other window that shares
+    no sample with any of them (same file and steps >= ``span`` apart, or another file)."""
+    origin = np.asarray(origin)
+    held = np.sort(np.asarray(held, dtype=np.int64))
+    keep = np.ones(len(origin), dtype=bool)
     keep[held] = False
     for f in np.unique(origin[held, 0]):
         hk = np.sort(origin[held[origin[held, 0] == f], 1])
@@ -173,7 +166,21 @@ def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: flo
         has_left = pos > 0
         near[has_left] = np.minimum(near[has_left], k[has_left] - hk[pos[has_left] - 1])
         keep[same[near < span]] = False
-    cond = np.flatnonzero(keep)
+    return held, np.flatnonzero(keep)
+
+
+def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: float = HOLDOUT_SHARE,
+               min_windows: int = MIN_WINDOWS) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+    """One fold that leaves the training region's edges, the way an off-region test does:
+    the ``share`` of windows whose values in ``columns`` of X (e.g. each position's newest
+    sample) are the most outlying (max over columns of the two-sided empirical rank), conditioned
+    on the windows that share no sample with any of them (``fold_with_gap``)."""
+    X, origin = np.asarray(X), np.asarray(origin)
+    n = len(X)
+    ranks = np.argsort(np.argsort(X[:, list(columns)], axis=0, kind="stable"), axis=0) / max(n - 1, 1)
+    out = np.max(np.abs(ranks - 0.5), axis=1)
+    n_held = int(math.ceil(share * n))
+    held, cond = fold_with_gap(np.argsort(-out, kind="stable")[:n_held], origin, span)
     if n_held < min_windows or len(cond) < min_windows:
         return [], "none (too few windows)"
     return [(held, cond)], f"range edges ({share:.0%} most outlying), gap {span} steps"
