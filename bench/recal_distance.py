@@ -119,13 +119,20 @@ def dump(model: DynamicsModel, train, tests: dict, max_points: int, path: Path, 
     np.savez_compressed(path, **out)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def bed_parser(description: str, kinds: str) -> argparse.ArgumentParser:
+    """The test-bed studies' common options: --out, --beds (the arm's three), --kinds, --quick,
+    --seed (also bench/recal_posture.py)."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--beds", default="arm3-tau1,arm3-tau2,arm3-tau3")
-    ap.add_argument("--kinds", default="der,np,pi,sp")
+    ap.add_argument("--kinds", default=kinds)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = bed_parser(__doc__.splitlines()[0], "der,np,pi,sp")
     ap.add_argument("--inregion", action="store_true")
     ap.add_argument("--seeds", type=seeds_arg, default=[0])
     args = ap.parse_args(argv)
