@@ -200,7 +200,6 @@ def study(bed, kind, max_points, max_iter, seed, fit_cap) -> tuple[dict, dict]:
                                  periodic=bed.periodic)
     model.fit(bed.train, max_points=max_points, max_iter=max_iter, seed=seed)
     gp, rbf = model.gp, rbf_of(model.gp)
-    w = model.windows(bed.train, max_points=max_points)
     newest = [model.layout[p].start for p in model.spec.positions]
     err, lat, var, Xt, yt = test_errors(model, bed.test)
     noise = gp.noise_var * float(gp.y_scale) ** 2
