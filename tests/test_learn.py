@@ -263,6 +263,96 @@ def _upright_state(d, th0, rate, alpha, u_past):
     return x
 
 
+class _Affine:
+    """The physics part with its step replaced by its own affine linearisation at upright
+    (s+ = s* + c + A (s - s*) + B u): a nonlinear check on it must decide as the linear one."""
+
+    def __init__(self, d):
+        self._d = d
+        self.xs = d.rest_state(theta=math.pi)
+        fx, fu = d.jacobians(torch.from_numpy(self.xs[None]), torch.zeros(1, 1, dtype=torch.float64))
+        self.fx, self.fu = fx[0], fu[0]
+        self.c = d.step_numpy(self.xs[None], np.zeros((1, 1)))[0] - self.xs
+
+    def step_numpy(self, x, u):
+        return self.xs + self.c + (x - self.xs) @ self.fx.T + u @ self.fu.T
+
+    def jacobians(self, X, U):
+        return np.repeat(self.fx[None], X.shape[0], 0), np.repeat(self.fu[None], X.shape[0], 0)
+
+    def __getattr__(self, name):
+        return getattr(self._d, name)
+
+
+def _random_upright_states(d, n, seed):
+    rng = np.random.default_rng(seed)
+    return [_upright_state(d, rng.uniform(-0.8, 0.8), rng.uniform(-12, 12), rng.uniform(-1, 1),
+                           rng.uniform(-1, 1)) for _ in range(n)]
+
+
+def test_nonlinear_basin_check_on_a_linear_model_decides_as_the_linear_check(tiny):
+    """basin_model "nonlinear" simulates the model itself; on a model that IS its linearisation
+    at upright it takes the same decisions as "linear" (which simulates A, B, c) on 200 states
+    around upright (both accepted and refused among them)."""
+    a = _Affine(balance_candidates(tiny)["physics"])
+    lin = Balance(a, math.pi, MPCSettings(), LIM)
+    nl = Balance(a, math.pi, MPCSettings(basin_model="nonlinear"), LIM)
+    assert nl._compiled is None and nl.check_dyn is a          # no compiled form: step_numpy
+    np.testing.assert_allclose(nl.A, a.fx)
+    np.testing.assert_allclose(nl.K, lin.K)
+    got = [(lin.catches(x, float(x[a.i_u]), math.pi), nl.catches(x, float(x[a.i_u]), math.pi))
+           for x in _random_upright_states(a, 200, 3)]
+    assert all(p == q for p, q in got)
+    assert 10 < sum(p for p, _ in got) < 190
+
+
+def test_nonlinear_basin_check_compiled_equals_its_numpy_steps(tiny):
+    """CompiledCatch (numba, the planner's compiled GP mean) takes the decisions of the same
+    check stepped by PlanningDynamics.step_numpy, on the physics part and on the full SP mean."""
+    d = balance_candidates(tiny)["physics"]
+    for kw in ({"basin_model": "nonlinear"}, {"basin_model": "mean"}):
+        fast = Balance(d, math.pi, MPCSettings(**kw), LIM, mean_dyn=tiny)
+        slow = Balance(d, math.pi, MPCSettings(**kw), LIM, mean_dyn=tiny)
+        slow._compiled = None
+        assert fast._compiled is not None
+        assert fast.check_dyn is (d if kw["basin_model"] == "nonlinear" else tiny)
+        got = [(fast.catches(x, 0.0, math.pi), slow.catches(x, 0.0, math.pi))
+               for x in _random_upright_states(d, 100, 4)]
+        assert all(p == q for p, q in got) and 5 < sum(p for p, _ in got) < 95
+
+
+def test_nonlinear_basin_check_refuses_a_catch_the_model_loses(tiny):
+    """0.75 rad past upright moving back at 3 rad/s: the linearisation under the clamped LQR
+    holds it (the linear check accepts), the physics model itself under the same clamped LQR
+    (this test's own loop: LIM.clamp, step_numpy) falls over; the nonlinear check refuses it."""
+    d = balance_candidates(tiny)["physics"]
+    lin = Balance(d, math.pi, MPCSettings(), LIM)
+    nl = Balance(d, math.pi, MPCSettings(basin_model="nonlinear"), LIM)
+    x0 = _upright_state(d, 0.75, -3.0, 0.0, 0.0)
+    x, u, worst = x0.copy(), 0.0, 0.0
+    for _ in range(MPCSettings().basin_steps):
+        u = LIM.clamp(lin.u(x, math.pi), u)
+        x = d.step_numpy(x[None], np.array([[u]]))[0]
+        worst = max(worst, abs(x[d.i_theta] - math.pi))
+    assert worst > 1.0                                       # the model falls
+    assert lin.catches(x0, 0.0, math.pi)
+    assert not nl.catches(x0, 0.0, math.pi)
+    assert nl.catches(d.rest_state(theta=math.pi + 0.05), 0.0, math.pi)
+    assert nl.catches(d.rest_state(theta=3 * math.pi), 0.0, 3 * math.pi)   # any upright
+    with pytest.raises(DfsbError):
+        MPCSettings(basin_model="physics")
+
+
+def test_controller_counts_the_nonlinear_check_into_its_step(tiny):
+    """basin_model "mean" in the controller: the check runs on the planner's model and its CPU
+    time is recorded per check, as the linear one."""
+    ctrl = _controller(tiny, budget_ms=None, basin_model="mean")
+    assert ctrl._bal.check_dyn is tiny and ctrl._bal._compiled is not None
+    for k in range(5):
+        ctrl.act(math.pi + 0.01 * math.sin(k), 0.0)
+    assert ctrl.phases[0] == "lqr" and len(ctrl.basin_ms) == 1 and ctrl.basin_ms[0] > 0
+
+
 @pytest.mark.parametrize("H", [20, 40])
 def test_balance_qp_unconstrained_first_setpoint_is_the_lqrs(tiny, H):
     """With the box and rate inactive (limits far away) and the drift c = 0, the finite-horizon
@@ -463,6 +553,22 @@ def test_learn_cli_errors(tmp_path, capsys):
     assert "anytime" in capsys.readouterr().err
     assert main(["learn", "--kind", "sp", "--alternate", "--out", str(tmp_path)]) == 2
     assert "alternate needs anytime" in capsys.readouterr().err
+
+
+def test_learn_cli_basin_model_reaches_the_settings(tmp_path, monkeypatch):
+    """--basin-model goes into LearnSettings.mpc.basin_model (default linear) and its JSON."""
+    import dfsb.learn as dl
+    from dfsb.learn import _settings_json
+
+    seen = []
+    monkeypatch.setattr(dl, "learn_command", lambda *a, settings=None, **kw:
+                        seen.append(settings) or {"limit_violations": 0})
+    assert main(["learn", "--kind", "sp", "--basin-model", "mean", "--out", str(tmp_path)]) == 0
+    assert main(["learn", "--kind", "sp", "--out", str(tmp_path)]) == 0
+    assert [x.mpc.basin_model for x in seen] == ["mean", "linear"]
+    assert _settings_json(seen[0])["mpc"]["basin_model"] == "mean"
+    with pytest.raises(SystemExit):
+        main(["learn", "--kind", "sp", "--basin-model", "physics", "--out", str(tmp_path)])
 
 
 def test_swing_up_retry_from_the_measured_state(tiny):

@@ -228,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="to the LQR: once the model's LQR basin holds the state (default) or within 0.35 rad")
     p.add_argument("--balance-model", choices=("auto", "model", "physics"), default=None,
                    help="the LQR's linearisation (default auto: the SP model's physics part, else the model)")
+    p.add_argument("--basin-model", choices=("linear", "nonlinear", "mean"), default=None,
+                   help="the basin check's simulation: the LQR's linearisation (default), the model "
+                        "it was linearised from in full (the SP's physics part), or the planner's mean")
     p.add_argument("--plan-model", choices=("model", "physics", "robust"), default=None,
                    help="swing-up on the model (default), its physics part, or the plan of lower "
                         "worst-case cost on both")
@@ -473,7 +476,7 @@ def cmd_learn(args) -> int:
 
     s = LearnSettings()
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
-                             ("balance_model", args.balance_model),
+                             ("balance_model", args.balance_model), ("basin_model", args.basin_model),
                              ("rescue_iter", args.rescue_iter),
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),

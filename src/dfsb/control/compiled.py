@@ -47,7 +47,7 @@ try:  # numba is a runtime dependency (pyproject); the import error is one clear
 except ImportError:  # pragma: no cover
     nb = None
 
-__all__ = ["CompiledPlanner"]
+__all__ = ["CompiledCatch", "CompiledPlanner"]
 
 _FN_CODE = {None: 0, "sin": 1, "cos": 2, "tanh": 3, "abs": 4, "sign": 5}
 
@@ -821,6 +821,76 @@ def _pack_mean(cm, precision: str = "float64") -> tuple:
     return M, work, centres
 
 
+def _pack_step(dyn: PlanningDynamics) -> tuple:
+    """The step's structure for ``_step``: window columns, periodic blocks, the sparse A, B,
+    offset and the theta row, plus the window's scratch arrays."""
+    per = [dyn.model.layout[name] for name in dyn.model.config.periodic]
+    Ar, Ac = np.nonzero(dyn.A)
+    return (np.asarray(dyn._state_cols, dtype=np.int64), np.asarray(dyn._state_idx, dtype=np.int64),
+            np.asarray(dyn._ctrl_col, dtype=np.int64),
+            np.asarray([sl.start for sl in per], dtype=np.int64),
+            np.asarray([sl.stop for sl in per], dtype=np.int64),
+            Ar.astype(np.int64), Ac.astype(np.int64), dyn.A[Ar, Ac].copy(),
+            dyn.B[:, 0].copy(), dyn.offset.copy(), int(dyn.i_theta),
+            np.zeros(dyn.window_dim), np.zeros(dyn.window_dim))
+
+
+# --------------------------------------------------------------------------- the basin check
+
+
+@_njit
+def _lqr_catch(x0, u_prev, K, xs, steps, rate_step, u_max, box, stay, end_tol, end_speed, dt,
+               S, M, work, x, nxt, Gz):
+    """``Balance.catches`` on the nonlinear model: x_{j+1} = f(x_j, u_j) under the LQR
+    u_j = clamp(-K (x_j - xs)) (rate step from u_{j-1}, then the box) for ``steps`` steps from x0;
+    True when theta - xs_theta stays within ``stay``, and ends within ``end_tol`` at a speed
+    below ``end_speed`` (box < 1: and |u_j| stays below box x u_max)."""
+    n = x0.shape[0]
+    it = S[10]
+    for j in range(n):
+        x[j] = x0[j]
+    u = u_prev
+    for _ in range(steps):
+        v = 0.0
+        for j in range(n):
+            v -= K[j] * (x[j] - xs[j])
+        u = min(max(u + min(max(v - u, -rate_step), rate_step), -u_max), u_max)
+        if box < 1.0 and abs(u) >= box * u_max:
+            return False
+        _step(x, u, nxt, Gz, False, S, M, work)
+        for j in range(n):
+            x[j] = nxt[j]
+        if not abs(x[it] - xs[it]) < stay:      # NaN: not within either
+            return False
+    e = x[it] - xs[it]
+    return abs(e) < end_tol and abs(e - (x[it + 1] - xs[it + 1])) / dt < end_speed
+
+
+class CompiledCatch:
+    """The basin check's simulation on a nonlinear ``PlanningDynamics`` (its GP mean compiled as
+    the planner's): ``catches(x, u_prev, K, xs, s, limits)`` is ``_lqr_catch`` from the state x
+    (already on xs's upright).  ControlError when the model has no compiled form."""
+
+    def __init__(self, dyn: PlanningDynamics):
+        if nb is None:  # pragma: no cover
+            raise ControlError("the compiled basin check needs numba (pip install numba)")
+        if not isinstance(dyn, PlanningDynamics) or not dyn.fast or dyn.m != 1:
+            raise ControlError("the compiled basin check needs a PlanningDynamics(model, arx, fast=True)")
+        self.dyn = dyn
+        self._M, self._work, _ = _pack_mean(dyn._mean)
+        self._S = _pack_step(dyn)
+        self._x, self._nxt, self._Gz = np.zeros(dyn.n), np.zeros(dyn.n), np.zeros(dyn.n + 1)
+
+    def catches(self, x, u_prev: float, K, xs, s, limits) -> bool:
+        return bool(_lqr_catch(np.ascontiguousarray(x, dtype=np.float64), float(u_prev),
+                               np.ascontiguousarray(K, dtype=np.float64).reshape(-1),
+                               np.ascontiguousarray(xs, dtype=np.float64), int(s.basin_steps),
+                               limits.rate_max * limits.dt, float(limits.u_max), float(s.basin_box),
+                               float(s.basin_stay), float(s.basin_end), float(s.basin_end_speed),
+                               float(limits.dt), self._S, self._M, self._work, self._x, self._nxt,
+                               self._Gz))
+
+
 # --------------------------------------------------------------------------- the planner
 
 
@@ -872,16 +942,8 @@ class CompiledPlanner:
         self.n = n = dyn.n
         self.precision = precision
         self._M, self._work, self.centres = _pack_mean(dyn._mean, precision)
-        per = [dyn.model.layout[name] for name in dyn.model.config.periodic]
+        self._S = _pack_step(dyn)
         SAB = np.concatenate([dyn.A, dyn.B], 1)               # S = [A B], (n, n + 1)
-        Ar, Ac = np.nonzero(dyn.A)
-        self._S = (np.asarray(dyn._state_cols, dtype=np.int64), np.asarray(dyn._state_idx, dtype=np.int64),
-                   np.asarray(dyn._ctrl_col, dtype=np.int64),
-                   np.asarray([sl.start for sl in per], dtype=np.int64),
-                   np.asarray([sl.stop for sl in per], dtype=np.int64),
-                   Ar.astype(np.int64), Ac.astype(np.int64), dyn.A[Ar, Ac].copy(),
-                   dyn.B[:, 0].copy(), dyn.offset.copy(), int(dyn.i_theta),
-                   np.zeros(dyn.window_dim), np.zeros(dyn.window_dim))
         Sr, Sc = np.nonzero(SAB)
         self._Sjac = (Sr.astype(np.int64), Sc.astype(np.int64), SAB[Sr, Sc].copy())
         self._bw = (np.zeros((n, n)), np.zeros((n + 1, n + 1)), np.zeros((n, n + 1)), np.zeros(n + 1),

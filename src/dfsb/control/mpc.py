@@ -131,6 +131,10 @@ class MPCSettings:
     basin_end_speed: float = 1.0  # rad/s: ... and how slow
     basin_box: float = 1.0        # the simulated catch's set-point must stay below this x u_max
     #                               (1.0: only the box itself clamps it, the default)
+    basin_model: str = "linear"   # the model the basin check simulates under the clamped LQR:
+    #                               "linear" (the LQR's affine linearisation at upright), "nonlinear"
+    #                               (the model the LQR was linearised from, in full: the physics
+    #                               part for sp), "mean" (the planner's GP mean)
     balance_qp_horizon: int = 0   # > 0: the balance plans its set-points over this many steps by a
     #                               constrained linear MPC on the LQR's linearisation (stage cost the
     #                               LQR's Q / R / N, terminal the DARE's P, box and rate as hard
@@ -158,6 +162,8 @@ class MPCSettings:
             raise DfsbError(f"line_search must be 'batched' or 'backtracking', not {self.line_search!r}")
         if self.rescue_spread < 0 or not 0 < self.rescue_margin <= 1:
             raise DfsbError("rescue_spread must be >= 0 and rescue_margin in (0, 1]")
+        if self.basin_model not in ("linear", "nonlinear", "mean"):
+            raise DfsbError(f"basin_model must be linear, nonlinear or mean, not {self.basin_model!r}")
         if not 0 < self.basin_box <= 1:
             raise DfsbError(f"basin_box must be in (0, 1], got {self.basin_box!r}")
         if self.balance_qp_horizon < 0:
@@ -468,13 +474,16 @@ class BalanceQP:
 
 class Balance:
     """The LQR balance u = -K (s - s*) of a linearisation (A, B, c) at the upright rest state
-    s*, and its basin on that model: ``catches(x, u_prev)`` simulates the affine model
-    s_{j+1} = s* + c + A (s_j - s*) + B u_j under the LQR with the set-point limits (box and
-    rate: the nonlinearity that bounds the basin) for ``steps`` steps and says whether theta
-    stays within ``stay_tol`` of upright and ends within ``end_tol`` at speed below ``end_speed``
-    (with ``basin_box`` < 1: and its set-point stays below basin_box x u_max)."""
+    s*, and its basin: ``catches(x, u_prev)`` simulates a model under the LQR with the set-point
+    limits (box and rate: the nonlinearity that bounds the basin) for ``basin_steps`` steps and
+    says whether theta stays within ``basin_stay`` of upright and ends within ``basin_end`` at
+    speed below ``basin_end_speed`` (with ``basin_box`` < 1: and its set-point stays below
+    basin_box x u_max).  The model (``basin_model``): "linear", the affine model
+    s_{j+1} = s* + c + A (s_j - s*) + B u_j; "nonlinear", ``dyn`` itself; "mean", ``mean_dyn``
+    (the planner's model; ``dyn`` when not given), both compiled (``CompiledCatch``) where the
+    model has a compiled form, else stepped by ``step_numpy``."""
 
-    def __init__(self, dyn, target: float, s: "MPCSettings", limits: "SetpointLimits"):
+    def __init__(self, dyn, target: float, s: "MPCSettings", limits: "SetpointLimits", mean_dyn=None):
         t = lqr_terms(dyn, target, s, limits.dt)
         self.K, self.xs = t["K"], t["xs"]
         self.A, self.B = t["A"], t["B"][:, 0]
@@ -482,6 +491,16 @@ class Balance:
         self.dyn, self.lim, self.s = dyn, limits, s
         self.it = dyn.i_theta
         self.target = float(target)
+        self.check_dyn = {"linear": None, "nonlinear": dyn,
+                          "mean": mean_dyn if mean_dyn is not None else dyn}[s.basin_model]
+        self._compiled = None
+        if self.check_dyn is not None:
+            from .compiled import CompiledCatch
+            try:
+                self._compiled = CompiledCatch(self.check_dyn)
+                self.catches(self.xs, 0.0, self.target)      # compiles now, not in a timed step
+            except DfsbError:                                # no compiled form: step_numpy
+                self._compiled = None
         # balance_qp_horizon > 0: the constrained linear MPC on the same linearisation and cost
         self.qp = (BalanceQP(self.A, self.B, self.c, t["Q"], t["R"], t["N"], t["P"], limits,
                              s.balance_qp_horizon) if s.balance_qp_horizon > 0 else None)
@@ -506,6 +525,8 @@ class Balance:
         s, lim, it = self.s, self.lim, self.it
         z = np.asarray(x, dtype=np.float64).copy()
         z[self.dyn.slices["theta"]] += self.target - target     # onto this LQR's upright
+        if self._compiled is not None:
+            return self._compiled.catches(z, u_prev, self.K, self.xs, s, lim)
         d = z - self.xs
         step, um = lim.rate_max * lim.dt, lim.u_max
         u = float(u_prev)
@@ -514,7 +535,10 @@ class Balance:
             u = min(max(u + min(max(v - u, -step), step), -um), um)
             if s.basin_box < 1.0 and abs(u) >= s.basin_box * um:
                 return False
-            d = self.c + self.A @ d + self.B * u
+            if self.check_dyn is None:
+                d = self.c + self.A @ d + self.B * u
+            else:
+                d = self.check_dyn.step_numpy((self.xs + d)[None], np.array([[u]]))[0] - self.xs
             if not abs(d[it]) < s.basin_stay or not np.isfinite(d[it]):
                 return False
         return abs(d[it]) < s.basin_end and abs(d[it] - d[it + 1]) / lim.dt < s.basin_end_speed
@@ -573,7 +597,7 @@ class MPCController:
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate)
         if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
             try:
-                self._bal = Balance(self.balance_dyn, math.pi, self.s, self.lim)
+                self._bal = Balance(self.balance_dyn, math.pi, self.s, self.lim, mean_dyn=self.dyn)
             except DfsbError:           # no stabilising LQR on this model: the MPC balances
                 self._bal = None
         self._costs_for(self.target)
