@@ -530,12 +530,13 @@ class Balance:
         d = z - self.xs
         step, um = lim.rate_max * lim.dt, lim.u_max
         u = float(u_prev)
+        linear = self.check_dyn is None      # hoisted: the check runs at every step near upright
         for _ in range(s.basin_steps):
             v = float(-(self.K @ d)[0])
             u = min(max(u + min(max(v - u, -step), step), -um), um)
             if s.basin_box < 1.0 and abs(u) >= s.basin_box * um:
                 return False
-            if self.check_dyn is None:
+            if linear:
                 d = self.c + self.A @ d + self.B * u
             else:
                 d = self.check_dyn.step_numpy((self.xs + d)[None], np.array([[u]]))[0] - self.xs
