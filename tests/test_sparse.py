@@ -407,8 +407,8 @@ def test_rbf_guard_keeps_an_rbf_that_predicts_held_out_windows_better():
     model = DynamicsModel.create("sp", spec, 0.01, physics=phys, sparse=30)
     model.fit(trajs, max_points=None, max_iter=40, calibrate=False)
     g = model.config.extra["rbf_guard"]
-    assert g["kept"] and set(g) >= {"recording", "kept"}
-    assert g["recording"]["sp"] < g["recording"]["pi"]
+    assert g["kept"] and "recording" in g["held_out"]
+    assert g["held_out"]["recording"]["sp"] < g["held_out"]["recording"]["pi"]
 
 
 def test_rbf_guard_switches_off_an_rbf_that_predicts_held_out_windows_worse():
@@ -426,14 +426,15 @@ def test_rbf_guard_switches_off_an_rbf_that_predicts_held_out_windows_worse():
     w = model.windows(trajs, max_points=None)
     expected = gp.rbf_off().predict(model.prepare(w.X))[0]
     g = model.guard_rbf(w.origin)
-    assert not g["kept"] and any(r["sp"] > 1.02 * r["pi"] for r in g.values() if isinstance(r, dict))
+    assert not g["kept"] and any(r["sp"] > 1.02 * r["pi"] for r in g["held_out"].values())
     assert torch.allclose(model.predict(w.X)[0], expected, rtol=1e-10, atol=1e-12)
 
 
 def test_cli_fit_keeps_every_window_for_pi_and_sp_by_default(tmp_path, monkeypatch):
     """Without --sparse and --max-points: pi and sp above DEFAULT_MAX_POINTS windows go sparse
     with AUTO_INDUCING inducing windows on every window (docs/decisions.md, "Every window by
-    default (session 8)"); the other kinds keep the exact GP's cap."""
+    default, the RBF guard, a bound that lost its precision (session 8, lead)"); the other kinds
+    keep the exact GP's cap."""
     import dfsb.cli as cli
     from dfsb.data import save_trajectory
     monkeypatch.setattr(cli, "AUTO_INDUCING", 12)

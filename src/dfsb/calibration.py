@@ -285,7 +285,6 @@ def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAU
     sample; skipped when None); ``designs`` None: ``FOLD_DESIGNS`` as set when called.
     Also the ``latent_correction`` of the designs' pooled held-out z, used where ``method``
     (None: ``DEFAULT_METHOD``) is "latent" (``Calibration.scales``)."""
-    designs = FOLD_DESIGNS if designs is None else designs
     method = DEFAULT_METHOD if method is None else method
     if method not in METHODS:
         raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")

@@ -31,7 +31,8 @@ AUTO_SPARSE_ABOVE = 4000
 # --max-points (sparse above DEFAULT_MAX_POINTS windows): over EMPS, the Furuta whirl bed and
 # arm3 tau2 / tau3, every window with m = 128 (the RBF guard on) scored 0.1585 / 0.0216 / 0.0565 /
 # 0.0377 nRMSE against 0.2157 / 0.0217 / 0.0594 / 0.1772 with m = 256 and, exact on 1000 windows,
-# 0.154 / 0.021 / 0.067 / 0.042 (docs/decisions.md, "Every window by default (session 8)")
+# 0.154 / 0.021 / 0.067 / 0.042 (docs/decisions.md, "Every window by default, the RBF guard, a bound
+# that lost its precision (session 8, lead)")
 AUTO_INDUCING = 128
 EVERY_WINDOW_KINDS = ("pi", "sp")
 
@@ -376,10 +377,9 @@ def cmd_fit(args) -> int:
           f"wrote {args.out}", file=sys.stderr)
     guard = model.config.extra.get("rbf_guard")
     if guard and not guard["kept"]:
-        worse = ", ".join(f"{d} {r['sp']:.4g} vs {r['pi']:.4g}" for d, r in guard.items()
-                          if isinstance(r, dict))
+        from .reporting import guard_text
         print(f"dfsb: the RBF part is switched off: it predicted held-out training windows worse "
-              f"than the physics part alone (RMSE sp vs pi: {worse})", file=sys.stderr)
+              f"than the physics part alone ({guard_text(guard)})", file=sys.stderr)
     if args.json:
         from .reporting import model_info
         print(json.dumps(model_info(model)))

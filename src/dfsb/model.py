@@ -31,7 +31,8 @@ FORMAT_VERSION = 1
 # |mean| / spread of the training targets above which a physics model without a constant warns
 OFFSET_WARNING = 0.5
 # A sparse SP whose RBF part predicts held-out training windows worse than its PI part alone
-# becomes that PI part (``DynamicsModel.guard_rbf``; docs/decisions.md, "The RBF guard (session 8)")
+# becomes that PI part (``DynamicsModel.guard_rbf``; docs/decisions.md, "Every window by default,
+# the RBF guard, a bound that lost its precision (session 8, lead)")
 RBF_GUARD = True
 GUARD_TOLERANCE = 1.02   # kept where held-out RMSE sp <= this x pi's on every design (issue 11's 2 %)
 
@@ -172,37 +173,45 @@ class DynamicsModel:
 
     def guard_rbf(self, origin: np.ndarray) -> dict | None:
         """A sparse SP keeps its RBF part only where it predicts held-out training windows no
-        worse (within ``GUARD_TOLERANCE``) than its PI part alone (``SparseGP.rbf_off``), on every fold design of the
-        calibration (``calibration.design_folds``: another recording / the last fifth in time,
-        and the range edges; each with its fitted hyperparameters, no refit); else the model
-        becomes that PI part. The record (held-out RMSE per design of both, ``kept``) is stored
-        as ``config.extra["rbf_guard"]``. Why (docs/decisions.md, "The RBF guard (session 8)"):
-        on every window of arm3-tau3 the sparse SP scored 2.5-4.7x PI's test nRMSE off the
-        training postures, on EMPS m = 256 1.2x; the held-out designs saw both. None where
-        there is nothing to guard (not a sparse SP, or no fold design)."""
+        worse (within ``GUARD_TOLERANCE``) than its PI part alone (``SparseGP.rbf_off``), on
+        every fold design of the calibration (``calibration.design_folds``: another recording /
+        the last fifth in time, and the range edges; each with its fitted hyperparameters, no
+        refit); else the model becomes that PI part. The record {"kept", "held_out": {design:
+        {"sp", "pi"}}} (held-out RMSE of both per design) is stored as
+        ``config.extra["rbf_guard"]``. Why (docs/decisions.md, "Every window by default, the RBF
+        guard, a bound that lost its precision (session 8, lead)"): on every window of arm3-tau3
+        the sparse SP scored 2.5-4.7x PI's test nRMSE off the training postures, on EMPS m = 256
+        1.2x; the held-out designs saw both. None where there is nothing to guard (not a sparse
+        SP, or no fold design)."""
         gp = self.gp
         if not self.config.sparse or getattr(gp, "rbf", None) is None or self.physics is None:
             return None
-        newest = [self.layout[p].start for p in self.spec.positions]
-        designs = cal.design_folds(gp, origin, self.spec.first_step + 2, newest)
+        designs = cal.design_folds(gp, origin, *self._fold_span_columns())
         off = gp.rbf_off()
-        record = {}
+        held_out = {}
         with torch.no_grad():
             for name, (folds, _how) in designs.items():
                 if not folds:
                     continue
                 rmse = {}
-                for label, model in (("sp", gp), ("pi", off)):
-                    err = [(y - mean).cpu().numpy() for y, mean, _ in cal.held_out_predictions(model, folds)]
+                for label, part in (("sp", gp), ("pi", off)):
+                    err = [(y - mean).cpu().numpy()
+                           for y, mean, _ in cal.held_out_predictions(part, folds)]
                     rmse[label] = float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
-                record[name] = rmse
-        if not record:
+                held_out[name] = rmse
+        if not held_out:
             return None
-        record["kept"] = all(r["sp"] <= GUARD_TOLERANCE * r["pi"] for r in record.values())
+        record = {"kept": all(r["sp"] <= GUARD_TOLERANCE * r["pi"] for r in held_out.values()),
+                  "held_out": held_out}
         if not record["kept"]:
             self.gp = off
         self.config.extra["rbf_guard"] = record
         return record
+
+    def _fold_span_columns(self) -> tuple[int, list[int]]:
+        """The held-out folds' gap (a window's span, so no held-out window shares a sample with
+        the conditioning ones) and the window columns of each position's newest sample."""
+        return self.spec.first_step + 2, [self.layout[p].start for p in self.spec.positions]
 
     def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
                   method: str | None = None) -> cal.Calibration:
@@ -211,8 +220,7 @@ class DynamicsModel:
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
-        newest = [self.layout[p].start for p in self.spec.positions]   # each position's newest sample
-        result = cal.calibrate(self.gp, origin, self.spec.first_step + 2, newest, rule, method=method)
+        result = cal.calibrate(self.gp, origin, *self._fold_span_columns(), rule, method=method)
         self.config.extra["calibration"] = result.to_json()
         return result
 

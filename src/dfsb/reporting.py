@@ -162,6 +162,13 @@ def model_info(model: DynamicsModel) -> dict:
     }
 
 
+def guard_text(guard: dict) -> str:
+    """The RBF guard's record (``DynamicsModel.guard_rbf``) as one clause: held-out RMSE of the
+    SP and of its PI part alone, per design."""
+    return "held-out RMSE: " + "; ".join(f"{d} sp {r['sp']:.4g} / pi {r['pi']:.4g}"
+                                         for d, r in guard["held_out"].items())
+
+
 def format_info(info: dict) -> str:
     """`dfsb info` without --json: one fact per line."""
     lines = [f"kind        {info['kind']} ({info['task']}, target {info['target']})",
@@ -175,10 +182,8 @@ def format_info(info: dict) -> str:
     lines.append(f"noise var   {info['noise_var']:.4g}")
     guard = info.get("rbf_guard")
     if guard:
-        held = "; ".join(f"{d} sp {r['sp']:.4g} / pi {r['pi']:.4g}" for d, r in guard.items()
-                         if isinstance(r, dict))
         lines.append(f"rbf guard   {'kept' if guard['kept'] else 'switched off (the PI part alone)'}"
-                     f" (held-out RMSE: {held})")
+                     f" ({guard_text(guard)})")
     c = info.get("calibration") or {}
     if c.get("n"):
         held = "; ".join(f"{f['how']}: {f['n']} windows, scale {f['raw']:.3g}, "

@@ -820,14 +820,14 @@ def _check_bound_terms(half_logdet, quad, quad_scale, trace, trace_scale, rtol: 
     """Raise where the bound's algebra lost its precision. In exact arithmetic each of its three
     terms is >= 0: log|B| / 2 (B = I + ... >= I), y^T C^-1 y / 2 (C >= s^2 I; ``quad_scale`` =
     y^T y / (2 s^2) is its size) and the Titsias trace tr(K_ff - Q_ff) / (2 s^2) (``trace_scale``
-    = tr(K_ff) / (2 s^2)), so -F / n >= log(2 pi s^2) / 2. Far out in the hyperparameter box (RBF
-    output scale 1e13 x the noise, lengthscales 1e-7: EMPS, m = 64) the Cholesky of B still
-    succeeds but its solve is rounding: the fit reported NLL/n -1.9e15 and kept it as its best
-    (validation nRMSE 0.1765 against 0.1576). Raising here makes L-BFGS-B score the step 1e10
-    and back off (``gp.lbfgs_restarts``)."""
+    = tr(K_ff) / (2 s^2)), so -F / n >= log(2 pi s^2) / 2. Far out in the hyperparameter box (EMPS,
+    m = 64: RBF output scale 2.9e4, lengthscales down to 2e-7) the trace term came out at -4.7e19,
+    the triangular solves of K_uu being rounding there: the fit reported NLL/n -1.9e15 and kept it
+    as its best (validation nRMSE 0.1765; 0.1599 with this check). Raising here makes L-BFGS-B
+    score the step 1e10 and back off (``gp.lbfgs_restarts``)."""
     checks = ((half_logdet, 1.0), (quad, quad_scale), (trace, trace_scale))
     for term, scale in checks:
-        t, sc = float(term.detach() if torch.is_tensor(term) else term), abs(float(scale.detach() if torch.is_tensor(scale) else scale))
+        t, sc = float(torch.as_tensor(term).detach()), abs(float(torch.as_tensor(scale).detach()))
         if not math.isfinite(t) or t < -rtol * max(sc, 1.0) - 1e-9:
             raise np.linalg.LinAlgError("the sparse bound lost its precision (a term that "
                                         f"cannot be negative is {t:.3g})")
