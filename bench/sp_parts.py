@@ -100,8 +100,9 @@ def run_seed(seed: int, variant: str, cache: Path, settings, sp_r_kind: str | No
         elif fit[kind] == "pi_every":
             models[kind] = fit_every_window(kind, train, dt, seed, lags=lags, r_kind=r_kind)
             models[kind].save(path)
-        else:
-            models[kind] = ex.fit_model(kind, [train], dt, settings, seed, lags=lags, r_kind=r_kind)
+        else:   # np always on the study's windows (--max-points moves pi and sp only)
+            how = settings if kind == "pi" else ex.StudySettings.for_mode(True)
+            models[kind] = ex.fit_model(kind, [train], dt, how, seed, lags=lags, r_kind=r_kind)
             models[kind].save(path)
     t0 = time.perf_counter()
     ExactGP.sp_posterior = "residual" if variant == "residual-loo" else variant
