@@ -2,16 +2,19 @@
 
 Data: the synthetic Furuta-like windows of bench/gp_speed.py (random-walk alpha/theta histories,
 M = 10, 22 inputs), n training windows and 2000 test windows. Two models, m inducing windows
-chosen by farthest-point sampling (dfsb.sparse.select_inducing), the same for both engines:
+chosen by k-means++ seeding (dfsb.sparse.select_inducing), the same for both engines:
 
   RBF    an ARD RBF on all 22 inputs: dfsb.sparse.SparseGP (Titsias bound, analytic gradient)
          and GPyTorch SGPR (gpytorch.kernels.InducingPointKernel over ScaleKernel(RBFKernel)),
          the same hyperparameters and inducing points. Timed: one bound + gradient each (median
-         of --reps interleaved calls); checked: the two bounds agree. Then each is trained its
-         from the same start (dfsb: scipy L-BFGS-B, inducing windows fixed; GPyTorch: torch's
-         L-BFGS with strong-Wolfe line search and the same iteration cap, inducing points
-         trained as GPyTorch does by default; `--gpytorch-optimizer adam` for its tutorial's
-         Adam) and scored by the test RMSE of the posterior mean.
+         of --reps interleaved calls; dfsb also with dF/dZ, as when Z is trained); checked: the
+         two bounds agree. Then each is trained from the same start (dfsb, `--dfsb-train`:
+         scipy L-BFGS-B with the inducing windows fixed, "fixed", or trained with the
+         hyperparameters, "inducing", or the library's own SparseGP.fit with its defaults,
+         "fit"; GPyTorch: torch's L-BFGS with strong-Wolfe line search and the same iteration
+         cap, inducing points trained as GPyTorch does by default; `--gpytorch-optimizer adam`
+         for its tutorial's Adam) and scored by the test RMSE of the posterior mean (the test
+         windows continue the random walk: they leave the training region).
   SP     the Furuta SP (PI of src/dfsb/furuta.toml exact in weight space, 869 features, + RBF on
          structured-R features): one bound + gradient of dfsb's sparse engine only (GPyTorch
          has no weight-space PI part), and its dense-algebra bound.
@@ -19,11 +22,12 @@ chosen by farthest-point sampling (dfsb.sparse.select_inducing), the same for bo
 bound_s: the dense algebra any implementation of the bound and its gradient must do: K_uf (one
 exp of m x n), K_uf K_uf^T, the m x n product (dF/dK_uf = 2 G K_uf) of the gradient, and one
 Cholesky of the (m + p) x (m + p) matrix B (for the SP also K_uf phi0 and its gradient product
-G_xi phi0^T). One thread. The last stdout line
+G_xi phi0^T). gram_extra_over_dfsb: what the Gram route of T (V = L_uu^-1 K_uf, T = V V^T, PSD by
+construction, in place of Psi = K_uf K_uf^T) would add to one evaluation. One thread. The last stdout line
 is one JSON object: {"n", "m", "dfsb_s", "gpytorch_sgpr_s", "dfsb_test_rmse",
-"gpytorch_test_rmse", ...}.
+"gpytorch_test_rmse", "dfsb_nll", "gpytorch_nll" (the trained bounds -F/n), ...}.
 
-    .venv/bin/python bench/sparse_speed.py --n 20000 [--m 256] [--json]
+    .venv/bin/python bench/sparse_speed.py --n 20000 [--m 256] [--dfsb-train fit] [--json]
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ from gp_speed import DT, LAYOUT, M, history_data  # noqa: E402
 
 from dfsb.kernels import RBF, Block  # noqa: E402
 from dfsb.physics import PhysicalModel, build_kernel  # noqa: E402
-from dfsb.sparse import SparseGP, _rbf_cross  # noqa: E402
+from dfsb.sparse import SparseGP, _rbf_cross, _WithInducing  # noqa: E402
 
 
 def timed(fn, reps):
@@ -84,6 +88,24 @@ def bound_ops(gp: SparseGP):
     return run
 
 
+def gram_ops(gp: SparseGP):
+    """The Gram route of T = L_uu^-1 Psi L_uu^-T (PSD by construction): V = L_uu^-1 K_uf (a
+    triangular solve, m x n) and V V^T, and the Psi = K_uf K_uf^T it would replace."""
+    with torch.no_grad():
+        Kuf = gp.rbf(gp.Z, gp.X)
+        _, L = gp._kuu(gp.Z)
+
+    def gram():
+        with torch.no_grad():
+            V = torch.linalg.solve_triangular(L, Kuf, upper=False)
+            V @ V.T
+
+    def psi():
+        with torch.no_grad():
+            Kuf @ Kuf.T
+    return gram, psi
+
+
 def gpytorch_sgpr(X, y, Z, gp: SparseGP):
     import gpytorch
 
@@ -116,6 +138,17 @@ def main(argv=None):
     ap.add_argument("--gpytorch-optimizer", choices=("lbfgs", "adam"), default="lbfgs",
                     help="GPyTorch training: torch L-BFGS (strong Wolfe, --max-iter) or Adam")
     ap.add_argument("--adam-steps", type=int, default=100, help="GPyTorch Adam steps (lr 0.1)")
+    ap.add_argument("--dfsb-train", choices=("fixed", "inducing", "fit", "fit-inducing"),
+                    default="fixed",
+                    help="dfsb training: L-BFGS-B with the inducing windows fixed (fixed), or "
+                         "trained with the hyperparameters as GPyTorch's are (inducing), or "
+                         "SparseGP.fit, the library's own path from the same start (fit; "
+                         "fit-inducing: with optimise_inducing)")
+    ap.add_argument("--outputscale-cap", default="default", metavar="C",
+                    help="dfsb's cap on s_f^2 / var(y) (SparseGP.max_outputscale): a number, "
+                         "none, or default (sparse.OUTPUTSCALE_CAP)")
+    ap.add_argument("--skip-gpytorch-train", action="store_true",
+                    help="time GPyTorch's bound but do not train it (its test RMSE is null)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -130,6 +163,8 @@ def main(argv=None):
     # ---- RBF: dfsb sparse vs GPyTorch SGPR at the same hyperparameters and inducing points
     k = RBF(Block("x", {"x": slice(0, X.shape[1])}))
     gp = SparseGP(k, m=args.m, center=True)
+    if args.outputscale_cap != "default":
+        gp.max_outputscale = None if args.outputscale_cap == "none" else float(args.outputscale_cap)
     gp.set_data(X, y)
     k.init_from_data(gp.X)
     gp.choose_inducing(args.seed)
@@ -149,27 +184,46 @@ def main(argv=None):
         loss.backward()
         return float(loss)
 
-    ours(), theirs()                                       # warm-up
-    t_ours, t_theirs, t_bound = [], [], []
-    ops = bound_ops(gp)
+    def ours_z():                      # with dF/dZ too (the inducing windows trained)
+        joint = _WithInducing(gp)
+        try:
+            joint.zero_grad()
+            return float(gp.nll_and_grad())
+        finally:
+            joint.release()
+
+    ours(), theirs(), ours_z()                             # warm-up
+    t_ours, t_theirs, t_bound, t_ours_z, t_gram, t_psi = [], [], [], [], [], []
+    ops, (gram, psi) = bound_ops(gp), gram_ops(gp)
     for _ in range(args.reps):                             # interleaved: the same load for all
         t_ours += timed(ours, 1)
         t_theirs += timed(theirs, 1)
         t_bound += timed(ops, 1)
+        t_ours_z += timed(ours_z, 1)
+        t_gram += timed(gram, 1)
+        t_psi += timed(psi, 1)
     f_ours, f_theirs = ours(), theirs()
 
     # ---- train each its usual way, score on the test windows
+    Z0 = gp.Z.clone()                                      # GPyTorch's start (dfsb may move Z)
     t0 = time.perf_counter()
-    rep = gp._minimise(args.max_iter, 0, args.seed, None)
+    if args.dfsb_train.startswith("fit"):
+        rep = gp.fit(X, y, max_iter=args.max_iter, seed=args.seed,
+                     optimise_inducing=args.dfsb_train == "fit-inducing")
+    else:
+        rep = gp._minimise(args.max_iter, 0, args.seed, None, with_z=args.dfsb_train == "inducing")
     dfsb_fit_s = time.perf_counter() - t0
+    dfsb_hyper = _hyper(gp.rbf, gp.log_noise)
     mean, _ = gp.predict(Xt, with_var=False)
     dfsb_rmse = float(np.sqrt(np.mean((mean.numpy() - yt) ** 2)))
     k.init_from_data(gp.X)                                 # GPyTorch from the same start
-    model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, gp.Z.clone(), _start(gp))
+    model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, Z0, _start(gp))
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
     t0 = time.perf_counter()
     model.train(), lik.train()
-    if args.gpytorch_optimizer == "adam":
+    if args.skip_gpytorch_train:
+        pass
+    elif args.gpytorch_optimizer == "adam":
         opt = torch.optim.Adam(model.parameters(), lr=0.1)
         for _ in range(args.adam_steps):
             opt.zero_grad()
@@ -187,10 +241,17 @@ def main(argv=None):
             return loss
         opt.step(closure)
     gpy_fit_s = time.perf_counter() - t0
+    with torch.no_grad():
+        gpy_nll = float(-mll(model(gp.X), gp.y))
+    base = model.covar.base_kernel
+    gpy_hyper = {"log_outputscale": 0.5 * math.log(float(base.outputscale)),
+                 "log_noise": math.log(float(lik.noise)),
+                 "log_lengthscale": [round(math.log(float(v)), 2)
+                                     for v in base.base_kernel.lengthscale.reshape(-1)]}
     model.eval(), lik.eval()
     with torch.no_grad():
         pm = model(Xt).mean.numpy() * float(gp.y_scale) + float(gp.y_mean)
-    gpy_rmse = float(np.sqrt(np.mean((pm - yt) ** 2)))
+    gpy_rmse = None if args.skip_gpytorch_train else float(np.sqrt(np.mean((pm - yt) ** 2)))
 
     # ---- SP: the sparse engine with the Furuta PI part exact in weight space
     physics = PhysicalModel.from_toml(resources.files("dfsb").joinpath("furuta.toml").read_text())
@@ -217,20 +278,33 @@ def main(argv=None):
     row = {"n": args.n, "m": args.m, "dfsb_s": med(t_ours), "gpytorch_sgpr_s": med(t_theirs),
            "dfsb_test_rmse": dfsb_rmse, "gpytorch_test_rmse": gpy_rmse,
            "gpytorch_over_dfsb": med(t_theirs) / med(t_ours), "bound_s": med(t_bound),
+           "dfsb_z_s": med(t_ours_z), "gpytorch_over_dfsb_z": med(t_theirs) / med(t_ours_z),
+           "gram_s": med(t_gram), "psi_s": med(t_psi),
+           "gram_extra_over_dfsb": (med(t_gram) - med(t_psi)) / med(t_ours),
            "dfsb_over_bound": med(t_ours) / med(t_bound), "bound_agree": abs(f_ours - f_theirs),
            "dfsb_fit_s": dfsb_fit_s, "dfsb_fit_evaluations": rep.evaluations,
+           "dfsb_train": args.dfsb_train, "dfsb_nll": rep.nll, "dfsb_hyper": dfsb_hyper,
+           "gpytorch_nll": gpy_nll, "gpytorch_hyper": gpy_hyper,
            "gpytorch_fit_s": gpy_fit_s, "gpytorch_optimizer": args.gpytorch_optimizer,
            "sp_features": sp.primal.p, "dfsb_sp_s": med(t_sp), "sp_bound_s": med(t_sp_bound),
            "sp_over_bound": med(t_sp) / med(t_sp_bound), "sp_setup_s": sp_setup_s,
            "threads": 1, "load": load, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
     print(f"n={args.n} m={args.m}: one bound+grad dfsb {row['dfsb_s']:.3f} s, GPyTorch SGPR "
-          f"{row['gpytorch_sgpr_s']:.3f} s ({row['gpytorch_over_dfsb']:.1f}x), bound "
+          f"{row['gpytorch_sgpr_s']:.3f} s ({row['gpytorch_over_dfsb']:.1f}x; with dF/dZ "
+          f"{row['dfsb_z_s']:.3f} s, {row['gpytorch_over_dfsb_z']:.1f}x), bound "
           f"{row['bound_s']:.3f} s (dfsb/bound {row['dfsb_over_bound']:.2f}); bounds differ by "
-          f"{row['bound_agree']:.1e}; test RMSE dfsb {dfsb_rmse:.5f} ({dfsb_fit_s:.1f} s fit), "
-          f"GPyTorch {gpy_rmse:.5f} ({gpy_fit_s:.1f} s fit); SP ({sp.primal.p} PI features) "
+          f"{row['bound_agree']:.1e}; test RMSE dfsb {dfsb_rmse:.5f} ({dfsb_fit_s:.1f} s fit, "
+          f"NLL/n {rep.nll:.4f}), GPyTorch {gpy_rmse or math.nan:.5f} ({gpy_fit_s:.1f} s fit, "
+          f"NLL/n {gpy_nll:.4f}); SP ({sp.primal.p} PI features) "
           f"{row['dfsb_sp_s']:.3f} s, its bound {row['sp_bound_s']:.3f} s; load {load:.1f}")
     if args.json:
         print(json.dumps(row))
+
+
+def _hyper(rbf, log_noise):
+    """The trained RBF's log output scale, log lengthscales and the log noise variance."""
+    return {"log_outputscale": float(rbf.log_outputscale), "log_noise": float(log_noise),
+            "log_lengthscale": [round(float(v), 2) for v in rbf.log_lengthscale]}
 
 
 def _start(gp):

@@ -452,3 +452,49 @@ def test_cli_fit_keeps_every_window_for_pi_and_sp_by_default(tmp_path, monkeypat
         assert cli.main(base + ["--model", kind] + extra) == 0
         model = DynamicsModel.load(tmp_path / "m.pt")
         assert model.config.sparse == sparse and model.gp.X.shape[0] == n, kind
+
+
+def _linear_target(n=300, seed=0):
+    """A linear target on wide inputs: an RBF imitates it with long lengthscales and an output
+    scale above the targets' variance (here s_f^2 = 1.6 var(y) uncapped)."""
+    rng = np.random.default_rng(seed)
+    X = torch.tensor(rng.uniform(-30.0, 30.0, size=(n, 2)))
+    return X, X[:, 0] + 0.05 * torch.tensor(rng.normal(size=n))
+
+
+def test_the_rbf_output_scale_stays_under_its_cap():
+    """s_f^2 <= c var(y) (standardised targets: log s_f <= log(c) / 2) after a fit, in the
+    sparse bound's box and its exact warm start's; without the cap this fit goes above it (c = 0.5
+    here to make it bind; the default ``OUTPUTSCALE_CAP`` is 100)."""
+    X, y = _linear_target()
+    scales = {}
+    for cap in (None, 0.5):
+        k = RBF(Block("x", {"x": slice(0, 2)}))
+        gp = SparseGP(k, m=16)
+        gp.max_outputscale = cap
+        gp.fit(X, y, max_iter=60)
+        scales[cap] = float(2 * k.log_outputscale.detach())
+    assert scales[None] > math.log(0.5) + 0.5
+    assert scales[0.5] <= math.log(0.5) + 1e-9
+
+
+def test_the_start_is_the_one_the_bound_prefers(monkeypatch):
+    """`SparseGP._start_by_bound`: an exact warm start that ended at the trivial optimum (noise
+    variance 1, the RBF off) loses to the data-based start by the bound after the noise re-fit,
+    and the fit from there explains the data (NLL/n below the all-noise log(2 pi e) / 2)."""
+    import dfsb.sparse as sparse
+    X, y = data(200)
+
+    def trivial(self, max_iter, seed):
+        with torch.no_grad():
+            self.log_noise.fill_(0.0)
+            self.rbf.log_outputscale.fill_(-7.0)
+    monkeypatch.setattr(SparseGP, "_warm_start", trivial)
+    trivial_nll = 0.5 * math.log(2 * math.pi * math.e)
+    fits = {}
+    for by_bound in (False, True):
+        monkeypatch.setattr(sparse, "WARM_BY_BOUND", by_bound)
+        gp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=16)
+        fits[by_bound] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
+    assert fits[False] == pytest.approx(trivial_nll, abs=1e-3)
+    assert fits[True] < trivial_nll - 0.2

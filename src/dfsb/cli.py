@@ -153,7 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch device of the sparse GP engine: cpu (default) or cuda")
     p.add_argument("--optimise-inducing", action="store_true",
                    help="--sparse: also optimise the inducing windows by the bound's gradient "
-                        "(off by default: docs/decisions.md, ## Sparse on EMPS (session 4))")
+                        "(off by default: docs/decisions.md, ## Sparse on EMPS (session 4); "
+                        "measured again in session 9)")
     p.add_argument("--physics-floor", type=float, default=None, metavar="M",
                    help="exact pi/sp fits: a one-sided floor M log units below each physics scale's "
                         "data-based start, so ML-II cannot prune a term to certainty (2 measured; "

@@ -29,7 +29,8 @@ RBF hyperparameters in closed form (kernels._RBFTerm's formulas for a cross bloc
 plain autograd (it is the measured alternative, not the default).
 
 Training (`SparseGP.fit`): physics first (the PI part alone, then the RBF and the noise with the
-PI hyperparameters held), optionally with the inducing windows Z as free parameters
+PI hyperparameters held), from the start the bound prefers (an exact GP on 500 windows or the
+data-based one), the RBF's output variance at most OUTPUTSCALE_CAP x var(y), optionally with the inducing windows Z as free parameters
 (dF/dZ: K_uu by autograd, K_uf by the same closed-form dF/da chained through the input map).
 
 Prediction (SGPR): mean(x) = phi0(x)^T w_PI + k(x, Z) w_Z, with v = L_B^-T c, w_PI = sqrt(g) v_p,
@@ -57,8 +58,11 @@ DEFAULT_INDUCING = 500
 # trains on all of them; at 10^5 plant windows the L-BFGS runs on 30,000 (docs/decisions.md)
 HYPER_POINTS = 30_000
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
+OPTIMISE_INDUCING = False   # `fit`'s default for optimise_inducing (measured on: docs/decisions.md)
+WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the bound prefers it
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
+OUTPUTSCALE_CAP = 100.0  # ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y) (None: no cap)
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 
 
@@ -306,6 +310,7 @@ class SparseGP(ExactGP):
         if int(m) < 1:
             raise ModelError(f"the number of inducing points must be >= 1, got {m}")
         self.m, self.method = int(m), method
+        self.max_outputscale = OUTPUTSCALE_CAP
         primal_terms, rbf = split_kernel(kernel)
         object.__setattr__(self, "rbf", rbf)        # a view into self.kernel, not a submodule
         self.primal = PrimalFeatures(primal_terms)
@@ -491,18 +496,21 @@ class SparseGP(ExactGP):
             init: bool = True, progress: Callable[[int, float], None] | None = None,
             reselect: bool = True, device: str = "cpu",
             hyper_points: int | None = HYPER_POINTS,
-            optimise_inducing: bool = False) -> TrainReport:
+            optimise_inducing: bool | None = None) -> TrainReport:
         """L-BFGS-B on -F/n (module doc). A Semiparametric kernel is trained physics first, as
         the exact GP is (`ExactGP.physics_first`): the PI part alone (exact in weight space),
         then the RBF part and the noise with the PI hyperparameters held. Then: the exact warm
-        start (`_warm_start`), the inducing windows chosen from the data, the noise re-fitted
-        by the bound (`_refit_noise`), L-BFGS; with `reselect` the windows are chosen once more
+        start (`_warm_start`) or the data-based start, whichever the bound prefers with the
+        inducing windows chosen there and the noise re-fitted (`_start_by_bound`,
+        `_refit_noise`), L-BFGS (the RBF output scale capped: `_cap_outputscale`); with `reselect` the windows are chosen once more
         at the trained hyperparameters and a short warm-started second run follows, which with
         `optimise_inducing` also moves Z by the bound's gradient (a full-length run; off by
         default: docs/decisions.md). `device`: train there (e.g. "cuda"), then return to the CPU.
         `hyper_points`: above this many windows the hyperparameters and inducing windows are
         trained on that many evenly spread ones, and the posterior is then computed from every
         window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed)."""
+        if optimise_inducing is None:
+            optimise_inducing = OPTIMISE_INDUCING
         if device != "cpu":
             self.to(device)
             try:
@@ -533,10 +541,9 @@ class SparseGP(ExactGP):
                 first = self._fit_physics_first(max_iter, restarts, seed, progress)
                 self._held = tuple(f"kernel.parts.0.{n}"
                                    for n, _ in self.kernel.physics.named_parameters())
-            self._warm_start(max_iter, seed)
-        self.choose_inducing(seed)
-        if init:
-            self._refit_noise()
+            self._start_by_bound(max_iter, seed)
+        else:
+            self.choose_inducing(seed)
         report = self._minimise(max_iter, restarts, seed, progress)
         if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
             self.choose_inducing(seed)
@@ -588,15 +595,36 @@ class SparseGP(ExactGP):
         off._cache = None
         return off
 
+    def _start_by_bound(self, max_iter: int, seed: int) -> None:
+        """The exact warm start (`_warm_start`) or the data-based start, whichever gives the lower
+        bound -F/n after the inducing windows are chosen there and the noise is re-fitted
+        (`_refit_noise`); with ``WARM_BY_BOUND`` off, the warm start always. Why: on 22-input
+        windows of a near-linear target the exact GP on 500 windows ends at the trivial optimum
+        (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md)."""
+        start = self._vector().copy()
+        self._warm_start(max_iter, seed)
+        self.choose_inducing(seed)
+        warm = self._refit_noise()
+        if not WARM_BY_BOUND or warm is None:
+            return
+        warm_v, warm_z = self._vector().copy(), self.Z
+        self._assign(start)
+        self.choose_inducing(seed)
+        data = self._refit_noise()
+        if not (data is not None and data < warm):
+            self._assign(warm_v)
+            self.set_inducing(warm_z)
+
     @torch.no_grad()
-    def _refit_noise(self) -> None:
+    def _refit_noise(self) -> float | None:
         """The noise variance that minimises the bound at the current kernel and inducing windows
         (1-D, bounded; the sums do not depend on it, so each step costs only the small algebra).
         The warm start's exact GP on 500 spread windows can end at a noise far below what m
         inducing windows explain, and the trace term tr(K_ff - Q) / s^2 then makes L-BFGS switch
-        the RBF off (docs/decisions.md, ## Sparse on EMPS (session 4))."""
+        the RBF off (docs/decisions.md, ## Sparse on EMPS (session 4)). Returns the bound -F/n
+        there (None where the noise is held or there is no RBF)."""
         if self.rbf is None or "log_noise" in self._held:
-            return
+            return None
         from scipy.optimize import minimize_scalar
         st = self.fixed_stats()
         r = self.rbf
@@ -616,13 +644,35 @@ class SparseGP(ExactGP):
         start = float(self.log_noise)
         res = minimize_scalar(bound, bounds=(MIN_LOG_NOISE, max(start, 0.0) + 2.0),
                               method="bounded", options={"xatol": 1e-3})
-        best = float(res.x) if math.isfinite(res.fun) and res.fun < bound(start) else start
+        at_start = bound(start)
+        best, value = ((float(res.x), float(res.fun)) if math.isfinite(res.fun) and res.fun < at_start
+                       else (start, at_start))
         self.log_noise.fill_(best)
         self._cache = None
+        return value if math.isfinite(value) else None
 
     def _bounds(self):
-        """ExactGP's boxes, zero-width on the held (physics) hyperparameters."""
-        return _hold(self, getattr(self, "_held", ()))
+        """ExactGP's boxes, zero-width on the held (physics) hyperparameters, the RBF's output
+        scale capped (`_cap_outputscale`)."""
+        return self._cap_outputscale(self, _hold(self, getattr(self, "_held", ())))
+
+    def _cap_outputscale(self, gp, bounds, units: float = 1.0):
+        """`bounds` of `gp` (this model or its warm start) with the RBF's output variance at most
+        ``max_outputscale`` x the targets' variance: s_f^2 <= c var(y), i.e. log s_f <= log(c) / 2
+        in standardised units (None: unchanged; ``units``: var(y) of `gp`'s units in ours)."""
+        cap = getattr(self, "max_outputscale", None)
+        if cap is None or self.rbf is None:
+            return bounds
+        top = 0.5 * math.log(cap / units)
+        out = []
+        for p in gp.parameters():
+            for _ in range(p.numel()):
+                lo, hi = bounds[len(out)]
+                if p is self.rbf.log_outputscale:
+                    hi = top if hi is None else min(hi, top)
+                    lo = hi if lo is not None and lo > hi else lo
+                out.append((lo, hi))
+        return out
 
     def _warm_start(self, max_iter: int, seed: int) -> None:
         """Start hyperparameters from an exact GP on WARM_POINTS evenly spread windows.
@@ -643,7 +693,7 @@ class SparseGP(ExactGP):
         ratio = float(exact.y_scale / self.y_scale) ** 2     # its standardised units to ours
         with torch.no_grad():       # the noise (held or not) starts from ours, in its units
             exact.log_noise.fill_(float(self.log_noise) - math.log(ratio))
-        bounds = _hold(exact, self._held)
+        bounds = self._cap_outputscale(exact, _hold(exact, self._held), ratio)
         buffer = torch.empty(len(idx), len(idx), dtype=torch.float64)
         try:
             lbfgs_restarts(exact, lambda: exact.nll_and_grad(buffer), exact._vector(), bounds,
