@@ -498,3 +498,32 @@ def test_the_start_is_the_one_the_bound_prefers(monkeypatch):
         fits[by_bound] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
     assert fits[False] == pytest.approx(trivial_nll, abs=1e-3)
     assert fits[True] < trivial_nll - 0.2
+
+
+def test_a_reselection_whose_every_evaluation_failed_restores_the_first_fit(monkeypatch):
+    """`SparseGP.fit`: where no evaluation of the second run at the re-chosen windows stood
+    (its bound is not finite), the first run's hyperparameters and windows come back, and the
+    model predicts as the first fit did."""
+    from dfsb.gp import TrainReport
+    X, y = data(120)
+    calls, first = [], {}
+    original = SparseGP._minimise
+
+    def minimise(self, *args, **kwargs):
+        if self is not gp:                               # the physics-first stage's own fit
+            return original(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            report = original(self, *args, **kwargs)
+            first.update(v=self._vector(), Z=self.Z.clone())
+            return report
+        with torch.no_grad():
+            self.rbf.log_outputscale.fill_(30.0)         # where nothing can be evaluated
+        return TrainReport(nll=math.inf, evaluations=3, seconds=0.0)
+    monkeypatch.setattr(SparseGP, "_minimise", minimise)
+    gp = SparseGP(kernel("sp", X=X), m=10)
+    gp.max_outputscale = None
+    report = gp.fit(X, y, max_iter=20, optimise_inducing=False)
+    assert len(calls) == 2 and math.isfinite(report.nll)
+    assert np.array_equal(gp._vector(), first["v"]) and torch.equal(gp.Z, first["Z"])
+    assert torch.isfinite(gp.predict(X[:5])[0]).all()

@@ -546,11 +546,16 @@ class SparseGP(ExactGP):
             self.choose_inducing(seed)
         report = self._minimise(max_iter, restarts, seed, progress)
         if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
+            kept = (self._vector(), self.Z)
             self.choose_inducing(seed)
             if optimise_inducing:
                 second = self._minimise(max_iter, 0, seed, progress, with_z=True)
             else:
                 second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
+            if not math.isfinite(second.nll):    # no evaluation at the re-chosen windows stood
+                self._assign(kept[0])
+                self.set_inducing(kept[1])
+                second.nll = report.nll
             report = TrainReport(nll=second.nll, evaluations=report.evaluations + second.evaluations,
                                  seconds=0.0, restarts=report.restarts, message=second.message)
         if first is not None:
