@@ -13,6 +13,7 @@ import warnings
 
 import torch
 
+from dfsb import sparse
 from dfsb.evaluation import one_step_scores
 from dfsb.model import DynamicsModel
 from dfsb.testbeds import PHYSICS_KINDS, make_bed
@@ -32,6 +33,7 @@ def main() -> None:
         for m in (int(v) for v in args.m.split(",")):
             model = DynamicsModel.create(args.kind, bed.spec, bed.dt, sparse=m, periodic=bed.periodic,
                                          physics=bed.physics if args.kind in PHYSICS_KINDS else None)
+            before = dict(sparse.GRAM_FALLBACKS)
             t0 = time.process_time()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -43,7 +45,10 @@ def main() -> None:
                               "fit_cpu_s": round(fit_s, 1), "nrmse": s["nrmse"], "nlpd": s["nlpd"],
                               "coverage_2sigma": s["coverage_2sigma"],
                               "reference_nrmse": s["reference"]["nrmse"],
-                              "rbf_guard": model.config.extra.get("rbf_guard")}), flush=True)
+                              "rbf_guard": model.config.extra.get("rbf_guard"),
+                              "gram_fallbacks": {k: v - before[k]
+                                                 for k, v in sparse.GRAM_FALLBACKS.items()}}),
+                  flush=True)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,8 @@ bound_s: the dense algebra any implementation of the bound and its gradient must
 exp of m x n), K_uf K_uf^T, the m x n product (dF/dK_uf = 2 G K_uf) of the gradient, and one
 Cholesky of the (m + p) x (m + p) matrix B (for the SP also K_uf phi0 and its gradient product
 G_xi phi0^T). gram_extra_over_dfsb: what the Gram route of T (V = L_uu^-1 K_uf, T = V V^T, PSD by
-construction, in place of Psi = K_uf K_uf^T) would add to one evaluation. One thread. The last stdout line
+construction, in place of Psi = K_uf K_uf^T) would add to one evaluation (the library takes it
+only where the Psi route fails: gram_fallbacks_fit counts those evaluations). One thread. The last stdout line
 is one JSON object: {"n", "m", "dfsb_s", "gpytorch_sgpr_s", "dfsb_test_rmse",
 "gpytorch_test_rmse", "dfsb_nll", "gpytorch_nll" (the trained bounds -F/n), ...}.
 
@@ -50,6 +51,7 @@ from gp_speed import DT, LAYOUT, M, history_data  # noqa: E402
 
 from dfsb.kernels import RBF, Block  # noqa: E402
 from dfsb.physics import PhysicalModel, build_kernel  # noqa: E402
+from dfsb import sparse  # noqa: E402
 from dfsb.sparse import SparseGP, _rbf_cross, _WithInducing  # noqa: E402
 
 
@@ -206,6 +208,7 @@ def main(argv=None):
 
     # ---- train each its usual way, score on the test windows
     Z0 = gp.Z.clone()                                      # GPyTorch's start (dfsb may move Z)
+    timing_fallbacks = dict(sparse.GRAM_FALLBACKS)         # the Gram route while timing (start point)
     t0 = time.perf_counter()
     if args.dfsb_train.startswith("fit"):
         rep = gp.fit(X, y, max_iter=args.max_iter, seed=args.seed,
@@ -216,6 +219,7 @@ def main(argv=None):
     dfsb_hyper = _hyper(gp.rbf, gp.log_noise)
     mean, _ = gp.predict(Xt, with_var=False)
     dfsb_rmse = float(np.sqrt(np.mean((mean.numpy() - yt) ** 2)))
+    fit_fallbacks = {k: v - timing_fallbacks[k] for k, v in sparse.GRAM_FALLBACKS.items()}
     k.init_from_data(gp.X)                                 # GPyTorch from the same start
     model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, Z0, _start(gp))
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
@@ -288,6 +292,7 @@ def main(argv=None):
            "gpytorch_fit_s": gpy_fit_s, "gpytorch_optimizer": args.gpytorch_optimizer,
            "sp_features": sp.primal.p, "dfsb_sp_s": med(t_sp), "sp_bound_s": med(t_sp_bound),
            "sp_over_bound": med(t_sp) / med(t_sp_bound), "sp_setup_s": sp_setup_s,
+           "gram_fallbacks_timing": timing_fallbacks, "gram_fallbacks_fit": fit_fallbacks,
            "threads": 1, "load": load, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
     print(f"n={args.n} m={args.m}: one bound+grad dfsb {row['dfsb_s']:.3f} s, GPyTorch SGPR "
           f"{row['gpytorch_sgpr_s']:.3f} s ({row['gpytorch_over_dfsb']:.1f}x; with dF/dZ "

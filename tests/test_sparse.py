@@ -527,3 +527,72 @@ def test_a_reselection_whose_every_evaluation_failed_restores_the_first_fit(monk
     assert len(calls) == 2 and math.isfinite(report.nll)
     assert np.array_equal(gp._vector(), first["v"]) and torch.equal(gp.Z, first["Z"])
     assert torch.isfinite(gp.predict(X[:5])[0]).all()
+
+
+def _psi_route_fails(monkeypatch):
+    """Make the Psi route of the bound's algebra raise, as B's Cholesky does where T rounds
+    indefinite, so every evaluation goes the Gram route."""
+    from dfsb import sparse
+    original = SparseGP._small_bound_at
+
+    def at(self, *args, gram=None, **kwargs):
+        if gram is None and self.rbf is not None:
+            raise torch.linalg.LinAlgError("forced")
+        return original(self, *args, gram=gram, **kwargs)
+    monkeypatch.setattr(SparseGP, "_small_bound_at", at)
+    before = dict(sparse.GRAM_FALLBACKS)
+    return lambda: {k: v - before[k] for k, v in sparse.GRAM_FALLBACKS.items()}
+
+
+@pytest.mark.parametrize("kind", ["sp", "np"])
+def test_the_gram_fallback_gives_the_bound_its_gradient_and_the_posterior(monkeypatch, kind):
+    """Where the Psi route fails, the bound -F/n, its closed-form gradient (through K_uu and
+    K_uf) and the posterior come from V = L_uu^-1 K_uf and equal the Psi route's where both
+    stand, the gradient also central differences of the autograd reference `nll`."""
+    _, sp = pair(kind, m=12)
+    v0, g0 = grads(sp, sp.nll_and_grad)
+    mean0, var0 = sp.predict(sp.X[:7])
+    sp._cache = None
+    fd = central_differences(sp, lambda: sp.nll().detach())      # the autograd reference
+    counts = _psi_route_fails(monkeypatch)
+    v1, g1 = grads(sp, sp.nll_and_grad)
+    assert counts()["bound"] == 1
+    assert v1 == pytest.approx(v0, rel=1e-10)
+    assert torch.allclose(g1, g0, rtol=1e-7, atol=1e-10)
+    assert np.allclose(g1.numpy(), fd, rtol=1e-4, atol=1e-6)
+    mean1, var1 = sp.predict(sp.X[:7])
+    assert counts()["posterior"] == 1
+    assert torch.allclose(mean1, mean0, rtol=1e-8, atol=1e-10)
+    assert torch.allclose(var1, var0, rtol=1e-7, atol=1e-10)
+
+
+def test_the_gram_fallback_evaluates_where_the_psi_route_rounds_indefinite():
+    """A near-linear target seen by an RBF with a large output scale and long lengthscales
+    (cond(K_uu) ~ 1e13, the bench's seed-1 region): T = L_uu^-1 Psi L_uu^-T is indefinite by
+    rounding and the Psi route raises; the Gram route evaluates the bound and predicts."""
+    from dfsb import sparse
+    rng = np.random.default_rng(1)
+    X = torch.tensor(rng.normal(size=(2000, 6)))
+    y = X @ torch.tensor(rng.normal(size=6)) + 0.01 * torch.tensor(rng.normal(size=2000))
+    gp = SparseGP(RBF(Block("x", {"x": slice(0, 6)})), m=64)
+    gp.set_data(X, y)
+    gp.choose_inducing(0)
+    with torch.no_grad():
+        gp.rbf.log_lengthscale.fill_(3.0)
+        gp.rbf.log_outputscale.fill_(8.0)
+        gp.log_noise.fill_(math.log(1e-4))
+    st = gp.fixed_stats()
+    r = gp.rbf
+    ell = r.log_lengthscale.exp()
+    Kuf, Psi, Xi, b, _, _ = gp._sums(r.inputs(gp.X) / ell, r.inputs(gp.Z) / ell,
+                                     float(2 * r.log_outputscale.detach()), st["Phi"], gp.y)
+    tr = st["n"] * float((2 * r.log_outputscale.detach()).exp())
+    with pytest.raises((RuntimeError, np.linalg.LinAlgError)):
+        gp._small_bound(st["n"], st["yy"], st["PtP"], st["Pty"], Psi, Xi, b, tr)
+    before = dict(sparse.GRAM_FALLBACKS)
+    value = float(gp.nll_and_grad())
+    assert sparse.GRAM_FALLBACKS["bound"] == before["bound"] + 1
+    assert math.isfinite(value) and value >= 0.5 * math.log(2 * math.pi * 1e-4) - 1e-9
+    mean, var = gp.predict(X[:50])
+    assert float(((mean - y[:50]) ** 2).mean().sqrt()) < 0.1 * float(y.std())
+    assert torch.isfinite(var).all()

@@ -19,6 +19,9 @@ By Woodbury with A = Lp^-1 [phi0 diag(g), K_fu]^T / s (Lp = chol P) and B = I + 
     c = L_B^-1 A y / s.
 For Titsias everything is a function of sums over samples: phi0^T phi0 and phi0^T y (fixed:
 computed once), K_uf K_fu, K_uf phi0, K_uf y, y^T y (the map-reduce of dfsb.distributed).
+Where T = L_uu^-1 (K_uf K_fu) L_uu^-T rounds indefinite (large cond(K_uu)) and B's Cholesky fails,
+the bound, its gradient and the posterior fall back to the Gram route, V = L_uu^-1 K_uf,
+T = V V^T (`_GramSums`; not for FITC nor for dfsb.distributed's sums, which lack K_uf).
 One evaluation costs O(n m^2 + n m p + (m + p)^3); FITC's per-sample weights make phi0^T
 Lambda^-1 phi0 an O(n p^2) sum at every evaluation (docs/decisions.md has the measurements).
 
@@ -63,6 +66,9 @@ WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the 
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
 OUTPUTSCALE_CAP = 100.0  # ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y) (None: no cap)
+# evaluations that fell back to the Gram route (`_small_bound`): "bound" (L-BFGS, the noise
+# re-fit) and "posterior" (`_factor`); a count for the benches, never read by the library
+GRAM_FALLBACKS = {"bound": 0, "posterior": 0}
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 
 
@@ -361,8 +367,23 @@ class SparseGP(ExactGP):
             if jitter > 1e-2:
                 raise np.linalg.LinAlgError("K_uu is not positive definite even with jitter")
 
-    def _small_bound(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False):
-        """-F (not per point) from the sums; every argument may carry autograd."""
+    def _small_bound(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False, gram=None):
+        """-F (not per point) from the sums; every argument may carry autograd. Where B's
+        Cholesky fails or a term comes out negative (T = L_uu^-1 Psi L_uu^-T indefinite by
+        rounding) and `gram` (a `_GramSums`) is given, once more by the Gram route (counted in
+        GRAM_FALLBACKS)."""
+        try:
+            return self._small_bound_at(n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors)
+        except (RuntimeError, np.linalg.LinAlgError):
+            if gram is None:
+                raise
+        GRAM_FALLBACKS["posterior" if with_factors else "bound"] += 1
+        return self._small_bound_at(n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors, gram=gram)
+
+    def _small_bound_at(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False, gram=None):
+        """`_small_bound`'s algebra; with `gram` the values of L_uu^-1 Xi, L_uu^-1 Psi L_uu^-T and
+        L_uu^-1 b are the Gram route's (B = I + R R^T / s^2, R = [sqrt(g) phi0^T; V], PSD by
+        construction), their gradients the same functions' (`_Solved`)."""
         s2 = self.log_noise.exp()
         lg = self.primal.log_g()
         sg = (0.5 * lg).exp()
@@ -370,11 +391,17 @@ class SparseGP(ExactGP):
         if self.rbf is not None:
             _, Luu = self._kuu(self.Z)
             m = Luu.shape[0]
-            Wx = torch.linalg.solve_triangular(Luu, Xi, upper=False) * sg[None, :]    # (m, p)
-            T = torch.linalg.solve_triangular(Luu, Psi, upper=False)
-            T = torch.linalg.solve_triangular(Luu, T.mT, upper=False)                 # Luu^-1 Psi Luu^-T
+            if gram is None:
+                Wx = torch.linalg.solve_triangular(Luu, Xi, upper=False) * sg[None, :]    # (m, p)
+                T = torch.linalg.solve_triangular(Luu, Psi, upper=False)
+                T = torch.linalg.solve_triangular(Luu, T.mT, upper=False)             # Luu^-1 Psi Luu^-T
+                bu = torch.linalg.solve_triangular(Luu, b[:, None], upper=False)[:, 0]
+            else:           # the same functions of (Luu, Psi, Xi, b), valued by V = Luu^-1 K_uf
+                M1, Tv, Wv, bv = gram.values(Luu.detach())
+                Wx = _Solved.apply(Luu, Xi, Wv) * sg[None, :]
+                T = _Solved.apply(Luu, _Solved.apply(Luu, Psi, M1).mT, Tv)
+                bu = _Solved.apply(Luu, b[:, None], bv[:, None])[:, 0]
             T = 0.5 * (T + T.mT)
-            bu = torch.linalg.solve_triangular(Luu, b[:, None], upper=False)[:, 0]
         else:
             Luu, m = None, 0
         top = sg[:, None] * PtP * sg[None, :]
@@ -435,7 +462,8 @@ class SparseGP(ExactGP):
         leaves = [t.clone().requires_grad_(True) for t in (Psi, Xi, b)]
         tr_kff = n * (2 * r.log_outputscale).exp()
         with torch.enable_grad():
-            value = self._small_bound(n, st["yy"], st["PtP"], st["Pty"], *leaves, tr_kff) / n
+            value = self._small_bound(n, st["yy"], st["PtP"], st["Pty"], *leaves, tr_kff,
+                                      gram=_GramSums(Kuf, Phi, y)) / n
             value.backward()
         Gpsi, Gxi, gb = (t.grad for t in leaves)
         with torch.no_grad():
@@ -635,15 +663,16 @@ class SparseGP(ExactGP):
         r = self.rbf
         ell = r.log_lengthscale.exp()
         log_s2f = float(2 * r.log_outputscale)
-        _, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell, log_s2f,
-                                         st["Phi"], self.y)
+        Kuf, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell,
+                                           log_s2f, st["Phi"], self.y)
+        gram = _GramSums(Kuf, st["Phi"], self.y)
         tr = st["n"] * math.exp(log_s2f)
 
         def bound(v):
             self.log_noise.fill_(float(v))
             try:
                 return float(self._small_bound(st["n"], st["yy"], st["PtP"], st["Pty"], Psi, Xi,
-                                               b, tr)) / st["n"]
+                                               b, tr, gram=gram)) / st["n"]
             except (RuntimeError, np.linalg.LinAlgError):
                 return math.inf
         start = float(self.log_noise)
@@ -734,10 +763,10 @@ class SparseGP(ExactGP):
             if self.rbf is not None:
                 r = self.rbf
                 ell = r.log_lengthscale.exp()
-                _, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell,
-                                                 float(2 * r.log_outputscale), Phi, y)
+                Kuf, Psi, Xi, b, _, _ = self._sums(r.inputs(self.X) / ell, r.inputs(self.Z) / ell,
+                                                   float(2 * r.log_outputscale), Phi, y)
             else:
-                Psi = Xi = b = None
+                Kuf = Psi = Xi = b = None
             if self.method == "fitc" and self.rbf is not None:
                 _, Luu = self._kuu(self.Z)
                 V = torch.linalg.solve_triangular(Luu, self.rbf(self.Z, self.X), upper=False)
@@ -750,16 +779,18 @@ class SparseGP(ExactGP):
                 self._cache = self._weights(LB, Luu, sg, c)
             else:
                 self._cache = self.posterior({"n": n, "yy": st["yy"], "PtP": st["PtP"],
-                                              "Pty": st["Pty"], "Psi": Psi, "Xi": Xi, "b": b})
+                                              "Pty": st["Pty"], "Psi": Psi, "Xi": Xi, "b": b},
+                                             gram=None if Kuf is None else _GramSums(Kuf, Phi, y))
         return self._cache
 
     @torch.no_grad()
-    def posterior(self, sums: dict):
-        """(LB, Luu, sqrt g, w_PI, w_Z) from the sums over samples (Titsias; dfsb.distributed)."""
+    def posterior(self, sums: dict, gram=None):
+        """(LB, Luu, sqrt g, w_PI, w_Z) from the sums over samples (Titsias; dfsb.distributed);
+        `gram` (`_GramSums`, needs K_uf): the Gram route where B's Cholesky fails."""
         tr = sums["n"] * float((2 * self.rbf.log_outputscale).exp()) if self.rbf is not None else 0.0
         _, (LB, Luu, sg, c) = self._small_bound(sums["n"], sums["yy"], sums["PtP"], sums["Pty"],
                                                 sums.get("Psi"), sums.get("Xi"), sums.get("b"), tr,
-                                                with_factors=True)
+                                                with_factors=True, gram=gram)
         return self._weights(LB, Luu, sg, c)
 
     @staticmethod
@@ -886,6 +917,51 @@ def _check_bound_terms(half_logdet, quad, quad_scale, trace, trace_scale, rtol: 
         if not math.isfinite(t) or t < -rtol * max(sc, 1.0) - 1e-9:
             raise np.linalg.LinAlgError("the sparse bound lost its precision (a term that "
                                         f"cannot be negative is {t:.3g})")
+
+
+class _GramSums:
+    """The Gram route's values from K_uf (m, n): with V = L_uu^-1 K_uf, column block by block
+    (memory O(m CHUNK) beside K_uf), V K_uf^T = L_uu^-1 Psi, V V^T = L_uu^-1 Psi L_uu^-T (PSD by
+    construction, where the Psi route's sandwich rounds indefinite at large cond(K_uu)),
+    V phi0 = L_uu^-1 Xi and V y = L_uu^-1 b; cached for the last L_uu (the noise re-fit)."""
+
+    def __init__(self, Kuf, Phi, y):
+        self.Kuf, self.Phi, self.y, self._at = Kuf, Phi, y, None
+
+    @torch.no_grad()
+    def values(self, Luu):
+        if self._at is not None and torch.equal(self._at[0], Luu):
+            return self._at[1]
+        Kuf, m = self.Kuf, Luu.shape[0]
+        M1 = Kuf.new_zeros(m, m)
+        T = Kuf.new_zeros(m, m)
+        W = Kuf.new_zeros(m, self.Phi.shape[1])
+        bv = Kuf.new_zeros(m)
+        for j0 in range(0, Kuf.shape[1], CHUNK):
+            K = Kuf[:, j0:j0 + CHUNK]
+            V = torch.linalg.solve_triangular(Luu, K, upper=False)
+            M1.addmm_(V, K.T)
+            T.addmm_(V, V.T)
+            W.addmm_(V, self.Phi[j0:j0 + CHUNK])
+            bv.addmv_(V, self.y[j0:j0 + CHUNK])
+        self._at = (Luu.clone(), (M1, T, W, bv))
+        return self._at[1]
+
+
+class _Solved(torch.autograd.Function):
+    """X = L^-1 B (L lower triangular) whose value is given (computed another way, `_GramSums`);
+    backward as for the solve: dB = L^-T G, dL = -tril(dB X^T)."""
+
+    @staticmethod
+    def forward(ctx, L, B, value):
+        ctx.save_for_backward(L, value)
+        return value.clone()
+
+    @staticmethod
+    def backward(ctx, G):
+        L, X = ctx.saved_tensors
+        gB = torch.linalg.solve_triangular(L.mT, G, upper=True)
+        return -(gB @ X.mT).tril(), gB, None
 
 
 class _LogdetQuad(torch.autograd.Function):
