@@ -596,3 +596,25 @@ def test_the_gram_fallback_evaluates_where_the_psi_route_rounds_indefinite():
     mean, var = gp.predict(X[:50])
     assert float(((mean - y[:50]) ** 2).mean().sqrt()) < 0.1 * float(y.std())
     assert torch.isfinite(var).all()
+
+
+def test_the_gram_fallback_gives_the_inducing_window_gradient(monkeypatch):
+    """dF/dZ through the Gram route (K_uu by autograd through `_Solved`, K_uf by the closed-form
+    chain) equals autograd of the dense Psi-route bound."""
+    from dfsb.sparse import _WithInducing
+    _, sp = pair("sp", m=7)
+    joint = _WithInducing(sp)
+    try:
+        joint.zero_grad()
+        v0 = sp.nll()
+        v0.backward()
+        g0 = sp.Z.grad.clone()
+        counts = _psi_route_fails(monkeypatch)
+        joint.zero_grad()
+        v1 = float(sp.nll_and_grad())
+        assert counts()["bound"] == 1
+        assert v1 == pytest.approx(float(v0.detach()), rel=1e-10)
+        assert torch.allclose(sp.Z.grad, g0, rtol=1e-7, atol=1e-10)
+        assert g0.abs().max() > 1e-4
+    finally:
+        joint.release()
