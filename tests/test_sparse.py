@@ -465,7 +465,7 @@ def _linear_target(n=300, seed=0):
 def test_the_rbf_output_scale_stays_under_its_cap():
     """s_f^2 <= c var(y) (standardised targets: log s_f <= log(c) / 2) after a fit, in the
     sparse bound's box and its exact warm start's; without the cap this fit goes above it (c = 0.5
-    here to make it bind; the default ``OUTPUTSCALE_CAP`` is 100)."""
+    here to make it bind; the default ``OUTPUTSCALE_CAP`` is None: no cap)."""
     X, y = _linear_target()
     scales = {}
     for cap in (None, 0.5):

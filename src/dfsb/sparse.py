@@ -33,7 +33,8 @@ plain autograd (it is the measured alternative, not the default).
 
 Training (`SparseGP.fit`): physics first (the PI part alone, then the RBF and the noise with the
 PI hyperparameters held), from the start the bound prefers (an exact GP on 500 windows or the
-data-based one), the RBF's output variance at most OUTPUTSCALE_CAP x var(y), optionally with the inducing windows Z as free parameters
+data-based one), optionally the RBF's output variance capped at OUTPUTSCALE_CAP x var(y) (off by
+default: docs/decisions.md), optionally with the inducing windows Z as free parameters
 (dF/dZ: K_uu by autograd, K_uf by the same closed-form dF/da chained through the input map).
 
 Prediction (SGPR): mean(x) = phi0(x)^T w_PI + k(x, Z) w_Z, with v = L_B^-T c, w_PI = sqrt(g) v_p,
@@ -65,7 +66,10 @@ OPTIMISE_INDUCING = False   # `fit`'s default for optimise_inducing (measured on
 WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the bound prefers it
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
-OUTPUTSCALE_CAP = 100.0  # ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y) (None: no cap)
+# ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y); None: no cap (the default: with the
+# Gram fallback the uncapped fit reaches the lower bound; docs/decisions.md, "The output-scale cap
+# off again (session 9, lead)")
+OUTPUTSCALE_CAP = None
 # evaluations that fell back to the Gram route (`_small_bound`): "bound" (L-BFGS, the noise
 # re-fit) and "posterior" (`_factor`); a count for the benches, never read by the library
 GRAM_FALLBACKS = {"bound": 0, "posterior": 0}
