@@ -273,27 +273,34 @@ def study(bed, kind, max_points, max_iter, seed, fit_cap) -> tuple[dict, dict]:
     return out, figure
 
 
+def inregion_fits(seeds, kinds):
+    """(seed, kind, the study's quick data of the seed, its settings, the kind fitted on D_sin as
+    ``bench/recal_inregion.py`` fits it), per seed and kind (also ``bench/range_guard.py``)."""
+    from dfsb import experiments as ex
+    from dfsb.plant import standard_datasets
+    settings = ex.StudySettings.for_mode(quick=True)
+    for seed in seeds:
+        data = standard_datasets(seed, quick=True)
+        for kind in kinds:
+            yield seed, kind, data, settings, ex.fit_model(kind, [data["train"]], data["train"].dt,
+                                                           settings, seed, lags=10)
+
+
 def inregion(seeds, kinds) -> list[dict]:
     """The in-region check of the posture designs joining the max: the study's quick data per
     seed, each kind fitted on D_sin (as ``bench/recal_inregion.py``), coverage on D_sin and D_trw
     with the default c and with each joined c."""
-    from dfsb import experiments as ex
-    from dfsb.plant import standard_datasets
-    settings = ex.StudySettings.for_mode(quick=True)
     rows = []
-    for seed in seeds:
-        data = standard_datasets(seed, quick=True)
-        for kind in kinds:
-            model = ex.fit_model(kind, [data["train"]], data["train"].dt, settings, seed, lags=10)
-            scales, _, joined = design_scales(model, [data["train"]], settings.max_points)
-            c = model.calibration.scale
-            for name in ("D_sin", "D_trw"):
-                err, _, var, _, _ = test_errors(model, data[name])
-                rows.append({"seed": seed, "kind": kind, "test": name, "c": c, "designs": scales,
-                             "coverage_scale": coverage(err, c * c * var),
-                             "designs_joined": {k: {"c": v, "coverage": coverage(err, v * v * var)}
-                                                for k, v in joined.items()}})
-                print(json.dumps(rows[-1]), flush=True)
+    for seed, kind, data, settings, model in inregion_fits(seeds, kinds):
+        scales, _, joined = design_scales(model, [data["train"]], settings.max_points)
+        c = model.calibration.scale
+        for name in ("D_sin", "D_trw"):
+            err, _, var, _, _ = test_errors(model, data[name])
+            rows.append({"seed": seed, "kind": kind, "test": name, "c": c, "designs": scales,
+                         "coverage_scale": coverage(err, c * c * var),
+                         "designs_joined": {k: {"c": v, "coverage": coverage(err, v * v * var)}
+                                            for k, v in joined.items()}})
+            print(json.dumps(rows[-1]), flush=True)
     return rows
 
 

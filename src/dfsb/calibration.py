@@ -198,6 +198,13 @@ def held_out_predictions(gp, folds):
     return out
 
 
+def held_out_rmse(gp, folds) -> float:
+    """RMS of y - mean over every held-out window of ``folds`` (``held_out_predictions``,
+    pooled; the targets' units)."""
+    err = [(y - mean).cpu().numpy() for y, mean, _ in held_out_predictions(gp, folds)]
+    return float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
+
+
 def held_out_z(gp, folds, with_ratio: bool = False):
     """z = (y - mean) / sqrt(latent + noise) of every held-out window, pooled over ``folds``
     (standardised units: the fitted standardisation is kept, so it cancels); ``with_ratio``:

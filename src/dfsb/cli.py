@@ -171,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "variances scaled apart (grows where the GP's latent / noise ratio is "
                         "high); default: dfsb.calibration.DEFAULT_METHOD (docs/decisions.md, "
                         "## Distance-aware calibration (session 7, varcal))")
+    p.add_argument("--range-guard", action="store_true",
+                   help="np: also refit with every RBF lengthscale bounded at its input's training "
+                        "range and keep that fit where it predicts held-out training windows better on "
+                        "every design (default off: docs/decisions.md, ## The range guard (session 10, "
+                        "npguard))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -367,7 +372,8 @@ def cmd_fit(args) -> int:
                            restarts=args.restarts, seed=args.seed, progress=progress,
                            device=args.device, optimise_inducing=args.optimise_inducing,
                            calibrate=False if args.no_calibration else None,
-                           calibration_method=args.calibration)
+                           calibration_method=args.calibration,
+                           range_guard=True if args.range_guard else None)
     finally:
         progress.close()
     model.save(args.out)

@@ -267,6 +267,14 @@ class ExactGP(nn.Module):
     hyperprior_floor: float | None = HYPERPRIOR_FLOOR
     """Margin (log units) of the one-sided floor below the start on the physics terms' scales
     (``scale_floor``); None: no floor."""
+    lengthscale_cap: float | None = None
+    """Each RBF lengthscale bounded above in the fit by this x the training range of its input,
+    l_d <= cap (max_i x_d(X_i) - min_i x_d(X_i)) (an L-BFGS-B box, ``_bounds``, set at the start's
+    input map: an input whose map learns its own scale, np's velocity and acceleration rows of the
+    structured R, can be rescaled by the fit; the position levels and der's inputs cannot); None:
+    no cap.
+    Set by ``DynamicsModel.guard_range`` for its candidate fit (docs/decisions.md, "The range
+    guard (session 10, npguard)")."""
 
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
@@ -387,14 +395,29 @@ class ExactGP(nn.Module):
         bounds = []
         for name, p in self.named_parameters():
             start = p.detach().reshape(-1).cpu().numpy()
-            for v in start:
+            top = self._lengthscale_top(name)
+            for j, v in enumerate(start):
                 if name == "log_noise":
                     bounds.append((MIN_LOG_NOISE, max(LOG_BOUND, float(v) + LOG_BOUND)))
                 elif "log" in name:
-                    bounds.append((float(v) - LOG_BOUND, float(v) + LOG_BOUND))
+                    lo, hi = float(v) - LOG_BOUND, float(v) + LOG_BOUND
+                    if top is not None:
+                        hi = min(hi, float(top[j]))
+                        lo = min(lo, hi)
+                    bounds.append((lo, hi))
                 else:
                     bounds.append((None, None))
         return bounds
+
+    def _lengthscale_top(self, name: str) -> np.ndarray | None:
+        """log(``lengthscale_cap`` x the training range of each input) of the RBF whose
+        parameter ``name`` is (its ``log_lengthscale``); None: not capped."""
+        if self.lengthscale_cap is None or not name.endswith("log_lengthscale"):
+            return None
+        with torch.no_grad():
+            F = self.get_submodule(name.rsplit(".", 1)[0]).inputs(self.X)
+            span = (F.max(0).values - F.min(0).values).clamp(min=1e-12)
+        return (span * self.lengthscale_cap).log().cpu().numpy()
 
     def fit(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
             init: bool = True, progress: Callable[[int, float], None] | None = None) -> TrainReport:

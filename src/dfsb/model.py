@@ -35,6 +35,14 @@ OFFSET_WARNING = 0.5
 # the RBF guard, a bound that lost its precision (session 8, lead)")
 RBF_GUARD = True
 GUARD_TOLERANCE = 1.02   # kept where held-out RMSE sp <= this x pi's on every design (issue 11's 2 %)
+# An RBF-only model (np) refitted with its lengthscales bounded at the training range of their
+# inputs replaces the ML-II fit where it predicts held-out training windows better (off: it fixes
+# the arm's yaw np fits, but the adoption rule also asked every der/np cell to beat its reference)
+# (``DynamicsModel.guard_range``; docs/decisions.md, "The range guard (session 10, npguard)")
+RANGE_GUARD = False
+RANGE_GUARD_KINDS = ("np",)   # der measured too: it never failed its reference where the bound helps,
+# and the rule switched one in-region der fit at a cost (+27 % / +93 % nRMSE, study seed 1)
+RANGE_CAP = 1.0          # the candidate's lengthscales l_d <= RANGE_CAP x the range of input d
 
 
 @dataclass
@@ -155,18 +163,23 @@ class DynamicsModel:
             max_iter: int = 200, restarts: int = 0, seed: int = 0,
             progress: Callable[[int, float], None] | None = None,
             device: str = "cpu", optimise_inducing: bool = False,
-            calibrate: bool | None = None, calibration_method: str | None = None) -> TrainReport:
+            calibrate: bool | None = None, calibration_method: str | None = None,
+            range_guard: bool | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
         predictive std (``dfsb.calibration``; ``calibration``, ``predictive``) by
-        `calibration_method` (None: ``calibration.DEFAULT_METHOD``; "scale" or "latent")."""
+        `calibration_method` (None: ``calibration.DEFAULT_METHOD``; "scale" or "latent").
+        `range_guard` (None: ``RANGE_GUARD``): der / np decide between the ML-II fit and a
+        range-bounded refit on held-out windows first (``guard_range``)."""
         w = self.windows(trajs, max_points=max_points)
         report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
                                   progress=progress, device=device,
                                   optimise_inducing=optimise_inducing, _caller_depth=2)
         if RBF_GUARD:
             self.guard_rbf(w.origin)
+        if RANGE_GUARD if range_guard is None else range_guard:
+            self.guard_range(w.X, w.y, w.origin, max_iter=max_iter, restarts=restarts, seed=seed)
         if cal.CALIBRATE if calibrate is None else calibrate:
             self.calibrate(w.origin, method=calibration_method)
         return report
@@ -188,17 +201,9 @@ class DynamicsModel:
             return None
         designs = cal.design_folds(gp, origin, *self._fold_span_columns())
         off = gp.rbf_off()
-        held_out = {}
         with torch.no_grad():
-            for name, (folds, _how) in designs.items():
-                if not folds:
-                    continue
-                rmse = {}
-                for label, part in (("sp", gp), ("pi", off)):
-                    err = [(y - mean).cpu().numpy()
-                           for y, mean, _ in cal.held_out_predictions(part, folds)]
-                    rmse[label] = float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
-                held_out[name] = rmse
+            held_out = {name: {"sp": cal.held_out_rmse(gp, folds), "pi": cal.held_out_rmse(off, folds)}
+                        for name, (folds, _how) in designs.items() if folds}
         if not held_out:
             return None
         record = {"kept": all(r["sp"] <= GUARD_TOLERANCE * r["pi"] for r in held_out.values()),
@@ -206,6 +211,52 @@ class DynamicsModel:
         if not record["kept"]:
             self.gp = off
         self.config.extra["rbf_guard"] = record
+        return record
+
+    def guard_range(self, X, y, origin: np.ndarray, force: bool | None = None,
+                    **fit_options) -> dict | None:
+        """An RBF-only model (``RANGE_GUARD_KINDS``: np; exact GP) fitted by ML-II against the same
+        kind refitted on the same windows X, y with every RBF lengthscale bounded at the
+        training range of its input, l_d <= ``RANGE_CAP`` (max x_d - min x_d)
+        (``ExactGP.lengthscale_cap``; ``fit_options`` as ``fit_windows``'s): both predict the
+        held-out windows of every fold design of the calibration (``calibration.design_folds``:
+        another recording / the last fifth in time, and the range edges; each conditioned on the
+        rest with its fitted hyperparameters, ``calibration.held_out_rmse``), and the capped fit
+        replaces the ML-II one where it predicts them better on the designs' geometric mean,
+        mean_d log(RMSE_capped,d / RMSE_ML,d) < 0 (each design weighted alike; "lower on every
+        design" kept the yaw fits, whose edge design favours ML-II slightly). Why (docs/decisions.md,
+        "The range guard (session 10, npguard)"): ML-II's RBF on the arm's yaw joint extrapolated
+        a trend off the training postures (test nRMSE 1.07 and 8.8 against the training mean's
+        1), which the bound removes; on the shoulder and elbow the bound costs accuracy. The
+        record {"capped", "held_out": {design: {"ml", "capped", "mean"}}} ("mean": the
+        conditioning windows' mean target, the prior mean) is stored as
+        ``config.extra["range_guard"]``. None where there is nothing to guard (another kind, a
+        sparse GP, no fold design): the model is unchanged. ``force`` True / False: that fit
+        whatever the designs say (the record still says what they said; for measurement)."""
+        if self.config.kind not in RANGE_GUARD_KINDS or self.config.sparse:
+            return None
+        gp = self.gp
+        designs = {name: folds for name, (folds, _how)
+                   in cal.design_folds(gp, origin, *self._fold_span_columns()).items() if folds}
+        if not designs:
+            return None
+        alt = DynamicsModel(ModelConfig.from_json(self.config.to_json()))
+        alt.gp.lengthscale_cap = RANGE_CAP
+        alt.fit_windows(X, y, **fit_options, _caller_depth=2)
+        yt = (gp.y * gp.y_scale + gp.y_mean).cpu().numpy()
+        held_out = {}
+        with torch.no_grad():
+            for name, folds in designs.items():
+                mean = np.concatenate([yt[h] - yt[c].mean() for h, c in folds])
+                held_out[name] = {"ml": cal.held_out_rmse(gp, folds),
+                                  "capped": cal.held_out_rmse(alt.gp, folds),
+                                  "mean": float(np.sqrt(np.mean(mean ** 2)))}
+        log_ratio = float(np.mean([math.log(r["capped"] / r["ml"]) for r in held_out.values()]))
+        record = {"capped": log_ratio < 0.0, "log_ratio": log_ratio, "cap": RANGE_CAP,
+                  "held_out": held_out}
+        if record["capped"] if force is None else force:
+            self.gp, self.report = alt.gp, alt.report
+        self.config.extra["range_guard"] = record
         return record
 
     def _fold_span_columns(self) -> tuple[int, list[int]]:

@@ -159,6 +159,7 @@ def model_info(model: DynamicsModel) -> dict:
         "arx": sorted(cfg.extra.get("arx", {})),
         "calibration": model.calibration.to_json(),
         "rbf_guard": cfg.extra.get("rbf_guard"),
+        "range_guard": cfg.extra.get("range_guard"),
     }
 
 
@@ -167,6 +168,13 @@ def guard_text(guard: dict) -> str:
     SP and of its PI part alone, per design."""
     return "held-out RMSE: " + "; ".join(f"{d} sp {r['sp']:.4g} / pi {r['pi']:.4g}"
                                          for d, r in guard["held_out"].items())
+
+
+def range_guard_text(guard: dict) -> str:
+    """The range guard's record (``DynamicsModel.guard_range``) as one clause: held-out RMSE of
+    the ML-II fit, the range-bounded refit and the conditioning mean, per design."""
+    return "held-out RMSE: " + "; ".join(f"{d} ML-II {r['ml']:.4g} / bounded {r['capped']:.4g} / "
+                                         f"mean {r['mean']:.4g}" for d, r in guard["held_out"].items())
 
 
 def format_info(info: dict) -> str:
@@ -184,6 +192,11 @@ def format_info(info: dict) -> str:
     if guard:
         lines.append(f"rbf guard   {'kept' if guard['kept'] else 'switched off (the PI part alone)'}"
                      f" ({guard_text(guard)})")
+    guard = info.get("range_guard")
+    if guard:
+        lines.append(f"range guard {'the range-bounded refit' if guard['capped'] else 'ML-II kept'}"
+                     f" (lengthscales <= {guard['cap']:g} x the training range; "
+                     f"{range_guard_text(guard)})")
     c = info.get("calibration") or {}
     if c.get("n"):
         held = "; ".join(f"{f['how']}: {f['n']} windows, scale {f['raw']:.3g}, "

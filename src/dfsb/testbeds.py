@@ -248,6 +248,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                       "by_method": by_method,
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
                       "windows": int(model.gp.X.shape[0])}
+        if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
+            rows[kind]["range_guard"] = model.config.extra["range_guard"]
         predictions[kind] = {"y": y, "mean": mean, "std": scale_x[calib.method] * std,
                              "std_uncalibrated": std, "ratio": latent / noise,
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS}}
