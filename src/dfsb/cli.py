@@ -173,9 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "## Distance-aware calibration (session 7, varcal))")
     p.add_argument("--range-guard", action="store_true",
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
-                        "range and keep that fit where it predicts held-out training windows better on "
-                        "every design (default off: docs/decisions.md, ## The range guard (session 10, "
-                        "npguard))")
+                        "range and keep that fit where it predicts held-out training windows better "
+                        "(geometric mean over the calibration's designs; default off: docs/decisions.md, "
+                        "## The range guard (session 10, npguard))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",

@@ -170,7 +170,7 @@ class DynamicsModel:
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
         predictive std (``dfsb.calibration``; ``calibration``, ``predictive``) by
         `calibration_method` (None: ``calibration.DEFAULT_METHOD``; "scale" or "latent").
-        `range_guard` (None: ``RANGE_GUARD``): der / np decide between the ML-II fit and a
+        `range_guard` (None: ``RANGE_GUARD``): an np model decides between the ML-II fit and a
         range-bounded refit on held-out windows first (``guard_range``)."""
         w = self.windows(trajs, max_points=max_points)
         report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
@@ -228,9 +228,9 @@ class DynamicsModel:
         "The range guard (session 10, npguard)"): ML-II's RBF on the arm's yaw joint extrapolated
         a trend off the training postures (test nRMSE 1.07 and 8.8 against the training mean's
         1), which the bound removes; on the shoulder and elbow the bound costs accuracy. The
-        record {"capped", "held_out": {design: {"ml", "capped", "mean"}}} ("mean": the
-        conditioning windows' mean target, the prior mean) is stored as
-        ``config.extra["range_guard"]``. None where there is nothing to guard (another kind, a
+        record {"capped", "log_ratio", "cap", "held_out": {design: {"ml", "capped", "mean"}}}
+        (held-out RMSE; "mean": the conditioning windows' mean target, the prior mean) is
+        stored as ``config.extra["range_guard"]``. None where there is nothing to guard (another kind, a
         sparse GP, no fold design): the model is unchanged. ``force`` True / False: that fit
         whatever the designs say (the record still says what they said; for measurement)."""
         if self.config.kind not in RANGE_GUARD_KINDS or self.config.sparse:
