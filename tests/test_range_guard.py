@@ -32,7 +32,7 @@ def _recordings(truth, n: int = 200, count: int = 2):
 
 def _fitted(trajs):
     model = DynamicsModel.create("np", SPEC, DT)
-    model.fit(trajs, max_points=None, max_iter=30, calibrate=False)
+    model.fit(trajs, max_points=None, max_iter=30, calibrate=False, range_guard=False)
     return model, model.windows(trajs, max_points=None)
 
 
@@ -65,7 +65,7 @@ def test_guard_keeps_ml_ii_where_the_held_out_edges_follow_its_trend():
     assert torch.equal(model.predict(w.X)[0], before)
 
 
-def test_guard_takes_the_capped_fit_where_ml_ii_extrapolates_a_trend_the_edges_do_not_show():
+def test_guard_takes_the_capped_fit_where_ml_ii_extrapolates_a_trend_the_edges_do_not_show(tmp_path):
     """The truth is flat beyond |q| = 0.8; an ML-II fit that extrapolates a trend (lengthscales
     10x, output scale 1000x its own) predicts the held-out edges worse than the range-bounded
     refit on both designs, and the model becomes that refit (the fit ``lengthscale_cap`` gives)."""
@@ -88,6 +88,14 @@ def test_guard_takes_the_capped_fit_where_ml_ii_extrapolates_a_trend_the_edges_d
     # the held-out RMSE it decided on is calibration's (the same folds, the same conditioning)
     folds = cal.design_folds(model.gp, w.origin, *model._fold_span_columns())
     assert math.isclose(rec["held_out"]["edge"]["capped"], cal.held_out_rmse(model.gp, folds["edge"][0]))
+    # the bound travels with the model file: a warm refit of the loaded model stays inside it
+    model.save(tmp_path / "capped.pt")
+    back = DynamicsModel.load(tmp_path / "capped.pt")
+    assert back.gp.lengthscale_cap == 1.0
+    with torch.no_grad():
+        back.gp.kernel.log_lengthscale.fill_(math.log(100 * span))
+    back.gp.fit(back.gp.X, back.gp.y * back.gp.y_scale + back.gp.y_mean, init=False, max_iter=10)
+    assert float(back.gp.kernel.log_lengthscale.detach()[0].exp()) <= span * (1 + 1e-9)
 
 
 def test_guard_changes_nothing_without_a_fold_design_or_for_another_kind():

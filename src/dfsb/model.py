@@ -119,6 +119,8 @@ class DynamicsModel:
                                method=cfg.sparse_method)
         else:
             self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
+            # a range-guarded fit keeps its lengthscale bound for later refits (guard_range)
+            self.gp.lengthscale_cap = cfg.extra.get("lengthscale_cap")
         self.report: TrainReport | None = None
 
     @classmethod
@@ -256,6 +258,9 @@ class DynamicsModel:
                   "held_out": held_out}
         if record["capped"] if force is None else force:
             self.gp, self.report = alt.gp, alt.report
+            self.config.extra["lengthscale_cap"] = RANGE_CAP   # warm refits stay bounded
+        else:
+            self.config.extra.pop("lengthscale_cap", None)
         self.config.extra["range_guard"] = record
         return record
 
