@@ -6,7 +6,7 @@ calibrated), scored on the test file as ``dfsb evaluate`` does (``evaluation.one
 then a copy refitted with its RBF lengthscales bounded at the training range of their inputs
 (``guard_range(force=True)``, calibrated again), scored the same way; the guard's record (held-out
 RMSE per fold design of the ML-II fit, the capped fit and the conditioning mean) and what it
-would choose ("guarded": the capped fit where its held-out RMSE is lower on every design); beside
+would choose ("capped": where the designs' geometric mean of held-out RMSE is lower); beside
 it, not used by the guard, both fits' held-out RMSE on the posture-region designs of
 ``bench/recal_posture.py`` ("radial", "sides", "blocks").
 
@@ -119,6 +119,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     import dfsb.model
+    dfsb.model.RANGE_GUARD = False   # the fit is ML-II's; compare() forces the bounded refit beside it
     # measured on every kind asked for, also those the library does not guard (der)
     dfsb.model.RANGE_GUARD_KINDS = tuple({*dfsb.model.RANGE_GUARD_KINDS, *args.kinds.split(",")})
     if args.inregion:

@@ -134,9 +134,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-iter", type=int, default=None, help="L-BFGS iterations (default 200; quick 80)")
     ap.add_argument("--floor", type=float, default=None, metavar="M",
                     help="ExactGP.hyperprior_floor of the physics kinds (as dfsb fit --physics-floor)")
-    ap.add_argument("--range-guard", action="store_true",
-                    help="dfsb.model.RANGE_GUARD on: np keeps the range-bounded refit where it "
-                         "predicts held-out training windows better (DynamicsModel.guard_range)")
+    ap.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
+                    help="dfsb.model.RANGE_GUARD (default on): np keeps the range-bounded refit where "
+                         "it predicts held-out training windows better (DynamicsModel.guard_range)")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)
@@ -146,9 +146,9 @@ def main(argv=None) -> int:
             r["goals"] = goals(r["kinds"], r["reference"]["nrmse"])
         return write(args.out, saved["beds"], saved["meta"])
     torch.set_num_threads(1)
-    if args.range_guard:
-        import dfsb.model
-        dfsb.model.RANGE_GUARD = True
+    import dfsb.model
+    if args.range_guard is not None:
+        dfsb.model.RANGE_GUARD = args.range_guard
     beds = args.beds.split(",") if args.beds else list(QUICK_BEDS if args.quick else BEDS)
     kinds = args.kinds.split(",")
     max_points = args.max_points or (500 if args.quick else 1000)
@@ -168,7 +168,7 @@ def main(argv=None) -> int:
                                    for a, v in p.items()})
     import dfsb
     meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
-            "max_iter": max_iter, "floor": args.floor, "range_guard": args.range_guard, "dfsb_version": dfsb.__version__,
+            "max_iter": max_iter, "floor": args.floor, "range_guard": dfsb.model.RANGE_GUARD, "dfsb_version": dfsb.__version__,
             "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
     return write(args.out, results, meta)
 

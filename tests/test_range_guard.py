@@ -112,7 +112,7 @@ def test_guard_changes_nothing_without_a_fold_design_or_for_another_kind():
 
 
 def test_guarded_model_file_round_trips_and_info_shows_the_decision(tmp_path, capsys):
-    """``dfsb fit --range-guard`` runs the guard (off by default), the file keeps its record and
+    """``dfsb fit`` runs the guard (on by default; ``--no-range-guard`` off), the file keeps its record and
     its predictions, and ``dfsb info`` says what was decided."""
     import dfsb.cli as cli
     from dfsb.data import save_trajectory
@@ -123,9 +123,9 @@ def test_guarded_model_file_round_trips_and_info_shows_the_decision(tmp_path, ca
         files += ["--data", str(tmp_path / f"d{k}.npz")]
     base = ["fit", *files, "--task", "inverse", "--target", "u", "--positions", "q", "--lags", "4",
             "--model", "np", "--max-iter", "30", "--quiet"]
-    assert cli.main(base + ["--out", str(tmp_path / "plain.pt")]) == 0
+    assert cli.main(base + ["--no-range-guard", "--out", str(tmp_path / "plain.pt")]) == 0
     assert "range_guard" not in DynamicsModel.load(tmp_path / "plain.pt").config.extra
-    assert cli.main(base + ["--range-guard", "--out", str(tmp_path / "m.pt")]) == 0
+    assert cli.main(base + ["--out", str(tmp_path / "m.pt")]) == 0
     model = DynamicsModel.load(tmp_path / "m.pt")
     rec = model.config.extra["range_guard"]
     assert set(rec["held_out"]) == {"recording", "edge"}

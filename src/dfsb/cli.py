@@ -171,11 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "variances scaled apart (grows where the GP's latent / noise ratio is "
                         "high); default: dfsb.calibration.DEFAULT_METHOD (docs/decisions.md, "
                         "## Distance-aware calibration (session 7, varcal))")
-    p.add_argument("--range-guard", action="store_true",
+    p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "
-                        "(geometric mean over the calibration's designs; default off: docs/decisions.md, "
-                        "## The range guard (session 10, npguard))")
+                        "(geometric mean over the calibration's designs; default on, "
+                        "dfsb.model.RANGE_GUARD: docs/decisions.md, ## The range guard on by default "
+                        "(session 10, lead))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -373,7 +374,7 @@ def cmd_fit(args) -> int:
                            device=args.device, optimise_inducing=args.optimise_inducing,
                            calibrate=False if args.no_calibration else None,
                            calibration_method=args.calibration,
-                           range_guard=True if args.range_guard else None)
+                           range_guard=args.range_guard)
     finally:
         progress.close()
     model.save(args.out)

@@ -36,10 +36,11 @@ OFFSET_WARNING = 0.5
 RBF_GUARD = True
 GUARD_TOLERANCE = 1.02   # kept where held-out RMSE sp <= this x pi's on every design (issue 11's 2 %)
 # An RBF-only model (np) refitted with its lengthscales bounded at the training range of their
-# inputs replaces the ML-II fit where it predicts held-out training windows better (off: it fixes
-# the arm's yaw np fits, but the adoption rule also asked every der/np cell to beat its reference)
-# (``DynamicsModel.guard_range``; docs/decisions.md, "The range guard (session 10, npguard)")
-RANGE_GUARD = False
+# inputs replaces the ML-II fit where it predicts held-out training windows better (on since the
+# end of session 10: it fixes the arm's yaw np fits, 1.07-23.5x the reference, and switched 1 of
+# 10 in-region study fits at +6 % / +2 %) (``DynamicsModel.guard_range``; docs/decisions.md, "The
+# range guard (session 10, npguard)" and "The range guard on by default (session 10, lead)")
+RANGE_GUARD = True
 RANGE_GUARD_KINDS = ("np",)   # der measured too: it never failed its reference where the bound helps,
 # and the rule switched one in-region der fit at a cost (+27 % / +93 % nRMSE, study seed 1)
 RANGE_CAP = 1.0          # the candidate's lengthscales l_d <= RANGE_CAP x the range of input d
