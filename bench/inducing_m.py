@@ -26,7 +26,11 @@ def main() -> None:
     ap.add_argument("--kind", default="sp")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-iter", type=int, default=200, help="as dfsb fit's default")
+    ap.add_argument("--inducing-first", action="store_true",
+                    help="sparse.INDUCING_FIRST on: Z trained with the hyperparameters first")
     args = ap.parse_args()
+    if args.inducing_first:
+        sparse.INDUCING_FIRST = True
     torch.set_num_threads(1)
     for name in args.beds.split(","):
         bed = make_bed(name, seed=args.seed)

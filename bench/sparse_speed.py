@@ -52,7 +52,7 @@ from gp_speed import DT, LAYOUT, M, history_data  # noqa: E402
 from dfsb.kernels import RBF, Block  # noqa: E402
 from dfsb.physics import PhysicalModel, build_kernel  # noqa: E402
 from dfsb import sparse  # noqa: E402
-from dfsb.sparse import SparseGP, _rbf_cross, _WithInducing  # noqa: E402
+from dfsb.sparse import SparseGP, _rbf_cross, _WithInducing, select_inducing  # noqa: E402
 
 
 def timed(fn, reps):
@@ -140,17 +140,23 @@ def main(argv=None):
     ap.add_argument("--gpytorch-optimizer", choices=("lbfgs", "adam"), default="lbfgs",
                     help="GPyTorch training: torch L-BFGS (strong Wolfe, --max-iter) or Adam")
     ap.add_argument("--adam-steps", type=int, default=100, help="GPyTorch Adam steps (lr 0.1)")
-    ap.add_argument("--dfsb-train", choices=("fixed", "inducing", "fit", "fit-inducing"),
+    ap.add_argument("--dfsb-train", choices=("fixed", "inducing", "fit", "fit-inducing",
+                                             "fit-first"),
                     default="fixed",
                     help="dfsb training: L-BFGS-B with the inducing windows fixed (fixed), or "
                          "trained with the hyperparameters as GPyTorch's are (inducing), or "
                          "SparseGP.fit, the library's own path from the same start (fit; "
-                         "fit-inducing: with optimise_inducing)")
+                         "fit-inducing: with optimise_inducing; fit-first: with inducing_first)")
     ap.add_argument("--outputscale-cap", default="default", metavar="C",
                     help="dfsb's cap on s_f^2 / var(y) (SparseGP.max_outputscale): a number, "
                          "none, or default (sparse.OUTPUTSCALE_CAP)")
     ap.add_argument("--skip-gpytorch-train", action="store_true",
                     help="time GPyTorch's bound but do not train it (its test RMSE is null)")
+    ap.add_argument("--attribute", action="store_true",
+                    help="after both fits: test RMSE and bound of each engine's hyperparameters at "
+                         "each engine's inducing windows, and dfsb's fixed-Z training from "
+                         "GPyTorch's hyperparameters (the JSON's \"attribution\"; docs/decisions.md, "
+                         "session 10, sgprseed)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -212,13 +218,15 @@ def main(argv=None):
     t0 = time.perf_counter()
     if args.dfsb_train.startswith("fit"):
         rep = gp.fit(X, y, max_iter=args.max_iter, seed=args.seed,
-                     optimise_inducing=args.dfsb_train == "fit-inducing")
+                     optimise_inducing=args.dfsb_train == "fit-inducing",
+                     inducing_first=args.dfsb_train == "fit-first")
     else:
         rep = gp._minimise(args.max_iter, 0, args.seed, None, with_z=args.dfsb_train == "inducing")
     dfsb_fit_s = time.perf_counter() - t0
     dfsb_hyper = _hyper(gp.rbf, gp.log_noise)
     mean, _ = gp.predict(Xt, with_var=False)
     dfsb_rmse = float(np.sqrt(np.mean((mean.numpy() - yt) ** 2)))
+    ours_state = (gp._vector(), gp.Z.clone())
     fit_fallbacks = {k: v - timing_fallbacks[k] for k, v in sparse.GRAM_FALLBACKS.items()}
     k.init_from_data(gp.X)                                 # GPyTorch from the same start
     model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, Z0, _start(gp))
@@ -256,6 +264,8 @@ def main(argv=None):
     with torch.no_grad():
         pm = model(Xt).mean.numpy() * float(gp.y_scale) + float(gp.y_mean)
     gpy_rmse = None if args.skip_gpytorch_train else float(np.sqrt(np.mean((pm - yt) ** 2)))
+    attribution = (_attribute(gp, model, lik, ours_state, Z0, Xt, yt, pm, args)
+                   if args.attribute else None)
 
     # ---- SP: the sparse engine with the Furuta PI part exact in weight space
     physics = PhysicalModel.from_toml(resources.files("dfsb").joinpath("furuta.toml").read_text())
@@ -293,7 +303,7 @@ def main(argv=None):
            "sp_features": sp.primal.p, "dfsb_sp_s": med(t_sp), "sp_bound_s": med(t_sp_bound),
            "sp_over_bound": med(t_sp) / med(t_sp_bound), "sp_setup_s": sp_setup_s,
            "gram_fallbacks_timing": timing_fallbacks, "gram_fallbacks_fit": fit_fallbacks,
-           "threads": 1, "load": load, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
+           "attribution": attribution, "threads": 1, "load": load, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
     print(f"n={args.n} m={args.m}: one bound+grad dfsb {row['dfsb_s']:.3f} s, GPyTorch SGPR "
           f"{row['gpytorch_sgpr_s']:.3f} s ({row['gpytorch_over_dfsb']:.1f}x; with dF/dZ "
           f"{row['dfsb_z_s']:.3f} s, {row['gpytorch_over_dfsb_z']:.1f}x), bound "
@@ -310,6 +320,78 @@ def _hyper(rbf, log_noise):
     """The trained RBF's log output scale, log lengthscales and the log noise variance."""
     return {"log_outputscale": float(rbf.log_outputscale), "log_noise": float(log_noise),
             "log_lengthscale": [round(float(v), 2) for v in rbf.log_lengthscale]}
+
+
+def _attribute(gp, model, lik, ours_state, Z0, Xt, yt, gpy_mean, args):
+    """Is dfsb's test-error gap the inducing windows or the hyperparameters? Each engine's
+    trained hyperparameters (dfsb's fixed-Z fit, GPyTorch's) with each set of windows (dfsb's
+    final k-means++ ones, GPyTorch's trained ones, the common start Z0, k-means++ re-chosen at
+    GPyTorch's hyperparameters), the posterior re-solved (Titsias' mean, eq. 6 of Titsias
+    2009) and the bound -F/n there; GPyTorch's own pair in SparseGP must predict as GPyTorch
+    does (max |difference| of the test means). Then dfsb trained from GPyTorch's
+    hyperparameters: L-BFGS-B at its windows fixed ("fixed_at_gpy_z") and the library's fit
+    with init=False ("fit_from_gpy": k-means++ there, L-BFGS, the re-selection)."""
+    base = model.covar.base_kernel
+    with torch.no_grad():
+        gp.rbf.log_outputscale.fill_(0.5 * math.log(float(base.outputscale)))
+        gp.rbf.log_lengthscale.copy_(base.base_kernel.lengthscale.detach().reshape(-1).log())
+        gp.log_noise.fill_(math.log(float(lik.noise)))
+    gpy_state = (gp._vector(), model.covar.inducing_points.detach().clone())
+    gp.choose_inducing(args.seed)
+    z_sets = {"dfsb": ours_state[1], "gpy": gpy_state[1], "start": Z0, "kmeans_at_gpy": gp.Z}
+    out = {}
+
+    def score(tag, rep=None):
+        gp._cache = None
+        gp.zero_grad(set_to_none=True)
+        try:
+            bound = float(gp.nll_and_grad())
+            mean, _ = gp.predict(Xt, with_var=False)
+        except (RuntimeError, np.linalg.LinAlgError) as e:
+            out[tag] = {"error": str(e)[:80]}
+            return None
+        mean = mean.numpy()
+        out[tag] = {"test_rmse": float(np.sqrt(np.mean((mean - yt) ** 2))), "nll": bound}
+        if rep is not None:
+            out[tag].update(evaluations=rep.evaluations, hyper=_hyper(gp.rbf, gp.log_noise))
+        return mean
+
+    for h, (v, _) in (("dfsb", ours_state), ("gpy", gpy_state)):
+        for zn, Z in z_sets.items():
+            gp._assign(v)
+            gp.set_inducing(Z)
+            mean = score(f"hyper_{h}_z_{zn}")
+            if h == "gpy" and zn == "gpy" and mean is not None:
+                out["gpy_in_dfsb_max_mean_diff"] = float(np.abs(mean - gpy_mean).max())
+                jitter = sparse.JITTER          # GPyTorch's K_uu jitter: 1e-8 absolute (float64)
+                sparse.JITTER = 1e-8 / float(base.outputscale)
+                try:
+                    mean = score("hyper_gpy_z_gpy_jitter_1e-8")
+                finally:
+                    sparse.JITTER = jitter
+                if mean is not None:
+                    out["gpy_in_dfsb_jitter_1e-8_max_mean_diff"] = float(np.abs(mean - gpy_mean).max())
+    draws = []                       # dfsb's hyperparameters, k-means++ windows of other seeds
+    gp._assign(ours_state[0])
+    for d in range(1, 11):
+        gp.set_inducing(gp.X[select_inducing(gp.rbf, gp.X, args.m, args.seed + d)])
+        if score("draw") is not None:
+            draws.append([out["draw"]["test_rmse"], out["draw"]["nll"]])
+    del out["draw"]
+    out["dfsb_hyper_kmeans_draws"] = draws   # [test RMSE, -F/n] for seeds seed+1 .. seed+10
+    gp._assign(gpy_state[0])
+    gp.set_inducing(gpy_state[1])
+    rep = gp._minimise(args.max_iter, 0, args.seed, None)
+    score("fixed_at_gpy_z", rep)
+    gp._assign(gpy_state[0])
+    rep = gp.fit(gp.X, gp.y * gp.y_scale + gp.y_mean, max_iter=args.max_iter, seed=args.seed,
+                 init=False)
+    score("fit_from_gpy", rep)
+    for tag, r in out.items():
+        if isinstance(r, dict):
+            r = " ".join(f"{k} {v:.4f}" for k, v in r.items() if isinstance(v, float))
+        print(f"  {tag:28s} {r}")
+    return out
 
 
 def _start(gp):

@@ -323,6 +323,24 @@ def test_optimising_the_inducing_windows_improves_the_bound():
     assert not any(torch.equal(z, x) for z in fits[True][1] for x in X)
 
 
+def test_inducing_first_trains_the_windows_and_stays_a_lower_bound():
+    """`inducing_first` (Z with the hyperparameters, then the hyperparameters at that Z): the
+    windows leave the training windows, and the trained -F/n is no lower than the exact GP's
+    NLL/n at the same hyperparameters (Titsias 2009: F <= log p(y) for any Z)."""
+    X, y = data(n=120)
+    sp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=6)
+    report = sp.fit(X, y, max_iter=30, inducing_first=True)
+    assert not any(torch.equal(z, x) for z in sp.Z for x in X)
+    exact = ExactGP(sp.kernel)
+    exact.set_data(X, y)
+    with torch.no_grad():
+        exact.log_noise.copy_(sp.log_noise)
+        bound, nll = float(sp.nll()), float(exact.nll())
+    assert report.nll == pytest.approx(bound, rel=1e-6)
+    assert nll <= bound + 1e-9
+    assert bound < 0.5 * math.log(2 * math.pi * math.e) - 0.1     # it explains the data
+
+
 def test_sparse_sp_is_trained_physics_first_and_holds_it():
     """The sparse SP's physics hyperparameters are those of the PI part fitted alone (exactly,
     in weight space) on the same windows, its bound is no worse than PI's marginal likelihood,

@@ -63,6 +63,9 @@ DEFAULT_INDUCING = 500
 HYPER_POINTS = 30_000
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
 OPTIMISE_INDUCING = False   # `fit`'s default for optimise_inducing (measured on: docs/decisions.md)
+# `fit`'s default for inducing_first: Z trained with the hyperparameters from the start (GPyTorch
+# SGPR's schedule), then the hyperparameters alone at that Z (docs/decisions.md, session 10, sgprseed)
+INDUCING_FIRST = False
 WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the bound prefers it
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
@@ -528,7 +531,8 @@ class SparseGP(ExactGP):
             init: bool = True, progress: Callable[[int, float], None] | None = None,
             reselect: bool = True, device: str = "cpu",
             hyper_points: int | None = HYPER_POINTS,
-            optimise_inducing: bool | None = None) -> TrainReport:
+            optimise_inducing: bool | None = None,
+            inducing_first: bool | None = None) -> TrainReport:
         """L-BFGS-B on -F/n (module doc). A Semiparametric kernel is trained physics first, as
         the exact GP is (`ExactGP.physics_first`): the PI part alone (exact in weight space),
         then the RBF part and the noise with the PI hyperparameters held. Then: the exact warm
@@ -540,15 +544,21 @@ class SparseGP(ExactGP):
         default: docs/decisions.md). `device`: train there (e.g. "cuda"), then return to the CPU.
         `hyper_points`: above this many windows the hyperparameters and inducing windows are
         trained on that many evenly spread ones, and the posterior is then computed from every
-        window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed)."""
+        window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed).
+        `inducing_first` (default ``INDUCING_FIRST``): after the start, L-BFGS on the bound over
+        the hyperparameters and Z together (as GPyTorch's SGPR trains), then over the
+        hyperparameters alone at that Z, with no re-selection."""
         if optimise_inducing is None:
             optimise_inducing = OPTIMISE_INDUCING
+        if inducing_first is None:
+            inducing_first = INDUCING_FIRST
         if device != "cpu":
             self.to(device)
             try:
                 return self.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, init=init,
                                 progress=progress, reselect=reselect, device="cpu",
-                                hyper_points=hyper_points, optimise_inducing=optimise_inducing)
+                                hyper_points=hyper_points, optimise_inducing=optimise_inducing,
+                                inducing_first=inducing_first)
             finally:
                 self.to("cpu")
                 self._stats = self._cache = None
@@ -576,8 +586,14 @@ class SparseGP(ExactGP):
             self._start_by_bound(max_iter, seed)
         else:
             self.choose_inducing(seed)
+        partial = self.rbf is not None and self.Z.shape[0] < self.X.shape[0]
+        joint = None
+        if inducing_first and partial:
+            joint = self._minimise(max_iter, 0, seed, progress, with_z=True)
         report = self._minimise(max_iter, restarts, seed, progress)
-        if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
+        if joint is not None:
+            report.evaluations += joint.evaluations
+        elif reselect and partial:
             kept = (self._vector(), self.Z)
             self.choose_inducing(seed)
             if optimise_inducing:
