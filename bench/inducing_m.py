@@ -28,9 +28,13 @@ def main() -> None:
     ap.add_argument("--max-iter", type=int, default=200, help="as dfsb fit's default")
     ap.add_argument("--inducing-first", action="store_true",
                     help="sparse.INDUCING_FIRST on: Z trained with the hyperparameters first")
+    ap.add_argument("--start-probe", type=int, default=None, metavar="N",
+                    help="sparse.START_PROBE: L-BFGS iterations from each start before ranking")
     args = ap.parse_args()
     if args.inducing_first:
         sparse.INDUCING_FIRST = True
+    if args.start_probe is not None:
+        sparse.START_PROBE = args.start_probe
     torch.set_num_threads(1)
     for name in args.beds.split(","):
         bed = make_bed(name, seed=args.seed)

@@ -157,11 +157,15 @@ def main(argv=None):
                          "each engine's inducing windows, and dfsb's fixed-Z training from "
                          "GPyTorch's hyperparameters (the JSON's \"attribution\"; docs/decisions.md, "
                          "session 10, sgprseed)")
+    ap.add_argument("--start-probe", type=int, default=None, metavar="N",
+                    help="sparse.START_PROBE: L-BFGS iterations from each start before ranking")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
+    if args.start_probe is not None:
+        sparse.START_PROBE = args.start_probe
     X, y, Xt = history_data(args.n, seed=args.seed, test=2000)
     _, yt_all, _ = history_data(args.n + 2000, seed=args.seed, test=0)
     yt = yt_all[args.n:]

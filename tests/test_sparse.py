@@ -518,6 +518,34 @@ def test_the_start_is_the_one_the_bound_prefers(monkeypatch):
     assert fits[True] < trivial_nll - 0.2
 
 
+def test_a_start_probe_ranks_the_starts_where_a_short_run_takes_them(monkeypatch):
+    """``START_PROBE``: the trivial optimum (noise variance 1, the RBF off: -F/n = log(2 pi e) / 2,
+    a stationary point L-BFGS does not leave) ranked first at the start point is kept without
+    the probe; with it the data-based start, trained 20 iterations, wins and explains the data."""
+    import dfsb.sparse as sparse
+    X, y = data(200)
+    refit = SparseGP._refit_noise
+
+    def trivial(self, max_iter, seed):
+        with torch.no_grad():
+            self.log_noise.fill_(0.0)
+            self.rbf.log_outputscale.fill_(-7.0)
+
+    def data_start_ranked_last(self):       # the data-based start scores worse where it starts
+        value = refit(self)
+        return value if float(self.rbf.log_outputscale) < -5.0 else value + 1.0
+    monkeypatch.setattr(SparseGP, "_warm_start", trivial)
+    monkeypatch.setattr(SparseGP, "_refit_noise", data_start_ranked_last)
+    trivial_nll = 0.5 * math.log(2 * math.pi * math.e)
+    fits = {}
+    for probe in (0, 20):
+        monkeypatch.setattr(sparse, "START_PROBE", probe)
+        gp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=16)
+        fits[probe] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
+    assert fits[0] == pytest.approx(trivial_nll, abs=1e-3)
+    assert fits[20] < trivial_nll - 0.2
+
+
 def test_a_reselection_whose_every_evaluation_failed_restores_the_first_fit(monkeypatch):
     """`SparseGP.fit`: where no evaluation of the second run at the re-chosen windows stood
     (its bound is not finite), the first run's hyperparameters and windows come back, and the

@@ -67,6 +67,9 @@ OPTIMISE_INDUCING = False   # `fit`'s default for optimise_inducing (measured on
 # SGPR's schedule), then the hyperparameters alone at that Z (docs/decisions.md, session 10, sgprseed)
 INDUCING_FIRST = False
 WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the bound prefers it
+# `_start_by_bound`: L-BFGS iterations from each start before the bound ranks them (0: ranked
+# where they start; docs/decisions.md, session 10, sgprseed)
+START_PROBE = 0
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
 # ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y); None: no cap (the default: with the
@@ -653,17 +656,24 @@ class SparseGP(ExactGP):
         bound -F/n after the inducing windows are chosen there and the noise is re-fitted
         (`_refit_noise`); with ``WARM_BY_BOUND`` off, the warm start always. Why: on 22-input
         windows of a near-linear target the exact GP on 500 windows ends at the trivial optimum
-        (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md)."""
+        (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md).
+        With ``START_PROBE`` > 0 each start is first trained that many L-BFGS iterations and the
+        bound ranks where they end (the trivial optimum can win by 1e-4 at the start point and
+        lose by 0.8 after 20 iterations: bench seed 4, m = 128)."""
         start = self._vector().copy()
         self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
         warm = self._refit_noise()
         if not WARM_BY_BOUND or warm is None:
             return
+        if START_PROBE:
+            warm = self._minimise(START_PROBE, 0, seed, None).nll
         warm_v, warm_z = self._vector().copy(), self.Z
         self._assign(start)
         self.choose_inducing(seed)
         data = self._refit_noise()
+        if START_PROBE and data is not None:
+            data = self._minimise(START_PROBE, 0, seed, None).nll
         if not (data is not None and data < warm):
             self._assign(warm_v)
             self.set_inducing(warm_z)
