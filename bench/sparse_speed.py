@@ -268,7 +268,12 @@ def main(argv=None):
     with torch.no_grad():
         pm = model(Xt).mean.numpy() * float(gp.y_scale) + float(gp.y_mean)
     gpy_rmse = None if args.skip_gpytorch_train else float(np.sqrt(np.mean((pm - yt) ** 2)))
-    attribution = (_attribute(gp, model, lik, ours_state, Z0, Xt, yt, pm, args)
+    with torch.no_grad(), gpytorch.settings.sgpr_diagonal_correction(False):
+        model.train(), lik.train()             # drops the cached predictive
+        model.eval(), lik.eval()
+        pm0 = model(Xt).mean.numpy() * float(gp.y_scale) + float(gp.y_mean)
+    gpy_rmse_titsias = None if args.skip_gpytorch_train else float(np.sqrt(np.mean((pm0 - yt) ** 2)))
+    attribution = (_attribute(gp, model, lik, ours_state, Z0, Xt, yt, pm, pm0, args)
                    if args.attribute else None)
 
     # ---- SP: the sparse engine with the Furuta PI part exact in weight space
@@ -295,6 +300,7 @@ def main(argv=None):
     med = statistics.median
     row = {"n": args.n, "m": args.m, "dfsb_s": med(t_ours), "gpytorch_sgpr_s": med(t_theirs),
            "dfsb_test_rmse": dfsb_rmse, "gpytorch_test_rmse": gpy_rmse,
+           "gpytorch_test_rmse_titsias": gpy_rmse_titsias,
            "gpytorch_over_dfsb": med(t_theirs) / med(t_ours), "bound_s": med(t_bound),
            "dfsb_z_s": med(t_ours_z), "gpytorch_over_dfsb_z": med(t_theirs) / med(t_ours_z),
            "gram_s": med(t_gram), "psi_s": med(t_psi),
@@ -326,13 +332,15 @@ def _hyper(rbf, log_noise):
             "log_lengthscale": [round(float(v), 2) for v in rbf.log_lengthscale]}
 
 
-def _attribute(gp, model, lik, ours_state, Z0, Xt, yt, gpy_mean, args):
+def _attribute(gp, model, lik, ours_state, Z0, Xt, yt, gpy_mean, gpy_titsias_mean, args):
     """Is dfsb's test-error gap the inducing windows or the hyperparameters? Each engine's
     trained hyperparameters (dfsb's fixed-Z fit, GPyTorch's) with each set of windows (dfsb's
     final k-means++ ones, GPyTorch's trained ones, the common start Z0, k-means++ re-chosen at
     GPyTorch's hyperparameters), the posterior re-solved (Titsias' mean, eq. 6 of Titsias
     2009) and the bound -F/n there; GPyTorch's own pair in SparseGP must predict as GPyTorch
-    does (max |difference| of the test means). Then dfsb trained from GPyTorch's
+    does (max |difference| of the test means; GPyTorch's default predictive adds
+    diag(K_ff - Q_ff) to the training covariance, gpytorch.settings.sgpr_diagonal_correction, so
+    its Titsias mean, the correction off, is compared too). Then dfsb trained from GPyTorch's
     hyperparameters: L-BFGS-B at its windows fixed ("fixed_at_gpy_z") and the library's fit
     with init=False ("fit_from_gpy": k-means++ there, L-BFGS, the re-selection)."""
     base = model.covar.base_kernel
@@ -367,6 +375,7 @@ def _attribute(gp, model, lik, ours_state, Z0, Xt, yt, gpy_mean, args):
             mean = score(f"hyper_{h}_z_{zn}")
             if h == "gpy" and zn == "gpy" and mean is not None:
                 out["gpy_in_dfsb_max_mean_diff"] = float(np.abs(mean - gpy_mean).max())
+                out["gpy_in_dfsb_max_diff_to_titsias"] = float(np.abs(mean - gpy_titsias_mean).max())
                 jitter = sparse.JITTER          # GPyTorch's K_uu jitter: 1e-8 absolute (float64)
                 sparse.JITTER = 1e-8 / float(base.outputscale)
                 try:
