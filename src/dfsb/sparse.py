@@ -657,26 +657,32 @@ class SparseGP(ExactGP):
         (`_refit_noise`); with ``WARM_BY_BOUND`` off, the warm start always. Why: on 22-input
         windows of a near-linear target the exact GP on 500 windows ends at the trivial optimum
         (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md).
-        With ``START_PROBE`` > 0 each start is first trained that many L-BFGS iterations and the
-        bound ranks where they end (the trivial optimum can win by 1e-4 at the start point and
-        lose by 0.8 after 20 iterations: bench seed 4, m = 128)."""
+        With ``START_PROBE`` > 0 the bound ranks each start after that many L-BFGS iterations
+        from it, and the fit goes on from the winner's start point (the trivial optimum can win by
+        1e-4 at the start point and lose by 0.8 after 20 iterations: bench seed 4, m = 128)."""
         start = self._vector().copy()
         self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
         warm = self._refit_noise()
         if not WARM_BY_BOUND or warm is None:
             return
-        if START_PROBE:
-            warm = self._minimise(START_PROBE, 0, seed, None).nll
         warm_v, warm_z = self._vector().copy(), self.Z
+        warm = self._probe(warm)
         self._assign(start)
         self.choose_inducing(seed)
         data = self._refit_noise()
-        if START_PROBE and data is not None:
-            data = self._minimise(START_PROBE, 0, seed, None).nll
+        if data is not None:
+            data_v = self._vector().copy()
+            data = self._probe(data)
+            self._assign(data_v)
         if not (data is not None and data < warm):
             self._assign(warm_v)
             self.set_inducing(warm_z)
+
+    def _probe(self, value: float) -> float:
+        """-F/n after ``START_PROBE`` L-BFGS iterations from here (`value`, the bound here, where
+        the probe is off); the hyperparameters are left where the probe ended."""
+        return self._minimise(START_PROBE, 0, 0, None).nll if START_PROBE else value
 
     @torch.no_grad()
     def _refit_noise(self) -> float | None:
