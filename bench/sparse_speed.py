@@ -14,7 +14,11 @@ chosen by k-means++ seeding (dfsb.sparse.select_inducing), the same for both eng
          "fit"; GPyTorch: torch's L-BFGS with strong-Wolfe line search and the same iteration
          cap, inducing points trained as GPyTorch does by default; `--gpytorch-optimizer adam`
          for its tutorial's Adam) and scored by the test RMSE of the posterior mean (the test
-         windows continue the random walk: they leave the training region).
+         windows continue the random walk: they leave the training region). GPyTorch's default
+         predictive adds diag(K_ff - Q_ff) to the training covariance
+         (gpytorch.settings.sgpr_diagonal_correction); "gpytorch_test_rmse_titsias" is its
+         Titsias mean, the correction off. `--attribute`: each engine's hyperparameters at each
+         engine's inducing windows, and dfsb trained from GPyTorch's (`_attribute`).
   SP     the Furuta SP (PI of src/dfsb/furuta.toml exact in weight space, 869 features, + RBF on
          structured-R features): one bound + gradient of dfsb's sparse engine only (GPyTorch
          has no weight-space PI part), and its dense-algebra bound.
