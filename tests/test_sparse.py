@@ -533,7 +533,7 @@ def test_a_start_probe_ranks_the_starts_where_a_short_run_takes_them(monkeypatch
 
     def data_start_ranked_last(self):       # the data-based start scores worse where it starts
         value = refit(self)
-        return value if float(self.rbf.log_outputscale) < -5.0 else value + 1.0
+        return value if float(self.rbf.log_outputscale.detach()) < -5.0 else value + 1.0
     monkeypatch.setattr(SparseGP, "_warm_start", trivial)
     monkeypatch.setattr(SparseGP, "_refit_noise", data_start_ranked_last)
     trivial_nll = 0.5 * math.log(2 * math.pi * math.e)
