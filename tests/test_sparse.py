@@ -323,6 +323,24 @@ def test_optimising_the_inducing_windows_improves_the_bound():
     assert not any(torch.equal(z, x) for z in fits[True][1] for x in X)
 
 
+def test_inducing_first_trains_the_windows_and_stays_a_lower_bound():
+    """`inducing_first` (Z with the hyperparameters, then the hyperparameters at that Z): the
+    windows leave the training windows, and the trained -F/n is no lower than the exact GP's
+    NLL/n at the same hyperparameters (Titsias 2009: F <= log p(y) for any Z)."""
+    X, y = data(n=120)
+    sp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=6)
+    report = sp.fit(X, y, max_iter=30, inducing_first=True)
+    assert not any(torch.equal(z, x) for z in sp.Z for x in X)
+    exact = ExactGP(sp.kernel)
+    exact.set_data(X, y)
+    with torch.no_grad():
+        exact.log_noise.copy_(sp.log_noise)
+        bound, nll = float(sp.nll()), float(exact.nll())
+    assert report.nll == pytest.approx(bound, rel=1e-6)
+    assert nll <= bound + 1e-9
+    assert bound < 0.5 * math.log(2 * math.pi * math.e) - 0.1     # it explains the data
+
+
 def test_sparse_sp_is_trained_physics_first_and_holds_it():
     """The sparse SP's physics hyperparameters are those of the PI part fitted alone (exactly,
     in weight space) on the same windows, its bound is no worse than PI's marginal likelihood,
@@ -498,6 +516,34 @@ def test_the_start_is_the_one_the_bound_prefers(monkeypatch):
         fits[by_bound] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
     assert fits[False] == pytest.approx(trivial_nll, abs=1e-3)
     assert fits[True] < trivial_nll - 0.2
+
+
+def test_a_start_probe_ranks_the_starts_where_a_short_run_takes_them(monkeypatch):
+    """``START_PROBE``: the trivial optimum (noise variance 1, the RBF off: -F/n = log(2 pi e) / 2,
+    a stationary point L-BFGS does not leave) ranked first at the start point is kept without
+    the probe; with it the data-based start, trained 20 iterations, wins and explains the data."""
+    import dfsb.sparse as sparse
+    X, y = data(200)
+    refit = SparseGP._refit_noise
+
+    def trivial(self, max_iter, seed):
+        with torch.no_grad():
+            self.log_noise.fill_(0.0)
+            self.rbf.log_outputscale.fill_(-7.0)
+
+    def data_start_ranked_last(self):       # the data-based start scores worse where it starts
+        value = refit(self)
+        return value if float(self.rbf.log_outputscale.detach()) < -5.0 else value + 1.0
+    monkeypatch.setattr(SparseGP, "_warm_start", trivial)
+    monkeypatch.setattr(SparseGP, "_refit_noise", data_start_ranked_last)
+    trivial_nll = 0.5 * math.log(2 * math.pi * math.e)
+    fits = {}
+    for probe in (0, 20):
+        monkeypatch.setattr(sparse, "START_PROBE", probe)
+        gp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=16)
+        fits[probe] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
+    assert fits[0] == pytest.approx(trivial_nll, abs=1e-3)
+    assert fits[20] < trivial_nll - 0.2
 
 
 def test_a_reselection_whose_every_evaluation_failed_restores_the_first_fit(monkeypatch):

@@ -63,7 +63,13 @@ DEFAULT_INDUCING = 500
 HYPER_POINTS = 30_000
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
 OPTIMISE_INDUCING = False   # `fit`'s default for optimise_inducing (measured on: docs/decisions.md)
+# `fit`'s default for inducing_first: Z trained with the hyperparameters from the start (GPyTorch
+# SGPR's schedule), then the hyperparameters alone at that Z (docs/decisions.md, session 10, sgprseed)
+INDUCING_FIRST = False
 WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the bound prefers it
+# `_start_by_bound`: L-BFGS iterations from each start before the bound ranks them (0: ranked
+# where they start; docs/decisions.md, session 10, sgprseed)
+START_PROBE = 0
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
 # ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y); None: no cap (the default: with the
@@ -528,7 +534,8 @@ class SparseGP(ExactGP):
             init: bool = True, progress: Callable[[int, float], None] | None = None,
             reselect: bool = True, device: str = "cpu",
             hyper_points: int | None = HYPER_POINTS,
-            optimise_inducing: bool | None = None) -> TrainReport:
+            optimise_inducing: bool | None = None,
+            inducing_first: bool | None = None) -> TrainReport:
         """L-BFGS-B on -F/n (module doc). A Semiparametric kernel is trained physics first, as
         the exact GP is (`ExactGP.physics_first`): the PI part alone (exact in weight space),
         then the RBF part and the noise with the PI hyperparameters held. Then: the exact warm
@@ -540,15 +547,21 @@ class SparseGP(ExactGP):
         default: docs/decisions.md). `device`: train there (e.g. "cuda"), then return to the CPU.
         `hyper_points`: above this many windows the hyperparameters and inducing windows are
         trained on that many evenly spread ones, and the posterior is then computed from every
-        window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed)."""
+        window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed).
+        `inducing_first` (default ``INDUCING_FIRST``): after the start, L-BFGS on the bound over
+        the hyperparameters and Z together (as GPyTorch's SGPR trains), then over the
+        hyperparameters alone at that Z, with no re-selection."""
         if optimise_inducing is None:
             optimise_inducing = OPTIMISE_INDUCING
+        if inducing_first is None:
+            inducing_first = INDUCING_FIRST
         if device != "cpu":
             self.to(device)
             try:
                 return self.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, init=init,
                                 progress=progress, reselect=reselect, device="cpu",
-                                hyper_points=hyper_points, optimise_inducing=optimise_inducing)
+                                hyper_points=hyper_points, optimise_inducing=optimise_inducing,
+                                inducing_first=inducing_first)
             finally:
                 self.to("cpu")
                 self._stats = self._cache = None
@@ -576,8 +589,14 @@ class SparseGP(ExactGP):
             self._start_by_bound(max_iter, seed)
         else:
             self.choose_inducing(seed)
+        partial = self.rbf is not None and self.Z.shape[0] < self.X.shape[0]
+        joint = None
+        if inducing_first and partial:
+            joint = self._minimise(max_iter, 0, seed, progress, with_z=True)
         report = self._minimise(max_iter, restarts, seed, progress)
-        if reselect and self.rbf is not None and self.Z.shape[0] < self.X.shape[0]:
+        if joint is not None:
+            report.evaluations += joint.evaluations
+        elif reselect and partial:
             kept = (self._vector(), self.Z)
             self.choose_inducing(seed)
             if optimise_inducing:
@@ -637,7 +656,10 @@ class SparseGP(ExactGP):
         bound -F/n after the inducing windows are chosen there and the noise is re-fitted
         (`_refit_noise`); with ``WARM_BY_BOUND`` off, the warm start always. Why: on 22-input
         windows of a near-linear target the exact GP on 500 windows ends at the trivial optimum
-        (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md)."""
+        (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md).
+        With ``START_PROBE`` > 0 the bound ranks each start after that many L-BFGS iterations
+        from it, and the fit goes on from the winner's start point (the trivial optimum can win by
+        1e-4 at the start point and lose by 0.8 after 20 iterations: bench seed 4, m = 128)."""
         start = self._vector().copy()
         self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
@@ -645,12 +667,22 @@ class SparseGP(ExactGP):
         if not WARM_BY_BOUND or warm is None:
             return
         warm_v, warm_z = self._vector().copy(), self.Z
+        warm = self._probe(warm)
         self._assign(start)
         self.choose_inducing(seed)
         data = self._refit_noise()
+        if data is not None:
+            data_v = self._vector().copy()
+            data = self._probe(data)
+            self._assign(data_v)
         if not (data is not None and data < warm):
             self._assign(warm_v)
             self.set_inducing(warm_z)
+
+    def _probe(self, value: float) -> float:
+        """-F/n after ``START_PROBE`` L-BFGS iterations from here (`value`, the bound here, where
+        the probe is off); the hyperparameters are left where the probe ended."""
+        return self._minimise(START_PROBE, 0, 0, None).nll if START_PROBE else value
 
     @torch.no_grad()
     def _refit_noise(self) -> float | None:
