@@ -38,7 +38,7 @@ GUARD_TOLERANCE = 1.02   # kept where held-out RMSE sp <= this x pi's on every d
 # An RBF-only model (np) refitted with its lengthscales bounded at the training range of their
 # inputs replaces the ML-II fit where it predicts held-out training windows better (on since the
 # end of session 10: it fixes the arm's yaw np fits, 1.07-23.5x the reference, and switched 1 of
-# 10 in-region study fits at +6 % / +2 %) (``DynamicsModel.guard_range``; docs/decisions.md, "The
+# 10 in-region fits of the study's data at +6 % / +2 %) (``DynamicsModel.guard_range``; docs/decisions.md, "The
 # range guard (session 10, npguard)" and "The range guard on by default (session 10, lead)")
 RANGE_GUARD = True
 RANGE_GUARD_KINDS = ("np",)   # der measured too: it never failed its reference where the bound helps,
