@@ -85,12 +85,14 @@ measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
        stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
-       balance=st.sampled_from(["mpc", "basin", "angle"]))
-def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance):
+       balance=st.sampled_from(["mpc", "basin", "angle"]), terminal_lqr=st.sampled_from([0.0, 1.0]))
+def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_lqr):
     """Whatever the measurements (noise, garbage, NaN, dropouts that repeat a stale reading
     for a few steps), every set-point is in the box and within one rate step of the last
-    (the MPC alone, or with the LQR switched in by its basin or by the angle)."""
+    (the MPC alone, or with the LQR switched in by its basin or by the angle; with or without
+    the LQR's cost-to-go in the replans' terminal cost)."""
     kw = {"balance": "mpc"} if balance == "mpc" else {"balance": "lqr", "switch": balance}
+    kw["terminal_lqr"] = terminal_lqr
     ctrl = _controller(tiny, budget_ms=None, **kw)
     assert (ctrl._bal is None) == (balance == "mpc")
     prev, last = 0.0, (0.0, 0.0)
@@ -343,6 +345,46 @@ def test_nonlinear_basin_check_refuses_a_catch_the_model_loses(tiny):
         MPCSettings(basin_model="physics")
 
 
+def test_terminal_lqr_adds_the_lqrs_cost_to_go_scaled_to_the_angle_term(tiny):
+    """terminal_lqr = r: the replans' terminal cost is the swing-up's plus w (x - s*)' P (x - s*),
+    P the LQR's cost-to-go (the Bellman equation d'P d = stage(d, -K d) + d+' P d+ on its
+    linearisation, checked here), w such that a pure angle offset costs r x the task's own
+    angle term; at any upright; 0 leaves the task's terminal cost unchanged."""
+    r = 2.0
+    ctrl = _controller(tiny, budget_ms=None, terminal_lqr=r)
+    base = _controller(tiny, budget_ms=None, terminal_lqr=0.0)
+    b = ctrl._bal
+    t = lqr_terms(b.dyn, math.pi, ctrl.s, P.dt)
+    np.testing.assert_allclose(b.P, t["P"])
+    rng = np.random.default_rng(7)
+    for _ in range(5):                                    # Bellman: P is the cost-to-go of u = -K d
+        dv = rng.normal(0, 0.1, b.dyn.n)
+        u = -t["K"] @ dv
+        nxt = t["A"] @ dv + t["B"] @ u
+        stage = dv @ t["Q"] @ dv + 2 * dv @ t["N"] @ u + u @ t["R"] @ u
+        assert dv @ b.P @ dv == pytest.approx(stage + nxt @ b.P @ nxt, rel=1e-6)
+    sl = b.dyn.slices["theta"]
+    for tgt in (math.pi, -math.pi):
+        ctrl._costs_for(tgt)
+        base._costs_for(tgt)
+        xs = b.dyn.rest_state(theta=tgt)
+        e = np.zeros(b.dyn.n)
+        e[sl] = 1.0
+        task = lambda x: float(base.terminal(torch.from_numpy(x[None]))[0])     # noqa: E731
+        ours = lambda x: float(ctrl.terminal(torch.from_numpy(x[None]))[0])     # noqa: E731
+        assert ours(xs + 0.1 * e) == pytest.approx((1 + r) * task(xs + 0.1 * e), rel=1e-9)
+        assert ours(xs) == pytest.approx(0.0, abs=1e-12) and task(xs) == pytest.approx(0.0, abs=1e-12)
+        w = r * task(xs + e) / float(e @ b.P @ e)
+        for _ in range(5):
+            x = xs + rng.normal(0, 0.2, b.dyn.n)
+            assert ours(x) == pytest.approx(task(x) + w * (x - xs) @ b.P @ (x - xs), rel=1e-9)
+    plain = swingup_costs(tiny, TINY_SWING, P.dt, P.rate_max, math.pi)[1]
+    base._costs_for(math.pi)
+    assert base.terminal.Qf.tolist() == plain.Qf.tolist()              # 0: the task's own terminal cost
+    with pytest.raises(DfsbError):
+        MPCSettings(terminal_lqr=-1.0)
+
+
 def test_controller_counts_the_nonlinear_check_into_its_step(tiny):
     """basin_model "mean" in the controller: the check runs on the planner's model and its CPU
     time is recorded per check, as the linear one."""
@@ -556,17 +598,21 @@ def test_learn_cli_errors(tmp_path, capsys):
 
 
 def test_learn_cli_basin_model_reaches_the_settings(tmp_path, monkeypatch):
-    """--basin-model goes into LearnSettings.mpc.basin_model (default linear) and its JSON."""
+    """--basin-model and --terminal-lqr go into LearnSettings.mpc (default linear, the default
+    terminal_lqr) and its JSON."""
     import dfsb.learn as dl
     from dfsb.learn import _settings_json
 
     seen = []
     monkeypatch.setattr(dl, "learn_command", lambda *a, settings=None, **kw:
                         seen.append(settings) or {"limit_violations": 0})
-    assert main(["learn", "--kind", "sp", "--basin-model", "mean", "--out", str(tmp_path)]) == 0
+    assert main(["learn", "--kind", "sp", "--basin-model", "mean", "--terminal-lqr", "0.5",
+                 "--out", str(tmp_path)]) == 0
     assert main(["learn", "--kind", "sp", "--out", str(tmp_path)]) == 0
     assert [x.mpc.basin_model for x in seen] == ["mean", "linear"]
+    assert [x.mpc.terminal_lqr for x in seen] == [0.5, MPCSettings().terminal_lqr]
     assert _settings_json(seen[0])["mpc"]["basin_model"] == "mean"
+    assert _settings_json(seen[0])["mpc"]["terminal_lqr"] == 0.5
     with pytest.raises(SystemExit):
         main(["learn", "--kind", "sp", "--basin-model", "physics", "--out", str(tmp_path)])
 

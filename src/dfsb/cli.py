@@ -242,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--basin-model", choices=("linear", "nonlinear", "mean"), default=None,
                    help="the basin check's simulation: the LQR's linearisation (default), the model "
                         "it was linearised from in full (the SP's physics part), or the planner's mean")
+    p.add_argument("--terminal-lqr", type=float, default=None, metavar="R",
+                   help="add the balance LQR's cost-to-go to the replans' terminal cost, R x the "
+                        "terminal angle term for a pure angle offset (0: off)")
     p.add_argument("--plan-model", choices=("model", "physics", "robust"), default=None,
                    help="swing-up on the model (default), its physics part, or the plan of lower "
                         "worst-case cost on both")
@@ -495,6 +498,7 @@ def cmd_learn(args) -> int:
     s = LearnSettings()
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
                              ("balance_model", args.balance_model), ("basin_model", args.basin_model),
+                             ("terminal_lqr", args.terminal_lqr),
                              ("rescue_iter", args.rescue_iter),
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),

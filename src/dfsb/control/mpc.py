@@ -48,7 +48,7 @@ import scipy.linalg
 import torch
 
 from ..errors import DfsbError
-from .costs import PenaltyCost, risk_terms
+from .costs import PenaltyCost, QuadraticTerminalCost, risk_terms
 from .dynamics import wrap_angle
 from .ilqg import ilqg
 
@@ -146,6 +146,11 @@ class MPCSettings:
     lqr_q_alpha: float = 2.0
     lqr_r_rate: float = 1e-2
     lqr_r_acc: float = 1e-5       # on the set-point acceleration: no chatter at the rate limit
+    terminal_lqr: float = 0.0     # > 0: the replans' terminal cost gains the balance LQR's cost-to-go
+    #                               w (s_H - s*)' P (s_H - s*) (P the DARE's solution), w scaled so that
+    #                               for a pure angle offset it is this x the task's own terminal angle
+    #                               term: the swing-up arrives in a state, arm and set-point history
+    #                               included, that the (rate-limited) LQR catches cheaply; 0: off
 
     def __post_init__(self):
         if self.switch not in ("basin", "angle"):
@@ -166,6 +171,8 @@ class MPCSettings:
             raise DfsbError(f"basin_model must be linear, nonlinear or mean, not {self.basin_model!r}")
         if not 0 < self.basin_box <= 1:
             raise DfsbError(f"basin_box must be in (0, 1], got {self.basin_box!r}")
+        if not self.terminal_lqr >= 0:
+            raise DfsbError(f"terminal_lqr must be >= 0, got {self.terminal_lqr!r}")
         if self.balance_qp_horizon < 0:
             raise DfsbError(f"balance_qp_horizon must be >= 0, got {self.balance_qp_horizon!r}")
         if self.horizon < 2 or self.iterations < 1:
@@ -485,7 +492,7 @@ class Balance:
 
     def __init__(self, dyn, target: float, s: "MPCSettings", limits: "SetpointLimits", mean_dyn=None):
         t = lqr_terms(dyn, target, s, limits.dt)
-        self.K, self.xs = t["K"], t["xs"]
+        self.K, self.xs, self.P = t["K"], t["xs"], t["P"]
         self.A, self.B = t["A"], t["B"][:, 0]
         self.c = dyn.step_numpy(self.xs[None], np.zeros((1, 1)))[0] - self.xs
         self.dyn, self.lim, self.s = dyn, limits, s
@@ -605,9 +612,30 @@ class MPCController:
 
     def _costs_for(self, target):
         rc, tc = self.costs_for(target)
+        if self.s.terminal_lqr > 0 and self._bal is not None and isinstance(tc, QuadraticTerminalCost):
+            tc = self._lqr_terminal(tc, target)
         self.penalty, self.terminal, self._cost_target = rc, tc, target
         if getattr(self, "_compiled", None):
             self._compiled.set_costs(rc, tc)
+
+    def _lqr_terminal(self, tc: QuadraticTerminalCost, target: float) -> QuadraticTerminalCost:
+        """terminal_lqr = r > 0: 0.5 (x - x_ref)' Qf (x - x_ref) + w (x - s*)' P (x - s*), s* the
+        balance's upright rest state at ``target`` (theta histories there, alpha and set-points
+        0), P the DARE's solution of its LQR (the LQR's cost-to-go from x_H on its
+        linearisation), w = r (0.5 e'Qf e) / (e'P e) with e the pure angle offset (every theta
+        lag +1): for it the added term is r x the task's own.  One quadratic, Qf + 2 w P about
+        s*, which equals x_ref wherever the task's Qf weighs it."""
+        xs = self._bal.xs.copy()
+        sl = self._bal.dyn.slices["theta"]
+        xs[sl] = target
+        used = np.flatnonzero(np.abs(tc.Qf).sum(0) + np.abs(tc.Qf).sum(1))
+        if not np.allclose(tc.x_ref[used], xs[used]):
+            raise DfsbError("terminal_lqr: the task's terminal reference is not the upright rest state")
+        e = np.zeros(len(xs))
+        e[sl] = 1.0
+        P = self._bal.P
+        w = self.s.terminal_lqr * 0.5 * float(e @ tc.Qf @ e) / float(e @ P @ e)
+        return QuadraticTerminalCost(tc.Qf + 2.0 * w * P, xs)
 
     def _planner(self):
         """The compiled planner of the replans (numba; built on first use), or None for a model
