@@ -538,12 +538,31 @@ def test_a_start_probe_ranks_the_starts_where_a_short_run_takes_them(monkeypatch
     monkeypatch.setattr(SparseGP, "_refit_noise", data_start_ranked_last)
     trivial_nll = 0.5 * math.log(2 * math.pi * math.e)
     fits = {}
-    for probe in (0, 20):
+    for probe, trivial_probe in ((0, 0), (20, 0), (0, 20)):
         monkeypatch.setattr(sparse, "START_PROBE", probe)
+        monkeypatch.setattr(sparse, "TRIVIAL_PROBE", trivial_probe)
         gp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=16)
-        fits[probe] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
-    assert fits[0] == pytest.approx(trivial_nll, abs=1e-3)
-    assert fits[20] < trivial_nll - 0.2
+        fits[probe, trivial_probe] = gp.fit(X, y, max_iter=40, optimise_inducing=False).nll
+        assert gp._all_noise_bound() == pytest.approx(trivial_nll, abs=1e-12)   # y standardised
+    assert fits[0, 0] == pytest.approx(trivial_nll, abs=1e-3)
+    assert fits[20, 0] < trivial_nll - 0.2
+    # TRIVIAL_PROBE (the default): the winner at the start points is the all-noise model, so the
+    # starts are ranked after the probe instead, as START_PROBE ranks them
+    assert fits[0, 20] == pytest.approx(fits[20, 0], rel=1e-9)
+
+
+def test_the_trivial_probe_changes_nothing_where_the_chosen_start_explains_the_data(monkeypatch):
+    """``TRIVIAL_PROBE`` acts only where the better start is the all-noise model: on data an RBF
+    explains, the fit with it equals the fit without it."""
+    import dfsb.sparse as sparse
+    X, y = data(200)
+    fits = []
+    for trivial_probe in (0, 20):
+        monkeypatch.setattr(sparse, "TRIVIAL_PROBE", trivial_probe)
+        gp = SparseGP(RBF(Block("x", {"x": slice(0, 8)})), m=16)
+        fits.append((gp.fit(X, y, max_iter=40).nll, gp.predict(X, with_var=False)[0]))
+    assert fits[0][0] == fits[1][0] and torch.equal(fits[0][1], fits[1][1])
+    assert fits[0][0] < 0.5 * math.log(2 * math.pi * math.e) - 0.2
 
 
 def test_a_reselection_whose_every_evaluation_failed_restores_the_first_fit(monkeypatch):

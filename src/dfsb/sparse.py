@@ -70,6 +70,11 @@ WARM_BY_BOUND = True    # `_start_by_bound`: keep the warm start only where the 
 # `_start_by_bound`: L-BFGS iterations from each start before the bound ranks them (0: ranked
 # where they start; docs/decisions.md, session 10, sgprseed)
 START_PROBE = 0
+# `_start_by_bound`: where the better start is within TRIVIAL_MARGIN of the all-noise model's bound
+# (the trivial optimum: noise = var(y), the RBF off), rank the starts after this many iterations
+# instead (0: off; docs/decisions.md, "A start at the trivial optimum (session 10, lead)")
+TRIVIAL_PROBE = 20
+TRIVIAL_MARGIN = 1e-3
 CHUNK = 8192            # samples per column block of K_uf
 RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to the noise variance
 # ``SparseGP.max_outputscale``'s default: s_f^2 <= cap x var(y); None: no cap (the default: with the
@@ -659,7 +664,10 @@ class SparseGP(ExactGP):
         (noise variance 1, the RBF off) and the sparse fit stays there (docs/decisions.md).
         With ``START_PROBE`` > 0 the bound ranks each start after that many L-BFGS iterations
         from it, and the fit goes on from the winner's start point (the trivial optimum can win by
-        1e-4 at the start point and lose by 0.8 after 20 iterations: bench seed 4, m = 128)."""
+        1e-4 at the start point and lose by 0.8 after 20 iterations: bench seed 4, m = 128).
+        Where the probe is off and the better start's bound is within ``TRIVIAL_MARGIN`` of the
+        all-noise model's (`_all_noise_bound`: the winner explains nothing, so the ranking at the
+        start points says nothing), ``TRIVIAL_PROBE`` iterations rank them instead."""
         start = self._vector().copy()
         self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
@@ -667,22 +675,38 @@ class SparseGP(ExactGP):
         if not WARM_BY_BOUND or warm is None:
             return
         warm_v, warm_z = self._vector().copy(), self.Z
-        warm = self._probe(warm)
         self._assign(start)
         self.choose_inducing(seed)
         data = self._refit_noise()
-        if data is not None:
-            data_v = self._vector().copy()
-            data = self._probe(data)
+        if data is None:
+            self._assign(warm_v)
+            self.set_inducing(warm_z)
+            return
+        data_v, data_z = self._vector().copy(), self.Z
+        probe = START_PROBE
+        if not probe and min(warm, data) >= self._all_noise_bound() - TRIVIAL_MARGIN:
+            probe = TRIVIAL_PROBE
+        if probe:
+            data = self._probe(probe)
+            self._assign(warm_v)
+            self.set_inducing(warm_z)
+            warm = self._probe(probe)
+        if data < warm:
             self._assign(data_v)
-        if not (data is not None and data < warm):
+            self.set_inducing(data_z)
+        else:
             self._assign(warm_v)
             self.set_inducing(warm_z)
 
-    def _probe(self, value: float) -> float:
-        """-F/n after ``START_PROBE`` L-BFGS iterations from here (`value`, the bound here, where
-        the probe is off); the hyperparameters are left where the probe ended."""
-        return self._minimise(START_PROBE, 0, 0, None).nll if START_PROBE else value
+    def _probe(self, iterations: int) -> float:
+        """-F/n after `iterations` L-BFGS iterations from here (the hyperparameters are left
+        where the probe ended)."""
+        return self._minimise(iterations, 0, 0, None).nll
+
+    def _all_noise_bound(self) -> float:
+        """-F/n of the trivial optimum, every target noise: (log(2 pi v) + 1) / 2, v = mean y^2
+        of the (standardised) targets."""
+        return 0.5 * (math.log(2 * math.pi * float((self.y ** 2).mean())) + 1.0)
 
     @torch.no_grad()
     def _refit_noise(self) -> float | None:
