@@ -353,6 +353,15 @@ class SparseGP(ExactGP):
         self.Z = torch.as_tensor(Z, dtype=torch.float64, device=self.X.device)
         self._cache = None
 
+    def _point(self) -> tuple:
+        """Where the fit stands: (the hyperparameter vector, a copy; the inducing windows)."""
+        return self._vector(), self.Z
+
+    def _restore(self, point: tuple) -> None:
+        """Back to a `_point`."""
+        self._assign(point[0])
+        self.set_inducing(point[1])
+
     def choose_inducing(self, seed: int = 0) -> None:
         if self.rbf is None:
             self.Z = self.X[:0]
@@ -602,15 +611,14 @@ class SparseGP(ExactGP):
         if joint is not None:
             report.evaluations += joint.evaluations
         elif reselect and partial:
-            kept = (self._vector(), self.Z)
+            kept = self._point()
             self.choose_inducing(seed)
             if optimise_inducing:
                 second = self._minimise(max_iter, 0, seed, progress, with_z=True)
             else:
                 second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
             if not math.isfinite(second.nll):    # no evaluation at the re-chosen windows stood
-                self._assign(kept[0])
-                self.set_inducing(kept[1])
+                self._restore(kept)
                 second.nll = report.nll
             report = TrainReport(nll=second.nll, evaluations=report.evaluations + second.evaluations,
                                  seconds=0.0, restarts=report.restarts, message=second.message)
@@ -668,35 +676,28 @@ class SparseGP(ExactGP):
         Where the probe is off and the better start's bound is within ``TRIVIAL_MARGIN`` of the
         all-noise model's (`_all_noise_bound`: the winner explains nothing, so the ranking at the
         start points says nothing), ``TRIVIAL_PROBE`` iterations rank them instead."""
-        start = self._vector().copy()
+        start = self._vector()
         self._warm_start(max_iter, seed)
         self.choose_inducing(seed)
         warm = self._refit_noise()
         if not WARM_BY_BOUND or warm is None:
             return
-        warm_v, warm_z = self._vector().copy(), self.Z
+        warm_at = self._point()
         self._assign(start)
         self.choose_inducing(seed)
         data = self._refit_noise()
         if data is None:
-            self._assign(warm_v)
-            self.set_inducing(warm_z)
+            self._restore(warm_at)
             return
-        data_v, data_z = self._vector().copy(), self.Z
+        data_at = self._point()
         probe = START_PROBE
         if not probe and min(warm, data) >= self._all_noise_bound() - TRIVIAL_MARGIN:
             probe = TRIVIAL_PROBE
         if probe:
             data = self._probe(probe)
-            self._assign(warm_v)
-            self.set_inducing(warm_z)
+            self._restore(warm_at)
             warm = self._probe(probe)
-        if data < warm:
-            self._assign(data_v)
-            self.set_inducing(data_z)
-        else:
-            self._assign(warm_v)
-            self.set_inducing(warm_z)
+        self._restore(data_at if data < warm else warm_at)
 
     def _probe(self, iterations: int) -> float:
         """-F/n after `iterations` L-BFGS iterations from here (the hyperparameters are left
