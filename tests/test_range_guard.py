@@ -139,3 +139,30 @@ def test_guarded_model_file_round_trips_and_info_shows_the_decision(tmp_path, ca
     text = capsys.readouterr().out
     assert "range guard" in text and ("ML-II kept" in text or "range-bounded" in text)
     assert model_info(back)["range_guard"] == rec
+
+
+def test_refitting_a_guarded_model_decides_again_from_an_unbounded_ml_ii_fit(tmp_path, monkeypatch):
+    """``fit`` with the guard on drops a loaded model's saved bound before its ML-II fit (else
+    the guard would compare two bounded fits); without the guard the bound stays."""
+    trajs = _recordings(lambda q: np.clip(q, -0.8, 0.8))
+    model, _ = _fitted(trajs)
+    model.gp.lengthscale_cap = 1.0
+    model.config.extra["lengthscale_cap"] = 1.0
+    model.save(tmp_path / "capped.pt")
+    caps = []
+    real = DynamicsModel.fit_windows
+
+    def spy(self, *args, **kwargs):
+        caps.append(self.gp.lengthscale_cap)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(DynamicsModel, "fit_windows", spy)
+    back = DynamicsModel.load(tmp_path / "capped.pt")
+    back.fit(trajs, max_points=None, max_iter=20, calibrate=False, range_guard=False)
+    assert caps == [1.0] and back.gp.lengthscale_cap == 1.0
+    caps.clear()
+    back = DynamicsModel.load(tmp_path / "capped.pt")
+    back.fit(trajs, max_points=None, max_iter=20, calibrate=False, range_guard=True)
+    assert caps == [None, 1.0]                       # ML-II unbounded, then the bounded refit
+    rec = back.config.extra["range_guard"]
+    assert (back.config.extra.get("lengthscale_cap") == 1.0) == rec["capped"]

@@ -174,14 +174,20 @@ class DynamicsModel:
         predictive std (``dfsb.calibration``; ``calibration``, ``predictive``) by
         `calibration_method` (None: ``calibration.DEFAULT_METHOD``; "scale" or "latent").
         `range_guard` (None: ``RANGE_GUARD``): an np model decides between the ML-II fit and a
-        range-bounded refit on held-out windows first (``guard_range``)."""
+        range-bounded refit on held-out windows first (``guard_range``); a bound saved with a
+        loaded model is dropped first, so the guard compares ML-II with the bounded refit again
+        (a fit without the guard keeps the bound)."""
         w = self.windows(trajs, max_points=max_points)
+        guard = RANGE_GUARD if range_guard is None else range_guard
+        if guard and self._range_guarded:   # the guard decides the bound anew: ML-II unbounded
+            self.gp.lengthscale_cap = None
+            self.config.extra.pop("lengthscale_cap", None)
         report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
                                   progress=progress, device=device,
                                   optimise_inducing=optimise_inducing, _caller_depth=2)
         if RBF_GUARD:
             self.guard_rbf(w.origin)
-        if RANGE_GUARD if range_guard is None else range_guard:
+        if guard:
             self.guard_range(w.X, w.y, w.origin, max_iter=max_iter, restarts=restarts, seed=seed)
         if cal.CALIBRATE if calibrate is None else calibrate:
             self.calibrate(w.origin, method=calibration_method)
@@ -236,7 +242,7 @@ class DynamicsModel:
         stored as ``config.extra["range_guard"]``. None where there is nothing to guard (another kind, a
         sparse GP, no fold design): the model is unchanged. ``force`` True / False: that fit
         whatever the designs say (the record still says what they said; for measurement)."""
-        if self.config.kind not in RANGE_GUARD_KINDS or self.config.sparse:
+        if not self._range_guarded:
             return None
         gp = self.gp
         designs = {name: folds for name, (folds, _how)
@@ -264,6 +270,11 @@ class DynamicsModel:
             self.config.extra.pop("lengthscale_cap", None)
         self.config.extra["range_guard"] = record
         return record
+
+    @property
+    def _range_guarded(self) -> bool:
+        """Whether ``guard_range`` applies: an exact GP of a ``RANGE_GUARD_KINDS`` kind."""
+        return self.config.kind in RANGE_GUARD_KINDS and not self.config.sparse
 
     def _fold_span_columns(self) -> tuple[int, list[int]]:
         """The held-out folds' gap (a window's span, so no held-out window shares a sample with
