@@ -30,7 +30,11 @@ def main() -> None:
                     help="sparse.INDUCING_FIRST on: Z trained with the hyperparameters first")
     ap.add_argument("--start-probe", type=int, default=None, metavar="N",
                     help="sparse.START_PROBE: L-BFGS iterations from each start before ranking")
+    ap.add_argument("--inducing-rule", choices=sparse.INDUCING_RULES, default=None,
+                    help="sparse.INDUCING_RULE: how SparseGP.fit re-chooses the inducing windows")
     args = ap.parse_args()
+    if args.inducing_rule is not None:
+        sparse.INDUCING_RULE = args.inducing_rule
     if args.inducing_first:
         sparse.INDUCING_FIRST = True
     if args.start_probe is not None:
@@ -54,6 +58,8 @@ def main() -> None:
                               "coverage_2sigma": s["coverage_2sigma"],
                               "reference_nrmse": s["reference"]["nrmse"],
                               "rbf_guard": model.config.extra.get("rbf_guard"),
+                              "inducing_rule": sparse.INDUCING_RULE,
+                              "greedy_picks": getattr(model.gp, "greedy_picks", None),
                               "gram_fallbacks": {k: v - before[k]
                                                  for k, v in sparse.GRAM_FALLBACKS.items()}}),
                   flush=True)

@@ -163,6 +163,8 @@ def main(argv=None):
                          "session 10, sgprseed)")
     ap.add_argument("--start-probe", type=int, default=None, metavar="N",
                     help="sparse.START_PROBE: L-BFGS iterations from each start before ranking")
+    ap.add_argument("--inducing-rule", choices=sparse.INDUCING_RULES, default=None,
+                    help="sparse.INDUCING_RULE: how SparseGP.fit re-chooses the inducing windows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -170,6 +172,8 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     if args.start_probe is not None:
         sparse.START_PROBE = args.start_probe
+    if args.inducing_rule is not None:
+        sparse.INDUCING_RULE = args.inducing_rule
     X, y, Xt = history_data(args.n, seed=args.seed, test=2000)
     _, yt_all, _ = history_data(args.n + 2000, seed=args.seed, test=0)
     yt = yt_all[args.n:]
@@ -311,7 +315,8 @@ def main(argv=None):
            "gram_extra_over_dfsb": (med(t_gram) - med(t_psi)) / med(t_ours),
            "dfsb_over_bound": med(t_ours) / med(t_bound), "bound_agree": abs(f_ours - f_theirs),
            "dfsb_fit_s": dfsb_fit_s, "dfsb_fit_evaluations": rep.evaluations,
-           "dfsb_train": args.dfsb_train, "dfsb_nll": rep.nll, "dfsb_hyper": dfsb_hyper,
+           "dfsb_train": args.dfsb_train, "inducing_rule": sparse.INDUCING_RULE,
+           "greedy_picks": getattr(gp, "greedy_picks", None), "dfsb_nll": rep.nll, "dfsb_hyper": dfsb_hyper,
            "gpytorch_nll": gpy_nll, "gpytorch_hyper": gpy_hyper,
            "gpytorch_fit_s": gpy_fit_s, "gpytorch_optimizer": args.gpytorch_optimizer,
            "sp_features": sp.primal.p, "dfsb_sp_s": med(t_sp), "sp_bound_s": med(t_sp_bound),

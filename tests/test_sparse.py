@@ -13,7 +13,8 @@ from dfsb.kernels import RBF, Block
 from dfsb.model import DynamicsModel
 from dfsb.physics import PhysicalModel, build_kernel
 from numdiff import central_differences
-from dfsb.sparse import PrimalFeatures, SparseGP, select_inducing, split_kernel
+from dfsb.sparse import (PrimalFeatures, SparseGP, greedy_variance, select_inducing,
+                         split_kernel)
 
 PHYSICS = PhysicalModel.from_toml("""
 target = "a"
@@ -263,6 +264,11 @@ def test_cli_fit_sparse_and_device_errors(tmp_path):
     assert moved.gp.Z.shape == Z0.shape and not moved.gp.Z.requires_grad
     if not torch.cuda.is_available():
         assert main(base + ["--sparse", "16", "--device", "cuda"]) == 2
+    assert main(base + ["--inducing-rule", "greedy-variance"]) == 2  # needs --sparse
+    assert main(base + ["--sparse", "16", "--max-points", "100",
+                        "--inducing-rule", "greedy-variance"]) == 0
+    greedy = DynamicsModel.load(tmp_path / "m.pt").gp
+    assert (greedy.Z[:, None, :] == greedy.X[None]).all(-1).any(1).all()    # training windows
 
 
 def test_hyper_points_trains_on_a_subset_and_predicts_from_every_window():
@@ -683,3 +689,86 @@ def test_the_gram_fallback_gives_the_inducing_window_gradient(monkeypatch):
         assert g0.abs().max() > 1e-4
     finally:
         joint.release()
+
+
+def _rbf_problem(n=80, d=3, seed=0):
+    rng = np.random.default_rng(seed)
+    X = torch.tensor(rng.uniform(-2, 2, size=(n, d)))
+    k = RBF(Block("x", {"x": slice(0, d)}))
+    with torch.no_grad():
+        k.log_lengthscale.copy_(torch.tensor(rng.uniform(-0.5, 0.5, size=d)))
+        k.log_outputscale.fill_(0.4)
+    return k, X
+
+
+def _nystrom_residual(k, X, idx):
+    """diag(K_ff - K_fu K_uu^-1 K_uf) / s_f^2, by a direct solve (no jitter, no Cholesky)."""
+    with torch.no_grad():
+        Kfu, Kuu = k(X, X[idx]), k(X[idx], X[idx])
+        q = (Kfu * torch.linalg.solve(Kuu, Kfu.T).T).sum(1)
+        return (k.diag(X) - q) / (2 * k.log_outputscale).exp()
+
+
+def test_greedy_variance_residual_is_the_nystrom_trace_and_falls_with_m():
+    """Burt et al. (2020)'s greedy selection: the residual it returns is diag(K_ff - Q_ff)
+    computed directly, its trace (Titsias' trace term x 2 s^2 / s_f^2) never rises with m, and
+    each m's windows are the first m of the next m's."""
+    k, X = _rbf_problem()
+    traces, prev = [], None
+    for m in range(1, 25):
+        idx, r = greedy_variance(k, X, m)
+        assert len(idx) == m and len(set(idx.tolist())) == m
+        assert torch.allclose(r, _nystrom_residual(k, X, idx).clamp(min=0), atol=1e-8)
+        if prev is not None:
+            assert torch.equal(idx[:-1], prev)
+        traces.append(float(r.sum()))
+        prev = idx
+    assert all(b <= a + 1e-10 for a, b in zip(traces, traces[1:]))
+    assert traces[-1] < 0.5 * traces[0]
+
+
+def test_greedy_variance_picks_the_largest_residual_by_brute_force():
+    """First pick: the prior diagonal s_f^2 is one tie, resolved to the lowest index; each next
+    pick: the argmax of the residual recomputed from scratch for the windows chosen so far."""
+    k, X = _rbf_problem(n=60, seed=1)
+    idx, _ = greedy_variance(k, X, 12)
+    assert int(idx[0]) == 0
+    for j in range(1, 12):
+        r = _nystrom_residual(k, X, idx[:j])
+        assert int(idx[j]) == int(torch.argmax(r))
+        assert float(r[idx[j]]) > float(r.sort(descending=True).values[1]) - 1e-9
+
+
+def test_greedy_variance_stops_where_the_residual_vanishes_and_kmeans_fills():
+    """10 distinct windows, each with a near-copy 1e-5 away: once one of each pair is chosen
+    every residual is ~1e-10 s_f^2, below GREEDY_TOL, so the greedy stops there and k-means++
+    fills up to m."""
+    k, X0 = _rbf_problem(n=10, seed=2)
+    X = torch.cat([X0, X0 + 1e-5])
+    idx, r = greedy_variance(k, X, 15)
+    assert sorted((idx % 10).tolist()) == list(range(10)) and float(r.max()) < 1e-8
+    gp = SparseGP(k, m=15)
+    gp.set_data(X, torch.zeros(20))
+    gp.choose_inducing(0, "greedy-variance")
+    assert gp.greedy_picks == 10 and gp.Z.shape[0] == 15
+    assert torch.equal(gp.Z[:10], X[idx])
+    assert len({tuple(z.tolist()) for z in gp.Z}) == 15
+    with pytest.raises(ModelError, match="inducing rule"):
+        gp.choose_inducing(0, "farthest")
+
+
+def test_the_default_inducing_rule_fits_as_before():
+    """The default (k-means++ re-selection) fit gives the figures of commit 3b96a42 (before the
+    greedy rule existed) to rounding; the greedy rule fits to a different model."""
+    rng = np.random.default_rng(5)
+    X = torch.tensor(rng.uniform(-2, 2, size=(300, 3)))
+    y = torch.sin(2 * X[:, 0]) * X[:, 1] + 0.05 * torch.tensor(rng.normal(size=300))
+    gp = SparseGP(RBF(Block("x", {"x": slice(0, 3)})), m=12)
+    rep = gp.fit(X, y, max_iter=40, seed=1)
+    mean, _ = gp.predict(X[:3] + 0.1)
+    assert rep.nll == pytest.approx(-0.2671080058234825, rel=1e-9)
+    assert mean.tolist() == pytest.approx([0.6858583051185041, 1.5950871160599185,
+                                           0.8531170288548247], rel=1e-7)
+    greedy = SparseGP(RBF(Block("x", {"x": slice(0, 3)})), m=12)
+    rep_g = greedy.fit(X, y, max_iter=40, seed=1, inducing_rule="greedy-variance")
+    assert greedy.greedy_picks == 12 and rep_g.nll != rep.nll

@@ -155,6 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--sparse: also optimise the inducing windows by the bound's gradient "
                         "(off by default: docs/decisions.md, ## Sparse on EMPS (session 4); "
                         "measured again in session 9)")
+    p.add_argument("--inducing-rule", choices=("kmeans++", "greedy-variance"), default=None,
+                   help="--sparse: how the fit re-chooses the inducing windows at the trained "
+                        "hyperparameters (default kmeans++; greedy-variance: the largest Nystrom "
+                        "residual first, docs/decisions.md, session 11, greedyz)")
     p.add_argument("--physics-floor", type=float, default=None, metavar="M",
                    help="exact pi/sp fits: a one-sided floor M log units below each physics scale's "
                         "data-based start, so ML-II cannot prune a term to certainty (2 measured; "
@@ -346,6 +350,8 @@ def cmd_fit(args) -> int:
             raise DfsbError("--device cuda runs the sparse engine only: add --sparse M")
     if args.optimise_inducing and not sparse:
         raise DfsbError("--optimise-inducing needs the sparse engine: add --sparse M")
+    if args.inducing_rule and not sparse:
+        raise DfsbError("--inducing-rule needs the sparse engine: add --sparse M")
     for flag, value in (("--physics-floor", args.physics_floor), ("--hyperprior", args.hyperprior)):
         if value is not None and not value > 0:
             raise DfsbError(f"{flag} must be > 0 (log units), got {value:g}")
@@ -377,7 +383,7 @@ def cmd_fit(args) -> int:
                            device=args.device, optimise_inducing=args.optimise_inducing,
                            calibrate=False if args.no_calibration else None,
                            calibration_method=args.calibration,
-                           range_guard=args.range_guard)
+                           range_guard=args.range_guard, inducing_rule=args.inducing_rule)
     finally:
         progress.close()
     model.save(args.out)

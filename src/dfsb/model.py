@@ -167,18 +167,20 @@ class DynamicsModel:
             progress: Callable[[int, float], None] | None = None,
             device: str = "cpu", optimise_inducing: bool = False,
             calibrate: bool | None = None, calibration_method: str | None = None,
-            range_guard: bool | None = None) -> TrainReport:
+            range_guard: bool | None = None, inducing_rule: str | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
         predictive std (``dfsb.calibration``; ``calibration``, ``predictive``) by
         `calibration_method` (None: ``calibration.DEFAULT_METHOD``; "scale" or "latent").
         `range_guard` (None: ``RANGE_GUARD``): an np model decides between the ML-II fit and a
-        range-bounded refit on held-out windows first (``guard_range``)."""
+        range-bounded refit on held-out windows first (``guard_range``). `inducing_rule`
+        (None: ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows."""
         w = self.windows(trajs, max_points=max_points)
         report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
                                   progress=progress, device=device,
-                                  optimise_inducing=optimise_inducing, _caller_depth=2)
+                                  optimise_inducing=optimise_inducing,
+                                  inducing_rule=inducing_rule, _caller_depth=2)
         if RBF_GUARD:
             self.guard_rbf(w.origin)
         if RANGE_GUARD if range_guard is None else range_guard:
@@ -289,7 +291,7 @@ class DynamicsModel:
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,
                     device: str = "cpu", optimise_inducing: bool = False,
-                    _caller_depth: int = 1) -> TrainReport:
+                    inducing_rule: str | None = None, _caller_depth: int = 1) -> TrainReport:
         """Train on history windows X (eq. 5, in this model's layout) and targets y
         (``fit`` on trajectories, ``dfsb.sklearn.DFSBRegressor`` on window arrays)."""
         y = np.asarray(y, dtype=np.float64)
@@ -304,6 +306,10 @@ class DynamicsModel:
             if not self.config.sparse:
                 raise ModelError("only the sparse engine has inducing windows (use sparse=M)")
             options["optimise_inducing"] = True
+        if inducing_rule is not None:
+            if not self.config.sparse:
+                raise ModelError("only the sparse engine has inducing windows (use sparse=M)")
+            options["inducing_rule"] = inducing_rule
         self.report = self.gp.fit(self.prepare(X), y, max_iter=max_iter, restarts=restarts,
                                   seed=seed, progress=progress, **options)
         return self.report

@@ -85,6 +85,12 @@ OUTPUTSCALE_CAP = None
 # re-fit) and "posterior" (`_factor`); a count for the benches, never read by the library
 GRAM_FALLBACKS = {"bound": 0, "posterior": 0}
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
+# how `fit` re-chooses the inducing windows at the trained hyperparameters: "kmeans++"
+# (`select_inducing`) or "greedy-variance" (`greedy_variance`; docs/decisions.md, session 11,
+# greedyz). The start's windows are k-means++ under either.
+INDUCING_RULES = ("kmeans++", "greedy-variance")
+INDUCING_RULE = "kmeans++"
+GREEDY_TOL = JITTER     # `greedy_variance` stops where no window's residual exceeds this x s_f^2
 
 
 # ----------------------------------------------------------------------------- PI features
@@ -285,10 +291,13 @@ def _rbf_cross(a: torch.Tensor, b: torch.Tensor, log_s2: float) -> torch.Tensor:
     return K.clamp_(max=0.0).mul_(0.5).add_(log_s2).exp_()
 
 
-def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0) -> torch.Tensor:
+def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0,
+                    start: list[int] | tuple[int, ...] = ()) -> torch.Tensor:
     """Indices of m distinct training windows by k-means++ seeding (D^2 sampling) in the RBF's
     scaled features x / l: each next window is drawn with probability proportional to its
-    squared distance from the nearest chosen one (seeded). O(n m d). Measured against the
+    squared distance from the nearest chosen one (seeded). O(n m d). `start`: windows already
+    chosen (`greedy_variance`'s, where its residual vanished); the draw fills up to m from them.
+    Measured against the
     alternatives (docs/decisions.md, ## sparse): a pivoted Cholesky at the start hyperparameters
     stopped at 113 windows on EMPS (the long start lengthscales make the RBF numerically
     low-rank), and farthest-point sampling picks the periphery of the data cloud (22-input
@@ -296,14 +305,20 @@ def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0) -> torc
     0.39 against GPyTorch's 0.041)."""
     n = X.shape[0]
     m = min(int(m), n)
+    if len(start) >= m:
+        return torch.tensor(list(start)[:m], dtype=torch.long)
     rng = np.random.default_rng(seed)
     with torch.no_grad():
         a = kernel._scaled(X)
         a = (a - a.mean(0)).cpu()
-        i = int(rng.integers(n))
+        pending = [int(v) for v in start] if len(start) else [int(rng.integers(n))]
         dist = torch.full((n,), math.inf, dtype=torch.float64)
         chosen = []
-        for _ in range(m):
+        for i in pending[:-1]:
+            chosen.append(i)
+            torch.minimum(dist, ((a - a[i]) ** 2).sum(1), out=dist)
+        i = pending[-1]
+        while len(chosen) < m:
             chosen.append(i)
             torch.minimum(dist, ((a - a[i]) ** 2).sum(1), out=dist)
             total = float(dist.sum())
@@ -317,6 +332,45 @@ def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0) -> torc
             if not dist[i] > 0.0:
                 i = int(torch.argmax(dist))
     return torch.tensor(chosen, dtype=torch.long)
+
+
+def greedy_variance(kernel: RBF, X: torch.Tensor, m: int,
+                    tol: float = GREEDY_TOL) -> tuple[torch.Tensor, torch.Tensor]:
+    """(indices, residual) of up to m windows by greedy conditional variance (Burt, Rasmussen &
+    van der Wilk 2020, JMLR, Algorithm 1; a pivoted Cholesky of K_ff): each next window is the
+    argmax (ties: the lowest index) of the Nystrom residual r = diag(K_ff - K_fu K_uu^-1 K_uf),
+    the summand of the Titsias trace term tr(K_ff - Q_ff) / (2 s^2). With L the rows of the
+    partial Cholesky, l_j = (k(X, x_i) - L^T L[:, i]) / sqrt(r_i) and r -= l_j^2. Stops early
+    where max r <= tol s_f^2 (a window that adds less than K_uu's jitter; `choose_inducing` then
+    fills up to m by k-means++). The residual (n,) is in units of s_f^2, at the chosen set.
+    O(n m^2)."""
+    n = X.shape[0]
+    m = min(int(m), n)
+    with torch.no_grad():
+        a = kernel._scaled(X)
+        a = a - a.mean(0)
+        L = a.new_zeros(m, n)
+        r = a.new_ones(n)
+        chosen = []
+        for j in range(m):
+            i = int(torch.argmax(r))
+            if not float(r[i]) > tol:
+                break
+            chosen.append(i)
+            row = _rbf_cross(a[i:i + 1], a, 0.0)[0]
+            row -= L[:j].T @ L[:j, i]
+            row /= math.sqrt(float(r[i]))
+            L[j] = row
+            r -= row * row
+            r.clamp_(min=0.0)
+            r[i] = 0.0
+    return torch.tensor(chosen, dtype=torch.long), r
+
+
+def _check_rule(rule: str) -> None:
+    if rule not in INDUCING_RULES:
+        raise ModelError(f"the inducing rule must be one of {', '.join(INDUCING_RULES)}, "
+                         f"got {rule!r}")
 
 
 # ----------------------------------------------------------------------------- the sparse GP
@@ -362,11 +416,22 @@ class SparseGP(ExactGP):
         self._assign(point[0])
         self.set_inducing(point[1])
 
-    def choose_inducing(self, seed: int = 0) -> None:
+    def choose_inducing(self, seed: int = 0, rule: str = "kmeans++") -> None:
+        """m training windows as the inducing windows, by `rule` (``INDUCING_RULES``):
+        "kmeans++" (`select_inducing`) or "greedy-variance" (`greedy_variance`, filled up to m by
+        k-means++ where its residual vanishes; ``greedy_picks``: how many it chose)."""
+        _check_rule(rule)
         if self.rbf is None:
             self.Z = self.X[:0]
             return
-        self.set_inducing(self.X[select_inducing(self.rbf, self.X, self.m, seed)])
+        if rule == "greedy-variance":
+            idx, _ = greedy_variance(self.rbf, self.X, self.m)
+            self.greedy_picks = len(idx)
+            if len(idx) < min(self.m, self.X.shape[0]):
+                idx = select_inducing(self.rbf, self.X, self.m, seed, start=idx.tolist())
+        else:
+            idx = select_inducing(self.rbf, self.X, self.m, seed)
+        self.set_inducing(self.X[idx])
 
     def fixed_stats(self) -> dict:
         """phi0 (n, p), phi0^T phi0, phi0^T y, y^T y: computed once per data set."""
@@ -549,7 +614,8 @@ class SparseGP(ExactGP):
             reselect: bool = True, device: str = "cpu",
             hyper_points: int | None = HYPER_POINTS,
             optimise_inducing: bool | None = None,
-            inducing_first: bool | None = None) -> TrainReport:
+            inducing_first: bool | None = None,
+            inducing_rule: str | None = None) -> TrainReport:
         """L-BFGS-B on -F/n (module doc). A Semiparametric kernel is trained physics first, as
         the exact GP is (`ExactGP.physics_first`): the PI part alone (exact in weight space),
         then the RBF part and the noise with the PI hyperparameters held. Then: the exact warm
@@ -564,7 +630,11 @@ class SparseGP(ExactGP):
         window (one O(n (m^2 + m p + p^2)) pass; the map-reduce of dfsb.distributed).
         `inducing_first` (default ``INDUCING_FIRST``): after the start, L-BFGS on the bound over
         the hyperparameters and Z together (as GPyTorch's SGPR trains), then over the
-        hyperparameters alone at that Z, with no re-selection."""
+        hyperparameters alone at that Z, with no re-selection. `inducing_rule` (default
+        ``INDUCING_RULE``): how the re-selection chooses (`choose_inducing`)."""
+        if inducing_rule is None:
+            inducing_rule = INDUCING_RULE
+        _check_rule(inducing_rule)
         if optimise_inducing is None:
             optimise_inducing = OPTIMISE_INDUCING
         if inducing_first is None:
@@ -575,7 +645,7 @@ class SparseGP(ExactGP):
                 return self.fit(X, y, max_iter=max_iter, restarts=restarts, seed=seed, init=init,
                                 progress=progress, reselect=reselect, device="cpu",
                                 hyper_points=hyper_points, optimise_inducing=optimise_inducing,
-                                inducing_first=inducing_first)
+                                inducing_first=inducing_first, inducing_rule=inducing_rule)
             finally:
                 self.to("cpu")
                 self._stats = self._cache = None
@@ -612,7 +682,7 @@ class SparseGP(ExactGP):
             report.evaluations += joint.evaluations
         elif reselect and partial:
             kept = self._point()
-            self.choose_inducing(seed)
+            self.choose_inducing(seed, inducing_rule)
             if optimise_inducing:
                 second = self._minimise(max_iter, 0, seed, progress, with_z=True)
             else:
