@@ -3,11 +3,15 @@ seed, every kind fitted on D_sin (training), scored on the D_sin and D_trw test 
 evaluate --json`` does, with the calibration scale c and with c = 1 (the same fit).
 
     python bench/recal_inregion.py --seeds 0-2 [--kinds der,np,pi,sp] [--full] > out.jsonl
+    python bench/recal_inregion.py --seeds 0-4 --prior-mean reference --kstep > ref.jsonl
 
 One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
 the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
 "latent"; the same fit, ``Calibration.with_method``), c, the latent correction and its folds. The study's settings (quick: 800 windows, 80
-iterations, M = 10).
+iterations, M = 10). --prior-mean: every kind's ``dfsb.model.PRIOR_MEAN`` (as ``dfsb fit
+--prior-mean``); --kstep: also "kstep_rmse", RMSE^k (k = 1..100) of the mean open-loop rollouts
+with alpha from the ARX model, at the study's starts (``experiments.reproduce``'s: spread by
+the SP model's history, kept where every kind's history fits).
 """
 
 from __future__ import annotations
@@ -21,8 +25,11 @@ import torch
 
 from dfsb import calibration as cal
 from dfsb import experiments as ex
+from dfsb.arx import ARXModel
 from dfsb.evaluation import one_step_scores
+from dfsb.metrics import kstep_rmse
 from dfsb.plant import standard_datasets
+from dfsb.rollout import default_starts, history_needed, rollout
 
 
 def seeds_arg(text: str) -> list[int]:
@@ -33,17 +40,33 @@ def seeds_arg(text: str) -> list[int]:
     return out
 
 
+def study_kstep(model, traj, arx, settings) -> list[float]:
+    """RMSE^k, k = 1..horizon, of the mean rollouts (alpha from ``arx``) at the study's starts."""
+    longest = max(history_needed(ex.make_model(k, 10, traj.dt), {"alpha": arx}) for k in ("der", "sp"))
+    starts = default_starts(traj, ex.make_model("sp", 10, traj.dt), settings.horizon, settings.starts)
+    res = rollout(model, traj, settings.horizon, starts=starts[starts >= longest],
+                  predictors={"alpha": arx})
+    return [float(v) for v in kstep_rmse(res.errors)]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=seeds_arg, default=[0])
     ap.add_argument("--kinds", default="der,np,pi,sp")
     ap.add_argument("--full", action="store_true", help="the full study's data and settings")
+    ap.add_argument("--prior-mean", choices=("constant", "reference"), default=None)
+    ap.add_argument("--kstep", action="store_true", help="also RMSE^k of the study's rollouts")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.prior_mean is not None:
+        import dfsb.model
+        from dfsb.physics import MODEL_KINDS
+        dfsb.model.PRIOR_MEAN = {k: args.prior_mean for k in MODEL_KINDS}
     settings = ex.StudySettings.for_mode(quick=not args.full)
     for seed in args.seeds:
         data = standard_datasets(seed, quick=not args.full)
         train = data["train"]
+        arx = ARXModel.select([train], "alpha", "u", horizon=settings.horizon) if args.kstep else None
         for kind in args.kinds.split(","):
             model = ex.fit_model(kind, [train], train.dt, settings, seed, lags=10)
             c = model.calibration
@@ -58,7 +81,8 @@ def main(argv=None) -> int:
                         sm = one_step_scores(model, data[name])
                         by_method[m] = {"nlpd": sm["nlpd"], "coverage_2sigma": sm["coverage_2sigma"]}
                     model.config.extra["calibration"] = c.to_json()
-                print(json.dumps({"seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
+                extra = {"kstep_rmse": study_kstep(model, data[name], arx, settings)} if arx else {}
+                print(json.dumps({**extra, "prior_mean": model.config.prior_mean, "seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                                   "nlpd_c1": r["nlpd"], "coverage_c1": r["coverage_2sigma"],
                                   "by_method": by_method, "method": c.method, "latent": c.latent,

@@ -137,6 +137,9 @@ def main(argv=None) -> int:
     ap.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                     help="dfsb.model.RANGE_GUARD (default on): np keeps the range-bounded refit where "
                          "it predicts held-out training windows better (DynamicsModel.guard_range)")
+    ap.add_argument("--prior-mean", choices=("constant", "reference"), default=None,
+                    help="every kind's prior mean of a forward model (dfsb.model.PRIOR_MEAN, as "
+                         "dfsb fit --prior-mean; default: the library's per kind)")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)
@@ -149,6 +152,8 @@ def main(argv=None) -> int:
     import dfsb.model
     if args.range_guard is not None:
         dfsb.model.RANGE_GUARD = args.range_guard
+    if args.prior_mean is not None:
+        dfsb.model.PRIOR_MEAN = {k: args.prior_mean for k in MODEL_KINDS}
     beds = args.beds.split(",") if args.beds else list(QUICK_BEDS if args.quick else BEDS)
     kinds = args.kinds.split(",")
     max_points = args.max_points or (500 if args.quick else 1000)
@@ -168,7 +173,8 @@ def main(argv=None) -> int:
                                    for a, v in p.items()})
     import dfsb
     meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
-            "max_iter": max_iter, "floor": args.floor, "range_guard": dfsb.model.RANGE_GUARD, "dfsb_version": dfsb.__version__,
+            "max_iter": max_iter, "floor": args.floor, "range_guard": dfsb.model.RANGE_GUARD,
+            "prior_mean": {k: dfsb.model.PRIOR_MEAN.get(k, "constant") for k in kinds}, "dfsb_version": dfsb.__version__,
             "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
     return write(args.out, results, meta)
 

@@ -194,7 +194,7 @@ def held_out_predictions(gp, folds):
         sub = gp.conditioned_on(cond)
         idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
         mean, latent = sub.predict(gp.X[idx])
-        out.append((gp.y[idx] * gp.y_scale + gp.y_mean, mean, latent))
+        out.append((gp.targets()[idx], mean, latent))
     return out
 
 

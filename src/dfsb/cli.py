@@ -177,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "(geometric mean over the calibration's designs; default on, "
                         "dfsb.model.RANGE_GUARD: docs/decisions.md, ## The range guard on by default "
                         "(session 10, lead))")
+    p.add_argument("--prior-mean", choices=("constant", "reference"), default=None,
+                   help="forward models: the GP's prior mean, 'constant' (the training targets' "
+                        "mean; 0 for pi/sp) or 'reference', the constant-velocity guess "
+                        "target_k - target_{k-1} that dfsb evaluate's reference makes (where the "
+                        "data end the model falls back to it); default: dfsb.model.PRIOR_MEAN "
+                        "(docs/decisions.md, ## The reference as prior mean (session 11, cvmean))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",
@@ -357,7 +363,8 @@ def cmd_fit(args) -> int:
     model = DynamicsModel.create(
         args.model, spec, trajs[0].dt, physics=physics, r_kind=args.r_kind,
         der_pole=DEFAULT_DER_POLE if args.der_pole is None else args.der_pole,
-        periodic=args.periodic, sparse=sparse or 0, sparse_method=args.sparse_method)
+        periodic=args.periodic, sparse=sparse or 0, sparse_method=args.sparse_method,
+        prior_mean=args.prior_mean)
     for item in args.arx:
         from .arx import ARXModel
         pos, _, inp = item.partition(":")

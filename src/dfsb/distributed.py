@@ -47,7 +47,7 @@ def window_sums(model, X, y) -> dict:
     targets y (k,), in the model's standardised units."""
     gp = model.gp
     X = model.prepare(X)
-    y = (torch.as_tensor(y, dtype=torch.float64) - gp.y_mean) / gp.y_scale
+    y = gp.standardise(X, y)
     Phi = gp.primal.features(X)
     out = {"n": int(X.shape[0]), "yy": float(y @ y), "PtP": Phi.T @ Phi, "Pty": Phi.T @ y}
     if gp.rbf is not None:

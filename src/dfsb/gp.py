@@ -276,6 +276,13 @@ class ExactGP(nn.Module):
     Set by ``DynamicsModel.guard_range`` for its candidate fit (docs/decisions.md, "The range
     guard (session 10, npguard)")."""
 
+    prior_w: torch.Tensor | None = None
+    """A fixed linear prior mean on the windows, m0(x) = x^T w (None: m0 = 0): the GP models
+    y - m0(x) (centred on its mean where ``center``), and every prediction adds m0 back, so
+    f ~ GP(m0 + const, k). Set by ``DynamicsModel`` for ``prior_mean="reference"`` (forward
+    models: m0(x) = target_k - target_{k-1}, the constant-velocity reference; docs/decisions.md,
+    "The reference as prior mean (session 11, cvmean)")."""
+
     def __init__(self, kernel: Kernel, noise_var: float = 0.01, center: bool = True):
         """`center`: subtract the training targets' mean (the prior mean is then that constant).
         Physics kernels take `center=False`: their basis functions say what the mean structure
@@ -303,10 +310,27 @@ class ExactGP(nn.Module):
         """True for a residual (two-stage) SP: see `sp_posterior`."""
         return isinstance(self.kernel, Semiparametric) and math.isfinite(float(self.physics_log_noise))
 
+    def prior_mean(self, X: torch.Tensor):
+        """m0(X) = X w of ``prior_w`` in target units (0.0 without one)."""
+        if self.prior_w is None:
+            return 0.0
+        return X @ self.prior_w.to(X)
+
+    def standardise(self, X, y) -> torch.Tensor:
+        """Targets y at windows X in this GP's standardised units, (y - m0(X) - y_mean) / y_scale."""
+        X = torch.as_tensor(X, dtype=torch.float64)
+        y = torch.as_tensor(y, dtype=torch.float64, device=X.device).reshape(-1)
+        return (y - self.prior_mean(X) - self.y_mean) / self.y_scale
+
+    def targets(self) -> torch.Tensor:
+        """The training targets in target units, y * y_scale + y_mean + m0(X)."""
+        return self.y * self.y_scale + self.y_mean + self.prior_mean(self.X)
+
     def set_data(self, X, y) -> None:
         X = torch.as_tensor(X, dtype=torch.float64)
-        y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
+        y = torch.as_tensor(y, dtype=torch.float64, device=X.device).reshape(-1)
         self.X = X
+        y = y - self.prior_mean(X)
         self.y_mean = y.mean() if self.center else torch.zeros((), dtype=torch.float64)
         spread = (y - self.y_mean).square().mean().sqrt() if y.numel() > 1 else torch.ones(())
         self.y_scale = spread.to(torch.float64).clamp(min=1e-12)
@@ -513,6 +537,7 @@ class ExactGP(nn.Module):
         residual noise std, standardised units). `init=False`: a warm refit of a two-stage SP
         (physics and nonparametric hyperparameters from where they are)."""
         physics = ExactGP(self.kernel.physics, center=self.center)
+        physics.prior_w = self.prior_w      # the same targets y - m0(X)
         # an instance's prior settings hold for its physics stage too
         physics.hyperprior_width = self.hyperprior_width
         physics.hyperprior_floor = self.hyperprior_floor
@@ -612,7 +637,7 @@ class ExactGP(nn.Module):
                     if with_var:
                         v = torch.linalg.solve_triangular(L, Ks.T, upper=False)
                         var = var + (kernel.diag(chunk) - (v * v).sum(0)).clamp(min=0.0)
-                means.append(m * self.y_scale + self.y_mean)
+                means.append(m * self.y_scale + self.y_mean + self.prior_mean(chunk))
                 if with_var:
                     variances.append(var * self.y_scale ** 2)
         mean = torch.cat(means) if means else torch.zeros(0, dtype=torch.float64)
@@ -624,7 +649,7 @@ class ExactGP(nn.Module):
         X, scale, offset = self.X, self.y_scale, self.y_mean
 
         def mean(Xs):
-            return sum(k(Xs, X) @ alpha for k, _, alpha in parts) * scale + offset
+            return sum(k(Xs, X) @ alpha for k, _, alpha in parts) * scale + offset + self.prior_mean(Xs)
         return mean
 
     def variance_function(self) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -646,7 +671,8 @@ class ExactGP(nn.Module):
 
 
 class CompiledMean:
-    """The GP posterior mean m(x) = k(x, X) alpha * scale + offset with everything that does not
+    """The GP posterior mean m(x) = k(x, X) alpha * scale + offset (+ m0(x), ``ExactGP.prior_w``, in
+    the linear part) with everything that does not
     depend on x computed once: the same function as ``ExactGP.mean_function`` (to rounding),
     evaluated in torch (differentiable, ``__call__``) or numpy (``numpy``, for rollouts: numpy's
     per-operation overhead is several times lower on these small arrays).
@@ -691,6 +717,8 @@ class CompiledMean:
             self.X, self.alpha = X, alpha
             for kernel, a in parts:
                 self._build(kernel, X, a)
+            if gp.prior_w is not None:      # m0(x) = x^T w: linear on the window, unscaled
+                self.w_lin += gp.prior_w.to(self.w_lin) / self.scale
             self.P = torch.cat(self._P, 1) if self._P else torch.zeros(self.D, 0, dtype=torch.float64)
         self.generic = sum(t[0] in ("generic", "map") for t in self.terms) + sum(
             leaf[0] == "map" for leaf in self._leaves)

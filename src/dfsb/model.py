@@ -44,6 +44,14 @@ RANGE_GUARD = True
 RANGE_GUARD_KINDS = ("np",)   # der measured too: it never failed its reference where the bound helps,
 # and the rule switched one in-region der fit at a cost (+27 % / +93 % nRMSE, study seed 1)
 RANGE_CAP = 1.0          # the candidate's lengthscales l_d <= RANGE_CAP x the range of input d
+# The prior mean of a forward model (ModelConfig.prior_mean): "constant" (the training targets'
+# mean for centred kinds, 0 for the physics kinds) or "reference", the trivial reference of
+# ``dfsb evaluate``, m0(x) = target_k - target_{k-1} (constant velocity) plus that constant on
+# the residual (``ExactGP.prior_w``). Inverse models: their reference (the training mean) is
+# the prior mean already, so "reference" changes nothing. The default per kind (docs/decisions.md,
+# "The reference as prior mean (session 11, cvmean)")
+PRIOR_MEANS = ("constant", "reference")
+PRIOR_MEAN = {}          # kind -> default where not "constant"
 
 
 @dataclass
@@ -61,19 +69,26 @@ class ModelConfig:
     extra: dict = field(default_factory=dict)
     sparse: int = 0                 # inducing points of the RBF part (0: the exact GP)
     sparse_method: str = "titsias"  # "titsias" (variational bound) or "fitc" (dfsb.sparse)
+    prior_mean: str | None = None   # PRIOR_MEANS; None: the kind's default (PRIOR_MEAN)
 
     def to_json(self) -> dict:
+        """The JSON description; ``prior_mean`` only where not "constant", so such a file is
+        what a dfsb before the setting wrote (and one with it fails there loudly)."""
         d = asdict(self)
         d["spec"] = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.spec).items()}
         d["periodic"] = list(self.periodic)
+        if (d["prior_mean"] or PRIOR_MEAN.get(self.kind, "constant")) == "constant":
+            del d["prior_mean"]
         return d
 
     @classmethod
     def from_json(cls, d: dict) -> "ModelConfig":
+        """From ``to_json``'s description; a file without ``prior_mean`` has the constant one."""
         s = dict(d["spec"])
         for k in ("positions", "inputs"):
             s[k] = tuple(s[k])
-        return cls(**{**d, "spec": WindowSpec(**s), "periodic": tuple(d.get("periodic", ()))})
+        return cls(**{**d, "spec": WindowSpec(**s), "periodic": tuple(d.get("periodic", ())),
+                      "prior_mean": d.get("prior_mean", "constant")})
 
 
 def wrap_periodic(X: torch.Tensor, layout: dict[str, slice], periodic: Sequence[str]) -> torch.Tensor:
@@ -110,6 +125,11 @@ class DynamicsModel:
                 raise ModelError(f"periodic column {name!r} is not one of the positions")
         self.physics = (PhysicalModel.from_toml(cfg.physics_text, physics_source)
                         if cfg.physics_text else None)
+        if cfg.prior_mean is None:
+            cfg.prior_mean = PRIOR_MEAN.get(cfg.kind, "constant")
+        if cfg.prior_mean not in PRIOR_MEANS:
+            raise ModelError(f"prior_mean must be one of {', '.join(PRIOR_MEANS)}, got "
+                             f"{cfg.prior_mean!r}")
         self.spec = replace(cfg.spec, lags=lags_needed(cfg.kind, cfg.spec.lags, cfg.der_pole))
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
                               cfg.dt, physics=self.physics, r_kind=cfg.r_kind,
@@ -122,6 +142,7 @@ class DynamicsModel:
             self.gp = ExactGP(kernel, center=centers_targets(cfg.kind))
             # a range-guarded fit keeps its lengthscale bound for later refits (guard_range)
             self.gp.lengthscale_cap = cfg.extra.get("lengthscale_cap")
+        self.gp.prior_w = self.reference_weights() if cfg.prior_mean == "reference" else None
         self.report: TrainReport | None = None
 
     @classmethod
@@ -134,6 +155,17 @@ class DynamicsModel:
     @property
     def layout(self) -> dict[str, slice]:
         return self.spec.layout
+
+    def reference_weights(self) -> torch.Tensor | None:
+        """w of the constant-velocity reference as a linear mean on the window, x^T w =
+        target_k - target_{k-1} (``evaluation.reference_prediction``; periodic wrapping shifts
+        both alike); None for an inverse model (its reference is the training mean)."""
+        if self.spec.task != "forward":
+            return None
+        w = torch.zeros(self.spec.dim, dtype=torch.float64)
+        start = self.layout[self.spec.target].start
+        w[start], w[start + 1] = 1.0, -1.0
+        return w
 
     # ------------------------------------------------------------------ companion ARX models
     def attach_arx(self, arx) -> None:

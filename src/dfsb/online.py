@@ -90,6 +90,8 @@ class OnlineGP:
         sigma2_loo_i = 1 / [K^-1]_ii (leave-one-out predictive variance of y_i, K with noise),
         s2 = noise_var + jitter, from log det K = log det K_-i + log sigma2_loo_i; i.e. drop
         argmax_i [K^-1]_ii. diag(K^-1) is maintained in O(n^2) per add and removal.
+    prior_w: a fixed linear prior mean m0(x) = x^T w in target units (``ExactGP.prior_w``; None:
+      0): the kernel then acts on (y - m0(x) - y_mean) / y_scale and predictions add m0 back.
     retrain(X, y) -> (kernel, noise_var) or (kernel, noise_var, y_mean, y_scale), called on the
       kept data (target units) every `retrain_every` added samples, after which the factor is
       rebuilt from scratch; the 4-tuple also replaces the target standardisation (an ExactGP
@@ -101,7 +103,8 @@ class OnlineGP:
 
     def __init__(self, kernel: Callable, noise_var: float, X, y, *, budget: int | None = None,
                  policy: str = "window", y_mean: float = 0.0, y_scale: float = 1.0,
-                 retrain: Callable | None = None, retrain_every: int | None = None):
+                 retrain: Callable | None = None, retrain_every: int | None = None,
+                 prior_w: torch.Tensor | None = None):
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
         if budget is not None and int(budget) < 1:
@@ -113,6 +116,7 @@ class OnlineGP:
         self.budget = None if budget is None else int(budget)
         self.policy = policy
         self.y_mean, self.y_scale = float(y_mean), float(y_scale)
+        self.prior_w = None if prior_w is None else torch.as_tensor(prior_w, dtype=torch.float64)
         self.retrain, self.retrain_every = retrain, retrain_every
         self.jitter = 0.0
         self.retrains = 0
@@ -121,20 +125,24 @@ class OnlineGP:
         X, y = self._as_data(X, y)
         if self.budget is not None and policy == "window":
             X, y = X[-self.budget:], y[-self.budget:]
-        self._X, self._y = X, (y - self.y_mean) / self.y_scale
+        self._X, self._y = X, self._standardise(X, y)
         self._rebuild()
         self._enforce_budget()
 
     @classmethod
     def from_gp(cls, gp, **kwargs) -> "OnlineGP":
-        """Start from a trained GP: gp.kernel, noise_var, X, y (standardised), y_mean, y_scale.
+        """Start from a trained GP: gp.kernel, noise_var, X, y (standardised), y_mean, y_scale
+        and, where it has one, prior_w (``ExactGP.prior_w``: targets y - m0(X) standardised).
         A two-stage SP (gp.two_stage) gives a `TwoStageOnlineGP`."""
         if getattr(gp, "two_stage", False):
             return TwoStageOnlineGP.from_gp(gp, **kwargs)
         y_mean, y_scale = float(gp.y_mean), float(gp.y_scale)
+        prior_w = getattr(gp, "prior_w", None)
         y = torch.as_tensor(gp.y, dtype=torch.float64).detach() * y_scale + y_mean
+        if prior_w is not None:
+            y = y + gp.X @ prior_w
         return cls(gp.kernel, float(gp.noise_var), gp.X, y, y_mean=y_mean, y_scale=y_scale,
-                   **kwargs)
+                   prior_w=prior_w, **kwargs)
 
     # ------------------------------------------------------------------ views
     def __len__(self) -> int:
@@ -148,7 +156,14 @@ class OnlineGP:
     @property
     def y(self) -> torch.Tensor:
         """Kept targets (n,) in target units."""
-        return self._y * self.y_scale + self.y_mean
+        return self._y * self.y_scale + self.y_mean + self._prior(self._X)
+
+    def _prior(self, X: torch.Tensor):
+        """m0(X) (``prior_w``; 0.0 without)."""
+        return 0.0 if self.prior_w is None else X @ self.prior_w
+
+    def _standardise(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return (y - self._prior(X) - self.y_mean) / self.y_scale
 
     @property
     def L(self) -> torch.Tensor:
@@ -175,11 +190,11 @@ class OnlineGP:
         means, variances = [], []
         for chunk in torch.split(self._as_inputs(Xs), PREDICT_CHUNK):
             A = self._solve(self._kern(self._X, chunk))
-            means.append(A.mT @ self._beta)
+            means.append(A.mT @ self._beta * self.y_scale + self._prior(chunk))
             variances.append((self._kdiag(chunk) - (A * A).sum(0)).clamp(min=0.0))
         mean = torch.cat(means) if means else torch.zeros(0, dtype=torch.float64)
         var = torch.cat(variances) if variances else torch.zeros(0, dtype=torch.float64)
-        return mean * self.y_scale + self.y_mean, var * self.y_scale ** 2
+        return mean + self.y_mean, var * self.y_scale ** 2
 
     def add(self, X, y) -> None:
         """Learn samples X (k, D) or (D,), y (k,): one block Cholesky extension, then the budget
@@ -202,7 +217,7 @@ class OnlineGP:
         A = self._solve(self._kern(self._X, X))
         mean = A.mT @ self._beta
         var = (self._kdiag(X) - (A * A).sum(0)).clamp(min=0.0)
-        prediction = (mean * self.y_scale + self.y_mean, var * self.y_scale ** 2)
+        prediction = (mean * self.y_scale + self.y_mean + self._prior(X), var * self.y_scale ** 2)
         self._learn(X, y, cross=A)
         return prediction
 
@@ -210,7 +225,7 @@ class OnlineGP:
         """add() on checked tensors; cross = L^-1 k(X_kept, X) if already known."""
         if self.budget is not None and self.policy == "window" and len(X) > self.budget:
             X, y, cross = X[-self.budget:], y[-self.budget:], None
-        self._append(X, (y - self.y_mean) / self.y_scale, cross)
+        self._append(X, self._standardise(X, y), cross)
         self._enforce_budget()
         self._since_retrain += len(X)
         if self.retrain is not None and self._since_retrain >= self.retrain_every:
@@ -222,7 +237,7 @@ class OnlineGP:
             if len(result) == 4:
                 y = self.y
                 self.y_mean, self.y_scale = float(result[2]), float(result[3])
-                self._y = (y - self.y_mean) / self.y_scale
+                self._y = self._standardise(self._X, y)
             self.kernel, self.noise_var, self.jitter = result[0], float(result[1]), 0.0
             self.retrains += 1
             self._rebuild()
@@ -400,10 +415,10 @@ class TwoStageOnlineGP:
     @staticmethod
     def _stages(gp, budget, policy):
         y_mean, y_scale = float(gp.y_mean), float(gp.y_scale)
-        y = gp.y.detach() * y_scale + y_mean
         r = gp.residuals().detach() * y_scale
-        physics = OnlineGP(gp.kernel.physics, float(gp.physics_log_noise.exp()), gp.X, y,
-                           budget=budget, policy=policy, y_mean=y_mean, y_scale=y_scale)
+        physics = OnlineGP(gp.kernel.physics, float(gp.physics_log_noise.exp()), gp.X,
+                           gp.targets().detach(), budget=budget, policy=policy, y_mean=y_mean,
+                           y_scale=y_scale, prior_w=gp.prior_w)   # m0 with the physics stage
         residual = OnlineGP(gp.kernel.nonparametric, float(gp.noise_var), gp.X, r,
                             budget=budget, policy=policy, y_scale=y_scale)
         return physics, residual
@@ -523,6 +538,16 @@ class SparseOnlineGP:
             resid = (gp.rbf.diag(X) - (V * V).sum(0)).clamp(min=0.0)
         return torch.cat(parts, 1).numpy(), resid.numpy()
 
+    def _prior(self, X) -> torch.Tensor | float:
+        """m0(X) of the sparse GP (``ExactGP.prior_mean``; 0.0 without)."""
+        X = torch.as_tensor(X, dtype=torch.float64)
+        return self.gp.prior_mean(X[None] if X.ndim == 1 else X)
+
+    def _standardise(self, X, y) -> np.ndarray:
+        """y in the GP's standardised units (``ExactGP.standardise``), numpy."""
+        X = torch.as_tensor(X, dtype=torch.float64)
+        return self.gp.standardise(X[None] if X.ndim == 1 else X, y).cpu().numpy()
+
     def _rows(self) -> np.ndarray:
         cap = self._A.shape[0]
         idx = (self._head + np.arange(self._n)) % cap
@@ -550,25 +575,24 @@ class SparseOnlineGP:
         A, resid = self._features(Xs)
         mean = A @ (self._Pinv @ self._r)
         var = resid + np.einsum("ij,ij->i", A @ self._Pinv, A)
-        return (torch.from_numpy(mean * self.y_scale + self.y_mean),
+        return (torch.from_numpy(mean * self.y_scale + self.y_mean) + self._prior(Xs),
                 torch.from_numpy(np.maximum(var, 0.0) * self.y_scale ** 2))
 
     def update(self, X, y) -> tuple[torch.Tensor, torch.Tensor]:
         """Prequential step: predict X, then learn (X, y) (dropping the oldest beyond the budget)."""
         A, resid = self._features(X)
-        yv = (np.asarray(torch.as_tensor(y, dtype=torch.float64).reshape(-1)) - self.y_mean) / self.y_scale
+        yv = self._standardise(X, y)
         mean, var = np.empty(len(A)), np.empty(len(A))
         for i, a in enumerate(A):
             w = self._Pinv @ a
             mean[i], var[i] = a @ (self._Pinv @ self._r), resid[i] + a @ w
             self._learn(a, yv[i])
-        return (torch.from_numpy(mean * self.y_scale + self.y_mean),
+        return (torch.from_numpy(mean * self.y_scale + self.y_mean) + self._prior(X),
                 torch.from_numpy(np.maximum(var, 0.0) * self.y_scale ** 2))
 
     def add(self, X, y) -> None:
         A, _ = self._features(X)
-        yv = (np.asarray(torch.as_tensor(y, dtype=torch.float64).reshape(-1)) - self.y_mean) / self.y_scale
-        for a, t in zip(A, yv):
+        for a, t in zip(A, self._standardise(X, y)):
             self._learn(a, t)
 
     def _learn(self, a: np.ndarray, t: float) -> None:

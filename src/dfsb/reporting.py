@@ -148,7 +148,7 @@ def model_info(model: DynamicsModel) -> dict:
         "kind": cfg.kind, "task": spec.task, "target": spec.target,
         "positions": list(spec.positions), "inputs": list(spec.inputs),
         "lags": spec.lags, "input_lags": spec.input_lags, "dt": cfg.dt,
-        "periodic": list(cfg.periodic), "r_kind": cfg.r_kind,
+        "periodic": list(cfg.periodic), "r_kind": cfg.r_kind, "prior_mean": cfg.prior_mean,
         "windows": int(gp.X.shape[0]),
         "noise_var": gp.noise_var * float(gp.y_scale) ** 2,
         "hyperparameters": hyper,
@@ -184,6 +184,9 @@ def format_info(info: dict) -> str:
              + (f"   inputs {', '.join(info['inputs'])}" if info["inputs"] else ""),
              f"lags        {info['lags']} (input lags {info['input_lags']}), dt {info['dt']:.6g} s",
              f"windows     {info['windows']}"]
+    if info.get("prior_mean") == "reference" and info["task"] == "forward":
+        lines.append(f"prior mean  the constant-velocity reference, {info['target']}_k - "
+                     f"{info['target']}_(k-1)")
     if info["nll"] is not None:
         lines.append(f"fit         NLL/n {info['nll']:.4f}, {info['fit_seconds']:.1f} s, "
                      f"{info['evaluations']} evaluations")

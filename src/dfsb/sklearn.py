@@ -89,6 +89,8 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
     max_iter    L-BFGS iterations of the marginal-likelihood fit; ``restarts`` extra random starts
     max_points  cap on training windows, evenly spaced (None: all); exact GP cost is O(n^3)
     sparse      inducing points of the RBF part (0: the exact GP; ``dfsb fit --sparse M``)
+    prior_mean  forward task: "constant" or "reference" (the constant-velocity guess
+                target_k - target_{k-1}; ``dfsb fit --prior-mean``); None: the kind's default
     seed        seed of every random generator of the fit
     """
 
@@ -96,7 +98,8 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
                  rank: int = 3, physics=None, positions=("q",), inputs=(), input_lags: int = 0,
                  target: str | None = None, task: str = "forward", periodic=(), dt: float = 1.0,
                  der_pole: float = DEFAULT_DER_POLE, max_iter: int = 200, restarts: int = 0,
-                 max_points: int | None = DEFAULT_MAX_POINTS, sparse: int = 0, seed: int = 0):
+                 max_points: int | None = DEFAULT_MAX_POINTS, sparse: int = 0, seed: int = 0,
+                 prior_mean: str | None = None):
         self.kind = kind
         self.lags = lags
         self.r = r
@@ -115,6 +118,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
         self.max_points = max_points
         self.sparse = sparse
         self.seed = seed
+        self.prior_mean = prior_mean
 
     # ------------------------------------------------------------------ parameters -> model
     def _physical_model(self) -> PhysicalModel | None:
@@ -173,7 +177,7 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
                                          r_kind=self.r, rank=int(self.rank),
                                          der_pole=float(self.der_pole),
                                          periodic=_names(self.periodic, "periodic"),
-                                         sparse=int(self.sparse))
+                                         sparse=int(self.sparse), prior_mean=self.prior_mean)
         except DfsbError as exc:
             raise ValueError(str(exc)) from None
         used = model.spec.lags  # the derivative baselines may need more than `lags`

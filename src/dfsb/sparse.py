@@ -627,7 +627,7 @@ class SparseGP(ExactGP):
         if subset:        # every window, with the subset's standardisation and hyperparameters
             device = self.log_noise.device
             self.X = X.to(device)
-            self.y = ((y.to(device) - self.y_mean) / self.y_scale)
+            self.y = self.standardise(self.X, y.to(device))
             self._stats = self._cache = None
             self._factor()
         report.seconds = time.perf_counter() - t0
@@ -881,7 +881,7 @@ class SparseGP(ExactGP):
                 if self.rbf is not None:
                     Kzs = self.rbf(self.Z, chunk)
                     mean = mean + Kzs.T @ w_z
-                means.append(mean * self.y_scale + self.y_mean)
+                means.append(mean * self.y_scale + self.y_mean + self.prior_mean(chunk))
                 if with_var:
                     parts = [sg[:, None] * phi.T]
                     var = torch.zeros(chunk.shape[0], dtype=torch.float64, device=Xs.device)
@@ -902,7 +902,7 @@ class SparseGP(ExactGP):
             out = self.primal_mean(Xs, w_pi)
             if self.rbf is not None:
                 out = out + self.rbf(Xs, self.Z) @ w_z
-            return out * scale + offset
+            return out * scale + offset + self.prior_mean(Xs)
         return mean
 
     def primal_mean(self, Xs, w_pi):

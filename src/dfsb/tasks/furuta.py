@@ -404,8 +404,9 @@ def with_trajectory_data(model, traj):
     padded = Trajectory(t=np.arange(len(traj) + L) * traj.dt, columns=cols, source=traj.source)
     w = new.windows([padded], max_points=None)
     gp = new.gp
-    y = (torch.as_tensor(w.y, dtype=torch.float64) - gp.y_mean) / gp.y_scale
-    gp.X = torch.cat([gp.X, new.prepare(w.X)])
+    X = new.prepare(w.X)
+    y = gp.standardise(X, w.y)
+    gp.X = torch.cat([gp.X, X])
     gp.y = torch.cat([gp.y, y])
     gp._cache = None
     return new
