@@ -51,10 +51,12 @@ RANGE_CAP = 1.0          # the candidate's lengthscales l_d <= RANGE_CAP x the r
 # the prior mean already, so "reference" changes nothing. The default per kind (docs/decisions.md,
 # "The reference as prior mean (session 11, cvmean)")
 PRIOR_MEANS = ("constant", "reference")
-PRIOR_MEAN = {"pi": "reference", "sp": "reference"}   # kind -> default where not "constant":
-# pi and sp met the adoption rule (within 0.5 % everywhere); der and np, which gain most off the
-# region (quick seed 0 furuta-whirl 2.52x / 1.82x -> 0.84x / 1.23x the reference), did not: der's
-# and np's in-region cells (up to +11 % / +60 % one-step, RMSE^100 +12 % / +19 % on the mean)
+PRIOR_MEAN: dict[str, str] = {}   # kind -> default where not "constant". pi and sp met the
+# adoption rule (prediction within 0.5 % everywhere measured) but stay "constant": as a default it
+# changes the SP model that control and dfsb learn plan on, which the rule did not measure (9 tests
+# of control scenarios and hand-written posteriors assume the constant mean). der and np, which
+# gain most off the region (quick seed 0 furuta-whirl 2.52x / 1.82x -> 0.84x / 1.23x the
+# reference), did not meet it: in region up to +11 % / +60 % one step on single cells.
 
 
 @dataclass
