@@ -231,3 +231,22 @@ def test_sklearn_and_cli_pass_the_setting(tmp_path):
                  "--max-iter", "10", "--prior-mean", "reference", "--quiet",
                  "--out", str(tmp_path / "m.pt")]) == 0
     assert DynamicsModel.load(tmp_path / "m.pt").config.prior_mean == "reference"
+
+
+def test_offset_warning_reads_the_targets_the_gp_fits():
+    """A pendulum whirling at a steady rate: Delta theta's mean is far above its spread, which a
+    physics model without a constant term cannot fit under the constant prior (warned), while
+    y - m0 = Delta theta_{k+1} - Delta theta_k has no offset under the reference (no warning)."""
+    import warnings
+    t = np.arange(300) * DT
+    traj = Trajectory(t=t, columns={"alpha": 0.1 * np.sin(3 * t),
+                                    "theta": 4.0 * t + 0.02 * np.sin(7 * t)})
+    physics = PhysicalModel.from_toml(PHYSICS, "test")
+    const = DynamicsModel.create("pi", SPEC, DT, physics=physics, prior_mean="constant")
+    w = const.windows([traj], max_points=None)
+    with pytest.warns(UserWarning, match="no constant term"):
+        const.fit_windows(w.X, w.y, max_iter=3)
+    ref = DynamicsModel.create("pi", SPEC, DT, physics=physics, prior_mean="reference")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        ref.fit_windows(w.X, w.y, max_iter=3)
