@@ -210,7 +210,7 @@ def held_out_z(gp, folds, with_ratio: bool = False):
     (standardised units: the fitted standardisation is kept, so it cancels); ``with_ratio``:
     (z, latent / noise of the conditioned GP at each held-out window)."""
     out, ratio = [], []
-    noise = gp.noise_var * gp.y_scale ** 2
+    noise = gp.target_noise_var
     for y, mean, latent in held_out_predictions(gp, folds):
         out.append(((y - mean) / (latent + noise).sqrt()).cpu().numpy())
         ratio.append((latent / noise).cpu().numpy())

@@ -306,6 +306,11 @@ class ExactGP(nn.Module):
         return float(self.log_noise.detach().exp())
 
     @property
+    def target_noise_var(self) -> float:
+        """Noise variance in target units, sigma_n^2 y_scale^2 (the predictive's noise part)."""
+        return self.noise_var * float(self.y_scale) ** 2
+
+    @property
     def two_stage(self) -> bool:
         """True for a residual (two-stage) SP: see `sp_posterior`."""
         return isinstance(self.kernel, Semiparametric) and math.isfinite(float(self.physics_log_noise))

@@ -85,7 +85,7 @@ class LearnedEnv(gym.Env):
         n_obs = dyn.n if observe == "history" else len(self._obs_index)
         self.action_space = spaces.Box(-self.u_max, self.u_max, shape=(1,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float64)
-        self._noise = float(model.gp.noise_var * float(model.gp.y_scale) ** 2)
+        self._noise = model.gp.target_noise_var
         self._state = dyn.rest_state()
         self._steps = 0
         self._renderer = None

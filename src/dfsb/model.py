@@ -398,7 +398,7 @@ class DynamicsModel:
         "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False."""
         mean, latent = self.predict(X)
         latent = latent.numpy()
-        noise = self.gp.noise_var * float(self.gp.y_scale) ** 2
+        noise = self.gp.target_noise_var
         var = latent + noise
         if calibrated:
             var = var * self.calibration.scales(latent / noise) ** 2

@@ -150,7 +150,7 @@ def model_info(model: DynamicsModel) -> dict:
         "lags": spec.lags, "input_lags": spec.input_lags, "dt": cfg.dt,
         "periodic": list(cfg.periodic), "r_kind": cfg.r_kind, "prior_mean": cfg.prior_mean,
         "windows": int(gp.X.shape[0]),
-        "noise_var": gp.noise_var * float(gp.y_scale) ** 2,
+        "noise_var": gp.target_noise_var,
         "hyperparameters": hyper,
         "nll": report.nll if report else None,
         "fit_seconds": report.seconds if report else None,
