@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from kernel_facts import assert_symmetric_psd
 from dfsb.errors import ModelError
 from dfsb.features import (DiagonalR, IdentityR, LowRankR, StructuredR, filtered_derivative_rows,
                            structured_rows)
@@ -53,11 +54,7 @@ def test_every_kernel_is_symmetric_psd(kind, r_kind):
     X = random_windows(60)
     k.init_from_data(X)
     randomise(k)
-    K = k(X, X).detach()
-    assert torch.allclose(K, K.T, rtol=1e-12, atol=1e-12 * K.abs().max())
-    eig = torch.linalg.eigvalsh(K)
-    assert eig.min() >= -1e-9 * eig.max()
-    assert torch.allclose(k.diag(X).detach(), K.diagonal(), rtol=1e-10)
+    assert_symmetric_psd(k, X)
 
 
 def test_derivative_free_pi_equals_bayesian_linear_regression_on_explicit_features():

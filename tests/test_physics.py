@@ -15,6 +15,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from kernel_facts import assert_symmetric_psd
 from dfsb.data import Trajectory, WindowSpec
 from dfsb.errors import DfsbError, ModelError
 from dfsb.gp import CompiledMean, ExactGP
@@ -332,11 +333,7 @@ def test_sum_kernels_are_symmetric_psd(kind):
     X = windows(60)
     k.init_from_data(X)
     randomise(k)
-    K = k(X, X).detach()
-    assert torch.allclose(K, K.T, rtol=1e-12, atol=1e-12 * K.abs().max())
-    eig = torch.linalg.eigvalsh(K)
-    assert eig.min() >= -1e-9 * eig.max()
-    assert torch.allclose(k.diag(X).detach(), K.diagonal(), rtol=1e-10)
+    assert_symmetric_psd(k, X)
 
 
 def test_compiled_mean_keeps_its_fast_path_on_sums():
