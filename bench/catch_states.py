@@ -9,7 +9,10 @@ the set-point's rate limit (session 10, slowcatch)"):
   generalised momentum over J2_hat, theta_dot + (m2 L1 l2 / J2_hat) cos(theta) beta_dot (the
   moving arm's share; Cazzolato & Prime's M12 / M22);
 - where a fall goes: over the top to the other side, or back to the side it came from;
-- the share of the catch's first 30 LQR steps whose set-point moved by the full rate step.
+- the share of the catch's first 30 LQR steps whose set-point moved by the full rate step;
+- the jump at the switch, |u_LQR - u_prev| / rate step: the LQR's first (unclamped) set-point
+  -K (s - s*) against the last one sent (learn.json's ``switches[i]["jump"]``, runs from session
+  11 on; older runs: the first LQR step's |du| / rate step, exact where it is under 1).
 
     PYTHONPATH=src python bench/catch_states.py RUN_DIR [RUN_DIR ...]
 """
@@ -42,6 +45,7 @@ def catches(run: Path) -> list:
         ph, u, tr = d[f"ep{i}_phase"], d[f"ep{i}_u"], d[f"ep{i}_truth"]
         lqr = np.flatnonzero(ph == 2)
         segs = np.split(lqr, np.flatnonzero(np.diff(lqr) > 1) + 1) if lqr.size else []
+        jumps = {w["step"]: w["jump"] for w in e.get("switches", []) if "jump" in w}
         for c, sg in zip(lqr_catches(ph, u, e["success"], P.u_max), segs):
             k0 = int(sg[0])
             a, b, th, ad, bd, thd = tr[k0]
@@ -54,6 +58,9 @@ def catches(run: Path) -> list:
                         "side": None if c["held"] else ("other" if crossed and np.sign(err[-1]) != np.sign(err[0])
                                                         else "back"),
                         "at_rate": float(np.mean(du >= STEP * (1 - 1e-6))) if du.size else 0.0,
+                        "jump": abs(jumps[k0]) if k0 in jumps else None,
+                        "first_du": float(du[0] / STEP) if du.size else 0.0,
+                        "rate_steps": np.r_[du >= STEP * (1 - 1e-6), np.full(30, np.nan)][:30],
                         "box_after": c["box_after"]})
     return out
 
@@ -74,6 +81,22 @@ def main(runs) -> None:
         med = {k: np.median([r[k] for r in g]) if g else math.nan for k in ("error", "rate", "E", "E_momentum", "at_rate")}
         print(f"| {name} ({len(g)}) | {med['error']:.2f} | {med['rate']:.1f} | {med['E']:.2f} | "
               f"{med['E_momentum']:.2f} | {med['at_rate']:.2f} |")
+    print("\n| catches | median jump at the switch, rate steps (quartiles) | share over one rate step "
+          "| median first |du| / rate step | share of the first LQR step at the rate limit |")
+    print("| --- | --- | --- | --- | --- |")
+    for name, g in (("held", held), ("fell", fell)):
+        j = np.array([r["jump"] for r in g if r["jump"] is not None])
+        f = np.array([r["first_du"] for r in g])
+        js = (f"{np.median(j):.2f} ({np.percentile(j, 25):.2f}-{np.percentile(j, 75):.2f})"
+              if j.size else "-")
+        print(f"| {name} ({len(g)}) | {js} | {np.mean(j > 1) if j.size else math.nan:.2f} | "
+              f"{np.median(f) if f.size else math.nan:.2f} | {np.mean(f >= 1 - 1e-6) if f.size else math.nan:.2f} |")
+    print("\n| catches | share at the rate limit, LQR steps 0-4 | 5-9 | 10-14 | 15-19 | 20-24 | 25-29 |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, g in (("held", held), ("fell", fell)):
+        A = np.array([r["rate_steps"] for r in g], dtype=float).reshape(len(g), 6, 5) if g else None
+        cells = " | ".join(f"{np.nanmean(A[:, b]):.2f}" for b in range(6)) if g else "- | - | - | - | - | -"
+        print(f"| {name} ({len(g)}) | {cells} |")
     print("\n| E at the switch | held / catches (pendulum E) | held / catches (momentum E) |")
     print("| --- | --- | --- |")
     for lo, hi in zip(EDGES[:-1], EDGES[1:]):

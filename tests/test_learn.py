@@ -85,14 +85,18 @@ measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
        stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
-       balance=st.sampled_from(["mpc", "basin", "angle"]), terminal_lqr=st.sampled_from([0.0, 1.0]))
-def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_lqr):
+       balance=st.sampled_from(["mpc", "basin", "angle"]), terminal_lqr=st.sampled_from([0.0, 1.0]),
+       window_lqr=st.sampled_from([0.0, 1.0]), switch_jump=st.sampled_from([0.0, 1.0]))
+def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_lqr, window_lqr, switch_jump):
     """Whatever the measurements (noise, garbage, NaN, dropouts that repeat a stale reading
     for a few steps), every set-point is in the box and within one rate step of the last
     (the MPC alone, or with the LQR switched in by its basin or by the angle; with or without
-    the LQR's cost-to-go in the replans' terminal cost)."""
+    the LQR's cost-to-go in the replans' terminal cost or on their basin-window stage; with
+    catches deferred for their jump)."""
     kw = {"balance": "mpc"} if balance == "mpc" else {"balance": "lqr", "switch": balance}
     kw["terminal_lqr"] = terminal_lqr
+    kw["window_lqr"] = window_lqr
+    kw["switch_jump"] = switch_jump
     ctrl = _controller(tiny, budget_ms=None, **kw)
     assert (ctrl._bal is None) == (balance == "mpc")
     prev, last = 0.0, (0.0, 0.0)
@@ -116,6 +120,11 @@ def test_lqr_takes_over_at_upright_rest_and_stays_in_the_limits(tiny):
         prev = u
     assert ctrl.phases[0] == "lqr" and set(ctrl.phases) == {"lqr"}
     assert ctrl.switches[0][0] == 0 and ctrl.basin_ms
+    # the recorded jump: the LQR's first set-point from the last sent (0), in rate steps
+    step = P.rate_max * P.dt
+    x0 = tiny.state_from_history([math.pi], [0.0], [])
+    assert ctrl.switches[0][3] * step == pytest.approx(ctrl._bal.u(x0, math.pi), rel=1e-9, abs=1e-12)
+    assert ctrl.sent[0] == pytest.approx(np.clip(ctrl.switches[0][3], -1, 1) * step, rel=1e-9, abs=1e-12)
 
 
 # ------------------------------------------------------------------ MPC pieces
@@ -385,6 +394,75 @@ def test_terminal_lqr_adds_the_lqrs_cost_to_go_scaled_to_the_angle_term(tiny):
         MPCSettings(terminal_lqr=-1.0)
 
 
+@pytest.mark.parametrize("r", [0.0, 1.0, 3.0])
+def test_switch_jump_defers_a_catch_whose_first_lqr_setpoint_is_far(tiny, r):
+    """switch_jump = r: a catch the basin check accepts is taken only while the LQR's first
+    set-point is within r rate steps of the last one sent (0: always, the default rule); here
+    the LQR asks for the last set-point + 2 rate steps, so r = 1 defers every catch (the MPC
+    plays) and r = 3 or 0 switches at once, recording the jump 2."""
+    ctrl = _controller(tiny, budget_ms=None, switch_jump=r)
+    step = P.rate_max * P.dt
+    b = ctrl._bal
+    b.catches = lambda x, u_prev, target: True
+    b.u = lambda x, target: (ctrl.sent[-1] if ctrl.sent else 0.0) + 2.0 * step
+    for _ in range(5):
+        ctrl.act(math.pi, 0.0)
+    if r == 1.0:
+        assert ctrl.switches == [] and ctrl.jump_refusals == 5 and "lqr" not in ctrl.phases
+    else:
+        assert ctrl.switches[0][0] == 0 and ctrl.switches[0][3] == pytest.approx(2.0)
+        assert ctrl.jump_refusals == 0 and ctrl.phases[0] == "lqr"
+    with pytest.raises(DfsbError):
+        MPCSettings(switch_jump=-1.0)
+
+
+def test_window_lqr_prices_the_cost_to_go_on_the_stage_entering_the_basin_window(tiny):
+    """window_lqr = r: a swing-up replan's running cost gains w (x_j - s*)' P (x_j - s*) on the
+    first stage j >= 1 whose warm-start theta is within basin_stay of the upright, and nothing on
+    the other stages; w e'P e = r x the task's terminal angle term (e: every theta lag + 1); its
+    derivatives are autograd's and the compiled planner's costs the torch form's."""
+    from dfsb.control.compiled import CompiledPlanner
+    from dfsb.control.costs import trajectory_costs
+
+    r = 1.5
+    ctrl = _controller(tiny, budget_ms=None, window_lqr=r)
+    b, n, it = ctrl._bal, tiny.n, tiny.i_theta
+    H = 16
+    ctrl.X = np.array(ctrl.X, copy=True)
+    ctrl.X[:, it] = np.linspace(math.pi - 2.0, math.pi + 0.2, len(ctrl.X))     # enters the window once
+    j_true = int(np.flatnonzero(np.abs(ctrl.X[1:H, it] - math.pi) < ctrl.s.basin_stay)[0]) + 1
+    win = ctrl._window_term(0, H)
+    assert win[0] == j_true
+    rc, tc = swingup_costs(tiny, TINY_SWING, P.dt, P.rate_max, math.pi)
+    ours = TaskCost(tiny, rc, H, H, math.pi, ctrl.s, P.dt, window=win)
+    base = TaskCost(tiny, rc, H, H, math.pi, ctrl.s, P.dt)
+    xs = tiny.rest_state(theta=math.pi)
+    e = np.zeros(n)
+    e[tiny.slices["theta"]] = 1.0
+    w = r * float(tc(torch.from_numpy((xs + e)[None]))[0]) / float(e @ b.P @ e)
+    rng = np.random.default_rng(5)
+    X = xs + rng.normal(0, 0.3, (H, n))
+    U = rng.normal(0, 0.4, (H, 1))
+    with torch.no_grad():
+        d = (ours(torch.from_numpy(X), torch.from_numpy(U), torch.arange(H))
+             - base(torch.from_numpy(X), torch.from_numpy(U), torch.arange(H))).numpy()
+    want = np.zeros(H)
+    want[j_true] = w * (X[j_true] - xs) @ b.P @ (X[j_true] - xs)
+    np.testing.assert_allclose(d, want, rtol=1e-9, atol=1e-9)
+    lx, lu, lxx, luu, lux = ours.derivatives(X, U)
+    grad, hess = _grad_hess_rows(lambda z: ours(z[:, :n], z[:, n:], torch.arange(H)),
+                                 torch.from_numpy(np.concatenate([X, U], 1)))
+    np.testing.assert_allclose(lx, grad.detach().numpy()[:, :n], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(lxx, hess.detach().numpy()[:, :n, :n], rtol=1e-6, atol=1e-8)
+    cp = CompiledPlanner(tiny, ours, tc)
+    Xr, Ur = cp.rollout(xs + 0.1 * e, U[:, 0])
+    assert np.allclose(cp.costs(Xr, Ur), trajectory_costs(ours, tc, Xr, Ur[..., None]), rtol=1e-12)
+    ctrl.X[:, it] = math.pi - 2.0                                      # never in the window: no term
+    assert ctrl._window_term(0, H) is None
+    with pytest.raises(DfsbError):
+        MPCSettings(window_lqr=-1.0)
+
+
 def test_controller_counts_the_nonlinear_check_into_its_step(tiny):
     """basin_model "mean" in the controller: the check runs on the planner's model and its CPU
     time is recorded per check, as the linear one."""
@@ -607,12 +685,14 @@ def test_learn_cli_basin_model_reaches_the_settings(tmp_path, monkeypatch):
     monkeypatch.setattr(dl, "learn_command", lambda *a, settings=None, **kw:
                         seen.append(settings) or {"limit_violations": 0})
     assert main(["learn", "--kind", "sp", "--basin-model", "mean", "--terminal-lqr", "0.5",
-                 "--out", str(tmp_path)]) == 0
+                 "--window-lqr", "2", "--switch-jump", "1.5", "--out", str(tmp_path)]) == 0
     assert main(["learn", "--kind", "sp", "--out", str(tmp_path)]) == 0
     assert [x.mpc.basin_model for x in seen] == ["mean", "linear"]
     assert [x.mpc.terminal_lqr for x in seen] == [0.5, MPCSettings().terminal_lqr]
     assert _settings_json(seen[0])["mpc"]["basin_model"] == "mean"
     assert _settings_json(seen[0])["mpc"]["terminal_lqr"] == 0.5
+    assert [x.mpc.window_lqr for x in seen] == [2.0, MPCSettings().window_lqr]
+    assert [x.mpc.switch_jump for x in seen] == [1.5, MPCSettings().switch_jump]
     with pytest.raises(SystemExit):
         main(["learn", "--kind", "sp", "--basin-model", "physics", "--out", str(tmp_path)])
 

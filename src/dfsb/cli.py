@@ -251,6 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--terminal-lqr", type=float, default=None, metavar="R",
                    help="add the balance LQR's cost-to-go to the replans' terminal cost, R x the "
                         "terminal angle term for a pure angle offset (0: off)")
+    p.add_argument("--switch-jump", type=float, default=None, metavar="R",
+                   help="defer a catch whose first LQR set-point is more than R rate steps from the "
+                        "last one sent (0: off)")
+    p.add_argument("--window-lqr", type=float, default=None, metavar="R",
+                   help="swing-up replans pay the balance LQR's cost-to-go on the stage where the plan "
+                        "enters the basin window, R x the terminal angle term for an angle offset (0: off)")
     p.add_argument("--plan-model", choices=("model", "physics", "robust"), default=None,
                    help="swing-up on the model (default), its physics part, or the plan of lower "
                         "worst-case cost on both")
@@ -505,7 +511,8 @@ def cmd_learn(args) -> int:
     s = LearnSettings()
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
                              ("balance_model", args.balance_model), ("basin_model", args.basin_model),
-                             ("terminal_lqr", args.terminal_lqr),
+                             ("terminal_lqr", args.terminal_lqr), ("window_lqr", args.window_lqr),
+                             ("switch_jump", args.switch_jump),
                              ("rescue_iter", args.rescue_iter),
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),

@@ -897,8 +897,8 @@ class CompiledCatch:
 def _staged_terms(running):
     """(C, r, w, gmax, off, stage weights (H, J) or None = 1 everywhere, risk) of a running cost:
     a ``PenaltyCost``, or a ``TaskCost``-like one (``pen`` its PenaltyCost; stage-weighted
-    quadratic terms 0.5 w_k sum_j r_j (c_j'[x; u] - off_j)^2 from ``C``, ``r``, ``off``, ``w``
-    (H,); ``risk`` * log(1 + ``var``(x, u)) per stage when ``risk`` > 0)."""
+    quadratic terms 0.5 sum_j w_kj r_j (c_j'[x; u] - off_j)^2 from ``C``, ``r``, ``off``, ``w``
+    (H,) or (H, J); ``risk`` * log(1 + ``var``(x, u)) per stage when ``risk`` > 0)."""
     if isinstance(running, PenaltyCost):
         return (running.C, running.r, running.w, running.gmax, np.zeros(len(running.r)), None, None)
     pen = getattr(running, "pen", None)
@@ -910,8 +910,10 @@ def _staged_terms(running):
     w = np.concatenate([pen.w, np.zeros(Jb)])
     gmax = np.concatenate([pen.gmax, np.full(Jb, np.inf)])
     off = np.concatenate([np.zeros(len(pen.r)), np.asarray(running.off, dtype=np.float64)])
-    wk = np.asarray(running.w, dtype=np.float64).reshape(-1)
-    Sw = np.concatenate([np.ones((wk.size, len(pen.r))), np.repeat(wk[:, None], Jb, 1)], 1)
+    wk = np.asarray(running.w, dtype=np.float64)
+    if wk.ndim < 2:        # one stage weight for every row
+        wk = np.repeat(wk.reshape(-1, 1), Jb, 1)
+    Sw = np.concatenate([np.ones((wk.shape[0], len(pen.r))), wk], 1)
     risk = float(getattr(running, "risk", 0.0) or 0.0)
     var = getattr(running, "var", None) if risk > 0 else None
     if risk > 0 and var is None:

@@ -151,6 +151,15 @@ class MPCSettings:
     #                               for a pure angle offset it is this x the task's own terminal angle
     #                               term: the swing-up arrives in a state, arm and set-point history
     #                               included, that the (rate-limited) LQR catches cheaply; 0: off
+    switch_jump: float = 0.0      # > 0: a catch the basin check accepts is deferred (the MPC plays
+    #                               the step, the check runs again at the next) while the LQR's first
+    #                               set-point -K (s - s*) is more than this many rate steps
+    #                               (rate_max dt) from the last one sent; 0: off
+    window_lqr: float = 0.0       # > 0: a swing-up replan also pays w (x_j - s*)' P (x_j - s*) on the
+    #                               stage j where its warm start first enters the basin window
+    #                               (|theta - upright| < basin_stay), w scaled as terminal_lqr's
+    #                               (this x the task's terminal angle term for an angle offset): the
+    #                               state the LQR takes over is priced, not the arrival at k_up; 0: off
 
     def __post_init__(self):
         if self.switch not in ("basin", "angle"):
@@ -173,6 +182,10 @@ class MPCSettings:
             raise DfsbError(f"basin_box must be in (0, 1], got {self.basin_box!r}")
         if not self.terminal_lqr >= 0:
             raise DfsbError(f"terminal_lqr must be >= 0, got {self.terminal_lqr!r}")
+        if not self.switch_jump >= 0:
+            raise DfsbError(f"switch_jump must be >= 0, got {self.switch_jump!r}")
+        if not self.window_lqr >= 0:
+            raise DfsbError(f"window_lqr must be >= 0, got {self.window_lqr!r}")
         if self.balance_qp_horizon < 0:
             raise DfsbError(f"balance_qp_horizon must be >= 0, got {self.balance_qp_horizon!r}")
         if self.horizon < 2 or self.iterations < 1:
@@ -215,33 +228,41 @@ class _Variance:
 
 class TaskCost:
     """Running cost of one replan: the swing-up ``PenaltyCost`` terms, balance stage terms on
-    the stages at or after ``k_up - k0`` (weights ``w_bal`` (H,)), and the risk term."""
+    the stages at or after ``k_up - k0``, the risk term and, with ``window`` = (j, Cw, offw, rw),
+    extra quadratic rows 0.5 rw_i (Cw_i'[x_j; u_j] - offw_i)^2 on stage j alone (the LQR's
+    cost-to-go at the basin window, ``MPCSettings.window_lqr``).  Stage weights ``w`` (H, J):
+    row i of ``C`` counts w[k, i] times on stage k."""
 
     def __init__(self, dyn, penalty: PenaltyCost, H: int, first_balance: int, target: float,
-                 s: MPCSettings, dt: float):
+                 s: MPCSettings, dt: float, window=None):
         self.dyn, self.pen, self.n = dyn, penalty, dyn.n
         self.target = float(target)
-        w = np.zeros(H)
-        w[max(first_balance, 0):] = 1.0
-        self.w = w
         n = dyn.n
         it, ia = dyn.i_theta, dyn.i_alpha
         C = np.zeros((3, n + 1))
         C[0, it] = 1.0                                   # theta - target
         C[1, it], C[1, it + 1] = 1.0 / dt, -1.0 / dt     # theta rate
         C[2, ia] = 1.0                                   # alpha
-        self.C = C
-        self.r = np.array([s.q_bal, s.q_bal_speed, s.q_alpha])
-        self.off = np.array([self.target, 0.0, 0.0])
+        r = np.array([s.q_bal, s.q_bal_speed, s.q_alpha])
+        off = np.array([self.target, 0.0, 0.0])
+        w = np.zeros((H, 3))
+        w[max(first_balance, 0):] = 1.0
+        if window is not None:
+            j, Cw, offw, rw = window
+            C, r, off = np.vstack([C, Cw]), np.r_[r, rw], np.r_[off, offw]
+            ww = np.zeros((H, len(rw)))
+            if 0 <= j < H:
+                ww[j] = 1.0
+            w = np.concatenate([w, ww], 1)
+        self.C, self.r, self.off, self.w = C, r, off, w
         self.risk = float(s.risk)
         self.var = _Variance(dyn) if self.risk > 0 else None
-        self._C, self._r, self._off = (torch.from_numpy(a) for a in (C, self.r, self.off))
-        self._w = torch.from_numpy(w)
+        self._C, self._r, self._off, self._w = (torch.from_numpy(a) for a in (C, r, off, w))
 
     def __call__(self, x, u, k):
         out = self.pen(x, u, k)
         g = torch.cat([x, u], 1) @ self._C.T - self._off
-        out = out + self._w[k] * (0.5 * (g * g) @ self._r)
+        out = out + (0.5 * (g * g) * self._r * self._w[k]).sum(-1)
         if self.var is not None:
             out = out + self.risk * torch.log1p(self.var(x, u))
         return out
@@ -250,11 +271,10 @@ class TaskCost:
         lx, lu, lxx, luu, lux = (np.array(a) for a in self.pen.derivatives(X, U))
         n = self.n
         Hh = X.shape[0]
-        w = self.w[:Hh]
-        g = np.concatenate([X, U], 1) @ self.C.T - self.off           # (H, 3)
-        lz = (w[:, None] * g * self.r) @ self.C                        # (H, n + 1)
-        Hz = self.C.T @ (self.r[:, None] * self.C)                     # (n + 1, n + 1)
-        lzz = w[:, None, None] * Hz[None]
+        wr = self.w[:Hh] * self.r                                      # (H, J)
+        g = np.concatenate([X, U], 1) @ self.C.T - self.off           # (H, J)
+        lz = (wr * g) @ self.C                                         # (H, n + 1)
+        lzz = np.einsum("hj,ja,jb->hab", wr, self.C, self.C)
         if self.var is not None:   # exact gradient, Gauss-Newton Hessian (costs.risk_terms)
             _, gz, gzz = risk_terms(self.var, self.risk, X, U, derivatives=True)
             lz = lz + gz
@@ -602,7 +622,9 @@ class MPCController:
         self._bg, self.rescue_log = None, []   # spread rescue in progress; per rescue: a dict
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.balance_qp_ms = []         # balance_qp_horizon > 0: per constrained balance step, CPU ms
-        self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate)
+        self.jump_refusals = 0          # switch_jump > 0: catches deferred for their jump
+        self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate, the
+        #                                 LQR's first set-point - the last sent, in rate steps)
         if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
             try:
                 self._bal = Balance(self.balance_dyn, math.pi, self.s, self.lim, mean_dyn=self.dyn)
@@ -612,6 +634,7 @@ class MPCController:
 
     def _costs_for(self, target):
         rc, tc = self.costs_for(target)
+        self._task_terminal = tc
         if self.s.terminal_lqr > 0 and self._bal is not None and isinstance(tc, QuadraticTerminalCost):
             tc = self._lqr_terminal(tc, target)
         self.penalty, self.terminal, self._cost_target = rc, tc, target
@@ -631,11 +654,40 @@ class MPCController:
         used = np.flatnonzero(np.abs(tc.Qf).sum(0) + np.abs(tc.Qf).sum(1))
         if not np.allclose(tc.x_ref[used], xs[used]):
             raise DfsbError("terminal_lqr: the task's terminal reference is not the upright rest state")
-        e = np.zeros(len(xs))
-        e[sl] = 1.0
-        P = self._bal.P
-        w = self.s.terminal_lqr * 0.5 * float(e @ tc.Qf @ e) / float(e @ P @ e)
-        return QuadraticTerminalCost(tc.Qf + 2.0 * w * P, xs)
+        w = self._lqr_scale(tc, self.s.terminal_lqr)
+        return QuadraticTerminalCost(tc.Qf + 2.0 * w * self._bal.P, xs)
+
+    def _lqr_scale(self, tc: QuadraticTerminalCost, r: float) -> float:
+        """w = r (0.5 e'Qf e) / (e'P e), e the pure angle offset (every theta lag + 1): the scale
+        at which w e'P e is r x the task's terminal angle term."""
+        e = np.zeros(len(self._bal.xs))
+        e[self._bal.dyn.slices["theta"]] = 1.0
+        return r * 0.5 * float(e @ tc.Qf @ e) / float(e @ self._bal.P @ e)
+
+    def _window_term(self, k: int, Hh: int):
+        """window_lqr > 0, during a swing-up: (j, Cw, offw, rw) of ``TaskCost`` for the first stage
+        j >= 1 at which the warm start (the running plan's states from step k on) is within
+        ``basin_stay`` of the target upright, with the rows sqrt(l_i) v_i' of P = V diag(l) V'
+        (u's column 0), offw_i = sqrt(l_i) v_i's* and rw = 2 w: on stage j they add
+        w (x_j - s*)' P (x_j - s*).  None when no stage before the arrival is in the window."""
+        tc = self._task_terminal
+        if not isinstance(tc, QuadraticTerminalCost) or k >= self.k_up:
+            return None
+        j0 = k - self.plan_k
+        th = np.asarray(self.X)[j0:j0 + Hh, self.dyn.i_theta] if j0 >= 0 else np.zeros(0)
+        inside = np.flatnonzero(np.abs(wrap_angle(th[1:] - self._cost_target)) < self.s.basin_stay)
+        if not inside.size:
+            return None
+        if getattr(self._bal, "p_rows", None) is None:
+            lam, V = np.linalg.eigh(0.5 * (self._bal.P + self._bal.P.T))
+            keep = lam > 1e-12 * lam.max()
+            self._bal.p_rows = np.sqrt(lam[keep])[:, None] * V[:, keep].T
+        R = self._bal.p_rows
+        xs = self._bal.xs.copy()
+        xs[self._bal.dyn.slices["theta"]] = self._cost_target
+        Cw = np.concatenate([R, np.zeros((len(R), 1))], 1)
+        rw = np.full(len(R), 2.0 * self._lqr_scale(tc, self.s.window_lqr))
+        return int(inside[0]) + 1, Cw, R @ xs, rw
 
     def _planner(self):
         """The compiled planner of the replans (numba; built on first use), or None for a model
@@ -690,13 +742,17 @@ class MPCController:
                 self.basin_ms.append(1e3 * self._pre_c)
             else:
                 catch = False
+            jump = (self._bal.u(x, tgt) - prev) / (self.lim.rate_max * self.lim.dt) if catch else 0.0
+            if catch and self.s.switch_jump > 0 and abs(jump) > self.s.switch_jump:
+                catch = False                 # switch_jump: deferred, the MPC plays this step
+                self.jump_refusals += 1
             if catch:
                 self.mode = "lqr"
                 if self._bal.qp is not None:
                     self._bal.qp.reset()
                 self.switches.append((k, float(abs(err)),
                                       float((self.theta[-1] - self.theta[-2]) / self.lim.dt)
-                                      if len(self.theta) > 1 else 0.0))
+                                      if len(self.theta) > 1 else 0.0, float(jump)))
         if self.mode == "lqr":
             if abs(err) > 1.0:          # fell: back to MPC on the balance cost
                 self.mode = "mpc"
@@ -768,9 +824,13 @@ class MPCController:
         U0 = self.U[min(j0, len(self.U) - 1):]
         U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
         U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
-        rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
+        windowed = s.window_lqr > 0 and self._bal is not None
+        rc = None if windowed else TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
         planner = self._planner() if s.compiled else None      # built before the clock starts
         c0, w0 = self.clock(), time.perf_counter()
+        if windowed:                      # window_lqr: its stage term is found within the replan's time
+            rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt,
+                          window=self._window_term(k, Hh))
         max_iter, stop_at = s.iterations, None
         t_end = (c0 - self._pre_c + s.anytime * s.budget_ms / 1e3
                  if s.anytime > 0 and s.budget_ms is not None else math.inf)
