@@ -427,8 +427,7 @@ class SparseGP(ExactGP):
         if rule == "greedy-variance":
             idx, _ = greedy_variance(self.rbf, self.X, self.m)
             self.greedy_picks = len(idx)
-            if len(idx) < min(self.m, self.X.shape[0]):
-                idx = select_inducing(self.rbf, self.X, self.m, seed, start=idx.tolist())
+            idx = select_inducing(self.rbf, self.X, self.m, seed, start=idx.tolist())   # fills up to m
         else:
             idx = select_inducing(self.rbf, self.X, self.m, seed)
         self.set_inducing(self.X[idx])
