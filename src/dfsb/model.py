@@ -343,6 +343,7 @@ class DynamicsModel:
         """Train on history windows X (eq. 5, in this model's layout) and targets y
         (``fit`` on trajectories, ``dfsb.sklearn.DFSBRegressor`` on window arrays)."""
         y = np.asarray(y, dtype=np.float64)
+        X = self.prepare(X)
         self._check_offset(X, y, stacklevel=2 + _caller_depth)  # the warning names the user's line
         self.config.extra["target_mean"] = float(np.mean(y))   # the inverse models' reference
         self.config.extra.pop("calibration", None)   # measured for a fit (``fit``), not kept over one
@@ -358,18 +359,18 @@ class DynamicsModel:
             if not self.config.sparse:
                 raise ModelError("only the sparse engine has inducing windows (use sparse=M)")
             options["inducing_rule"] = inducing_rule
-        self.report = self.gp.fit(self.prepare(X), y, max_iter=max_iter, restarts=restarts,
+        self.report = self.gp.fit(X, y, max_iter=max_iter, restarts=restarts,
                                   seed=seed, progress=progress, **options)
         return self.report
 
-    def _check_offset(self, X, y: np.ndarray, stacklevel: int = 3) -> None:
+    def _check_offset(self, X: torch.Tensor, y: np.ndarray, stacklevel: int = 3) -> None:
         """Warn when a physics model without a constant term meets targets with a clear offset:
         its targets are not centred (docs/decisions.md), so the offset must be a [[term]]. The
-        targets are the GP's, y - m0(x) under a prior mean (``ExactGP.prior_w``)."""
+        targets are the GP's, y - m0(x) under a prior mean (``ExactGP.prior_w``; X prepared)."""
         if self.gp.center or self.physics is None or any(not t.factors for t in self.physics.terms):
             return
         if self.gp.prior_w is not None:
-            y = y - self.gp.prior_mean(self.prepare(X)).cpu().numpy()
+            y = y - self.gp.prior_mean(X).cpu().numpy()
         mean, spread = float(np.mean(y)), float(np.std(y))
         if abs(mean) > OFFSET_WARNING * spread:
             times = f"{abs(mean) / spread:.2g} times" if spread > 0 else "far above"
