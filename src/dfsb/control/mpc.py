@@ -39,6 +39,7 @@ limit (a property test).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -532,10 +533,22 @@ class Balance:
         self.qp = (BalanceQP(self.A, self.B, self.c, t["Q"], t["R"], t["N"], t["P"], limits,
                              s.balance_qp_horizon) if s.balance_qp_horizon > 0 else None)
 
-    def _deviation(self, x: np.ndarray, target: float) -> np.ndarray:
+    def rest_state(self, target: float) -> np.ndarray:
+        """s* with its theta history at ``target`` (an upright; alpha and the set-points 0)."""
         xs = self.xs.copy()
         xs[self.dyn.slices["theta"]] = target
-        return np.asarray(x, dtype=np.float64) - xs
+        return xs
+
+    @functools.cached_property
+    def p_rows(self) -> np.ndarray:
+        """Rows R of P = R'R, sqrt(l_i) v_i' of P = V diag(l) V' (l_i > 1e-12 max l): the LQR's
+        cost-to-go as a sum of squares (``MPCSettings.window_lqr``)."""
+        lam, V = np.linalg.eigh(0.5 * (self.P + self.P.T))
+        keep = lam > 1e-12 * lam.max()
+        return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+
+    def _deviation(self, x: np.ndarray, target: float) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64) - self.rest_state(target)
 
     def u(self, x: np.ndarray, target: float) -> float:
         return float(-(self.K @ self._deviation(x, target))[0])
@@ -648,9 +661,7 @@ class MPCController:
         linearisation), w = r (0.5 e'Qf e) / (e'P e) with e the pure angle offset (every theta
         lag +1): for it the added term is r x the task's own.  One quadratic, Qf + 2 w P about
         s*, which equals x_ref wherever the task's Qf weighs it."""
-        xs = self._bal.xs.copy()
-        sl = self._bal.dyn.slices["theta"]
-        xs[sl] = target
+        xs = self._bal.rest_state(target)
         used = np.flatnonzero(np.abs(tc.Qf).sum(0) + np.abs(tc.Qf).sum(1))
         if not np.allclose(tc.x_ref[used], xs[used]):
             raise DfsbError("terminal_lqr: the task's terminal reference is not the upright rest state")
@@ -678,13 +689,8 @@ class MPCController:
         inside = np.flatnonzero(np.abs(wrap_angle(th[1:] - self._cost_target)) < self.s.basin_stay)
         if not inside.size:
             return None
-        if getattr(self._bal, "p_rows", None) is None:
-            lam, V = np.linalg.eigh(0.5 * (self._bal.P + self._bal.P.T))
-            keep = lam > 1e-12 * lam.max()
-            self._bal.p_rows = np.sqrt(lam[keep])[:, None] * V[:, keep].T
         R = self._bal.p_rows
-        xs = self._bal.xs.copy()
-        xs[self._bal.dyn.slices["theta"]] = self._cost_target
+        xs = self._bal.rest_state(self._cost_target)
         Cw = np.concatenate([R, np.zeros((len(R), 1))], 1)
         rw = np.full(len(R), 2.0 * self._lqr_scale(tc, self.s.window_lqr))
         return int(inside[0]) + 1, Cw, R @ xs, rw
@@ -825,12 +831,12 @@ class MPCController:
         U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
         U0 = np.clip(U0, -self.lim.u_max, self.lim.u_max)
         windowed = s.window_lqr > 0 and self._bal is not None
-        rc = None if windowed else TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
+        task = functools.partial(TaskCost, self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt)
+        rc = None if windowed else task()
         planner = self._planner() if s.compiled else None      # built before the clock starts
         c0, w0 = self.clock(), time.perf_counter()
         if windowed:                      # window_lqr: its stage term is found within the replan's time
-            rc = TaskCost(self.dyn, self.penalty, Hh, self.k_up - k, self._cost_target, s, dt,
-                          window=self._window_term(k, Hh))
+            rc = task(window=self._window_term(k, Hh))
         max_iter, stop_at = s.iterations, None
         t_end = (c0 - self._pre_c + s.anytime * s.budget_ms / 1e3
                  if s.anytime > 0 and s.budget_ms is not None else math.inf)
