@@ -70,8 +70,10 @@ def goal_lines(results: list[dict]) -> str:
         worse = [k for k, v in g["vs_reference"].items() if v > 1.0]
         ratios = ", ".join(f"{k} {v:.2f}" for k, v in g["physics_vs_nonparametric"].items()
                            if v is not None)
+        floor = r.get("noise_floor")
+        floor = "" if floor is None else f"; noise floor {floor:.4f} (reference {r['reference']['nrmse']:.4f})"
         out.append(f"- {r['bed']}: worse than the reference: {', '.join(worse) or 'none'}; "
-                   f"nRMSE / min(der, np): {ratios or 'n/a'} (goal <= 0.5 for pi, sp)")
+                   f"nRMSE / min(der, np): {ratios or 'n/a'} (goal <= 0.5 for pi, sp){floor}")
     return "\n".join(out)
 
 

@@ -10,8 +10,8 @@ from dfsb import calibration as cal
 from dfsb.data import Trajectory, WindowSpec
 from dfsb.plant.arm3 import JOINTS, TORQUES, arm3_physics_text, run_arm3
 from dfsb.physics import PhysicalModel
-from dfsb.testbeds import (Bed, arm3_bed, emps_bed, emps_data_dir, furuta_bed, outside_share,
-                           reliability, score_bed)
+from dfsb.testbeds import (Bed, arm3_bed, emps_bed, emps_data_dir, furuta_bed, noise_floor,
+                           outside_share, reliability, score_bed)
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +112,29 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
     assert s["reference"]["kind"] == "training_mean"
     assert s["reference"]["nrmse"] >= 1.0
     assert s["reference"]["nrmse"] == pytest.approx(np.sqrt(np.mean((y - mean) ** 2)) / y.std(), rel=0.02)
+    assert s["noise_floor"] is None          # a bed built without the test run's truth
+
+
+def test_noise_floor_is_the_logged_targets_measurement_noise(arm_bed, whirl_bed):
+    from dfsb.plant.arm3 import Arm3Params
+    from dfsb.plant.params import FurutaParams
+    k = np.arange(20, len(arm_bed.test) - 1)
+    # inverse: the logged torque is the applied one plus N(0, torque_noise_std^2)
+    sd = Arm3Params().torque_noise_std[TORQUES.index("tau3")]
+    tau = arm_bed.test.column("tau3")[k]
+    assert noise_floor(arm_bed, k) == pytest.approx(sd / tau.std(), rel=0.1)
+    # forward: the encoder's quantisation (uniform, q^2 / 12) and its noise on theta_{k+1}
+    p = FurutaParams()
+    q = 2 * np.pi / p.counts_per_rev
+    th = whirl_bed.test.column("theta")
+    k = np.arange(20, len(th) - 2)
+    expected = np.sqrt(q ** 2 / 12 + p.noise_std ** 2) / np.std(th[k + 1] - th[k])
+    assert noise_floor(whirl_bed, k) == pytest.approx(expected, rel=0.1)
+    # an oracle that knows the logged target exactly has no floor; real data have none
+    exact = Bed("exact", arm_bed.spec, arm_bed.train, arm_bed.test, arm_bed.physics,
+                test_truth={"tau3": arm_bed.test.column("tau3")})
+    assert noise_floor(exact, k) == 0.0
+    assert noise_floor(Bed("real", arm_bed.spec, arm_bed.train, arm_bed.test, arm_bed.physics), k) is None
 
 
 def test_goals_compare_each_kind_with_the_reference_and_physics_with_the_best_gp():

@@ -35,7 +35,7 @@ from . import calibration as cal
 from .data import Trajectory, WindowSpec, load_trajectory
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
-from .metrics import coverage, nlpd
+from .metrics import coverage, nlpd, nrmse
 from .model import DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
 
@@ -64,6 +64,7 @@ class Bed:
     physics: PhysicalModel
     periodic: tuple[str, ...] = ()
     info: dict = field(default_factory=dict)
+    test_truth: dict | None = None   # simulated beds: the test run's true signals, the target's by its name
 
     @property
     def dt(self) -> float:
@@ -90,20 +91,21 @@ def arm3_bed(seed: int = 0, quick: bool = False, target: str = "tau2", lags: int
 
     Three generators spawned from ``seed`` (one per run). Positions q1, q2, q3; the shipped
     physics file of the joint."""
-    from .plant.arm3 import JOINTS, arm3_physics_text, run_arm3
+    from .plant.arm3 import JOINTS, TORQUES, arm3_physics_text, run_arm3
 
     i = 1 if quick else 0
     streams = np.random.SeedSequence(int(seed)).spawn(3)
     runs = []
     for k, (exc, ss) in enumerate(zip(("sin", "sin", "reach"), streams)):
         dur = ARM3_DURATIONS["test" if k == 2 else "train"][i]
-        traj, _ = run_arm3(exc, dur, int(ss.generate_state(1)[0]))
+        traj, truth = run_arm3(exc, dur, int(ss.generate_state(1)[0]))
         runs.append(traj)
     spec = WindowSpec(task="inverse", target=target, positions=JOINTS, lags=lags)
     physics = PhysicalModel.from_toml(arm3_physics_text(target), f"dfsb/plant/arm3_{target}.toml")
     return Bed(f"arm3-{target}", spec, runs[:2], runs[2], physics,
                    info={"outside": outside_share(runs[:2], runs[2], JOINTS), "seed": int(seed),
-                         "quick": bool(quick)})
+                         "quick": bool(quick)},
+               test_truth={**truth, target: truth["tau"][:, TORQUES.index(target)]})
 
 
 WHIRL_S = 20.0  # s, the Furuta bed's test run
@@ -119,7 +121,7 @@ def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> Bed:
 
     train = standard_datasets(seed, quick)["train"]
     ss = np.random.SeedSequence([int(seed), 11]).spawn(1)[0]
-    test, _ = run_excitation("whirl", WHIRL_S, int(ss.generate_state(1)[0]))
+    test, truth = run_excitation("whirl", WHIRL_S, int(ss.generate_state(1)[0]))
 
     def above(tr):
         return float(np.mean(np.cos(tr.column("theta")) < 0.0))
@@ -129,7 +131,7 @@ def furuta_bed(seed: int = 0, quick: bool = False, lags: int = 10) -> Bed:
                                 "test": passes_over_top(test.column("theta"))},
             "seed": int(seed), "quick": bool(quick)}
     return Bed("furuta-whirl", furuta_spec(lags), [train], test, furuta_physics(),
-                   periodic=("theta",), info=info)
+                   periodic=("theta",), info=info, test_truth=truth)
 
 
 def emps_data_dir(folder: str | os.PathLike | None = None) -> Path:
@@ -175,6 +177,25 @@ def make_bed(name: str, seed: int = 0, quick: bool = False) -> Bed:
 
 
 # ----------------------------------------------------------------------------- scoring
+def noise_floor(bed: Bed, steps: np.ndarray) -> float | None:
+    """nRMSE on the windows of ``steps`` (their k) of an oracle that knows the test run's
+    noiseless target (``Bed.test_truth[target]``), so that its only error is the logged target's
+    measurement noise: the floor no model of the logged target can get below. Forward
+    (y = q_{k+1} - q_k, q_k measured): the oracle predicts q*_{k+1} - q_k, missing the noise of
+    q_{k+1} only (a lower bound: a model must also infer q_k's noise from the history);
+    inverse (y = tau_k): tau*_k. None for real data (no truth)."""
+    if bed.test_truth is None:
+        return None
+    k = np.asarray(steps, dtype=np.int64)
+    meas = bed.test.column(bed.spec.target)
+    truth = np.asarray(bed.test_truth[bed.spec.target], dtype=np.float64)
+    if bed.spec.task == "forward":
+        y, oracle = meas[k + 1] - meas[k], truth[k + 1] - meas[k]
+    else:
+        y, oracle = meas[k], truth[k]
+    return nrmse(oracle, y)
+
+
 @dataclass
 class Scores:
     """``summary``: the JSON-ready scores of a bed; ``predictions``: per kind the test targets,
@@ -199,7 +220,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
     say = progress or (lambda _msg: None)
     rows: dict[str, dict] = {}
     predictions: dict[str, dict[str, np.ndarray]] = {}
-    n, reference = None, None
+    n, reference, steps = None, None, None
     for kind in kinds:
         t0 = time.perf_counter()
         try:
@@ -234,7 +255,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
             continue
         if n is None:
-            n, reference = scores["n"], scores["reference"]
+            n, reference, steps = scores["n"], scores["reference"], w.origin[keep, 1]
         if scores["n"] != n:
             raise AssertionError(f"{bed.name}: {kind} was scored on {scores['n']} windows, not {n}")
         rows[kind] = {"nrmse": scores["nrmse"], "rmse": scores["rmse"], "nlpd": scores["nlpd"],
@@ -258,7 +279,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
         raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
     summary = {"bed": bed.name, "task": bed.spec.task, "target": bed.spec.target,
                "n": int(n), "n_train_files": len(bed.train), "reference": reference,
-               "kinds": rows, "goals": goals(rows, reference["nrmse"]), "info": bed.info}
+               "noise_floor": noise_floor(bed, steps), "kinds": rows,
+               "goals": goals(rows, reference["nrmse"]), "info": bed.info}
     return Scores(summary, predictions)
 
 

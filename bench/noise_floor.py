@@ -1,0 +1,109 @@
+"""The simulated beds' noise floors, and where PI's whirl error lies (docs/testbeds.md, "Noise
+floors (session 12, lead)").
+
+Per bed and seed: the nRMSE of the oracle that knows the test run's noiseless target
+(``testbeds.noise_floor``: its only error is the logged target's measurement noise) beside the
+trivial reference's. With ``--residuals`` also: PI fitted as the beds fit it, and its one-step
+residual on the furuta-whirl test run correlated with quantities of the simulator's true state
+(the wrist's compliance: the base arm beta behind the measured wrist alpha; the pendulum's jerk;
+Coulomb friction), and the share of it a least-squares fit on all of them explains.
+
+    python bench/noise_floor.py [--quick] [--seeds 0-2] [--residuals]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import torch
+
+from dfsb.evaluation import scoring_first_step
+from dfsb.metrics import nrmse
+from dfsb.model import DynamicsModel
+from dfsb.testbeds import make_bed, noise_floor
+
+SIMULATED = ("arm3-tau1", "arm3-tau2", "arm3-tau3", "furuta-whirl")
+
+
+def seeds_of(text: str) -> list[int]:
+    lo, _, hi = text.partition("-")
+    return list(range(int(lo), int(hi or lo) + 1))
+
+
+def whirl_residuals(bed, quick: bool, seed: int) -> None:
+    """PI's residual on the whirl test windows against true-state quantities at step k."""
+    model = DynamicsModel.create("pi", bed.spec, bed.dt, physics=bed.physics, periodic=bed.periodic)
+    model.fit(bed.train, max_points=500 if quick else 1000, max_iter=80 if quick else 200, seed=seed)
+    w = model.windows([bed.test], max_points=None)
+    mean = model.predict(w.X)[0].numpy()
+    r, k = w.y - mean, w.origin[:, 1]
+    tr, dt = bed.test_truth, bed.dt
+    th = tr["theta"]
+    thd, ald, bed_ = tr["theta_dot"], tr["alpha_dot"], tr["beta_dot"]
+
+    def d(v):
+        return np.gradient(v, dt)
+    aldd, bedd, thdd = d(ald), d(bed_), d(thd)
+    quantities = {
+        "measurement noise of theta_{k+1}": bed.test.column("theta")[k + 1] - th[k + 1],
+        "(beta_dd - alpha_dd) cos theta (compliance)": ((bedd - aldd) * np.cos(th))[k],
+        "beta_ddd cos theta (compliance)": (d(bedd) * np.cos(th))[k],
+        "(beta_d^2 - alpha_d^2) sin 2 theta (compliance)": ((bed_ ** 2 - ald ** 2) * np.sin(2 * th))[k],
+        "alpha_d^2 sin 2 theta": (ald ** 2 * np.sin(2 * th))[k],
+        "theta_ddd (jerk)": d(thdd)[k],
+        "sign(theta_d) (Coulomb)": np.sign(thd[k]),
+        "theta_d |theta_d|": (thd * np.abs(thd))[k],
+    }
+    print(f"  PI one-step nRMSE {nrmse(mean, w.y):.4f}; residual autocorrelation lag 1 "
+          f"{np.corrcoef(r[1:], r[:-1])[0, 1]:+.2f}, lag 2 {np.corrcoef(r[2:], r[:-2])[0, 1]:+.2f}")
+    for name, q in quantities.items():
+        c = np.corrcoef(q, r)[0, 1]
+        print(f"  {name:48s} corr {c:+.3f}  R^2 {c * c:.3f}")
+    F = np.column_stack([np.ones_like(r)] + [q for n, q in quantities.items() if "noise" not in n])
+    left = r - F @ np.linalg.lstsq(F, r, rcond=None)[0]
+    print(f"  all state quantities together (not the noise): R^2 {1 - left.var() / r.var():.3f}, "
+          f"PI's nRMSE with that part removed {np.sqrt(np.mean(left ** 2)) / np.std(w.y):.4f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seeds", default="0-2")
+    ap.add_argument("--residuals", action="store_true", help="PI's whirl residual (fits PI)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    print("| set | seed | bed | noise floor | reference | floor / reference |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for seed in seeds_of(args.seeds):
+        for name in SIMULATED:
+            bed = make_bed(name, seed=seed, quick=args.quick)
+            model = DynamicsModel.create("np", bed.spec, bed.dt)    # only its windows are used
+            w = model.windows([bed.test], max_points=None)
+            steps = w.origin[w.origin[:, 1] >= scoring_first_step(model), 1]
+            floor = noise_floor(bed, steps)
+            ref = nrmse(reference(bed, steps), bed_target(bed, steps))
+            print(f"| {'quick' if args.quick else 'full'} | {seed} | {name} | {floor:.4f} | "
+                  f"{ref:.4f} | {floor / ref:.2f} |", flush=True)
+            if args.residuals and name == "furuta-whirl":
+                whirl_residuals(bed, args.quick, seed)
+    return 0
+
+
+def reference(bed, steps):
+    """dfsb evaluate's trivial reference: constant velocity (forward), the training mean (inverse)."""
+    q = bed.test.column(bed.spec.target)
+    if bed.spec.task == "forward":
+        return q[steps] - q[steps - 1]
+    return np.full(len(steps), np.mean(np.concatenate([t.column(bed.spec.target) for t in bed.train])))
+
+
+def bed_target(bed, steps):
+    """The logged targets y of the windows at ``steps`` (forward: Delta q_{k+1})."""
+    q = bed.test.column(bed.spec.target)
+    return q[steps + 1] - q[steps] if bed.spec.task == "forward" else q[steps]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
