@@ -3,12 +3,16 @@ floors (session 12, lead)").
 
 Per bed and seed: the nRMSE of the oracle that knows the test run's noiseless target
 (``testbeds.noise_floor``: its only error is the logged target's measurement noise) beside the
-trivial reference's. With ``--residuals`` also: PI fitted as the beds fit it, and its one-step
+trivial reference's. With ``--physics-limit``: the bed's physics file evaluated on the
+simulator's true state (``PhysicalModel.phi`` of the true q, qd, qdd: no derivative estimated,
+no input noise), its weights by least squares on the test run itself, scored against the logged
+target: the best any model restricted to the file's terms can do, and where its residual lies
+(the share of squared error at joint-velocity reversals). With ``--residuals`` also: PI fitted as the beds fit it, and its one-step
 residual on the furuta-whirl test run correlated with quantities of the simulator's true state
 (the wrist's compliance: the base arm beta behind the measured wrist alpha; the pendulum's jerk;
 Coulomb friction), and the share of it a least-squares fit on all of them explains.
 
-    python bench/noise_floor.py [--quick] [--seeds 0-2] [--residuals]
+    python bench/noise_floor.py [--quick] [--seeds 0-2] [--physics-limit] [--residuals]
 """
 
 from __future__ import annotations
@@ -67,10 +71,36 @@ def whirl_residuals(bed, quick: bool, seed: int) -> None:
           f"PI's nRMSE with that part removed {np.sqrt(np.mean(left ** 2)) / np.std(w.y):.4f}")
 
 
+def physics_limit(bed, steps) -> str:
+    """The file's terms on the true state at the windows' steps k, least squares on the test run."""
+    tr, k, dt = bed.test_truth, np.asarray(steps), bed.dt
+    meas = bed.test.column(bed.spec.target)
+    if bed.spec.task == "inverse":
+        derivs = {f"q{i + 1}": np.stack([tr["q"][k, i], tr["qd"][k, i], tr["qacc"][k, i]], 1)
+                  for i in range(tr["q"].shape[1])}
+        y, known = meas[k], 0.0
+    else:           # Delta theta_{k+1} from the true state at k; theta_k's own noise is known
+        derivs = {v: np.stack([tr[v][k], tr[f"{v}_dot"][k], np.gradient(tr[f"{v}_dot"], dt)[k]], 1)
+                  for v in ("alpha", "theta")}
+        y, known = meas[k + 1] - meas[k], tr["theta"][k] - meas[k]
+    phi = bed.physics.phi({v: torch.as_tensor(d) for v, d in derivs.items()}, len(k)).numpy()
+    F = np.column_stack([phi, np.ones(len(k))])
+    r = (y - known) - F @ np.linalg.lstsq(F, y - known, rcond=None)[0]
+    out = f"physics file on the true state {np.sqrt(np.mean(r ** 2)) / np.std(y):.4f}"
+    if bed.spec.task == "inverse":
+        j = int(bed.spec.target[-1]) - 1
+        slow = np.abs(tr["qd"][k, j]) < 0.05
+        out += (f" ({np.mean(slow):.0%} of the windows at |qd{j + 1}| < 0.05 rad/s carry "
+                f"{np.sum(r[slow] ** 2) / np.sum(r ** 2):.0%} of its squared error)")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", default="0-2")
+    ap.add_argument("--physics-limit", action="store_true",
+                    help="the physics file's terms on the simulator's true state")
     ap.add_argument("--residuals", action="store_true", help="PI's whirl residual (fits PI)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -86,6 +116,8 @@ def main(argv=None) -> int:
             ref = nrmse(reference(bed, steps), bed_target(bed, steps))
             print(f"| {'quick' if args.quick else 'full'} | {seed} | {name} | {floor:.4f} | "
                   f"{ref:.4f} | {floor / ref:.2f} |", flush=True)
+            if args.physics_limit:
+                print(f"  {physics_limit(bed, steps)}", flush=True)
             if args.residuals and name == "furuta-whirl":
                 whirl_residuals(bed, args.quick, seed)
     return 0

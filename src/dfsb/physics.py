@@ -147,6 +147,22 @@ class PhysicalModel:
                 f"{self.source}: unknown variables {unknown} ({'; '.join(where)}); the model's "
                 f"positions/inputs are {', '.join(layout)}")
 
+    def phi(self, derivs: dict, n: int, dtype=torch.float64) -> torch.Tensor:
+        """phi(q, qd, qdd) of eq. 7 at n samples, one column per term, from given derivatives:
+        ``derivs`` maps each variable to an (n, 3) tensor [q, qd, qdd] (the derivative
+        baselines' filtered differences, or a simulator's true state)."""
+        cols = []
+        for term in self.terms:
+            val = torch.ones(n, dtype=dtype)
+            for f in term.factors:
+                # the derivatives of sum_i c_i q_i are sum_i c_i of theirs (linear filters)
+                x = sum(c * derivs[v][:, f.order] for v, c in zip(f.var, f.coef))
+                if f.fn is not None:
+                    x = TRANSFORMS[f.fn](f.scale * x)
+                val = val * x ** f.power
+            cols.append(val)
+        return torch.stack(cols, dim=1)
+
 
 FACTOR_KEYS = ("var", "coef", "order", "power", "fn", "scale")
 
@@ -302,17 +318,7 @@ class PhiFeatures(InputMap):
 
     def forward(self, X):
         derivs = {v: self._derivatives(b(X)) for v, b in self.blocks.items()}
-        cols = []
-        for term in self.model.terms:
-            val = torch.ones(X.shape[0], dtype=X.dtype)
-            for f in term.factors:
-                # the derivatives of sum_i c_i q_i are sum_i c_i of theirs (linear filters)
-                x = sum(c * derivs[v][:, f.order] for v, c in zip(f.var, f.coef))
-                if f.fn is not None:
-                    x = TRANSFORMS[f.fn](f.scale * x)
-                val = val * x ** f.power
-            cols.append(val)
-        return torch.stack(cols, dim=1)
+        return self.model.phi(derivs, X.shape[0], X.dtype)
 
 
 def derivative_inputs(names, layout, dt: float, lags: int, pole: float) -> InputMap:
