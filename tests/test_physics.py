@@ -322,6 +322,19 @@ def test_phi_of_a_sum_is_the_sum_of_the_filtered_derivatives():
     assert torch.allclose(phi(X), by_hand, rtol=1e-12, atol=1e-9)
 
 
+
+def test_phi_from_given_derivatives_such_as_a_simulators_true_state():
+    """PhysicalModel.phi on [q, qd, qdd] handed in (bench/noise_floor.py's physics limit)."""
+    pm = physics('{var = "q1", order = 2}, {var = ["q1", "q2"], fn = "cos"}',
+                 '{var = "q2", order = 1, power = 2}, {var = "q1", fn = "sin", scale = 2}', '')
+    rng = np.random.default_rng(0)
+    d = {v: torch.as_tensor(rng.normal(size=(7, 3))) for v in ("q1", "q2")}
+    by_hand = torch.stack([d["q1"][:, 2] * torch.cos(d["q1"][:, 0] + d["q2"][:, 0]),
+                           d["q2"][:, 1] ** 2 * torch.sin(2 * d["q1"][:, 0]), torch.ones(7)], 1)
+    assert torch.allclose(pm.phi(d, 7), by_hand, rtol=1e-12)
+    assert torch.equal(physics('').phi({}, 4), torch.ones(4, 1, dtype=torch.float64))   # constant only
+
+
 SUM_MODEL = ['{var = ["q1", "q2"], fn = "cos"}', '{var = ["q1", "q2"], coef = [1, -1], order = 2}',
              '{var = "q1", order = 1, power = 2}, {var = ["q2", "q1"], fn = "sin", scale = 2}', '']
 
