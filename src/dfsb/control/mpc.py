@@ -294,16 +294,18 @@ def lqr_upright(dyn, target: float, s: MPCSettings, dt: float) -> tuple[np.ndarr
     return t["K"], t["xs"]
 
 
-def lqr_terms(dyn, target: float, s: MPCSettings, dt: float) -> dict:
+def lqr_terms(dyn, target: float, s: MPCSettings, dt: float, at=None) -> dict:
     """(K (1, n), s* (n,)): infinite-horizon LQR of the model linearised at the upright rest
     state s* (theta histories at ``target``, alpha and set-points 0), u = -K (s - s*);
     stage cost on z = [s, u]: q_theta (theta - target)^2 + q_speed theta_rate^2 + q_alpha alpha^2
     + r_rate ((u_k - u_{k-1}) / dt)^2 + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u^2
     (the set-point terms give the Riccati equation's cross term N).  Returned as a dict: K, xs,
     A, B (the linearisation at s*), Q, R, N (the stage cost s'Qs + 2 s'N u + u'R u) and P (the
-    DARE's solution)."""
+    DARE's solution).  ``at`` = (x0, u0): A, B are the Jacobians at that state and set-point
+    instead (a state-dependent Riccati gain, u = -K(x0) (s - s*); bench/catch_counterfactual.py)."""
     xs = dyn.rest_state(theta=target)
-    fx, fu = dyn.jacobians(torch.from_numpy(xs[None]), torch.zeros(1, 1, dtype=torch.float64))
+    x0, u0 = (xs, 0.0) if at is None else (np.asarray(at[0], dtype=np.float64), float(at[1]))
+    fx, fu = dyn.jacobians(torch.from_numpy(x0[None]), torch.full((1, 1), u0, dtype=torch.float64))
     A, B = fx[0], fu[0]
     n = dyn.n
     e = np.eye(n + 1)
@@ -601,6 +603,13 @@ class MPCController:
     within ``limits``.  Per replan: CPU and wall milliseconds, deadline misses.
     """
 
+    on_switch = None
+    """Off by default; a method ``f(ctrl, k, x, prev)`` (``MPCController.on_switch = f``, or
+    ``f(k, x, prev)`` on one instance): called at each switch to the LQR, after the switch is
+    recorded and before its first set-point is sent, with the step k, the state x built from
+    the measured histories and the last set-point sent (``bench/catch_counterfactual.py``
+    branches the plant there).  It must leave the controller as it found it."""
+
     def __init__(self, dyn, limits: SetpointLimits, costs_for, settings: MPCSettings | None = None,
                  guesses=None, balance_dyn=None):
         self.dyn, self.lim, self.costs_for, self.guesses = dyn, limits, costs_for, guesses
@@ -759,6 +768,8 @@ class MPCController:
                 self.switches.append((k, float(abs(err)),
                                       float((self.theta[-1] - self.theta[-2]) / self.lim.dt)
                                       if len(self.theta) > 1 else 0.0, float(jump)))
+                if self.on_switch is not None:
+                    self.on_switch(k, x, prev)
         if self.mode == "lqr":
             if abs(err) > 1.0:          # fell: back to MPC on the balance cost
                 self.mode = "mpc"

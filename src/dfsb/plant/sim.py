@@ -21,7 +21,8 @@ from ..errors import DfsbError
 from .mjcf import JOINTS, build_model
 from .params import FurutaParams
 
-__all__ = ["FurutaPlant", "SimResult", "check_seed", "limit_setpoints", "linear_modes", "measure"]
+__all__ = ["FurutaPlant", "SimResult", "check_seed", "limit_setpoints", "linear_modes", "measure",
+           "sample_jacobians"]
 
 
 @dataclass
@@ -192,3 +193,49 @@ def linear_modes(params: FurutaParams, theta: float = 0.0) -> list[tuple[float, 
         {(round(abs(z) / (2 * np.pi), 6), round(-z.real / abs(z), 6)) for z in lam if z.imag > 1e-6}
     )
     return [(float(f), float(z)) for f, z in modes]
+
+
+def _servo_lags(params: FurutaParams) -> list[int]:
+    """Per physics substep j of sample k, the lag i of the set-point u_{k-i} the delayed servo
+    holds: MuJoCo's zero-order-hold delay of D - 1/2 physics steps (``mjcf``) reads the set-point
+    written D physics steps before, i = ceil((D - j) / S), S = substeps."""
+    D, S = params.delay_steps, params.substeps
+    return [-((j - D) // S) for j in range(S)]
+
+
+def sample_jacobians(params: FurutaParams, theta: float = np.pi, past: int = 2,
+                     eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, z*) of the plant's sample map z_{k+1} = f(z_k, u_k) linearised at rest at
+    ``theta`` (pi: upright) by central differences, z = [alpha, beta, theta, alpha_dot,
+    beta_dot, theta_dot] (``true_state``) + the past set-points [u_{k-1}, ..., u_{k-L}]
+    (L = ``past``, or more when the delay needs them): the actuator delay as states, each
+    substep's servo holding u_{k-i} of ``_servo_lags`` (checked against the delayed plant in
+    tests/test_catch_counterfactual.py).  Coulomb friction (MuJoCo's frictionloss) is left out:
+    it is not differentiable at rest."""
+    lags = _servo_lags(params)
+    L = max(int(past), max(lags))
+    model = build_model(params.replace(delay=0.0, friction2=0.0))
+    data = mujoco.MjData(model)
+    qadr = [int(model.jnt_qposadr[model.joint(n).id]) for n in JOINTS]
+    vadr = [int(model.jnt_dofadr[model.joint(n).id]) for n in JOINTS]
+    tr = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])   # qpos -> (alpha, beta, theta)
+    inv = np.linalg.inv(tr)
+
+    def f(z, u):
+        mujoco.mj_resetData(model, data)
+        data.qpos[qadr], data.qvel[vadr] = inv @ z[:3], inv @ z[3:6]
+        held = np.r_[u, z[6:]]                       # held[i] = u_{k-i}
+        for i in lags:
+            data.ctrl[0] = held[i]
+            mujoco.mj_step(model, data)
+        return np.r_[tr @ data.qpos[qadr], tr @ data.qvel[vadr], held[:L]]
+
+    zs = np.zeros(6 + L)
+    zs[2] = float(theta)
+    A = np.empty((zs.size, zs.size))
+    for i in range(zs.size):
+        d = np.zeros(zs.size)
+        d[i] = eps
+        A[:, i] = (f(zs + d, 0.0) - f(zs - d, 0.0)) / (2 * eps)
+    B = ((f(zs, eps) - f(zs, -eps)) / (2 * eps))[:, None]
+    return A, B, zs

@@ -1,0 +1,388 @@
+"""Paired, counterfactual catches (docs/learn.md, "Counterfactual catches (session 12, catchcf)").
+
+The loop (`dfsb.learn.learn`, sp, 5 learning episodes) runs unchanged; at every switch to the LQR
+(`MPCController.on_switch`) the plant is branched: snapshot (`FurutaPlant.snapshot`) and the
+encoder-noise generator's state, then each candidate balance controller plays ``--steps`` steps
+from that state on the restored plant, starting from the measured histories the controller had
+and seeing the same noise draws (common random numbers); then the plant and the generator are
+restored and the loop goes on.  Candidates (every set-point through `SetpointLimits.clamp`, the
+plant's own delay):
+
+- ``lqr``: the loop's LQR (`Balance.u` on the measured state), replayed;
+- ``oracle``: the LQR of the simulator itself (`dfsb.plant.sim.sample_jacobians`: the sample
+  map at upright rest by central differences, the delayed set-points as states; DARE with the
+  loop's LQR weights on the true angle, rate, arm angle and set-point rate / acceleration),
+  fed the simulator's true state;
+- ``oracle-qp``: the same model, cost and true state in a constrained linear MPC (`BalanceQP`:
+  box and rate as hard constraints, the DARE's P as terminal cost, 100 steps): what the limits
+  allow a linear-model controller that plans with them;
+- ``mpc-physics``: receding-horizon iLQG on the physics part the LQR is linearised from (the
+  controller's ``balance_dyn``) with the MPC's balance stages (an `MPCController` with
+  balance="mpc", horizon 40, ``--mpc-iterations`` per step, warm-started from the running plan),
+  its CPU time per step recorded, its compute counted as instant;
+- ``lqr-relin``: the LQR re-linearised at every step at the measured state (SDRE-like: the
+  DARE of the physics part's Jacobians at (x_k, u_{k-1}), u = -K(x_k) (x_k - s*)).
+
+Per catch and candidate: held (never beyond 1 rad from the switch's upright, within 0.2 rad over
+the last 1 s), steps to the fall, max |u|, steps at the rate limit and at the box; the factual
+outcome from the controller's own histories.
+
+    OMP_NUM_THREADS=1 PYTHONPATH=src python bench/catch_counterfactual.py run OUT SEEDS [--label cf]
+        [--candidates lqr,oracle,oracle-qp,mpc-physics,lqr-relin] [--steps 300] [--no-branch] [--mpc KEY=VALUE ...]
+    python bench/catch_counterfactual.py summary OUT [OUT ...]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.stats
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import learn_ceiling as LC  # noqa: E402  (_settings, _seeds)
+
+from dfsb import learn as L  # noqa: E402
+from dfsb.control import mpc as M  # noqa: E402
+from dfsb.plant.sim import sample_jacobians  # noqa: E402
+
+FALL = 1.0          # rad from the switch's upright: fallen
+HOLD_TOL = 0.2      # rad over the last second: held
+SPEED_BINS = (0.0, 5.0, 8.0, 11.0, math.inf)
+ORACLE_QP_HORIZON = 100   # steps (0.71 s) of oracle-qp's constrained plan
+
+
+# --------------------------------------------------------------------------- candidates
+
+
+def oracle_terms(params, s: M.MPCSettings) -> dict:
+    """K, z*, A, B, Q, R, N, P of the simulator's own LQR: z+ = z* + A (z - z*) + B u (``sample_jacobians``),
+    stage cost q_theta (theta - pi)^2 + q_speed theta_dot^2 + q_alpha alpha^2
+    + r_rate ((u_k - u_{k-1}) / dt)^2 + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u_k^2
+    (+ 1e-6 |z|^2), the weights of the loop's LQR (`lqr_terms`) on the true state; DARE."""
+    A, B, zs = sample_jacobians(params)
+    dt, n = params.dt, len(zs)
+    e = np.eye(n + 1)
+    th, thd, al, u1, u2, uk = e[2], e[5], e[0], e[6], e[7], e[n]
+    terms = [(s.lqr_q_theta, th), (s.lqr_q_speed, thd), (s.lqr_q_alpha, al),
+             (s.lqr_r_rate / dt ** 2, uk - u1), (s.lqr_r_acc / dt ** 4, uk - 2 * u1 + u2), (1e-3, uk)]
+    Qz = sum(w * np.outer(c, c) for w, c in terms) + 1e-6 * np.diag(np.r_[np.ones(n), 0.0])
+    Q, R, N = Qz[:n, :n], Qz[n:, n:], Qz[:n, n:]
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=N)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+    return {"K": K, "zs": zs, "A": A, "B": B, "Q": Q, "R": R, "N": N, "P": P}
+
+
+def oracle_deviation(zs, plant, sent) -> np.ndarray:
+    """z - z* of the simulator's true state z (``true_state``, the last two set-points), about
+    the nearest upright."""
+    z = np.r_[plant.true_state(), plant.last_u, sent[-2] if len(sent) > 1 else 0.0]
+    d = z - zs
+    d[2] = M.wrap_angle(z[2] - math.pi)
+    return d
+
+
+class Candidates:
+    """Policies pi(theta, alpha, sent, plant) -> set-point for one catch of ``ctrl`` at step k."""
+
+    def __init__(self, settings, params, mpc_iterations: int):
+        self.s, self.p, self.iters = settings, params, mpc_iterations
+        self._oracle = None
+        self.mpc_ms = []                  # mpc-physics: CPU ms per step, all catches
+
+    def make(self, name, ctrl, k, x, prev):
+        if name == "lqr":
+            bal = ctrl._bal
+            return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
+                                                    M.nearest_upright(th[-1]))
+        if name in ("oracle", "oracle-qp") and self._oracle is None:
+            self._oracle = oracle_terms(self.p, ctrl.s)
+        if name == "oracle":
+            K, zs = self._oracle["K"], self._oracle["zs"]
+            return lambda th, al, sent, plant: float(-(K @ oracle_deviation(zs, plant, sent))[0])
+        if name == "oracle-qp":
+            t = self._oracle
+            qp = M.BalanceQP(t["A"], t["B"], np.zeros(len(t["zs"])), t["Q"], t["R"], t["N"], t["P"],
+                             ctrl.lim, ORACLE_QP_HORIZON)
+
+            def pi(th, al, sent, plant):
+                U = qp.solve(oracle_deviation(t["zs"], plant, sent), plant.last_u)
+                return float(U[0]) if U is not None else float(-(t["K"] @ oracle_deviation(t["zs"], plant, sent))[0])
+            return pi
+        if name == "mpc-physics":
+            return self._mpc(ctrl, k, x)
+        if name == "lqr-relin":
+            return self._relin(ctrl)
+        raise SystemExit(f"unknown candidate {name!r}")
+
+    def _mpc(self, ctrl, k, x):
+        bd = ctrl.balance_dyn
+        ms = replace(ctrl.s, balance="mpc", budget_ms=None, iterations=self.iters)
+        c2 = M.MPCController(bd, ctrl.lim, L._task_costs(bd, self.s.swing, self.p), ms, guesses=None)
+        U0 = ctrl._plan_rest(k, ms.horizon)
+        c2.start(U0, bd.simulate(x, U0)[0], M.nearest_upright(ctrl.theta[-1]), k)
+        c2.theta, c2.alpha, c2.sent = list(ctrl.theta[:-1]), list(ctrl.alpha[:-1]), list(ctrl.sent)
+        c2.plan_k = k                     # the warm start is the running plan from step k
+
+        def pi(th, al, sent, plant):
+            u = c2.act(th[-1], al[-1])
+            self.mpc_ms.append(c2.replan_ms[-1])
+            return u
+        return pi
+
+    def _relin(self, ctrl):
+        bal, dyn, lim = ctrl._bal, ctrl.balance_dyn, ctrl.lim
+
+        def pi(th, al, sent, plant):
+            x = ctrl.dyn.state_from_history(th, al, sent)
+            tgt = M.nearest_upright(th[-1])
+            z = x.copy()
+            z[dyn.slices["theta"]] += bal.target - tgt
+            try:
+                t = M.lqr_terms(dyn, bal.target, ctrl.s, lim.dt, at=(z, sent[-1] if sent else 0.0))
+                return float(-(t["K"] @ (z - bal.xs))[0])
+            except M.DfsbError:           # no stabilising gain there: the LQR at upright
+                return bal.u(x, tgt)
+        return pi
+
+
+def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
+    """``steps`` steps of ``policy`` from the plant as it is, the controller's histories
+    continued; stops at the fall."""
+    lim = ctrl.lim
+    th, al, sent = list(ctrl.theta), list(ctrl.alpha), list(ctrl.sent)
+    us, trace = [], []
+    for j in range(steps):
+        prev = sent[-1] if sent else 0.0
+        u = lim.clamp(policy(th, al, sent, plant), prev)
+        obs = plant.step(u)
+        sent.append(u)
+        al.append(float(obs[0]))
+        th.append(float(obs[1]))
+        us.append(u)
+        trace.append(th[-1])
+        if abs(th[-1] - tgt) > FALL:
+            break
+    return outcome(np.asarray(trace), np.asarray(us), ctrl.sent[-1] if ctrl.sent else 0.0, tgt, steps, lim)
+
+
+def outcome(theta, u, prev0, tgt, steps, lim) -> dict:
+    """held / fall / limits of a catch from its measured theta after the switch and its set-points
+    (held: never beyond FALL from ``tgt``, within HOLD_TOL over the last second of ``steps``)."""
+    step, u_max, last = lim.rate_max * lim.dt, lim.u_max, int(round(1.0 / lim.dt))
+    err = np.abs(theta - tgt)
+    out_idx = np.flatnonzero(err > FALL)
+    fall = int(out_idx[0]) + 1 if out_idx.size else None
+    n = fall if fall is not None else len(theta)
+    held = fall is None and len(theta) >= steps and bool(np.all(err[steps - last:steps] < HOLD_TOL))
+    uu = u[:n]
+    du = np.abs(np.diff(np.r_[prev0, uu]))
+    return {"held": held, "fall": fall, "n": int(len(theta)),
+            "umax": float(np.abs(uu).max()) if uu.size else 0.0,
+            "at_rate": int(np.sum(du >= step * (1 - 1e-9))),
+            "at_box": int(np.sum(np.abs(uu) >= u_max - 1e-9)),
+            "trace": theta[:n].tolist()}
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _success_step(theta, n_hold: int, tol: float):
+    run = 0
+    for i in range(1, len(theta)):
+        run = run + 1 if abs(M.wrap_angle(theta[i] - math.pi)) < tol else 0
+        if run >= n_hold:
+            return i
+    return None
+
+
+def run(args) -> None:
+    import gymnasium as gym
+
+    from dfsb import plant as _plant  # noqa: F401  (registers the env)
+    from dfsb.cli import bound_threads
+
+    names = [c for c in args.candidates.split(",") if c]
+    restore_threads = bound_threads(1)
+    s = LC._settings(args, base=L.LearnSettings(gif=False))
+    s = replace(s, max_episodes=args.episodes)
+    try:
+        for sd in LC._seeds(args.seeds):
+            out = Path(args.out) / f"{args.label}_s{sd}"
+            if (out / "learn.json").exists():
+                continue
+            env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 9)
+            plant = env.unwrapped.plant
+            cands = Candidates(s, plant.params, args.mpc_iterations)
+            episode = [0]
+            records = []
+            play_episode = L._play_episode
+
+            def counting(*a, **kw):
+                episode[0] += 1
+                return play_episode(*a, **kw)
+
+            def on_switch(ctrl, k, x, prev):
+                snap, rs = plant.snapshot(), copy.deepcopy(plant.rng.bit_generator.state)
+                tgt = M.nearest_upright(ctrl.theta[-1])
+                truth = plant.true_state()
+                rec = {"seed": sd, "episode": episode[0], "k": k,
+                       "err": float(abs(M.wrap_angle(ctrl.theta[-1] - math.pi))),
+                       "rate": float(ctrl.switches[-1][2]), "jump": float(ctrl.switches[-1][3]),
+                       "true_theta_dot": float(truth[5]), "cands": {}}
+                t0 = time.perf_counter()
+                for name in names:
+                    plant.restore(snap)
+                    plant.rng.bit_generator.state = copy.deepcopy(rs)
+                    n_ms = len(cands.mpc_ms)
+                    rec["cands"][name] = play(cands.make(name, ctrl, k, x, prev), plant, ctrl, tgt,
+                                              args.steps)
+                    if name == "mpc-physics":
+                        rec["cands"][name]["ms"] = cands.mpc_ms[n_ms:]
+                plant.restore(snap)
+                plant.rng.bit_generator.state = rs
+                rec["branch_s"] = time.perf_counter() - t0
+                records.append((ctrl, tgt, rec))
+
+            L._play_episode = counting
+            M.MPCController.on_switch = None if args.no_branch else on_switch
+            t0 = time.perf_counter()
+            try:
+                r = L.learn(env, args.kind, out, settings=s, seed=sd, quiet=True)
+            finally:
+                L._play_episode = play_episode
+                M.MPCController.on_switch = None
+                env.close()
+            n_hold, tol = int(round(s.hold_s / plant.params.dt)), s.success_tol
+            lim = M.SetpointLimits.from_params(plant.params)
+            with open(out / "catches.jsonl", "w") as fh:
+                for ctrl, tgt, rec in records:
+                    k = rec["k"]
+                    th = np.asarray(ctrl.theta[k + 1:k + 1 + args.steps])
+                    u = np.asarray(ctrl.sent[k:k + args.steps])
+                    f = outcome(th, u, ctrl.sent[k - 1] if k else 0.0, tgt, args.steps, lim)
+                    ss = _success_step(ctrl.theta, n_hold, tol)
+                    f["decided"] = f["fall"] is not None or f["n"] >= args.steps
+                    rec["after_success"] = ss is not None and k >= ss
+                    if "lqr" in rec["cands"]:     # the replay against the factual run, same steps
+                        rep = np.asarray(rec["cands"]["lqr"]["trace"])
+                        m = min(len(rep), len(f["trace"]))
+                        rec["replay_diff"] = float(np.abs(rep[:m] - np.asarray(f["trace"][:m])).max()) if m else 0.0
+                    rec["factual"] = f
+                    for c in [f, *rec["cands"].values()]:
+                        c.pop("trace", None)
+                    fh.write(json.dumps(rec) + "\n")
+            n_ep = len(r["episodes"]) - 1
+            print(f"seed {sd}: {'success' if r['success'] else 'no success'} after {n_ep} episodes, "
+                  f"interaction {r['interaction_s']}, {len(records)} catches branched, "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        restore_threads()
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _bin(v: float) -> str:
+    for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:]):
+        if lo <= v < hi:
+            return f"{lo:g}-{hi:g}" if math.isfinite(hi) else f"{lo:g}+"
+    return "?"
+
+
+def summary(args) -> None:
+    rows = []
+    for d in map(Path, args.out):
+        for f in sorted(d.glob("*/catches.jsonl")):
+            rows += [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+    main = [r for r in rows if not r["after_success"]]
+    print(f"{len(rows)} catches, {len(rows) - len(main)} after a success (kicks phase, left out); "
+          f"{len(main)} in the learning episodes")
+    names = list(main[0]["cands"]) if main else []
+    if "lqr" in names:
+        dec = [r for r in main if r["factual"]["decided"]]
+        same = sum(r["cands"]["lqr"]["held"] == r["factual"]["held"] for r in dec)
+        exact = sum(r["replay_diff"] == 0.0 for r in main)
+        print(f"lqr replay: outcome as factual on {same} / {len(dec)} decided catches "
+              f"({len(main) - len(dec)} undecided: the episode ended first); identical theta trace "
+              f"on {exact} / {len(main)} (largest difference {max(r['replay_diff'] for r in main):.2e} rad)")
+    print("\n| candidate | held / catches | median steps to fall | median max abs(u) | median steps at the rate limit | at the box | "
+          "held by both (with lqr) | candidate only | lqr only | sign test p |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    fact = [r["factual"] for r in main]
+    print(f"| factual (the loop) | {sum(f['held'] for f in fact)} / {len(fact)} "
+          f"({sum(not f['decided'] for f in fact)} undecided) | "
+          f"{_med([f['fall'] for f in fact if f['fall']])} | {_med([f['umax'] for f in fact])} | "
+          f"{_med([f['at_rate'] for f in fact])} | {_med([f['at_box'] for f in fact])} | | | | |")
+    for n in names:
+        c = [r["cands"][n] for r in main]
+        cell = ""
+        if "lqr" in names and n != "lqr":
+            a = [r["cands"][n]["held"] for r in main]
+            b = [r["cands"]["lqr"]["held"] for r in main]
+            both = sum(x and y for x, y in zip(a, b))
+            only_c = sum(x and not y for x, y in zip(a, b))
+            only_l = sum(y and not x for x, y in zip(a, b))
+            p = scipy.stats.binomtest(only_c, only_c + only_l, 0.5).pvalue if only_c + only_l else 1.0
+            cell = f"{both} | {only_c} | {only_l} | {p:.2g}"
+        else:
+            cell = " | | | "
+        print(f"| {n} | {sum(x['held'] for x in c)} / {len(c)} | {_med([x['fall'] for x in c if x['fall']])} | "
+              f"{_med([x['umax'] for x in c])} | {_med([x['at_rate'] for x in c])} | {_med([x['at_box'] for x in c])} | {cell} |")
+    bins = [_bin(abs(r["rate"])) for r in main]
+    labels = [b for b in ("0-5", "5-8", "8-11", "11+") if b in bins]
+    print("\n| held / catches by switch speed (measured, rad/s) | " + " | ".join(labels) + " |")
+    print("| --- |" + " --- |" * len(labels))
+    for n in ["factual", *names]:
+        cells = []
+        for b in labels:
+            sel = [r for r, bb in zip(main, bins) if bb == b]
+            h = sum((r["factual"] if n == "factual" else r["cands"][n])["held"] for r in sel)
+            cells.append(f"{h} / {len(sel)}")
+        print(f"| {n} | " + " | ".join(cells) + " |")
+    if "oracle" in names and "lqr" in names:
+        drop = [r for r in main if not r["cands"]["lqr"]["held"]]
+        o = sum(r["cands"]["oracle"]["held"] for r in drop)
+        print(f"\noracle holds {o} of the {len(drop)} catches lqr drops ({o / max(len(drop), 1):.0%})")
+    ms = [v for r in main for v in r["cands"].get("mpc-physics", {}).get("ms", [])]
+    if ms:
+        print(f"mpc-physics CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
+              f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+
+
+def _med(v):
+    v = [x for x in v if x is not None]
+    return f"{np.median(v):.3g}" if v else "-"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("out")
+    r.add_argument("seeds")
+    r.add_argument("--label", default="cf")
+    r.add_argument("--kind", default="sp")
+    r.add_argument("--episodes", type=int, default=5)
+    r.add_argument("--candidates", default="lqr,oracle,oracle-qp,mpc-physics,lqr-relin")
+    r.add_argument("--steps", type=int, default=300)
+    r.add_argument("--mpc-iterations", type=int, default=1)
+    r.add_argument("--no-branch", action="store_true", help="the loop without the hook (the factual check)")
+    r.add_argument("--mpc", action="append", default=[])
+    r.add_argument("--swing", action="append", default=[])
+    r.add_argument("--learn", action="append", default=[])
+    sm = sub.add_parser("summary")
+    sm.add_argument("out", nargs="+")
+    a = ap.parse_args(argv)
+    {"run": run, "summary": summary}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
