@@ -16,7 +16,9 @@ plant's own delay):
 - ``oracle-qp``: the same model, cost and true state in a constrained linear MPC (`BalanceQP`:
   box and rate as hard constraints, the DARE's P as terminal cost, 100 steps): what the limits
   allow a linear-model controller that plans with them;
-- ``mpc-physics``: receding-horizon iLQG on the physics part the LQR is linearised from (the
+- ``oracle-agile``, ``oracle-qp-agile``: the same with the set-point rate weight of before
+  session 4 (1e-4) and no acceleration weight (``AGILE``): the true state has no noise to chatter on;
+- ``mpc-physics`` (``mpc-physics3``: 3 iterations per step): receding-horizon iLQG on the physics part the LQR is linearised from (the
   controller's ``balance_dyn``) with the MPC's balance stages (an `MPCController` with
   balance="mpc", horizon 40, ``--mpc-iterations`` per step, warm-started from the running plan),
   its CPU time per step recorded, its compute counted as instant;
@@ -28,7 +30,7 @@ the last 1 s), steps to the fall, max |u|, steps at the rate limit and at the bo
 outcome from the controller's own histories.
 
     OMP_NUM_THREADS=1 PYTHONPATH=src python bench/catch_counterfactual.py run OUT SEEDS [--label cf]
-        [--candidates lqr,oracle,oracle-qp,mpc-physics,lqr-relin] [--steps 300] [--no-branch] [--mpc KEY=VALUE ...]
+        [--candidates lqr,oracle,...] [--steps 300] [--no-branch] [--mpc KEY=VALUE ...]
     python bench/catch_counterfactual.py summary OUT [OUT ...]
 """
 from __future__ import annotations
@@ -57,6 +59,8 @@ FALL = 1.0          # rad from the switch's upright: fallen
 HOLD_TOL = 0.2      # rad over the last second: held
 SPEED_BINS = (0.0, 5.0, 8.0, 11.0, math.inf)
 ORACLE_QP_HORIZON = 100   # steps (0.71 s) of oracle-qp's constrained plan
+AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
+#   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
 
 
 # --------------------------------------------------------------------------- candidates
@@ -94,7 +98,7 @@ class Candidates:
 
     def __init__(self, settings, params, mpc_iterations: int):
         self.s, self.p, self.iters = settings, params, mpc_iterations
-        self._oracle = None
+        self._oracle = {}                 # agile (bool) -> oracle_terms
         self.mpc_ms = []                  # mpc-physics: CPU ms per step, all catches
 
     def make(self, name, ctrl, k, x, prev):
@@ -102,13 +106,16 @@ class Candidates:
             bal = ctrl._bal
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
-        if name in ("oracle", "oracle-qp") and self._oracle is None:
-            self._oracle = oracle_terms(self.p, ctrl.s)
-        if name == "oracle":
-            K, zs = self._oracle["K"], self._oracle["zs"]
+        if name.startswith("oracle"):
+            agile = name.endswith("-agile")
+            if agile not in self._oracle:
+                ws = replace(ctrl.s, **AGILE) if agile else ctrl.s
+                self._oracle[agile] = oracle_terms(self.p, ws)
+            t = self._oracle[agile]
+        if name in ("oracle", "oracle-agile"):
+            K, zs = t["K"], t["zs"]
             return lambda th, al, sent, plant: float(-(K @ oracle_deviation(zs, plant, sent))[0])
-        if name == "oracle-qp":
-            t = self._oracle
+        if name in ("oracle-qp", "oracle-qp-agile"):
             qp = M.BalanceQP(t["A"], t["B"], np.zeros(len(t["zs"])), t["Q"], t["R"], t["N"], t["P"],
                              ctrl.lim, ORACLE_QP_HORIZON)
 
@@ -116,15 +123,15 @@ class Candidates:
                 U = qp.solve(oracle_deviation(t["zs"], plant, sent), plant.last_u)
                 return float(U[0]) if U is not None else float(-(t["K"] @ oracle_deviation(t["zs"], plant, sent))[0])
             return pi
-        if name == "mpc-physics":
-            return self._mpc(ctrl, k, x)
+        if name in ("mpc-physics", "mpc-physics3"):
+            return self._mpc(ctrl, k, x, 3 if name.endswith("3") else self.iters)
         if name == "lqr-relin":
             return self._relin(ctrl)
         raise SystemExit(f"unknown candidate {name!r}")
 
-    def _mpc(self, ctrl, k, x):
+    def _mpc(self, ctrl, k, x, iters):
         bd = ctrl.balance_dyn
-        ms = replace(ctrl.s, balance="mpc", budget_ms=None, iterations=self.iters)
+        ms = replace(ctrl.s, balance="mpc", budget_ms=None, iterations=iters)
         c2 = M.MPCController(bd, ctrl.lim, L._task_costs(bd, self.s.swing, self.p), ms, guesses=None)
         U0 = ctrl._plan_rest(k, ms.horizon)
         c2.start(U0, bd.simulate(x, U0)[0], M.nearest_upright(ctrl.theta[-1]), k)
@@ -203,6 +210,61 @@ def _success_step(theta, n_hold: int, tol: float):
     return None
 
 
+class Brancher:
+    """``MPCController.on_switch``: at each switch, the plant's snapshot and noise state; each
+    candidate of ``names`` played ``steps`` steps from them (``play``); the plant and the noise
+    state restored.  ``finish`` adds the factual outcomes from the controllers' histories."""
+
+    def __init__(self, plant, cands: Candidates, names, steps: int, seed=None):
+        self.plant, self.cands, self.names, self.steps, self.seed = plant, cands, list(names), steps, seed
+        self.episode = 0
+        self.records = []                 # (controller, upright, record)
+
+    def __call__(self, ctrl, k, x, prev) -> None:
+        plant = self.plant
+        snap, rs = plant.snapshot(), copy.deepcopy(plant.rng.bit_generator.state)
+        tgt = M.nearest_upright(ctrl.theta[-1])
+        rec = {"seed": self.seed, "episode": self.episode, "k": k,
+               "err": float(abs(M.wrap_angle(ctrl.theta[-1] - math.pi))),
+               "rate": float(ctrl.switches[-1][2]), "jump": float(ctrl.switches[-1][3]),
+               "true_theta_dot": float(plant.true_state()[5]), "cands": {}}
+        t0 = time.perf_counter()
+        for name in self.names:
+            plant.restore(snap)
+            plant.rng.bit_generator.state = copy.deepcopy(rs)
+            n_ms = len(self.cands.mpc_ms)
+            rec["cands"][name] = play(self.cands.make(name, ctrl, k, x, prev), plant, ctrl, tgt, self.steps)
+            if name.startswith("mpc-physics"):
+                rec["cands"][name]["ms"] = self.cands.mpc_ms[n_ms:]
+        plant.restore(snap)
+        plant.rng.bit_generator.state = rs
+        rec["branch_s"] = time.perf_counter() - t0
+        self.records.append((ctrl, tgt, rec))
+
+    def finish(self, lim, steps: int, n_hold: int, tol: float) -> list:
+        """The records with the factual outcome (``outcome`` of the controller's own theta and
+        set-points after the switch; ``decided`` when it fell or ran ``steps``), whether the
+        switch came after the episode's success (the kicks phase) and, for ``lqr``, the largest
+        difference of its replayed theta from the factual one over the steps both ran."""
+        out = []
+        for ctrl, tgt, rec in self.records:
+            k = rec["k"]
+            f = outcome(np.asarray(ctrl.theta[k + 1:k + 1 + steps]), np.asarray(ctrl.sent[k:k + steps]),
+                        ctrl.sent[k - 1] if k else 0.0, tgt, steps, lim)
+            f["decided"] = f["fall"] is not None or f["n"] >= steps
+            ss = _success_step(ctrl.theta, n_hold, tol)
+            rec["after_success"] = ss is not None and k >= ss
+            if "lqr" in rec["cands"]:
+                rep = np.asarray(rec["cands"]["lqr"]["trace"])
+                m = min(len(rep), len(f["trace"]))
+                rec["replay_diff"] = float(np.abs(rep[:m] - np.asarray(f["trace"][:m])).max()) if m else 0.0
+            rec["factual"] = f
+            for c in [f, *rec["cands"].values()]:
+                c.pop("trace", None)
+            out.append(rec)
+        return out
+
+
 def run(args) -> None:
     import gymnasium as gym
 
@@ -213,6 +275,7 @@ def run(args) -> None:
     restore_threads = bound_threads(1)
     s = LC._settings(args, base=L.LearnSettings(gif=False))
     s = replace(s, max_episodes=args.episodes)
+    play_episode = L._play_episode
     try:
         for sd in LC._seeds(args.seeds):
             out = Path(args.out) / f"{args.label}_s{sd}"
@@ -220,39 +283,14 @@ def run(args) -> None:
                 continue
             env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 9)
             plant = env.unwrapped.plant
-            cands = Candidates(s, plant.params, args.mpc_iterations)
-            episode = [0]
-            records = []
-            play_episode = L._play_episode
+            br = Brancher(plant, Candidates(s, plant.params, args.mpc_iterations), names, args.steps, sd)
 
-            def counting(*a, **kw):
-                episode[0] += 1
+            def counting(*a, **kw):       # numbers the episodes for the records
+                br.episode += 1
                 return play_episode(*a, **kw)
 
-            def on_switch(ctrl, k, x, prev):
-                snap, rs = plant.snapshot(), copy.deepcopy(plant.rng.bit_generator.state)
-                tgt = M.nearest_upright(ctrl.theta[-1])
-                truth = plant.true_state()
-                rec = {"seed": sd, "episode": episode[0], "k": k,
-                       "err": float(abs(M.wrap_angle(ctrl.theta[-1] - math.pi))),
-                       "rate": float(ctrl.switches[-1][2]), "jump": float(ctrl.switches[-1][3]),
-                       "true_theta_dot": float(truth[5]), "cands": {}}
-                t0 = time.perf_counter()
-                for name in names:
-                    plant.restore(snap)
-                    plant.rng.bit_generator.state = copy.deepcopy(rs)
-                    n_ms = len(cands.mpc_ms)
-                    rec["cands"][name] = play(cands.make(name, ctrl, k, x, prev), plant, ctrl, tgt,
-                                              args.steps)
-                    if name == "mpc-physics":
-                        rec["cands"][name]["ms"] = cands.mpc_ms[n_ms:]
-                plant.restore(snap)
-                plant.rng.bit_generator.state = rs
-                rec["branch_s"] = time.perf_counter() - t0
-                records.append((ctrl, tgt, rec))
-
             L._play_episode = counting
-            M.MPCController.on_switch = None if args.no_branch else on_switch
+            M.MPCController.on_switch = None if args.no_branch else (lambda c, k, x, prev: br(c, k, x, prev))
             t0 = time.perf_counter()
             try:
                 r = L.learn(env, args.kind, out, settings=s, seed=sd, quiet=True)
@@ -260,28 +298,13 @@ def run(args) -> None:
                 L._play_episode = play_episode
                 M.MPCController.on_switch = None
                 env.close()
-            n_hold, tol = int(round(s.hold_s / plant.params.dt)), s.success_tol
-            lim = M.SetpointLimits.from_params(plant.params)
+            recs = br.finish(M.SetpointLimits.from_params(plant.params), args.steps,
+                             int(round(s.hold_s / plant.params.dt)), s.success_tol)
             with open(out / "catches.jsonl", "w") as fh:
-                for ctrl, tgt, rec in records:
-                    k = rec["k"]
-                    th = np.asarray(ctrl.theta[k + 1:k + 1 + args.steps])
-                    u = np.asarray(ctrl.sent[k:k + args.steps])
-                    f = outcome(th, u, ctrl.sent[k - 1] if k else 0.0, tgt, args.steps, lim)
-                    ss = _success_step(ctrl.theta, n_hold, tol)
-                    f["decided"] = f["fall"] is not None or f["n"] >= args.steps
-                    rec["after_success"] = ss is not None and k >= ss
-                    if "lqr" in rec["cands"]:     # the replay against the factual run, same steps
-                        rep = np.asarray(rec["cands"]["lqr"]["trace"])
-                        m = min(len(rep), len(f["trace"]))
-                        rec["replay_diff"] = float(np.abs(rep[:m] - np.asarray(f["trace"][:m])).max()) if m else 0.0
-                    rec["factual"] = f
-                    for c in [f, *rec["cands"].values()]:
-                        c.pop("trace", None)
+                for rec in recs:
                     fh.write(json.dumps(rec) + "\n")
-            n_ep = len(r["episodes"]) - 1
-            print(f"seed {sd}: {'success' if r['success'] else 'no success'} after {n_ep} episodes, "
-                  f"interaction {r['interaction_s']}, {len(records)} catches branched, "
+            print(f"seed {sd}: {'success' if r['success'] else 'no success'} after {len(r['episodes']) - 1} "
+                  f"episodes, interaction {r['interaction_s']}, {len(recs)} catches branched, "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
     finally:
         restore_threads()
@@ -351,10 +374,11 @@ def summary(args) -> None:
         drop = [r for r in main if not r["cands"]["lqr"]["held"]]
         o = sum(r["cands"]["oracle"]["held"] for r in drop)
         print(f"\noracle holds {o} of the {len(drop)} catches lqr drops ({o / max(len(drop), 1):.0%})")
-    ms = [v for r in main for v in r["cands"].get("mpc-physics", {}).get("ms", [])]
-    if ms:
-        print(f"mpc-physics CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
-              f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+    for n in names:
+        ms = [v for r in main for v in r["cands"][n].get("ms", [])]
+        if ms:
+            print(f"{n} CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
+                  f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
 
 
 def _med(v):
@@ -371,7 +395,7 @@ def main(argv=None):
     r.add_argument("--label", default="cf")
     r.add_argument("--kind", default="sp")
     r.add_argument("--episodes", type=int, default=5)
-    r.add_argument("--candidates", default="lqr,oracle,oracle-qp,mpc-physics,lqr-relin")
+    r.add_argument("--candidates", default="lqr,oracle,oracle-qp,oracle-agile,oracle-qp-agile,mpc-physics,mpc-physics3,lqr-relin")
     r.add_argument("--steps", type=int, default=300)
     r.add_argument("--mpc-iterations", type=int, default=1)
     r.add_argument("--no-branch", action="store_true", help="the loop without the hook (the factual check)")
