@@ -16,6 +16,11 @@ plant's own delay):
 - ``oracle-qp``: the same model, cost and true state in a constrained linear MPC (`BalanceQP`:
   box and rate as hard constraints, the DARE's P as terminal cost, 100 steps): what the limits
   allow a linear-model controller that plans with them;
+- ``oracle-measured``: the oracle's gain on the state read from the measurements alone
+  (``measured_deviation``: one-step differences for the rates, the arm behind the compliance
+  taken as the wrist): a perfect linear model with the loop's information;
+- ``oracle-lqg``: the oracle's gain on a Kalman filter of the measurements on the same
+  linearisation (``OracleKF``): a perfect linear model, the loop's information, a proper estimate;
 - ``oracle-agile``, ``oracle-qp-agile``: the same with the set-point rate weight of before
   session 4 (1e-4) and no acceleration weight (``AGILE``): the true state has no noise to chatter on;
 - ``mpc-physics`` (``mpc-physics3``: 3 iterations per step): receding-horizon iLQG on the physics part the LQR is linearised from (the
@@ -93,6 +98,62 @@ def oracle_deviation(zs, plant, sent) -> np.ndarray:
     return d
 
 
+def measured_deviation(zs, th, al, sent, dt) -> np.ndarray:
+    """z - z* from the measurements alone: alpha_k, theta_k, their one-step differences / dt as
+    the rates, the arm behind the compliance taken as the wrist (beta = alpha), the last two
+    set-points; about the nearest upright."""
+    a_dot, t_dot = (al[-1] - al[-2]) / dt, (th[-1] - th[-2]) / dt
+    z = np.array([al[-1], al[-1], th[-1], a_dot, a_dot, t_dot,
+                  sent[-1] if sent else 0.0, sent[-2] if len(sent) > 1 else 0.0])
+    d = z - zs
+    d[2] = M.wrap_angle(th[-1] - math.pi)
+    return d
+
+
+class OracleKF:
+    """oracle-lqg: the oracle's gain on a Kalman filter's estimate of z - z* from the measured
+    alpha and theta (the loop's information) on the simulator's own linearisation:
+    d+ = A d + B u + w, y = [alpha, wrap(theta - pi)] + v; w ~ N(0, diag(1e-8 on the angles,
+    2.5e-3 on the rates: 0.05 rad/s per sample for the nonlinearity away from upright, 0 on the
+    set-points)), v ~ N(0, (encoder step^2 / 12 + noise_std^2) I).  Started ``start`` samples
+    before the switch from the one-step-difference state (``measured_deviation``, variance 1e-4
+    on the angles, 1 on the rates) and run through the measured history."""
+
+    def __init__(self, t: dict, params, start: int = 20):
+        self.A, self.B, self.K, self.zs = t["A"], t["B"][:, 0], t["K"], t["zs"]
+        n = len(self.zs)
+        self.C = np.eye(n)[[0, 2]]
+        self.W = np.diag(np.r_[1e-8, 1e-8, 1e-8, 2.5e-3, 2.5e-3, 2.5e-3, np.zeros(n - 6)])
+        self.V = (params.encoder_step ** 2 / 12 + params.noise_std ** 2) * np.eye(2)
+        self.dt, self.start, self.d = params.dt, start, None
+
+    def _update(self, th, al):
+        y = np.array([al, M.wrap_angle(th - math.pi)])
+        S = self.C @ self.P @ self.C.T + self.V
+        G = self.P @ self.C.T @ np.linalg.inv(S)
+        self.d = self.d + G @ (y - self.C @ self.d)
+        self.P = (np.eye(len(self.d)) - G @ self.C) @ self.P
+
+    def _predict(self, u, u_prev):
+        self.d = self.A @ self.d + self.B * u
+        self.d[6], self.d[7] = u, u_prev       # the set-points sent are known exactly
+        self.P = self.A @ self.P @ self.A.T + self.W
+
+    def __call__(self, th, al, sent, plant) -> float:
+        if self.d is None:                      # first call: filter the history up to now
+            j0 = max(1, len(th) - 1 - self.start)
+            self.d = measured_deviation(self.zs, th[:j0 + 1], al[:j0 + 1], sent[:j0], self.dt)
+            self.P = np.diag(np.r_[1e-4, 1e-4, 1e-4, 1.0, 1.0, 1.0, np.zeros(len(self.d) - 6)])
+            self._update(th[j0], al[j0])
+            for j in range(j0 + 1, len(th)):
+                self._predict(sent[j - 1], sent[j - 2] if j >= 2 else 0.0)
+                self._update(th[j], al[j])
+        else:
+            self._predict(sent[-1], sent[-2] if len(sent) > 1 else 0.0)
+            self._update(th[-1], al[-1])
+        return float(-(self.K @ self.d)[0])
+
+
 class Candidates:
     """Policies pi(theta, alpha, sent, plant) -> set-point for one catch of ``ctrl`` at step k."""
 
@@ -115,6 +176,11 @@ class Candidates:
         if name in ("oracle", "oracle-agile"):
             K, zs = t["K"], t["zs"]
             return lambda th, al, sent, plant: float(-(K @ oracle_deviation(zs, plant, sent))[0])
+        if name == "oracle-lqg":
+            return OracleKF(t, self.p)
+        if name == "oracle-measured":
+            K, zs, dt = t["K"], t["zs"], self.p.dt
+            return lambda th, al, sent, plant: float(-(K @ measured_deviation(zs, th, al, sent, dt))[0])
         if name in ("oracle-qp", "oracle-qp-agile"):
             qp = M.BalanceQP(t["A"], t["B"], np.zeros(len(t["zs"])), t["Q"], t["R"], t["N"], t["P"],
                              ctrl.lim, ORACLE_QP_HORIZON)
@@ -395,7 +461,7 @@ def main(argv=None):
     r.add_argument("--label", default="cf")
     r.add_argument("--kind", default="sp")
     r.add_argument("--episodes", type=int, default=5)
-    r.add_argument("--candidates", default="lqr,oracle,oracle-qp,oracle-agile,oracle-qp-agile,mpc-physics,mpc-physics3,lqr-relin")
+    r.add_argument("--candidates", default="lqr,oracle,oracle-qp,oracle-lqg,oracle-measured,oracle-agile,oracle-qp-agile,mpc-physics,mpc-physics3,lqr-relin")
     r.add_argument("--steps", type=int, default=300)
     r.add_argument("--mpc-iterations", type=int, default=1)
     r.add_argument("--no-branch", action="store_true", help="the loop without the hook (the factual check)")
