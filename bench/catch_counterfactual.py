@@ -54,6 +54,7 @@ import scipy.linalg
 import scipy.stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import learn_ceiling as LC  # noqa: E402  (_settings, _seeds)
 
 from dfsb import learn as L  # noqa: E402
@@ -390,7 +391,9 @@ def summary(args) -> None:
     rows = []
     for d in map(Path, args.out):
         for f in sorted(d.glob("*/catches.jsonl")):
-            rows += [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+            recs = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+            _true_energy(recs, f.parent / "episodes.npz")
+            rows += recs
     main = [r for r in rows if not r["after_success"]]
     print(f"{len(rows)} catches, {len(rows) - len(main)} after a success (kicks phase, left out); "
           f"{len(main)} in the learning episodes")
@@ -425,17 +428,10 @@ def summary(args) -> None:
             cell = " | | | "
         print(f"| {n} | {sum(x['held'] for x in c)} / {len(c)} | {_med([x['fall'] for x in c if x['fall']])} | "
               f"{_med([x['umax'] for x in c])} | {_med([x['at_rate'] for x in c])} | {_med([x['at_box'] for x in c])} | {cell} |")
-    bins = [_bin(abs(r["rate"])) for r in main]
-    labels = [b for b in ("0-5", "5-8", "8-11", "11+") if b in bins]
-    print("\n| held / catches by switch speed (measured, rad/s) | " + " | ".join(labels) + " |")
-    print("| --- |" + " --- |" * len(labels))
-    for n in ["factual", *names]:
-        cells = []
-        for b in labels:
-            sel = [r for r, bb in zip(main, bins) if bb == b]
-            h = sum((r["factual"] if n == "factual" else r["cands"][n])["held"] for r in sel)
-            cells.append(f"{h} / {len(sel)}")
-        print(f"| {n} | " + " | ".join(cells) + " |")
+    _binned(main, names, [_bin(abs(r["rate"])) for r in main], ("0-5", "5-8", "8-11", "11+"),
+            "held / catches by switch speed (measured, rad/s)")
+    _binned(main, names, [_ebin(r["E_momentum"]) for r in main], EBIN_LABELS,
+            "held / catches by the true momentum energy at the switch")
     if "oracle" in names and "lqr" in names:
         drop = [r for r in main if not r["cands"]["lqr"]["held"]]
         o = sum(r["cands"]["oracle"]["held"] for r in drop)
@@ -445,6 +441,41 @@ def summary(args) -> None:
         if ms:
             print(f"{n} CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
                   f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+
+
+EDGES = (0.0, 0.9, 1.2, math.inf)
+EBIN_LABELS = ("< 0.9", "0.9-1.2", ">= 1.2")
+
+
+def _ebin(e: float) -> str:
+    return EBIN_LABELS[int(np.searchsorted(EDGES, e, side="right")) - 1]
+
+
+def _true_energy(recs, npz: Path) -> None:
+    """Adds ``E_momentum`` to each record: the pendulum's energy at the switch with its
+    generalised momentum (``bench/catch_states.py``'s E_momentum, 1 = upright rest) from the
+    simulator's true state that episodes.npz stores (diagnosis only)."""
+    from catch_states import C12, W0, pendulum_energy
+
+    d = np.load(npz)
+    for r in recs:
+        a, b, th, ad, bd, thd = d[f"ep{r['episode']}_truth"][r["k"] - 1]   # the state at sample k
+        r["E_momentum"] = float(pendulum_energy(th, thd + C12 * math.cos(th) * bd, W0))
+
+
+def _binned(main, names, bins, order, title) -> None:
+    """One markdown table: held / catches per bin of ``bins`` (one label per catch), factual and
+    each candidate."""
+    labels = [b for b in order if b in bins]
+    print(f"\n| {title} | " + " | ".join(labels) + " |")
+    print("| --- |" + " --- |" * len(labels))
+    for n in ["factual", *names]:
+        cells = []
+        for b in labels:
+            sel = [r for r, bb in zip(main, bins) if bb == b]
+            h = sum((r["factual"] if n == "factual" else r["cands"][n])["held"] for r in sel)
+            cells.append(f"{h} / {len(sel)}")
+        print(f"| {n} | " + " | ".join(cells) + " |")
 
 
 def _med(v):

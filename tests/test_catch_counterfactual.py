@@ -139,3 +139,26 @@ def test_outcome_reads_falls_holds_and_limits(theta, rate):
     first = int(np.flatnonzero(np.abs(fall - math.pi) > 1.0)[0]) + 1
     assert not f["held"] and f["fall"] == first
     assert f["at_box"] == max(0, first - 39) and f["umax"] == pytest.approx(min(1.2, u[first - 1]))
+
+
+def test_oracle_lqg_holds_the_plant_from_its_measurements_alone():
+    """The oracle's gain on the Kalman filter of the measured angles (no true state read) holds
+    the plant from upright + 0.05 rad after 25 samples of history at rest set-point."""
+    t = CF.oracle_terms(P, MPCSettings())
+    plant = FurutaPlant(P, seed=0)
+    obs = plant.reset(initial_theta=math.pi + 0.05)
+    th, al, sent = [obs[1]], [obs[0]], []
+    for _ in range(25):
+        obs = plant.step(0.0)
+        sent.append(0.0)
+        al.append(obs[0])
+        th.append(obs[1])
+    kf = CF.OracleKF(t, P)
+    for _ in range(420):
+        u = LIM.clamp(kf(th, al, sent, None), sent[-1])
+        obs = plant.step(u)
+        sent.append(u)
+        al.append(obs[0])
+        th.append(obs[1])
+    err = np.abs(np.asarray(th[26:]) - math.pi)
+    assert err.max() < 0.2 and err[-140:].max() < 0.03
