@@ -1,0 +1,509 @@
+"""Paired, counterfactual catches (docs/learn.md, "Counterfactual catches (session 12, catchcf)").
+
+The loop (`dfsb.learn.learn`, sp, 5 learning episodes) runs unchanged; at every switch to the LQR
+(`MPCController.on_switch`) the plant is branched: snapshot (`FurutaPlant.snapshot`) and the
+encoder-noise generator's state, then each candidate balance controller plays ``--steps`` steps
+from that state on the restored plant, starting from the measured histories the controller had
+and seeing the same noise draws (common random numbers); then the plant and the generator are
+restored and the loop goes on.  Candidates (every set-point through `SetpointLimits.clamp`, the
+plant's own delay):
+
+- ``lqr``: the loop's LQR (`Balance.u` on the measured state), replayed;
+- ``oracle``: the LQR of the simulator itself (`dfsb.plant.sim.sample_jacobians`: the sample
+  map at upright rest by central differences, the delayed set-points as states; DARE with the
+  loop's LQR weights on the true angle, rate, arm angle and set-point rate / acceleration),
+  fed the simulator's true state;
+- ``oracle-qp``: the same model, cost and true state in a constrained linear MPC (`BalanceQP`:
+  box and rate as hard constraints, the DARE's P as terminal cost, 100 steps): what the limits
+  allow a linear-model controller that plans with them;
+- ``oracle-measured``: the oracle's gain on the state read from the measurements alone
+  (``measured_deviation``: one-step differences for the rates, the arm behind the compliance
+  taken as the wrist): a perfect linear model with the loop's information;
+- ``oracle-lqg``: the oracle's gain on a Kalman filter of the measurements on the same
+  linearisation (``OracleKF``): a perfect linear model, the loop's information, a proper estimate;
+- ``oracle-agile``, ``oracle-qp-agile``: the same with the set-point rate weight of before
+  session 4 (1e-4) and no acceleration weight (``AGILE``): the true state has no noise to chatter on;
+- ``mpc-physics`` (``mpc-physics3``: 3 iterations per step): receding-horizon iLQG on the physics part the LQR is linearised from (the
+  controller's ``balance_dyn``) with the MPC's balance stages (an `MPCController` with
+  balance="mpc", horizon 40, ``--mpc-iterations`` per step, warm-started from the running plan),
+  its CPU time per step recorded, its compute counted as instant;
+- ``lqr-relin``: the LQR re-linearised at every step at the measured state (SDRE-like: the
+  DARE of the physics part's Jacobians at (x_k, u_{k-1}), u = -K(x_k) (x_k - s*)).
+
+Per catch and candidate: held (never beyond 1 rad from the switch's upright, within 0.2 rad over
+the last 1 s), steps to the fall, max |u|, steps at the rate limit and at the box; the factual
+outcome from the controller's own histories.
+
+    OMP_NUM_THREADS=1 PYTHONPATH=src python bench/catch_counterfactual.py run OUT SEEDS [--label cf]
+        [--candidates lqr,oracle,...] [--steps 300] [--no-branch] [--mpc KEY=VALUE ...]
+    python bench/catch_counterfactual.py summary OUT [OUT ...]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.stats
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import learn_ceiling as LC  # noqa: E402  (_settings, _seeds)
+
+from dfsb import learn as L  # noqa: E402
+from dfsb.control import mpc as M  # noqa: E402
+from dfsb.plant.sim import sample_jacobians  # noqa: E402
+
+FALL = 1.0          # rad from the switch's upright: fallen
+HOLD_TOL = 0.2      # rad over the last second: held
+SPEED_BINS = (0.0, 5.0, 8.0, 11.0, math.inf)
+ORACLE_QP_HORIZON = 100   # steps (0.71 s) of oracle-qp's constrained plan
+AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
+#   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
+
+
+# --------------------------------------------------------------------------- candidates
+
+
+def oracle_terms(params, s: M.MPCSettings) -> dict:
+    """K, z*, A, B, Q, R, N, P of the simulator's own LQR: z+ = z* + A (z - z*) + B u (``sample_jacobians``),
+    stage cost q_theta (theta - pi)^2 + q_speed theta_dot^2 + q_alpha alpha^2
+    + r_rate ((u_k - u_{k-1}) / dt)^2 + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u_k^2
+    (+ 1e-6 |z|^2), the weights of the loop's LQR (`lqr_terms`) on the true state; DARE."""
+    A, B, zs = sample_jacobians(params)
+    dt, n = params.dt, len(zs)
+    e = np.eye(n + 1)
+    th, thd, al, u1, u2, uk = e[2], e[5], e[0], e[6], e[7], e[n]
+    terms = [(s.lqr_q_theta, th), (s.lqr_q_speed, thd), (s.lqr_q_alpha, al),
+             (s.lqr_r_rate / dt ** 2, uk - u1), (s.lqr_r_acc / dt ** 4, uk - 2 * u1 + u2), (1e-3, uk)]
+    Qz = sum(w * np.outer(c, c) for w, c in terms) + 1e-6 * np.diag(np.r_[np.ones(n), 0.0])
+    Q, R, N = Qz[:n, :n], Qz[n:, n:], Qz[:n, n:]
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=N)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+    return {"K": K, "zs": zs, "A": A, "B": B, "Q": Q, "R": R, "N": N, "P": P}
+
+
+def oracle_deviation(zs, plant, sent) -> np.ndarray:
+    """z - z* of the simulator's true state z (``true_state``, the last two set-points), about
+    the nearest upright."""
+    z = np.r_[plant.true_state(), plant.last_u, sent[-2] if len(sent) > 1 else 0.0]
+    d = z - zs
+    d[2] = M.wrap_angle(z[2] - math.pi)
+    return d
+
+
+def measured_deviation(zs, th, al, sent, dt) -> np.ndarray:
+    """z - z* from the measurements alone: alpha_k, theta_k, their one-step differences / dt as
+    the rates, the arm behind the compliance taken as the wrist (beta = alpha), the last two
+    set-points; about the nearest upright."""
+    a_dot, t_dot = (al[-1] - al[-2]) / dt, (th[-1] - th[-2]) / dt
+    z = np.array([al[-1], al[-1], th[-1], a_dot, a_dot, t_dot,
+                  sent[-1] if sent else 0.0, sent[-2] if len(sent) > 1 else 0.0])
+    d = z - zs
+    d[2] = M.wrap_angle(th[-1] - math.pi)
+    return d
+
+
+class OracleKF:
+    """oracle-lqg: the oracle's gain on a Kalman filter's estimate of z - z* from the measured
+    alpha and theta (the loop's information) on the simulator's own linearisation:
+    d+ = A d + B u + w, y = [alpha, wrap(theta - pi)] + v; w ~ N(0, diag(1e-8 on the angles,
+    2.5e-3 on the rates: 0.05 rad/s per sample for the nonlinearity away from upright, 0 on the
+    set-points)), v ~ N(0, (encoder step^2 / 12 + noise_std^2) I).  Started ``start`` samples
+    before the switch from the one-step-difference state (``measured_deviation``, variance 1e-4
+    on the angles, 1 on the rates) and run through the measured history."""
+
+    def __init__(self, t: dict, params, start: int = 20):
+        self.A, self.B, self.K, self.zs = t["A"], t["B"][:, 0], t["K"], t["zs"]
+        n = len(self.zs)
+        self.C = np.eye(n)[[0, 2]]
+        self.W = np.diag(np.r_[1e-8, 1e-8, 1e-8, 2.5e-3, 2.5e-3, 2.5e-3, np.zeros(n - 6)])
+        self.V = (params.encoder_step ** 2 / 12 + params.noise_std ** 2) * np.eye(2)
+        self.dt, self.start, self.d = params.dt, start, None
+
+    def _update(self, th, al):
+        y = np.array([al, M.wrap_angle(th - math.pi)])
+        S = self.C @ self.P @ self.C.T + self.V
+        G = self.P @ self.C.T @ np.linalg.inv(S)
+        self.d = self.d + G @ (y - self.C @ self.d)
+        self.P = (np.eye(len(self.d)) - G @ self.C) @ self.P
+
+    def _predict(self, u, u_prev):
+        self.d = self.A @ self.d + self.B * u
+        self.d[6], self.d[7] = u, u_prev       # the set-points sent are known exactly
+        self.P = self.A @ self.P @ self.A.T + self.W
+
+    def __call__(self, th, al, sent, plant) -> float:
+        if self.d is None:                      # first call: filter the history up to now
+            j0 = max(1, len(th) - 1 - self.start)
+            self.d = measured_deviation(self.zs, th[:j0 + 1], al[:j0 + 1], sent[:j0], self.dt)
+            self.P = np.diag(np.r_[1e-4, 1e-4, 1e-4, 1.0, 1.0, 1.0, np.zeros(len(self.d) - 6)])
+            self._update(th[j0], al[j0])
+            for j in range(j0 + 1, len(th)):
+                self._predict(sent[j - 1], sent[j - 2] if j >= 2 else 0.0)
+                self._update(th[j], al[j])
+        else:
+            self._predict(sent[-1], sent[-2] if len(sent) > 1 else 0.0)
+            self._update(th[-1], al[-1])
+        return float(-(self.K @ self.d)[0])
+
+
+class Candidates:
+    """Policies pi(theta, alpha, sent, plant) -> set-point for one catch of ``ctrl`` at step k."""
+
+    def __init__(self, settings, params, mpc_iterations: int):
+        self.s, self.p, self.iters = settings, params, mpc_iterations
+        self._oracle = {}                 # agile (bool) -> oracle_terms
+        self.mpc_ms = []                  # mpc-physics: CPU ms per step, all catches
+
+    def make(self, name, ctrl, k, x, prev):
+        if name == "lqr":
+            bal = ctrl._bal
+            return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
+                                                    M.nearest_upright(th[-1]))
+        if name.startswith("oracle"):
+            agile = name.endswith("-agile")
+            if agile not in self._oracle:
+                ws = replace(ctrl.s, **AGILE) if agile else ctrl.s
+                self._oracle[agile] = oracle_terms(self.p, ws)
+            t = self._oracle[agile]
+        if name in ("oracle", "oracle-agile"):
+            K, zs = t["K"], t["zs"]
+            return lambda th, al, sent, plant: float(-(K @ oracle_deviation(zs, plant, sent))[0])
+        if name == "oracle-lqg":
+            return OracleKF(t, self.p)
+        if name == "oracle-measured":
+            K, zs, dt = t["K"], t["zs"], self.p.dt
+            return lambda th, al, sent, plant: float(-(K @ measured_deviation(zs, th, al, sent, dt))[0])
+        if name in ("oracle-qp", "oracle-qp-agile"):
+            qp = M.BalanceQP(t["A"], t["B"], np.zeros(len(t["zs"])), t["Q"], t["R"], t["N"], t["P"],
+                             ctrl.lim, ORACLE_QP_HORIZON)
+
+            def pi(th, al, sent, plant):
+                U = qp.solve(oracle_deviation(t["zs"], plant, sent), plant.last_u)
+                return float(U[0]) if U is not None else float(-(t["K"] @ oracle_deviation(t["zs"], plant, sent))[0])
+            return pi
+        if name in ("mpc-physics", "mpc-physics3"):
+            return self._mpc(ctrl, k, x, 3 if name.endswith("3") else self.iters)
+        if name == "lqr-relin":
+            return self._relin(ctrl)
+        raise SystemExit(f"unknown candidate {name!r}")
+
+    def _mpc(self, ctrl, k, x, iters):
+        bd = ctrl.balance_dyn
+        ms = replace(ctrl.s, balance="mpc", budget_ms=None, iterations=iters)
+        c2 = M.MPCController(bd, ctrl.lim, L._task_costs(bd, self.s.swing, self.p), ms, guesses=None)
+        U0 = ctrl._plan_rest(k, ms.horizon)
+        c2.start(U0, bd.simulate(x, U0)[0], M.nearest_upright(ctrl.theta[-1]), k)
+        c2.theta, c2.alpha, c2.sent = list(ctrl.theta[:-1]), list(ctrl.alpha[:-1]), list(ctrl.sent)
+        c2.plan_k = k                     # the warm start is the running plan from step k
+
+        def pi(th, al, sent, plant):
+            u = c2.act(th[-1], al[-1])
+            self.mpc_ms.append(c2.replan_ms[-1])
+            return u
+        return pi
+
+    def _relin(self, ctrl):
+        bal, dyn, lim = ctrl._bal, ctrl.balance_dyn, ctrl.lim
+
+        def pi(th, al, sent, plant):
+            x = ctrl.dyn.state_from_history(th, al, sent)
+            tgt = M.nearest_upright(th[-1])
+            z = x.copy()
+            z[dyn.slices["theta"]] += bal.target - tgt
+            try:
+                t = M.lqr_terms(dyn, bal.target, ctrl.s, lim.dt, at=(z, sent[-1] if sent else 0.0))
+                return float(-(t["K"] @ (z - bal.xs))[0])
+            except M.DfsbError:           # no stabilising gain there: the LQR at upright
+                return bal.u(x, tgt)
+        return pi
+
+
+def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
+    """``steps`` steps of ``policy`` from the plant as it is, the controller's histories
+    continued; stops at the fall."""
+    lim = ctrl.lim
+    th, al, sent = list(ctrl.theta), list(ctrl.alpha), list(ctrl.sent)
+    us, trace = [], []
+    for j in range(steps):
+        prev = sent[-1] if sent else 0.0
+        u = lim.clamp(policy(th, al, sent, plant), prev)
+        obs = plant.step(u)
+        sent.append(u)
+        al.append(float(obs[0]))
+        th.append(float(obs[1]))
+        us.append(u)
+        trace.append(th[-1])
+        if abs(th[-1] - tgt) > FALL:
+            break
+    return outcome(np.asarray(trace), np.asarray(us), ctrl.sent[-1] if ctrl.sent else 0.0, tgt, steps, lim)
+
+
+def outcome(theta, u, prev0, tgt, steps, lim) -> dict:
+    """held / fall / limits of a catch from its measured theta after the switch and its set-points
+    (held: never beyond FALL from ``tgt``, within HOLD_TOL over the last second of ``steps``)."""
+    step, u_max, last = lim.rate_max * lim.dt, lim.u_max, int(round(1.0 / lim.dt))
+    err = np.abs(theta - tgt)
+    out_idx = np.flatnonzero(err > FALL)
+    fall = int(out_idx[0]) + 1 if out_idx.size else None
+    n = fall if fall is not None else len(theta)
+    held = fall is None and len(theta) >= steps and bool(np.all(err[steps - last:steps] < HOLD_TOL))
+    uu = u[:n]
+    du = np.abs(np.diff(np.r_[prev0, uu]))
+    return {"held": held, "fall": fall, "n": int(len(theta)),
+            "umax": float(np.abs(uu).max()) if uu.size else 0.0,
+            "at_rate": int(np.sum(du >= step * (1 - 1e-9))),
+            "at_box": int(np.sum(np.abs(uu) >= u_max - 1e-9)),
+            "trace": theta[:n].tolist()}
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _success_step(theta, n_hold: int, tol: float):
+    run = 0
+    for i in range(1, len(theta)):
+        run = run + 1 if abs(M.wrap_angle(theta[i] - math.pi)) < tol else 0
+        if run >= n_hold:
+            return i
+    return None
+
+
+class Brancher:
+    """``MPCController.on_switch``: at each switch, the plant's snapshot and noise state; each
+    candidate of ``names`` played ``steps`` steps from them (``play``); the plant and the noise
+    state restored.  ``finish`` adds the factual outcomes from the controllers' histories."""
+
+    def __init__(self, plant, cands: Candidates, names, steps: int, seed=None):
+        self.plant, self.cands, self.names, self.steps, self.seed = plant, cands, list(names), steps, seed
+        self.episode = 0
+        self.records = []                 # (controller, upright, record)
+
+    def __call__(self, ctrl, k, x, prev) -> None:
+        plant = self.plant
+        snap, rs = plant.snapshot(), copy.deepcopy(plant.rng.bit_generator.state)
+        tgt = M.nearest_upright(ctrl.theta[-1])
+        rec = {"seed": self.seed, "episode": self.episode, "k": k,
+               "err": float(abs(M.wrap_angle(ctrl.theta[-1] - math.pi))),
+               "rate": float(ctrl.switches[-1][2]), "jump": float(ctrl.switches[-1][3]),
+               "true_theta_dot": float(plant.true_state()[5]), "cands": {}}
+        t0 = time.perf_counter()
+        for name in self.names:
+            plant.restore(snap)
+            plant.rng.bit_generator.state = copy.deepcopy(rs)
+            n_ms = len(self.cands.mpc_ms)
+            rec["cands"][name] = play(self.cands.make(name, ctrl, k, x, prev), plant, ctrl, tgt, self.steps)
+            if name.startswith("mpc-physics"):
+                rec["cands"][name]["ms"] = self.cands.mpc_ms[n_ms:]
+        plant.restore(snap)
+        plant.rng.bit_generator.state = rs
+        rec["branch_s"] = time.perf_counter() - t0
+        self.records.append((ctrl, tgt, rec))
+
+    def finish(self, lim, steps: int, n_hold: int, tol: float) -> list:
+        """The records with the factual outcome (``outcome`` of the controller's own theta and
+        set-points after the switch; ``decided`` when it fell or ran ``steps``), whether the
+        switch came after the episode's success (the kicks phase) and, for ``lqr``, the largest
+        difference of its replayed theta from the factual one over the steps both ran."""
+        out = []
+        for ctrl, tgt, rec in self.records:
+            k = rec["k"]
+            f = outcome(np.asarray(ctrl.theta[k + 1:k + 1 + steps]), np.asarray(ctrl.sent[k:k + steps]),
+                        ctrl.sent[k - 1] if k else 0.0, tgt, steps, lim)
+            f["decided"] = f["fall"] is not None or f["n"] >= steps
+            ss = _success_step(ctrl.theta, n_hold, tol)
+            rec["after_success"] = ss is not None and k >= ss
+            if "lqr" in rec["cands"]:
+                rep = np.asarray(rec["cands"]["lqr"]["trace"])
+                m = min(len(rep), len(f["trace"]))
+                rec["replay_diff"] = float(np.abs(rep[:m] - np.asarray(f["trace"][:m])).max()) if m else 0.0
+            rec["factual"] = f
+            for c in [f, *rec["cands"].values()]:
+                c.pop("trace", None)
+            out.append(rec)
+        return out
+
+
+def run(args) -> None:
+    import gymnasium as gym
+
+    from dfsb import plant as _plant  # noqa: F401  (registers the env)
+    from dfsb.cli import bound_threads
+
+    names = [c for c in args.candidates.split(",") if c]
+    restore_threads = bound_threads(1)
+    s = LC._settings(args, base=L.LearnSettings(gif=False))
+    s = replace(s, max_episodes=args.episodes)
+    play_episode = L._play_episode
+    try:
+        for sd in LC._seeds(args.seeds):
+            out = Path(args.out) / f"{args.label}_s{sd}"
+            if (out / "learn.json").exists():
+                continue
+            env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 9)
+            plant = env.unwrapped.plant
+            br = Brancher(plant, Candidates(s, plant.params, args.mpc_iterations), names, args.steps, sd)
+
+            def counting(*a, **kw):       # numbers the episodes for the records
+                br.episode += 1
+                return play_episode(*a, **kw)
+
+            L._play_episode = counting
+            M.MPCController.on_switch = None if args.no_branch else (lambda c, k, x, prev: br(c, k, x, prev))
+            t0 = time.perf_counter()
+            try:
+                r = L.learn(env, args.kind, out, settings=s, seed=sd, quiet=True)
+            finally:
+                L._play_episode = play_episode
+                M.MPCController.on_switch = None
+                env.close()
+            recs = br.finish(M.SetpointLimits.from_params(plant.params), args.steps,
+                             int(round(s.hold_s / plant.params.dt)), s.success_tol)
+            with open(out / "catches.jsonl", "w") as fh:
+                for rec in recs:
+                    fh.write(json.dumps(rec) + "\n")
+            print(f"seed {sd}: {'success' if r['success'] else 'no success'} after {len(r['episodes']) - 1} "
+                  f"episodes, interaction {r['interaction_s']}, {len(recs)} catches branched, "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        restore_threads()
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _bin(v: float) -> str:
+    for lo, hi in zip(SPEED_BINS[:-1], SPEED_BINS[1:]):
+        if lo <= v < hi:
+            return f"{lo:g}-{hi:g}" if math.isfinite(hi) else f"{lo:g}+"
+    return "?"
+
+
+def summary(args) -> None:
+    rows = []
+    for d in map(Path, args.out):
+        for f in sorted(d.glob("*/catches.jsonl")):
+            recs = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+            _true_energy(recs, f.parent / "episodes.npz")
+            rows += recs
+    main = [r for r in rows if not r["after_success"]]
+    print(f"{len(rows)} catches, {len(rows) - len(main)} after a success (kicks phase, left out); "
+          f"{len(main)} in the learning episodes")
+    names = list(main[0]["cands"]) if main else []
+    if "lqr" in names:
+        dec = [r for r in main if r["factual"]["decided"]]
+        same = sum(r["cands"]["lqr"]["held"] == r["factual"]["held"] for r in dec)
+        exact = sum(r["replay_diff"] == 0.0 for r in main)
+        print(f"lqr replay: outcome as factual on {same} / {len(dec)} decided catches "
+              f"({len(main) - len(dec)} undecided: the episode ended first); identical theta trace "
+              f"on {exact} / {len(main)} (largest difference {max(r['replay_diff'] for r in main):.2e} rad)")
+    print("\n| candidate | held / catches | median steps to fall | median max abs(u) | median steps at the rate limit | at the box | "
+          "held by both (with lqr) | candidate only | lqr only | sign test p |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    fact = [r["factual"] for r in main]
+    print(f"| factual (the loop) | {sum(f['held'] for f in fact)} / {len(fact)} "
+          f"({sum(not f['decided'] for f in fact)} undecided) | "
+          f"{_med([f['fall'] for f in fact if f['fall']])} | {_med([f['umax'] for f in fact])} | "
+          f"{_med([f['at_rate'] for f in fact])} | {_med([f['at_box'] for f in fact])} | | | | |")
+    for n in names:
+        c = [r["cands"][n] for r in main]
+        cell = ""
+        if "lqr" in names and n != "lqr":
+            a = [r["cands"][n]["held"] for r in main]
+            b = [r["cands"]["lqr"]["held"] for r in main]
+            both = sum(x and y for x, y in zip(a, b))
+            only_c = sum(x and not y for x, y in zip(a, b))
+            only_l = sum(y and not x for x, y in zip(a, b))
+            p = scipy.stats.binomtest(only_c, only_c + only_l, 0.5).pvalue if only_c + only_l else 1.0
+            cell = f"{both} | {only_c} | {only_l} | {p:.2g}"
+        else:
+            cell = " | | | "
+        print(f"| {n} | {sum(x['held'] for x in c)} / {len(c)} | {_med([x['fall'] for x in c if x['fall']])} | "
+              f"{_med([x['umax'] for x in c])} | {_med([x['at_rate'] for x in c])} | {_med([x['at_box'] for x in c])} | {cell} |")
+    _binned(main, names, [_bin(abs(r["rate"])) for r in main], ("0-5", "5-8", "8-11", "11+"),
+            "held / catches by switch speed (measured, rad/s)")
+    _binned(main, names, [_ebin(r["E_momentum"]) for r in main], EBIN_LABELS,
+            "held / catches by the true momentum energy at the switch")
+    if "oracle" in names and "lqr" in names:
+        drop = [r for r in main if not r["cands"]["lqr"]["held"]]
+        o = sum(r["cands"]["oracle"]["held"] for r in drop)
+        print(f"\noracle holds {o} of the {len(drop)} catches lqr drops ({o / max(len(drop), 1):.0%})")
+    for n in names:
+        ms = [v for r in main for v in r["cands"][n].get("ms", [])]
+        if ms:
+            print(f"{n} CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
+                  f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+
+
+EDGES = (0.0, 0.9, 1.2, math.inf)
+EBIN_LABELS = ("< 0.9", "0.9-1.2", ">= 1.2")
+
+
+def _ebin(e: float) -> str:
+    return EBIN_LABELS[int(np.searchsorted(EDGES, e, side="right")) - 1]
+
+
+def _true_energy(recs, npz: Path) -> None:
+    """Adds ``E_momentum`` to each record: the pendulum's energy at the switch with its
+    generalised momentum (``bench/catch_states.py``'s E_momentum, 1 = upright rest) from the
+    simulator's true state that episodes.npz stores (diagnosis only)."""
+    from catch_states import C12, W0, pendulum_energy
+
+    d = np.load(npz)
+    for r in recs:
+        a, b, th, ad, bd, thd = d[f"ep{r['episode']}_truth"][r["k"] - 1]   # the state at sample k
+        r["E_momentum"] = float(pendulum_energy(th, thd + C12 * math.cos(th) * bd, W0))
+
+
+def _binned(main, names, bins, order, title) -> None:
+    """One markdown table: held / catches per bin of ``bins`` (one label per catch), factual and
+    each candidate."""
+    labels = [b for b in order if b in bins]
+    print(f"\n| {title} | " + " | ".join(labels) + " |")
+    print("| --- |" + " --- |" * len(labels))
+    for n in ["factual", *names]:
+        cells = []
+        for b in labels:
+            sel = [r for r, bb in zip(main, bins) if bb == b]
+            h = sum((r["factual"] if n == "factual" else r["cands"][n])["held"] for r in sel)
+            cells.append(f"{h} / {len(sel)}")
+        print(f"| {n} | " + " | ".join(cells) + " |")
+
+
+def _med(v):
+    v = [x for x in v if x is not None]
+    return f"{np.median(v):.3g}" if v else "-"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("out")
+    r.add_argument("seeds")
+    r.add_argument("--label", default="cf")
+    r.add_argument("--kind", default="sp")
+    r.add_argument("--episodes", type=int, default=5)
+    r.add_argument("--candidates", default="lqr,oracle,oracle-qp,oracle-lqg,oracle-measured,oracle-agile,oracle-qp-agile,mpc-physics,mpc-physics3,lqr-relin")
+    r.add_argument("--steps", type=int, default=300)
+    r.add_argument("--mpc-iterations", type=int, default=1)
+    r.add_argument("--no-branch", action="store_true", help="the loop without the hook (the factual check)")
+    r.add_argument("--mpc", action="append", default=[])
+    r.add_argument("--swing", action="append", default=[])
+    r.add_argument("--learn", action="append", default=[])
+    sm = sub.add_parser("summary")
+    sm.add_argument("out", nargs="+")
+    a = ap.parse_args(argv)
+    {"run": run, "summary": summary}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
