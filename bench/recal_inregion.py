@@ -7,7 +7,9 @@ evaluate --json`` does, with the calibration scale c and with c = 1 (the same fi
 
 One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
 the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
-"latent"; the same fit, ``Calibration.with_method``), c, the latent correction and its folds. The study's settings (quick: 800 windows, 80
+"latent"; the same fit, ``Calibration.with_method``) and each source of the input-noise term
+(by_input: "heldout", "resolution"; the same fit, ``DynamicsModel.measure_input_noise``), c, the
+latent correction and its folds. The study's settings (quick: 800 windows, 80
 iterations, M = 10). --prior-mean: every kind's ``dfsb.model.PRIOR_MEAN`` (as ``dfsb fit
 --prior-mean``); --kstep: also "kstep_rmse", RMSE^k (k = 1..100) of the mean open-loop rollouts
 with alpha from the ARX model, at the study's starts (``experiments.reproduce``'s: spread by
@@ -49,6 +51,16 @@ def study_kstep(model, traj, arx, settings) -> list[float]:
     return [float(v) for v in kstep_rmse(res.errors)]
 
 
+def one_step_scores_with(model, traj, calibration) -> dict:
+    """``one_step_scores`` of ``model`` with ``calibration`` in place of its stored one."""
+    stored = model.config.extra["calibration"]
+    model.config.extra["calibration"] = calibration.to_json()
+    try:
+        return one_step_scores(model, traj)
+    finally:
+        model.config.extra["calibration"] = stored
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=seeds_arg, default=[0])
@@ -70,6 +82,8 @@ def main(argv=None) -> int:
         for kind in args.kinds.split(","):
             model = ex.fit_model(kind, [train], train.dt, settings, seed, lags=10)
             c = model.calibration
+            measured = model.measure_input_noise(
+                model.windows([train], max_points=settings.max_points).origin)
             for name in ("D_sin", "D_trw"):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -77,15 +91,19 @@ def main(argv=None) -> int:
                     r = one_step_scores(model, data[name], calibrated=False)
                     by_method = {}
                     for m in cal.METHODS:
-                        model.config.extra["calibration"] = c.with_method(m).to_json()
-                        sm = one_step_scores(model, data[name])
+                        sm = one_step_scores_with(model, data[name], c.with_method(m))
                         by_method[m] = {"nlpd": sm["nlpd"], "coverage_2sigma": sm["coverage_2sigma"]}
-                    model.config.extra["calibration"] = c.to_json()
+                    by_input = {}
+                    for source, entry in measured.items():
+                        si = one_step_scores_with(model, data[name], c.with_input_noise(entry))
+                        by_input[source] = {"nlpd": si["nlpd"], "coverage_2sigma": si["coverage_2sigma"],
+                                            "scale": entry["scale"], "var": entry["var"],
+                                            "beta": entry["beta"]}
                 extra = {"kstep_rmse": study_kstep(model, data[name], arx, settings)} if arx else {}
                 print(json.dumps({**extra, "prior_mean": model.config.prior_mean, "seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                                   "nlpd_c1": r["nlpd"], "coverage_c1": r["coverage_2sigma"],
-                                  "by_method": by_method, "method": c.method, "latent": c.latent,
+                                  "by_method": by_method, "by_input": by_input, "method": c.method, "latent": c.latent,
                                   "c": c.scale, "c_raw": c.raw, "folds": c.folds}), flush=True)
     return 0
 

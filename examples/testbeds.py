@@ -8,8 +8,10 @@ DIR/reliability_<bed>.png (per kind: predicted std against the observed error, b
 ideal line; dotted: before the held-out calibration, dashed / dash-dot: the single scale / the
 latent correction where not the default) and DIR/predictions_<bed>.npz (per kind the test targets,
 means and stds: KIND__y, KIND__mean, KIND__std (calibrated, default method),
-KIND__std_uncalibrated, KIND__std_scale, KIND__std_latent, KIND__ratio: the GP's latent / noise
-variance ratio r at each window, so another rule c(r) can be scored offline). The table shows each kind's
+KIND__std_uncalibrated, KIND__std_scale, KIND__std_latent, KIND__std_input_heldout,
+KIND__std_input_resolution, KIND__std_input_additive (the input-noise term of each source,
+dfsb.calibration), KIND__input_term (per window and position |d mean / d x_p|^2), KIND__ratio:
+the GP's latent / noise variance ratio r at each window, so another rule c(r) can be scored offline). The table shows each kind's
 calibration scale c and NLPD · coverage with c = 1, the single scale and the latent correction
 (dfsb.calibration's methods; the same fit). --quick: shorter arm3/Furuta runs and fewer training windows.
 """
@@ -39,26 +41,32 @@ def table(results: list[dict]) -> str:
     """Markdown: one row per bed and kind; NLPD · coverage with c = 1, the single scale c and
     the latent correction c(x) (the same fit; older JSON without ``by_method``: blank)."""
     lines = ["| bed | n | kind | nRMSE | reference | NLPD | coverage 2σ | z rms | c | "
-             "c = 1: NLPD · cov | scale: NLPD · cov | latent: NLPD · cov (c(x) median, max) | fit s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "c = 1: NLPD · cov | scale: NLPD · cov | latent: NLPD · cov (c(x) median, max) | "
+             "input heldout: NLPD · cov (c_in) | input resolution: NLPD · cov (c_in) | "
+             "input additive: NLPD · cov (c_in) | fit s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         ref = f"{r['reference']['nrmse']:.3f} ({r['reference']['kind'].replace('_', ' ')})"
         for kind, row in r["kinds"].items():
             if "error" in row:
-                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | | | | | | |")
+                lines.append(f"| {r['bed']} | {r['n']} | {kind} | failed: {row['error'][:80]} | {ref} | | | | | | | | | | | |")
                 continue
             bm = row.get("by_method", {})
             cell = {m: (f"{bm[m]['nlpd']:.3f} · {bm[m]['coverage_2sigma']:.3f}" if m in bm else "")
                     for m in ("scale", "latent")}
             if "latent" in bm:
                 cell["latent"] += f" ({bm['latent']['c_median']:.2f}, {bm['latent']['c_max']:.2f})"
+            bi = row.get("by_input", {})
+            inp = {s: (f"{bi[s]['nlpd']:.3f} · {bi[s]['coverage_2sigma']:.3f} ({bi[s]['scale']:.2f})"
+                       if s in bi else "") for s in ("heldout", "resolution", "additive")}
             unc = row.get("uncalibrated", row)
             lines.append(f"| {r['bed']} | {r['n']} | {kind} | {row['nrmse']:.3f} | {ref} | "
                          f"{row['nlpd']:.3f} | {row['coverage_2sigma']:.3f} | "
                          f"{row.get('z_rms', float('nan')):.2f} | "
                          f"{row.get('calibration_scale', 1.0):.2f} | "
                          f"{unc['nlpd']:.3f} · {unc['coverage_2sigma']:.3f} | {cell['scale']} | "
-                         f"{cell['latent']} | {row['fit_s']:.0f} |")
+                         f"{cell['latent']} | {inp['heldout']} | {inp['resolution']} | {inp['additive']} | "
+                         f"{row['fit_s']:.0f} |")
     return "\n".join(lines)
 
 
@@ -103,10 +111,11 @@ def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
         line, = ax.plot(rel["std"], rel["rms_error"], "o-", ms=3, label=kind)
         lo = min(lo, rel["std"].min(), rel["rms_error"].min())
         hi = max(hi, rel["std"].max(), rel["rms_error"].max())
-        for key, style in (("std_uncalibrated", ":"), ("std_scale", "--"), ("std_latent", "-.")):
+        for key, style in (("std_uncalibrated", ":"), ("std_scale", "--"), ("std_latent", "-."),
+                           ("std_input_heldout", (0, (1, 3, 5, 3)))):
             if key in p and not np.allclose(p[key], p["std"]):
                 raw = reliability(p[key], np.abs(p["y"] - p["mean"]))
-                ax.plot(raw["std"], raw["rms_error"], style, lw=1, color=line.get_color(), alpha=0.7)
+                ax.plot(raw["std"], raw["rms_error"], ls=style, lw=1, color=line.get_color(), alpha=0.7)
                 lo = min(lo, raw["std"].min())
                 hi = max(hi, raw["std"].max())
     lo, hi = max(lo, hi * 1e-6) * 0.8, hi * 1.25
@@ -114,7 +123,8 @@ def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("predicted std (noise incl.), bin mean; solid: default calibration,\n"
-                  "dotted: c = 1, dashed: single scale, dash-dot: latent c(x)", fontsize=8)
+                  "dotted: c = 1, dashed: single scale, dash-dot: latent c(x),\n"
+                  "long dash-dot: input noise (held-out Sigma_x)", fontsize=8)
     ax.set_ylabel("observed RMS error in the bin")
     ax.set_title(f"reliability: {bed}")
     ax.legend(fontsize=8)

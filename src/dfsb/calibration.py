@@ -29,6 +29,22 @@ fit on the same held-out z (both designs pooled): the latent part may need more 
 the noise part where a window lies off the data. Measured at every fit, so a stored model can
 switch (``Calibration.with_method``).
 
+Input noise (``input_noise_calibration``, ``Calibration.input_noise``; off by default,
+``model.INPUT_NOISE``; docs/decisions.md, "Noise on the inputs (session 12, nigp)"): the windows
+are histories of noisy, quantised positions, and noise on an input x enters the target through
+the mean's slope: to first order (McHutchon & Rasmussen 2011, "Gaussian process training with
+input noise", NIGP) the predictive variance gains g(x)^T Sigma_x g(x), g = d mean / d x (autograd
+of the posterior mean, ``input_term``), Sigma_x diagonal with one variance s_p per position p, the
+same at every lag: v(x) = c_in^2 (latent + beta noise + sum_p s_p |g_p(x)|^2), beta: the share
+of the fitted (homoscedastic) noise that is output noise, the rest being the input term's
+average. s_p and beta from one of ``INPUT_SOURCES``: "heldout", the maximum of the held-out
+designs' Gaussian likelihood of y - mean over s >= 0, beta >= ``BETA_MIN``
+(``fit_input_variances``); "resolution", s_p the position noise read from the training windows
+(4th differences, ``position_noise``) and beta = 1 - mean(term @ s) / noise over the training
+windows (NIGP's noise refit with the input term, one step, the kernel kept); "additive", the
+same s_p with beta = 1 (the term only adds). c_in: the "quantile" rule on the held-out z with
+the term, floored at 1, as c.
+
 Where c acts (``DynamicsModel.predictive``): one-step predictive distributions, i.e. ``dfsb
 evaluate`` (NLPD, coverage_2sigma), ``dfsb predict``'s std, the test beds. Where it does not:
 ``DynamicsModel.predict`` (latent variance) and everything built on it, rollouts' particles and
@@ -60,6 +76,10 @@ METHODS = ("scale", "latent")
 DEFAULT_METHOD = "scale"
 RHO_MAX = 10.0            # the latent part's scale is at most RHO_MAX times the noise part's
 RHO_GRID = np.concatenate([[1.0], np.geomspace(1.05, RHO_MAX, 60)])
+# Input noise (module doc): the sources of Sigma_x that ``input_noise_calibration`` measures
+INPUT_SOURCES = ("heldout", "resolution", "additive")
+INPUT_CHUNK = 2048        # windows per backward pass of ``input_term``
+BETA_MIN = 0.05           # the output noise keeps at least this share of the fitted noise
 
 
 @dataclass
@@ -75,6 +95,9 @@ class Calibration:
     by_fold: dict = field(default_factory=dict)
     method: str = "scale"
     latent: dict | None = None    # {alpha, rho, n} (``latent_correction``), used by method "latent"
+    # the input-noise term (module doc) where on: {source, positions, var (s_p per position, in
+    # position units^2), beta (output-noise share), scale (c_in), raw, by_fold}; None: off
+    input_noise: dict | None = None
 
     def with_method(self, method: str) -> "Calibration":
         """The same measurement, applied by ``method`` ("scale" or "latent")."""
@@ -94,6 +117,25 @@ class Calibration:
             c = np.maximum(c, np.sqrt(a * (1.0 + rho * ratio) / (1.0 + ratio)))
         return c
 
+    def variance(self, latent, noise: float, term=None) -> np.ndarray:
+        """The calibrated predictive variance at windows with the GP's ``latent`` variance and
+        ``noise`` variance: c(x)^2 (latent + noise) (``scales``), or, with ``input_noise`` on,
+        c_in^2 (latent + beta noise + term @ s), ``term`` the (n, positions) |g_p(x)|^2 of
+        ``input_term``."""
+        latent = np.asarray(latent, dtype=np.float64)
+        if self.input_noise is None:
+            return (latent + noise) * self.scales(latent / noise) ** 2
+        if term is None:
+            raise ValueError("the input-noise calibration needs the mean's input term")
+        s = np.asarray(self.input_noise["var"], dtype=np.float64)
+        beta = float(self.input_noise.get("beta", 1.0))
+        return (latent + beta * noise + np.asarray(term) @ s) * float(self.input_noise["scale"]) ** 2
+
+    def with_input_noise(self, measured: dict | None) -> "Calibration":
+        """The same measurement with the input-noise term ``measured`` (one source's entry of
+        ``input_noise_calibration``) on, or off (None)."""
+        return replace(self, input_noise=dict(measured) if measured else None)
+
     @property
     def n(self) -> int:
         return int(sum(f["n"] for f in self.by_fold.values()))
@@ -105,6 +147,8 @@ class Calibration:
     def to_json(self) -> dict:
         d = asdict(self)
         d.update(n=self.n, folds=self.folds)
+        if d["input_noise"] is None:    # off: the file is what a dfsb without the term wrote
+            del d["input_noise"]
         return d
 
     @classmethod
@@ -114,7 +158,8 @@ class Calibration:
             return cls()
         return cls(scale=float(d["scale"]), raw=float(d["raw"]), rule=d.get("rule", DEFAULT_RULE),
                    by_fold=dict(d.get("by_fold", {})), method=d.get("method", "scale"),
-                   latent=dict(d["latent"]) if d.get("latent") else None)
+                   latent=dict(d["latent"]) if d.get("latent") else None,
+                   input_noise=dict(d["input_noise"]) if d.get("input_noise") else None)
 
 
 def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -308,3 +353,109 @@ def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAU
     return Calibration(scale=max(1.0, raw), raw=raw, rule=rule, by_fold=by_fold, method=method,
                        latent=latent)
 
+
+
+# ------------------------------------------------------------------ noise on the inputs (NIGP)
+def input_term(gp, X, groups) -> np.ndarray:
+    """(n, len(groups)): per window of X (prepared, as the GP reads them) and column group p,
+    |g_p(x)|^2 = sum_{j in group p} (d mean / d x_j)^2, the mean's gradient in target units by
+    autograd (``mean_function``; rows are independent, so one backward pass of the summed mean
+    per chunk gives every row's gradient). The first-order variance that input noise of
+    variance s_p on each column of group p adds is term @ s (McHutchon & Rasmussen 2011)."""
+    X = torch.as_tensor(X, dtype=torch.float64)
+    mean = gp.mean_function()
+    out = []
+    with torch.enable_grad():
+        for chunk in torch.split(X, INPUT_CHUNK):
+            x = chunk.detach().clone().requires_grad_(True)
+            (g,) = torch.autograd.grad(mean(x).sum(), x)
+            g2 = (g * g).detach()
+            out.append(torch.stack([g2[:, list(cols)].sum(1) for cols in groups], 1))
+    if not out:
+        return np.zeros((0, len(groups)))
+    return torch.cat(out).cpu().numpy()
+
+
+def position_noise(X, groups) -> np.ndarray:
+    """Per column group (one position's history, consecutive samples): the variance of its
+    measurement noise read from the windows, mean (4th difference)^2 / 70 (white noise of
+    variance s has var(Delta^4) = 70 s; a smooth motion's 4th difference, about its 4th
+    derivative times dt^4, lies far below a quantisation step's q^2 / 12 at these rates)."""
+    X = np.asarray(X, dtype=np.float64)
+    out = []
+    for cols in groups:
+        d4 = np.diff(X[:, list(cols)], n=4, axis=1)
+        out.append(float(np.mean(d4 * d4) / 70.0) if d4.size else 0.0)
+    return np.asarray(out)
+
+
+def fit_input_variances(e, latent, noise: float, term) -> tuple[float, np.ndarray]:
+    """(beta, s): beta >= ``BETA_MIN`` and s >= 0 (one per column of ``term``) maximising the
+    Gaussian likelihood of residuals e with variances w = latent + beta noise + term @ s, i.e.
+    minimising sum log w + e^2 / w (L-BFGS-B from beta = 1, s = 0; s scaled by noise /
+    mean(term_p))."""
+    from scipy.optimize import minimize
+
+    e, v, T = (np.asarray(a, dtype=np.float64) for a in (e, latent, term))
+    unit = np.where(T.mean(0) > 0, noise / np.maximum(T.mean(0), 1e-300), 0.0)
+    A = np.concatenate([np.full((len(e), 1), noise), T * unit], 1)
+
+    def f(t):
+        w = v + A @ t
+        r = e * e / w
+        return float(np.sum(np.log(w) + r)), A.T @ ((1.0 - r) / w)
+
+    start = np.concatenate([[1.0], np.zeros(T.shape[1])])
+    best = minimize(f, start, jac=True, method="L-BFGS-B",
+                    bounds=[(BETA_MIN, None)] + [(0.0, None)] * T.shape[1])
+    return float(best.x[0]), np.maximum(best.x[1:], 0.0) * unit
+
+
+def input_noise_calibration(gp, origin: np.ndarray, span: int, columns, groups, positions,
+                            rule: str = DEFAULT_RULE, designs=None) -> dict:
+    """{source: {source, positions, var, scale, raw, by_fold}} for every ``INPUT_SOURCES``
+    (module doc): per fold design the held-out y - mean, v = latent + noise and ``input_term``
+    (the GP conditioned on the rest, its fitted hyperparameters); beta, s by
+    ``fit_input_variances`` on the designs pooled ("heldout"), or s = ``position_noise`` of the
+    training windows and beta = max(``BETA_MIN``, 1 - mean(term s) / noise) over them
+    ("resolution") or beta = 1 ("additive"); then per design the rule's scale of z = (y - mean) / sqrt(latent + beta
+    noise + term s), c_in = max(1, the largest). {} without a fold design."""
+    noise = gp.target_noise_var
+    data = {}
+    for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
+        parts = []
+        for held, cond in folds:
+            sub = gp.conditioned_on(cond)
+            idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
+            with torch.no_grad():
+                mean, latent = sub.predict(gp.X[idx])
+                y = gp.targets()[idx]
+            parts.append(((y - mean).cpu().numpy(), latent.cpu().numpy(),
+                          input_term(sub, gp.X[idx], groups)))
+        if parts:
+            e, v, T = (np.concatenate(a) for a in zip(*parts))
+            ok = np.isfinite(e) & np.isfinite(v) & np.all(np.isfinite(T), 1)
+            if ok.any():
+                data[name] = (e[ok], v[ok], T[ok], how)
+    if not data:
+        return {}
+    pooled = [np.concatenate([d[i] for d in data.values()]) for i in range(3)]
+    s_res = position_noise(gp.X.cpu().numpy(), groups)
+    train_term = float(np.mean(input_term(gp, gp.X, groups) @ s_res))
+    found = {"heldout": fit_input_variances(pooled[0], pooled[1], noise, pooled[2]),
+             "resolution": (max(BETA_MIN, 1.0 - train_term / noise), s_res),
+             "additive": (1.0, s_res)}
+    out = {}
+    for source, (beta, s) in found.items():
+        by_fold = {}
+        for name, (e, v, T, how) in data.items():
+            z = e / np.sqrt(v + beta * noise + T @ s)
+            by_fold[name] = {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
+                             "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)),
+                             "how": how}
+        raw = max(f["raw"] for f in by_fold.values())
+        out[source] = {"source": source, "positions": list(positions),
+                       "var": [float(x) for x in s], "beta": float(beta),
+                       "scale": max(1.0, raw), "raw": raw,
+                       "by_fold": by_fold}
+    return out

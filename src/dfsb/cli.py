@@ -175,6 +175,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "variances scaled apart (grows where the GP's latent / noise ratio is "
                         "high); default: dfsb.calibration.DEFAULT_METHOD (docs/decisions.md, "
                         "## Distance-aware calibration (session 7, varcal))")
+    p.add_argument("--input-noise", choices=("heldout", "resolution", "additive", "off"), default=None,
+                   help="add the input-noise term g^T Sigma_x g (g: the mean's gradient in the "
+                        "window, Sigma_x one variance per position) to the one-step predictive "
+                        "variance, Sigma_x fitted on the held-out windows ('heldout') or the "
+                        "positions' noise read from the data, the fitted noise reduced by the "
+                        "term's training average ('resolution') or kept ('additive'); default: "
+                        "dfsb.model.INPUT_NOISE (off; docs/decisions.md, ## Noise on the inputs "
+                        "(session 12, nigp))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "
@@ -396,7 +404,8 @@ def cmd_fit(args) -> int:
                            device=args.device, optimise_inducing=args.optimise_inducing,
                            calibrate=False if args.no_calibration else None,
                            calibration_method=args.calibration,
-                           range_guard=args.range_guard, inducing_rule=args.inducing_rule)
+                           range_guard=args.range_guard, inducing_rule=args.inducing_rule,
+                           input_noise=args.input_noise)
     finally:
         progress.close()
     model.save(args.out)

@@ -57,6 +57,10 @@ PRIOR_MEAN: dict[str, str] = {}   # kind -> default where not "constant". pi and
 # of control scenarios and hand-written posteriors assume the constant mean). der and np, which
 # gain most off the region (quick seed 0 furuta-whirl 2.52x / 1.82x -> 0.84x / 1.23x the
 # reference), did not meet it: in region up to +11 % / +60 % one step on single cells.
+# Noise on the inputs (``calibration.input_noise_calibration``): kind -> the source of Sigma_x
+# (``calibration.INPUT_SOURCES``) whose term g^T Sigma_x g ``fit`` adds to the one-step predictive
+# variance; a kind not named has none (docs/decisions.md, "Noise on the inputs (session 12, nigp)")
+INPUT_NOISE: dict[str, str] = {}
 
 
 @dataclass
@@ -204,7 +208,8 @@ class DynamicsModel:
             progress: Callable[[int, float], None] | None = None,
             device: str = "cpu", optimise_inducing: bool = False,
             calibrate: bool | None = None, calibration_method: str | None = None,
-            range_guard: bool | None = None, inducing_rule: str | None = None) -> TrainReport:
+            range_guard: bool | None = None, inducing_rule: str | None = None,
+            input_noise: str | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
@@ -214,7 +219,9 @@ class DynamicsModel:
         range-bounded refit on held-out windows first (``guard_range``); a bound saved with a
         loaded model is dropped first, so the guard compares ML-II with the bounded refit again
         (a fit without the guard keeps the bound). `inducing_rule` (None:
-        ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows."""
+        ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows.
+        `input_noise` (None: ``INPUT_NOISE`` of the kind; "off": none): the calibration adds the
+        input-noise term of that source (``calibrate``)."""
         w = self.windows(trajs, max_points=max_points)
         guard = RANGE_GUARD if range_guard is None else range_guard
         if guard and self._range_guarded:   # the guard decides the bound anew: ML-II unbounded
@@ -229,7 +236,9 @@ class DynamicsModel:
         if guard:
             self.guard_range(w.X, w.y, w.origin, max_iter=max_iter, restarts=restarts, seed=seed)
         if cal.CALIBRATE if calibrate is None else calibrate:
-            self.calibrate(w.origin, method=calibration_method)
+            source = INPUT_NOISE.get(self.config.kind) if input_noise is None else input_noise
+            self.calibrate(w.origin, method=calibration_method,
+                           input_noise=None if source == "off" else source)
         return report
 
     def guard_rbf(self, origin: np.ndarray) -> dict | None:
@@ -321,15 +330,37 @@ class DynamicsModel:
         return self.spec.first_step + 2, [self.layout[p].start for p in self.spec.positions]
 
     def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
-                  method: str | None = None) -> cal.Calibration:
+                  method: str | None = None, input_noise: str | None = None) -> cal.Calibration:
         """Measure and store the held-out scale of the predictive std (``dfsb.calibration``)
-        for the fitted GP, whose training windows came from (file, step) ``origin``."""
+        for the fitted GP, whose training windows came from (file, step) ``origin``;
+        ``input_noise`` (one of ``calibration.INPUT_SOURCES``, None: off): with that source's
+        input-noise term (``measure_input_noise``)."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
         result = cal.calibrate(self.gp, origin, *self._fold_span_columns(), rule, method=method)
+        if input_noise is not None:
+            if input_noise not in cal.INPUT_SOURCES:
+                raise ModelError(f"input_noise must be one of {', '.join(cal.INPUT_SOURCES)} or "
+                                 f"off, got {input_noise!r}")
+            result = result.with_input_noise(self.measure_input_noise(origin, rule).get(input_noise))
         self.config.extra["calibration"] = result.to_json()
         return result
+
+    def measure_input_noise(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE) -> dict:
+        """{source: input-noise term} of every ``calibration.INPUT_SOURCES`` for the fitted GP
+        (``calibration.input_noise_calibration``; nothing stored: ``calibrate`` stores one)."""
+        return cal.input_noise_calibration(self.gp, origin, *self._fold_span_columns(),
+                                           self.input_groups, self.spec.positions, rule)
+
+    @property
+    def input_groups(self) -> list[range]:
+        """Per position the window columns of its history (one input-noise variance each)."""
+        return [range(self.layout[p].start, self.layout[p].stop) for p in self.spec.positions]
+
+    def input_term(self, X) -> np.ndarray:
+        """(n, positions) |d mean / d x_p|^2 at windows X (``calibration.input_term``)."""
+        return cal.input_term(self.gp, self.prepare(X), self.input_groups)
 
     @property
     def calibration(self) -> cal.Calibration:
@@ -393,16 +424,20 @@ class DynamicsModel:
         rollouts and control read; one-step predictive distributions: ``predictive``)."""
         return self.gp.predict(self.prepare(X), with_var=with_var)
 
-    def predictive(self, X, *, calibrated: bool = True):
+    def predictive(self, X, *, calibrated: bool = True, calibration: cal.Calibration | None = None):
         """Mean and variance of an observed y at windows X (numpy in, numpy out): latent plus
         noise variance, times c(x)^2 (``calibration.scales``: the single scale c, or with method
-        "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False."""
+        "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False;
+        with the input-noise term on, c_in^2 (latent + noise + g(x)^T Sigma_x g(x))
+        (``Calibration.variance``, ``input_term``). ``calibration``: that one instead of the
+        stored one (the same fit scored another way)."""
         mean, latent = self.predict(X)
         latent = latent.numpy()
         noise = self.gp.target_noise_var
         var = latent + noise
         if calibrated:
-            var = var * self.calibration.scales(latent / noise) ** 2
+            c = self.calibration if calibration is None else calibration
+            var = c.variance(latent, noise, self.input_term(X) if c.input_noise else None)
         return mean.numpy(), var
 
     # ------------------------------------------------------------------ persistence

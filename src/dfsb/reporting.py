@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -210,6 +212,11 @@ def format_info(info: dict) -> str:
         if c.get("method") == "latent" and lat:
             lines.append(f"            method latent: std x max({c['scale']:.3g}, sqrt({lat['alpha']:.3g} "
                          f"(1 + {lat['rho']:.3g} r) / (1 + r))), r = latent / noise variance")
+        inp = c.get("input_noise")
+        if inp:
+            sx = ", ".join(f"{p} {math.sqrt(v):.3g}" for p, v in zip(inp["positions"], inp["var"]))
+            lines.append(f"            input noise ({inp['source']}): std x {inp['scale']:.3g} of "
+                         f"sqrt(latent + {inp['beta']:.3g} noise + g^T Sigma_x g), Sigma_x std {sx}")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():

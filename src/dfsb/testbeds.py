@@ -14,8 +14,9 @@ kind, der's longer filters do not change ``n``): nRMSE, the trivial reference's 
 (constant-velocity guess for forward models, the training mean for inverse ones), NLPD (noise
 included) and the share of targets within mean +- 2 std, with the predictive std scaled by the
 model's held-out calibration c (``dfsb.calibration``, its default method), the same without
-(``uncalibrated``) and with each method (``by_method``: "scale", "latent"; the same fit);
-plus z_rms = RMS of (y - mean) / std
+(``uncalibrated``) and with each method (``by_method``: "scale", "latent"; the same fit) and
+each source of the input-noise term (``by_input``: ``calibration.INPUT_SOURCES``; the same fit,
+``DynamicsModel.measure_input_noise``); plus z_rms = RMS of (y - mean) / std
 (1 for an honest Gaussian; 10: errors ten times the predicted std). ``outside_share`` measures
 how far a test run leaves the training region: per position, the share of test samples outside the training range.
 """
@@ -229,6 +230,16 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              "z_rms": float(np.sqrt(np.mean(((y - mean) / (c * std)) ** 2))),
                              "c_median": float(np.median(c)), "c_max": float(np.max(c))}
                          for m, c in scale_x.items()}
+            # the input-noise term of each source, measured on the fit's own training windows
+            measured = model.measure_input_noise(model.windows(bed.train, max_points=max_points).origin)
+            term = model.input_term(w.X[keep])
+            by_input, std_input = {}, {}
+            for source, entry in measured.items():
+                v_in = calib.with_input_noise(entry).variance(latent, noise, term)
+                std_input[source] = np.sqrt(v_in)
+                by_input[source] = {"nlpd": nlpd(mean, v_in, y), "coverage_2sigma": coverage(mean, v_in, y),
+                                    "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_in))),
+                                    "scale": entry["scale"], "var": entry["var"], "beta": entry["beta"]}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
@@ -245,14 +256,16 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                       "calibration": calib.to_json(),
                       "uncalibrated": {"nlpd": raw["nlpd"], "coverage_2sigma": raw["coverage_2sigma"],
                                        "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
-                      "by_method": by_method,
+                      "by_method": by_method, "by_input": by_input,
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
                       "windows": int(model.gp.X.shape[0])}
         if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
             rows[kind]["range_guard"] = model.config.extra["range_guard"]
         predictions[kind] = {"y": y, "mean": mean, "std": scale_x[calib.method] * std,
                              "std_uncalibrated": std, "ratio": latent / noise,
-                             **{f"std_{m}": scale_x[m] * std for m in cal.METHODS}}
+                             **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
+                             **{f"std_input_{k}": v for k, v in std_input.items()},
+                             "input_term": term}
         say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
     if reference is None:
         raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
