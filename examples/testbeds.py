@@ -112,7 +112,8 @@ def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
         lo = min(lo, rel["std"].min(), rel["rms_error"].min())
         hi = max(hi, rel["std"].max(), rel["rms_error"].max())
         for key, style in (("std_uncalibrated", ":"), ("std_scale", "--"), ("std_latent", "-."),
-                           ("std_input_heldout", (0, (1, 3, 5, 3)))):
+                           ("std_input_heldout", (0, (1, 3, 5, 3))),
+                           ("std_input_resolution", (0, (6, 2)))):
             if key in p and not np.allclose(p[key], p["std"]):
                 raw = reliability(p[key], np.abs(p["y"] - p["mean"]))
                 ax.plot(raw["std"], raw["rms_error"], ls=style, lw=1, color=line.get_color(), alpha=0.7)
@@ -124,7 +125,7 @@ def plot_reliability(bed: str, predictions: dict, path: Path) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("predicted std (noise incl.), bin mean; solid: default calibration,\n"
                   "dotted: c = 1, dashed: single scale, dash-dot: latent c(x),\n"
-                  "long dash-dot: input noise (held-out Sigma_x)", fontsize=8)
+                  "input noise: long dash-dot held-out Sigma_x, long dash resolution", fontsize=8)
     ax.set_ylabel("observed RMS error in the bin")
     ax.set_title(f"reliability: {bed}")
     ax.legend(fontsize=8)

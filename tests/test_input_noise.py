@@ -17,6 +17,8 @@ from dfsb.data import WindowSpec, save_trajectory
 from dfsb.gp import ExactGP
 from dfsb.kernels import RBF, Block
 from dfsb.model import DynamicsModel
+from dfsb.physics import PhysicalModel
+from test_cli import PHYSICS   # a mass-spring physics file
 from test_recalibration import toy   # a forced oscillator, position noise 1e-4 rad
 
 SX, SY = 0.1, 0.03      # input noise std, output noise std
@@ -45,8 +47,16 @@ def toy_model():
     return model
 
 
-def test_the_input_term_is_the_squared_gradient_of_the_mean_by_finite_differences(toy_model):
-    model = toy_model
+@pytest.mark.parametrize("kind, sparse", [("np", 0), ("sp", 0), ("sp", 16)])
+def test_the_input_term_is_the_squared_gradient_of_the_mean_by_finite_differences(toy_model, kind, sparse):
+    if kind == "np":
+        model = toy_model
+    else:   # a physics model (exact two-stage SP, sparse SP) of the same toy, calibrated with the term
+        physics = PhysicalModel.from_toml(PHYSICS.replace('target = "q"', 'target = "f"'))
+        spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
+        model = DynamicsModel.create(kind, spec, 0.01, physics=physics, sparse=sparse)
+        model.fit([toy(seed=0), toy(seed=1)], max_points=200, max_iter=15, input_noise="heldout")
+        assert model.calibration.input_noise["source"] == "heldout"
     X = model.windows([toy(seed=3)], max_points=40).X
     term = model.input_term(X)
     assert term.shape == (40, 1)
