@@ -151,6 +151,10 @@ def main(argv=None) -> int:
     ap.add_argument("--prior-mean", choices=("constant", "reference"), default=None,
                     help="every kind's prior mean of a forward model (dfsb.model.PRIOR_MEAN, as "
                          "dfsb fit --prior-mean; default: the library's per kind)")
+    ap.add_argument("--input-noise", default=None, metavar="SOURCE",
+                    help="every kind's input-noise term (dfsb.model.INPUT_NOISE, as dfsb fit "
+                         "--input-noise): heldout, resolution, additive or off; default: the "
+                         "library's per kind")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)
@@ -167,6 +171,8 @@ def main(argv=None) -> int:
         dfsb.model.PRIOR_MEAN = {k: args.prior_mean for k in MODEL_KINDS}
     beds = args.beds.split(",") if args.beds else list(QUICK_BEDS if args.quick else BEDS)
     kinds = args.kinds.split(",")
+    if args.input_noise is not None:
+        dfsb.model.INPUT_NOISE = {} if args.input_noise == "off" else {k: args.input_noise for k in kinds}
     max_points = args.max_points or (500 if args.quick else 1000)
     max_iter = args.max_iter or (80 if args.quick else 200)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -185,7 +191,8 @@ def main(argv=None) -> int:
     import dfsb
     meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
             "max_iter": max_iter, "floor": args.floor, "range_guard": dfsb.model.RANGE_GUARD,
-            "prior_mean": {k: dfsb.model.PRIOR_MEAN.get(k, "constant") for k in kinds}, "dfsb_version": dfsb.__version__,
+            "prior_mean": {k: dfsb.model.PRIOR_MEAN.get(k, "constant") for k in kinds},
+            "input_noise": {k: dfsb.model.INPUT_NOISE.get(k, "off") for k in kinds}, "dfsb_version": dfsb.__version__,
             "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
     return write(args.out, results, meta)
 

@@ -56,17 +56,16 @@ def test_predict_csv_matches_the_python_api(fitted, capsys, tmp_path):
         model = DynamicsModel.load(models[task])
         test = load_trajectory(d / "test.csv")
         w = model.windows([test])
-        mean, var = model.predict(w.X)
+        mean, var = model.predictive(w.X)   # calibrated: c and, for sp, the input-noise term
         k = w.origin[:, 1]
-        noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
-        np.testing.assert_allclose(got.column("std"), np.sqrt(var.numpy() + noise))
+        np.testing.assert_allclose(got.column("std"), np.sqrt(var))
         if task == "forward":   # the next position: q_k + Delta at t_{k+1}
             np.testing.assert_allclose(got.t, test.t[k + 1])
-            np.testing.assert_allclose(got.column("mean"), test.column("q")[k] + mean.numpy())
+            np.testing.assert_allclose(got.column("mean"), test.column("q")[k] + mean)
             np.testing.assert_array_equal(got.column("q"), test.column("q")[k + 1])
         else:
             np.testing.assert_allclose(got.t, test.t[k])
-            np.testing.assert_allclose(got.column("mean"), mean.numpy())
+            np.testing.assert_allclose(got.column("mean"), mean)
             np.testing.assert_array_equal(got.column("f"), test.column("f")[k])
         resid = got.column(target) - got.column("mean")
         assert np.mean(np.abs(resid) <= 2 * got.column("std")) > 0.5

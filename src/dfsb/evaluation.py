@@ -203,7 +203,9 @@ def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool 
     out = {"nrmse": nrmse(mean, y), "rmse": rmse(mean, y), "n": int(len(y)),
            "nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y),
            "calibration_scale": model.calibration.scale if calibrated else 1.0,
-           "calibration_method": model.calibration.method if calibrated else "none"}
+           "calibration_method": model.calibration.method if calibrated else "none",
+           "input_noise": (model.calibration.input_noise["source"]
+                           if calibrated and model.calibration.input_noise else "none")}
     kind, ref = reference_prediction(model, traj, steps)
     out["reference"] = {"kind": kind, "nrmse": None if ref is None else nrmse(ref, y)}
     if ref is None:

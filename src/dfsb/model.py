@@ -59,8 +59,11 @@ PRIOR_MEAN: dict[str, str] = {}   # kind -> default where not "constant". pi and
 # reference), did not meet it: in region up to +11 % / +60 % one step on single cells.
 # Noise on the inputs (``calibration.input_noise_calibration``): kind -> the source of Sigma_x
 # (``calibration.INPUT_SOURCES``) whose term g^T Sigma_x g ``fit`` adds to the one-step predictive
-# variance; a kind not named has none (docs/decisions.md, "Noise on the inputs (session 12, nigp)")
-INPUT_NOISE: dict[str, str] = {}
+# variance; a kind not named has none. pi and sp met the adoption rule with "resolution" (off the
+# region: cells in 0.90-0.98 13 -> 15 and 8 -> 13 of 25, mean NLPD lower, no cell worse by more
+# than 0.005 nats; in region none pushed out); der and np did not with any source (EMPS der
+# +0.70 nats, cells pushed out) (docs/decisions.md, "Noise on the inputs (session 12, nigp)")
+INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 
 
 @dataclass

@@ -240,6 +240,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 by_input[source] = {"nlpd": nlpd(mean, v_in, y), "coverage_2sigma": coverage(mean, v_in, y),
                                     "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_in))),
                                     "scale": entry["scale"], "var": entry["var"], "beta": entry["beta"]}
+            v_default = calib.variance(latent, noise, term)   # what one_step_scores scored
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
@@ -250,9 +251,10 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             raise AssertionError(f"{bed.name}: {kind} was scored on {scores['n']} windows, not {n}")
         rows[kind] = {"nrmse": scores["nrmse"], "rmse": scores["rmse"], "nlpd": scores["nlpd"],
                       "coverage_2sigma": scores["coverage_2sigma"],
-                      "z_rms": by_method[calib.method]["z_rms"],
+                      "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_default))),
                       "calibration_scale": calib.scale,
                       "calibration_method": calib.method,
+                      "input_noise": calib.input_noise["source"] if calib.input_noise else "none",
                       "calibration": calib.to_json(),
                       "uncalibrated": {"nlpd": raw["nlpd"], "coverage_2sigma": raw["coverage_2sigma"],
                                        "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
@@ -261,7 +263,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                       "windows": int(model.gp.X.shape[0])}
         if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
             rows[kind]["range_guard"] = model.config.extra["range_guard"]
-        predictions[kind] = {"y": y, "mean": mean, "std": scale_x[calib.method] * std,
+        predictions[kind] = {"y": y, "mean": mean, "std": np.sqrt(v_default),
                              "std_uncalibrated": std, "ratio": latent / noise,
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
                              **{f"std_input_{k}": v for k, v in std_input.items()},
