@@ -4,6 +4,7 @@ evaluate --json`` does, with the calibration scale c and with c = 1 (the same fi
 
     python bench/recal_inregion.py --seeds 0-2 [--kinds der,np,pi,sp] [--full] > out.jsonl
     python bench/recal_inregion.py --seeds 0-4 --prior-mean reference --kstep > ref.jsonl
+    python bench/recal_inregion.py --seeds 0-4 --input-noise off > nigp.jsonl   # session 12's
 
 One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
 the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
@@ -68,8 +69,15 @@ def main(argv=None) -> int:
     ap.add_argument("--full", action="store_true", help="the full study's data and settings")
     ap.add_argument("--prior-mean", choices=("constant", "reference"), default=None)
     ap.add_argument("--kstep", action="store_true", help="also RMSE^k of the study's rollouts")
+    ap.add_argument("--input-noise", default=None, metavar="SOURCE",
+                    help="every kind's dfsb.model.INPUT_NOISE (heldout, resolution, additive or "
+                         "off; session 12's runs: off, the default then)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.input_noise is not None:
+        import dfsb.model
+        kinds = args.kinds.split(",")
+        dfsb.model.INPUT_NOISE = {} if args.input_noise == "off" else {k: args.input_noise for k in kinds}
     if args.prior_mean is not None:
         import dfsb.model
         from dfsb.physics import MODEL_KINDS

@@ -29,8 +29,9 @@ fit on the same held-out z (both designs pooled): the latent part may need more 
 the noise part where a window lies off the data. Measured at every fit, so a stored model can
 switch (``Calibration.with_method``).
 
-Input noise (``input_noise_calibration``, ``Calibration.input_noise``; off by default,
-``model.INPUT_NOISE``; docs/decisions.md, "Noise on the inputs (session 12, nigp)"): the windows
+Input noise (``input_noise_calibration``, ``Calibration.input_noise``; on for pi and sp with
+the source "resolution", ``model.INPUT_NOISE``; docs/decisions.md, "Noise on the inputs (session
+12, nigp)"): the windows
 are histories of noisy, quantised positions, and noise on an input x enters the target through
 the mean's slope: to first order (McHutchon & Rasmussen 2011, "Gaussian process training with
 input noise", NIGP) the predictive variance gains g(x)^T Sigma_x g(x), g = d mean / d x (autograd

@@ -190,7 +190,8 @@ def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool 
     """nRMSE, RMSE, NLPD and 2-sigma coverage of the one-step predictive distribution
     N(mean, c(x)^2 (latent var + noise var)) (c: the model's held-out ``calibration_scale``, per
     window c(x) >= c with ``calibration_method`` "latent"; 1 and "none" with ``calibrated``
-    False; ``DynamicsModel.predictive``), and the reference's nRMSE, on the scored
+    False; ``DynamicsModel.predictive``; plus g^T Sigma_x g where ``input_noise`` names its
+    source), and the reference's nRMSE, on the scored
     windows of `traj` (steps >= `scoring_first_step`). Warns when the model is worse than the
     reference."""
     w = model.windows([traj], max_points=None)
@@ -223,7 +224,7 @@ def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Seq
                   retrain_every: int | None = None,
                   retrain_iter: int = DEFAULT_RETRAIN_ITER) -> dict:
     """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale",
-    "calibration_method", "reference"} of
+    "calibration_method", "input_noise", "reference"} of
     one-step predictions on
     the scored windows (`one_step_scores`: the same windows for every kind), plus "kstep_rmse"
     (K floats) with kstep, plus with `online` the prequential "online_nrmse", "online_rmse" (on
