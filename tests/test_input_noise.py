@@ -1,8 +1,9 @@
 """Noise on the inputs (dfsb.calibration's input-noise term, NIGP: McHutchon & Rasmussen 2011):
 the mean's input gradient against finite differences; on data with Gaussian input noise of known
 variance the held-out fit recovers it and the term covers the steep windows that a homoscedastic
-noise under-covers; the position noise read from windows of a noisy or quantised signal; off by
-default (today's predictive exactly, nothing stored), on through fit / the file / the CLI."""
+noise under-covers; the position noise read from windows of a noisy or quantised signal; off
+(np's default: today's predictive exactly, nothing stored), on through fit / the file / the CLI,
+on by default for pi and sp."""
 
 import json
 import math
@@ -122,7 +123,7 @@ def test_position_noise_reads_the_noise_of_a_smooth_history(how):
     assert cal.position_noise(X, [range(11)])[0] == pytest.approx(var, rel=0.1)
 
 
-def test_off_by_default_is_todays_predictive_and_stores_nothing(toy_model, tmp_path):
+def test_off_is_todays_predictive_and_stores_nothing(toy_model, tmp_path):   # np: off by default
     model = toy_model
     c = model.calibration
     assert c.input_noise is None and "input_noise" not in model.config.extra["calibration"]
@@ -166,3 +167,15 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     assert "input noise (heldout)" in capsys.readouterr().out
     assert main(["info", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["calibration"]["input_noise"]["source"] == "heldout"
+
+
+def test_the_default_is_per_kind_resolution_for_pi_and_sp_and_off_on_request():
+    from dfsb import model as model_module
+    assert model_module.INPUT_NOISE == {"pi": "resolution", "sp": "resolution"}
+    physics = PhysicalModel.from_toml(PHYSICS.replace('target = "q"', 'target = "f"'))
+    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
+    for option, source in ((None, "resolution"), ("off", None)):
+        model = DynamicsModel.create("pi", spec, 0.01, physics=physics)
+        model.fit([toy(seed=0), toy(seed=1)], max_points=150, max_iter=10, input_noise=option)
+        inp = model.calibration.input_noise
+        assert (inp["source"] if inp else None) == source
