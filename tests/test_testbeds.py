@@ -104,7 +104,12 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
             np.testing.assert_allclose(p[f"std_{m}"], c * p["std_uncalibrated"], rtol=1e-12)
             assert row["by_method"][m]["coverage_2sigma"] == coverage(p["mean"], p[f"std_{m}"] ** 2, p["y"])
             assert row["by_method"][m]["c_median"] >= calib.scale
-        np.testing.assert_array_equal(p["std"], p[f"std_{cal.DEFAULT_METHOD}"])
+        # these kinds have no input-noise term by default: the default std is the method's
+        # (sqrt(c^2 (latent + noise)) against c sqrt(latent + noise): equal to rounding)
+        assert row["input_noise"] == "none"
+        np.testing.assert_allclose(p["std"], p[f"std_{cal.DEFAULT_METHOD}"], rtol=1e-14)
+        for source, entry in row["by_input"].items():   # each input-noise source, the same fit
+            assert entry["coverage_2sigma"] == coverage(p["mean"], p[f"std_input_{source}"] ** 2, p["y"])
         assert row["by_method"]["latent"]["coverage_2sigma"] >= row["by_method"]["scale"]["coverage_2sigma"]
     # the reference of an inverse model: a constant, the training targets' mean
     y = scores.predictions["np"]["y"]
