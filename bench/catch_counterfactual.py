@@ -56,6 +56,7 @@ import scipy.stats
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import learn_ceiling as LC  # noqa: E402  (_settings, _seeds)
+import upright_models as UM  # noqa: E402  (the lqr-arx, lqr-pi-upright linearisations)
 
 from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
@@ -65,6 +66,9 @@ FALL = 1.0          # rad from the switch's upright: fallen
 HOLD_TOL = 0.2      # rad over the last second: held
 SPEED_BINS = (0.0, 5.0, 8.0, 11.0, math.inf)
 ORACLE_QP_HORIZON = 100   # steps (0.71 s) of oracle-qp's constrained plan
+LEARNED = ("lqr-arx", "lqr-arx-free", "lqr-pi-upright")   # upright_models' linearisations
+ARX_FREE_TAU = 10.0       # lqr-arx-free's prior std on the theta row (rad per rad: broad, ridge)
+PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
 #   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
 
@@ -162,6 +166,41 @@ class Candidates:
         self.s, self.p, self.iters = settings, params, mpc_iterations
         self._oracle = {}                 # agile (bool) -> oracle_terms
         self.mpc_ms = []                  # mpc-physics: CPU ms per step, all catches
+        self.trajs = []                   # the loop's trajectories at the last fit (``run``)
+        self._learned = {}                # (id(ctrl), name) -> (Balance | None, affine model, info)
+
+    def affine(self, ctrl, names) -> dict:
+        """name -> (A, B, c, s* at pi, theta slice) of the learned-linearisation candidates of
+        ``names`` built for ``ctrl`` (and ``lqr``: the loop's own), for ``prediction_errors``."""
+        bal, sl = ctrl._bal, ctrl.balance_dyn.slices["theta"]
+        out = {"lqr": (bal.A, bal.B, bal.c, bal.rest_state(math.pi), sl)} if "lqr" in names else {}
+        for n in names:
+            v = self._learned.get((id(ctrl), n))
+            if v is not None and v[1] is not None:
+                out[n] = (*v[1], sl)
+        return out
+
+    def _learned_balance(self, ctrl, name):
+        """The Balance (same weights, limits) on the ``name`` linearisation of this episode's
+        data, or None where its DARE has no stabilising gain (the catch then plays the loop's LQR)."""
+        key = (id(ctrl), name)
+        if key not in self._learned:
+            base = ctrl.balance_dyn
+            if name == "lqr-arx":
+                d, info = UM.arx_dynamics(base, self.trajs, prior="physics")
+            elif name == "lqr-arx-free":
+                d, info = UM.arx_dynamics(base, self.trajs, prior="zero", tau=ARX_FREE_TAU)
+            else:                         # lqr-pi-upright
+                d, nup = UM.pi_upright_dynamics(base, self.trajs)
+                info = {"rows": nup}
+            A, B, c = UM.linearisation(d)
+            try:
+                bal = M.Balance(d, math.pi, ctrl.s, ctrl.lim)
+            except M.DfsbError:
+                bal = None
+            info["stable"] = bal is not None
+            self._learned[key] = (bal, (A, B, c, d.rest_state(theta=math.pi)), info)
+        return self._learned[key][0]
 
     def make(self, name, ctrl, k, x, prev):
         if name == "lqr":
@@ -194,6 +233,10 @@ class Candidates:
             return self._mpc(ctrl, k, x, 3 if name.endswith("3") else self.iters)
         if name == "lqr-relin":
             return self._relin(ctrl)
+        if name in LEARNED:
+            bal = self._learned_balance(ctrl, name) or ctrl._bal
+            return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
+                                                    M.nearest_upright(th[-1]))
         raise SystemExit(f"unknown candidate {name!r}")
 
     def _mpc(self, ctrl, k, x, iters):
@@ -244,7 +287,9 @@ def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
         trace.append(th[-1])
         if abs(th[-1] - tgt) > FALL:
             break
-    return outcome(np.asarray(trace), np.asarray(us), ctrl.sent[-1] if ctrl.sent else 0.0, tgt, steps, lim)
+    out = outcome(np.asarray(trace), np.asarray(us), ctrl.sent[-1] if ctrl.sent else 0.0, tgt, steps, lim)
+    out["_hist"] = (th, al, sent)
+    return out
 
 
 def outcome(theta, u, prev0, tgt, steps, lim) -> dict:
@@ -303,6 +348,16 @@ class Brancher:
             rec["cands"][name] = play(self.cands.make(name, ctrl, k, x, prev), plant, ctrl, tgt, self.steps)
             if name.startswith("mpc-physics"):
                 rec["cands"][name]["ms"] = self.cands.mpc_ms[n_ms:]
+        hists = {n: c.pop("_hist") for n, c in rec["cands"].items()}
+        for name in self.names:           # the learned linearisations' fit (rows, tau, sigma, stable)
+            v = self.cands._learned.get((id(ctrl), name))
+            if v is not None:
+                rec["cands"][name]["fit"] = v[2]
+        if "oracle" in hists:             # each linear model's predictions on the oracle's branch
+            th, al, sent = hists["oracle"]
+            i0, n = len(ctrl.theta) - 1, rec["cands"]["oracle"]["n"]
+            rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
+                                               th, al, sent, i0, n, PRED_HORIZON)
         plant.restore(snap)
         plant.rng.bit_generator.state = rs
         rec["branch_s"] = time.perf_counter() - t0
@@ -357,12 +412,20 @@ def run(args) -> None:
                 return play_episode(*a, **kw)
 
             L._play_episode = counting
+            fit = L._fit
+
+            def keeping(model, trajs, *a, _c=br.cands, **kw):   # the loop's data for the learned candidates
+                _c.trajs = list(trajs)
+                return fit(model, trajs, *a, **kw)
+
+            L._fit = keeping
             M.MPCController.on_switch = None if args.no_branch else (lambda c, k, x, prev: br(c, k, x, prev))
             t0 = time.perf_counter()
             try:
                 r = L.learn(env, args.kind, out, settings=s, seed=sd, quiet=True)
             finally:
                 L._play_episode = play_episode
+                L._fit = fit
                 M.MPCController.on_switch = None
                 env.close()
             recs = br.finish(M.SetpointLimits.from_params(plant.params), args.steps,
@@ -436,6 +499,17 @@ def summary(args) -> None:
         drop = [r for r in main if not r["cands"]["lqr"]["held"]]
         o = sum(r["cands"]["oracle"]["held"] for r in drop)
         print(f"\noracle holds {o} of the {len(drop)} catches lqr drops ({o / max(len(drop), 1):.0%})")
+    preds = [r["pred"] for r in main if r.get("pred")]
+    if preds:
+        print(f"\n| theta prediction on the oracle's branch ({len(preds)} catches) | median 1-step RMS (mrad) | "
+              f"median {PRED_HORIZON}-step RMS (mrad) | DARE stabilising |")
+        print("| --- | --- | --- | --- |")
+        for n in names:
+            v = [p[n] for p in preds if n in p]
+            if v:
+                st = [r["cands"][n]["fit"]["stable"] for r in main if "fit" in r["cands"].get(n, {})]
+                print(f"| {n} | {1e3 * np.median([a for a, _ in v]):.2f} | {1e3 * np.median([b for _, b in v]):.1f} | "
+                      f"{f'{sum(st)} / {len(st)}' if st else ''} |")
     for n in names:
         ms = [v for r in main for v in r["cands"][n].get("ms", [])]
         if ms:

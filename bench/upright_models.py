@@ -1,0 +1,203 @@
+"""Upright linearisations learned from the loop's own data, for the balance LQR
+(docs/learn.md, "A better upright linearisation (session 12, uprightlin)").
+
+All of them keep the planner's history state s = [theta_k..theta_{k-M}, alpha_k.., u_{k-1}..]
+and every row of the physics part's linearisation (A, B, c) at the upright rest state s* except
+the theta row theta_{k+1} - pi = c_0 + a_0'(s - s*) + b_0 u_k, which they re-estimate:
+
+- ``arx_rows`` + ``theta_row``: the rows (d = s - s*, u_k, theta_{k+1} - pi) of the loop's
+  trajectories with |wrap(theta_k - pi)| < ``tol`` (each moved onto the upright pi by 2 pi n);
+  ``theta_row`` is Bayesian linear regression of the residual of a prior row on [d, u_k, 1],
+  w ~ N(0, tau^2 I), noise sigma^2, (tau, sigma) by maximum evidence (R&W eq. 2.30 for the
+  linear kernel tau^2 F F'); the posterior mean prior + tau^2 F'(tau^2 F F' + sigma^2 I)^-1 r.
+  With the physics part's row as prior (``lqr-arx``) it falls back to the physics part where the
+  windows say nothing; with a zero prior and a fixed broad tau (``lqr-arx-free``) it is plain
+  ridge least squares.
+- ``WeightedPart``: the physics kernel alone conditioned on the GP's windows and, once more, on
+  the loop's near-upright windows with noise sigma^2 / ``weight`` (``lqr-pi-upright``; R&W
+  eq. 2.25 with a heteroscedastic noise), then linearised as ``balance_candidates`` does.
+- ``AffineDynamics``: a ``PlanningDynamics`` whose Jacobians are a fixed (A, B) and whose step
+  is s+ = s* + c + A (s - s*) + B u: the input of ``Balance`` / ``lqr_terms``.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import scipy.optimize
+import torch
+
+from dfsb.control import mpc as M
+
+
+class AffineDynamics:
+    """``base`` (a PlanningDynamics: its indices, slices, state) with the affine model
+    s+ = s* + c + A (s - s*) + B u (s* = ``base.rest_state(pi)``)."""
+
+    def __init__(self, base, A, B, c):
+        self._base, self.A_lin, self.B_lin, self.c_lin = base, np.asarray(A), np.asarray(B).reshape(-1, 1), np.asarray(c)
+        self.xs = base.rest_state(theta=math.pi)
+
+    def jacobians(self, X, U):
+        h = np.asarray(X).shape[0]
+        return np.repeat(self.A_lin[None], h, 0), np.repeat(self.B_lin[None], h, 0)
+
+    def step_numpy(self, x, u):
+        d = np.asarray(x) - self.xs
+        return self.xs + self.c_lin + d @ self.A_lin.T + np.asarray(u) @ self.B_lin.T
+
+    def __getattr__(self, name):
+        return getattr(self._base, name)
+
+
+def linearisation(dyn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B (n,), c) of ``dyn`` at the upright rest state s* = rest_state(pi), u = 0:
+    s+ ~ s* + c + A (s - s*) + B u."""
+    xs = dyn.rest_state(theta=math.pi)
+    fx, fu = dyn.jacobians(torch.from_numpy(xs[None]), torch.zeros((1, 1), dtype=torch.float64))
+    c = dyn.step_numpy(xs[None], np.zeros((1, 1)))[0] - xs
+    return fx[0], fu[0][:, 0], c
+
+
+def arx_rows(dyn, trajs, tol: float = 1.0, columns=("theta", "alpha", "u")):
+    """(D (N, n), U (N,), Y (N,)) of the trajectories' steps k with |wrap(theta_k - pi)| < tol:
+    d_k = s_k - s* with s_k the history state (``state_from_history``) moved onto the upright pi,
+    u_k the set-point sent at k, Y = theta_{k+1} - pi on the same shift."""
+    th_c, al_c, u_c = columns
+    xs = dyn.rest_state(theta=math.pi)
+    sl = dyn.slices["theta"]
+    lag = max(sl.stop - sl.start, dyn.slices["alpha"].stop - dyn.slices["alpha"].start,
+              dyn.slices["u_past"].stop - dyn.slices["u_past"].start)
+    D, U, Y = [], [], []
+    for tr in trajs:
+        th, al, u = (np.asarray(tr.columns[c], dtype=np.float64) for c in (th_c, al_c, u_c))
+        for k in np.flatnonzero(np.abs(M.wrap_angle(th - math.pi)) < tol):
+            if k < lag or k + 1 >= len(th):
+                continue
+            shift = math.pi - M.nearest_upright(th[k])
+            x = dyn.state_from_history(th[:k + 1], al[:k + 1], u[:k])
+            x[sl] += shift
+            D.append(x - xs)
+            U.append(u[k])
+            Y.append(th[k + 1] + shift - math.pi)
+    n = dyn.n
+    return (np.asarray(D).reshape(-1, n), np.asarray(U), np.asarray(Y))
+
+
+def theta_row(D, U, Y, prior, tau: float | None = None, min_rows: int = 20):
+    """The theta row (a (n,), b, c) of theta_{k+1} - pi = c + a'd + b u: ``prior`` (a, b, c)
+    plus the posterior mean of Bayesian linear regression of the residual on F = [d, u, 1] with
+    w ~ N(0, tau^2 I) and noise sigma^2; tau (unless given) and sigma by maximum evidence
+    log N(r | 0, tau^2 F F' + sigma^2 I) (R&W eq. 2.30).  Fewer than ``min_rows`` rows: the prior.
+    Also returns the fit's (tau, sigma, rows)."""
+    a0, b0, c0 = prior
+    N = len(Y)
+    if N < min_rows:
+        return (a0, b0, c0), {"tau": None, "sigma": None, "rows": N}
+    F = np.c_[D, U, np.ones(N)]
+    r = Y - (D @ a0 + b0 * U + c0)
+    G, Fr, rr = F.T @ F, F.T @ r, r @ r
+    lam_F = np.linalg.eigvalsh(G)
+
+    def nlev(p):                               # -log evidence, p-dim (Woodbury, det lemma)
+        t2, s2 = np.exp(2 * p[0]), np.exp(2 * p[1])
+        A = G / s2 + np.eye(len(G)) / t2
+        m = np.linalg.solve(A, Fr / s2)
+        quad = rr / s2 - Fr @ m / s2
+        logdet = N * math.log(s2) + np.sum(np.log1p(np.clip(lam_F, 0, None) * t2 / s2))
+        return 0.5 * (quad + logdet)
+
+    s0 = math.log(max(np.std(r), 1e-6))
+    if tau is None:
+        best = min((nlev([lt, s0]), lt) for lt in np.log(np.logspace(-4, 1, 11)))
+        res = scipy.optimize.minimize(nlev, [best[1], s0], method="Nelder-Mead",
+                                      options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 400})
+        lt, ls = res.x
+    else:
+        lt = math.log(tau)
+        ls = scipy.optimize.minimize_scalar(lambda q: nlev([lt, q]), bounds=(s0 - 10, s0 + 2),
+                                            method="bounded").x
+    t2, s2 = math.exp(2 * lt), math.exp(2 * ls)
+    w = np.linalg.solve(G + (s2 / t2) * np.eye(len(G)), Fr)
+    n = D.shape[1]
+    return (a0 + w[:n], b0 + w[n], c0 + w[n + 1]), {"tau": math.exp(lt), "sigma": math.exp(ls), "rows": N}
+
+
+def arx_dynamics(dyn, trajs, tol: float = 1.0, prior: str = "physics", tau: float | None = None):
+    """``AffineDynamics`` of ``dyn``'s upright linearisation with the theta row from
+    ``theta_row`` on the trajectories' near-upright rows (prior: "physics", ``dyn``'s own row;
+    "zero", a ridge fit from nothing).  Returns (dynamics, fit info)."""
+    A, B, c = linearisation(dyn)
+    it = dyn.i_theta
+    D, U, Y = arx_rows(dyn, trajs, tol)
+    pr = (A[it].copy(), float(B[it]), float(c[it])) if prior == "physics" else (np.zeros(dyn.n), 0.0, 0.0)
+    (a, b, c0), info = theta_row(D, U, Y, pr, tau=tau)
+    A2, B2, c2 = A.copy(), B.copy(), c.copy()
+    A2[it], B2[it], c2[it] = a, b, c0
+    return AffineDynamics(dyn, A2, B2, c2), info
+
+
+class WeightedPart(M._PartGP):
+    """The physics kernel alone conditioned on the GP's windows (noise sigma^2) plus the extra
+    windows X2 (prepared) with targets y2 (target units) at noise sigma^2 / ``weight``
+    (R&W eq. 2.25, heteroscedastic): the physics part with the near-upright data weighted up."""
+
+    def __init__(self, gp, kernel, X2, y2, weight: float):
+        self._gp, self.kernel = gp, kernel
+        s2 = float(gp.physics_log_noise.exp()) if getattr(gp, "two_stage", False) else float(gp.noise_var)
+        with torch.no_grad():
+            X2 = torch.as_tensor(X2, dtype=torch.float64)
+            self.X = torch.cat([gp.X, X2])
+            self.y = torch.cat([gp.y, gp.standardise(X2, y2)])
+            K = kernel(self.X, self.X)
+            noise = torch.cat([torch.full((gp.X.shape[0],), s2, dtype=torch.float64),
+                               torch.full((X2.shape[0],), s2 / weight, dtype=torch.float64)])
+            K.diagonal().add_(noise + 1e-10 * float(K.diagonal().mean()))
+            L = torch.linalg.cholesky(K)
+            self._fac = (L, torch.cholesky_solve(self.y[:, None], L)[:, 0])
+
+
+def pi_upright_dynamics(dyn, trajs, tol: float = 1.0, weight: float = 10.0):
+    """The physics part of ``dyn``'s SP model (or ``dyn`` itself, the physics view of
+    ``balance_candidates``) conditioned with the trajectories' windows whose
+    newest theta is within ``tol`` of upright weighted ``weight`` x (``WeightedPart``), as a
+    PlanningDynamics.  Returns (dynamics, number of upright windows)."""
+    from dfsb.control.dynamics import PlanningDynamics
+
+    model = dyn.model
+    w = model.windows(trajs)
+    th = np.asarray(w.X)[:, model.layout[dyn.target].start]
+    near = np.abs(M.wrap_angle(th - math.pi)) < tol
+    part = model.gp              # the balance dynamics' physics view (a _PartGP) or the SP's GP
+    gp, kern = (part._gp, part.kernel) if isinstance(part, M._PartGP) else (part, part.kernel.physics)
+    view = copy.copy(model)
+    view.gp = WeightedPart(gp, kern, model.prepare(np.asarray(w.X)[near]), np.asarray(w.y)[near], weight)
+    return PlanningDynamics(view, dyn.arx), int(near.sum())
+
+
+def prediction_errors(models: dict, state_fn, th, al, sent, i0: int, n: int, horizon: int = 20,
+                      every: int = 5) -> dict:
+    """RMS error of theta predicted 1 and ``horizon`` steps ahead, open loop on the set-points
+    sent, by each affine model (A, B (n,), c, s*, theta slice) in ``models``, from the history
+    states s_i (``state_fn(th[:i+1], al[:i+1], sent[:i])``, moved onto the upright pi) at
+    i = i0, i0 + every, .. while i + horizon <= i0 + n: the models' upright dynamics against
+    the plant's measured theta."""
+    out = {}
+    starts = list(range(i0, i0 + n - horizon + 1, every))
+    if not starts:
+        return out
+    for name, (A, B, c, xs, sl) in models.items():
+        e1, eh = [], []
+        for i in starts:
+            shift = math.pi - M.nearest_upright(th[i])
+            d = state_fn(th[:i + 1], al[:i + 1], sent[:i])
+            d[sl] += shift
+            d = d - xs
+            for m in range(horizon):
+                d = c + A @ d + B * sent[i + m]
+                if m == 0:
+                    e1.append(d[sl.start] + math.pi - shift - th[i + 1])
+            eh.append(d[sl.start] + math.pi - shift - th[i + horizon])
+        out[name] = (float(np.sqrt(np.mean(np.square(e1)))), float(np.sqrt(np.mean(np.square(eh)))))
+    return out
