@@ -66,7 +66,8 @@ FALL = 1.0          # rad from the switch's upright: fallen
 HOLD_TOL = 0.2      # rad over the last second: held
 SPEED_BINS = (0.0, 5.0, 8.0, 11.0, math.inf)
 ORACLE_QP_HORIZON = 100   # steps (0.71 s) of oracle-qp's constrained plan
-LEARNED = ("lqr-arx", "lqr-arx-free", "lqr-pi-upright")   # upright_models' linearisations
+LEARNED = ("lqr-arx", "lqr-arx-free", "lqr-pi-upright", "lqr-ms", "lqr-ms-full", "lqr-ms20")   # upright_models'
+MS_HORIZON = 10           # steps of lqr-ms's output-error fit
 ARX_FREE_TAU = 10.0       # lqr-arx-free's prior std on the theta row (rad per rad: broad, ridge)
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
@@ -190,6 +191,9 @@ class Candidates:
                 d, info = UM.arx_dynamics(base, self.trajs, prior="physics")
             elif name == "lqr-arx-free":
                 d, info = UM.arx_dynamics(base, self.trajs, prior="zero", tau=ARX_FREE_TAU)
+            elif name in ("lqr-ms", "lqr-ms-full", "lqr-ms20"):
+                d, info = UM.multistep_dynamics(base, self.trajs, horizon=2 * MS_HORIZON if name == "lqr-ms20"
+                                                else MS_HORIZON, basis=name != "lqr-ms-full")
             else:                         # lqr-pi-upright
                 d, nup = UM.pi_upright_dynamics(base, self.trajs)
                 info = {"rows": nup}
@@ -356,6 +360,9 @@ class Brancher:
         if "oracle" in hists:             # each linear model's predictions on the oracle's branch
             th, al, sent = hists["oracle"]
             i0, n = len(ctrl.theta) - 1, rec["cands"]["oracle"]["n"]
+            rec["eig"] = {n: float(np.abs(np.linalg.eigvals(v[0])).max())
+                          for n, v in self.cands.affine(ctrl, self.names).items()}
+            rec["eig"]["oracle"] = float(np.abs(np.linalg.eigvals(self.cands._oracle[False]["A"])).max())
             rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
                                                th, al, sent, i0, n, PRED_HORIZON)
         plant.restore(snap)
@@ -502,14 +509,17 @@ def summary(args) -> None:
     preds = [r["pred"] for r in main if r.get("pred")]
     if preds:
         print(f"\n| theta prediction on the oracle's branch ({len(preds)} catches) | median 1-step RMS (mrad) | "
-              f"median {PRED_HORIZON}-step RMS (mrad) | DARE stabilising |")
-        print("| --- | --- | --- | --- |")
+              f"median {PRED_HORIZON}-step RMS (mrad) | DARE stabilising | median largest abs(eig A) |")
+        print("| --- | --- | --- | --- | --- |")
         for n in names:
             v = [p[n] for p in preds if n in p]
             if v:
                 st = [r["cands"][n]["fit"]["stable"] for r in main if "fit" in r["cands"].get(n, {})]
+                eig = [r["eig"][n] for r in main if n in r.get("eig", {})]
                 print(f"| {n} | {1e3 * np.median([a for a, _ in v]):.2f} | {1e3 * np.median([b for _, b in v]):.1f} | "
-                      f"{f'{sum(st)} / {len(st)}' if st else ''} |")
+                      f"{f'{sum(st)} / {len(st)}' if st else ''} | {_med(eig)} |")
+        eo = [r["eig"]["oracle"] for r in main if "eig" in r]
+        print(f"| oracle (the plant's sample map) | | | | {_med(eo)} |")
     for n in names:
         ms = [v for r in main for v in r["cands"][n].get("ms", [])]
         if ms:

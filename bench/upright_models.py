@@ -138,6 +138,102 @@ def arx_dynamics(dyn, trajs, tol: float = 1.0, prior: str = "physics", tau: floa
     return AffineDynamics(dyn, A2, B2, c2), info
 
 
+def segments(dyn, trajs, horizon: int, tol: float = 1.0, stride: int = 2):
+    """(D0 (N, n), U (N, h), Y (N, h)) of the trajectories' windows of ``horizon`` steps that stay
+    within ``tol`` of one upright: the start's history state d_i = s_i - s* (moved onto pi), the
+    set-points u_i..u_{i+h-1} and theta_{i+1..i+h} - pi on the same shift; starts every ``stride``."""
+    xs = dyn.rest_state(theta=math.pi)
+    sl = dyn.slices["theta"]
+    lag = max(v.stop - v.start for v in dyn.slices.values())
+    D0, U, Y = [], [], []
+    for tr in trajs:
+        th, al, u = (np.asarray(tr.columns[c], dtype=np.float64) for c in ("theta", "alpha", "u"))
+        near = np.abs(M.wrap_angle(th - math.pi)) < tol
+        for i in range(lag, len(th) - horizon, stride):
+            shift = math.pi - M.nearest_upright(th[i])
+            seg = th[i:i + horizon + 1] + shift - math.pi
+            if not near[i:i + horizon + 1].all() or np.abs(seg).max() >= tol:
+                continue
+            x = dyn.state_from_history(th[:i + 1], al[:i + 1], u[:i])
+            x[sl] += shift
+            D0.append(x - xs)
+            U.append(u[i:i + horizon])
+            Y.append(seg[1:])
+    n = dyn.n
+    return np.asarray(D0).reshape(-1, n), np.asarray(U).reshape(-1, horizon), np.asarray(Y).reshape(-1, horizon)
+
+
+def theta_basis(dyn) -> np.ndarray:
+    """Directions (4, n) of the theta row's correction: theta_k - pi (stiffness), theta_k -
+    theta_{k-1} (damping), alpha_k - 2 alpha_{k-1} + alpha_{k-2} (the wrist's acceleration) and
+    u_{k-1} - alpha_k (the set-point ahead of the measured arm: the compliance and the delay)."""
+    E = np.zeros((4, dyn.n))
+    t, a, u = dyn.i_theta, dyn.i_alpha, dyn.i_u
+    E[0, t] = 1.0
+    E[1, t], E[1, t + 1] = 1.0, -1.0
+    E[2, a], E[2, a + 1], E[2, a + 2] = 1.0, -2.0, 1.0
+    E[3, u], E[3, a] = 1.0, -1.0
+    return E
+
+
+# prior std of the theta row's corrections (``multistep_dynamics``), in the physical units
+# they stand for: 30 rad/s^2 per rad on the stiffness (about 40 % of the pendulum's g / l at
+# upright), 5 1/s on the damping, 0.5 on the wrist's acceleration, 30 1/s^2 on the set-point
+# ahead of the arm and on u_k, 1 rad/s^2 on the constant; fixed before any measurement
+PRIOR_STIFF, PRIOR_DAMP, PRIOR_WRIST, PRIOR_INPUT, PRIOR_CONST = 30.0, 5.0, 0.5, 30.0, 1.0
+
+
+def multistep_dynamics(dyn, trajs, horizon: int = 10, tol: float = 1.0, basis: bool = True,
+                       min_segments: int = 10):
+    """``AffineDynamics`` of ``dyn``'s upright linearisation (A, B, c) with its theta row
+    corrected by a prediction-error fit over ``horizon`` steps: the MAP of
+    sum_i (1/h) sum_{m<=h} (theta^_{i+m}(p) - theta_{i+m})^2 / s_e^2 + sum_j (p_j / t_j)^2
+    over the correction p of the theta row (``basis``: the four ``theta_basis`` directions plus
+    the u_k and constant terms, prior stds t_j the PRIOR_* above in per-step units; else every
+    entry of the row, t_j = PRIOR_STIFF dt^2), theta^ the rollouts of the whole affine model (the
+    ARX row and the shifts included) open loop on the segments' set-points (``segments``), each
+    segment one observation with error variance s_e^2 = the prior model's mean squared error.
+    Fewer than ``min_segments`` segments: ``dyn``'s own linearisation."""
+    A, B, c = linearisation(dyn)
+    it = dyn.i_theta
+    D0, U, Y = segments(dyn, trajs, horizon, tol)
+    N = len(D0)
+    info = {"rows": int(N)}
+    if N < min_segments:
+        return AffineDynamics(dyn, A, B, c), info
+    dt = dyn.model.config.dt
+    if basis:
+        E = theta_basis(dyn)
+        t = np.array([PRIOR_STIFF * dt ** 2, PRIOR_DAMP * dt, PRIOR_WRIST, PRIOR_INPUT * dt ** 2,
+                      PRIOR_INPUT * dt ** 2, PRIOR_CONST * dt ** 2])
+    else:
+        E = np.eye(dyn.n)
+        t = np.full(dyn.n + 2, PRIOR_STIFF * dt ** 2)
+    m = E.shape[0]
+
+    def rollout(p):
+        Ap, Bp, cp = A.copy(), B.copy(), c.copy()
+        Ap[it] += p[:m] @ E
+        Bp[it] += p[m]
+        cp[it] += p[m + 1]
+        d, out = D0, np.empty_like(Y)
+        for j in range(horizon):
+            d = cp + d @ Ap.T + U[:, j:j + 1] * Bp
+            out[:, j] = d[:, it]
+        return out, (Ap, Bp, cp)
+
+    s_e = math.sqrt(max(np.mean((rollout(np.zeros(m + 2))[0] - Y) ** 2), 1e-12))
+
+    def resid(p):
+        return np.r_[((rollout(p)[0] - Y) / (s_e * math.sqrt(horizon))).ravel(), p / t]
+
+    sol = scipy.optimize.least_squares(resid, np.zeros(m + 2), method="lm", x_scale=t)
+    _, (A2, B2, c2) = rollout(sol.x)
+    info.update({"p_over_prior": [float(v) for v in sol.x / t], "s_e": s_e,
+                 "mse_ratio": float(np.mean((rollout(sol.x)[0] - Y) ** 2)) / s_e ** 2})
+    return AffineDynamics(dyn, A2, B2, c2), info
+
+
 class WeightedPart(M._PartGP):
     """The physics kernel alone conditioned on the GP's windows (noise sigma^2) plus the extra
     windows X2 (prepared) with targets y2 (target units) at noise sigma^2 / ``weight``
