@@ -66,8 +66,12 @@ FALL = 1.0          # rad from the switch's upright: fallen
 HOLD_TOL = 0.2      # rad over the last second: held
 SPEED_BINS = (0.0, 5.0, 8.0, 11.0, math.inf)
 ORACLE_QP_HORIZON = 100   # steps (0.71 s) of oracle-qp's constrained plan
-LEARNED = ("lqr-arx", "lqr-arx-free", "lqr-pi-upright", "lqr-ms", "lqr-ms-full", "lqr-ms20")   # upright_models'
+LEARNED = ("lqr-arx", "lqr-arx-free", "lqr-pi-upright", "lqr-ms", "lqr-ms-full", "lqr-ms20",
+           "lqr-ms-sim", "lqr-ms-sim-full")   # upright_models'
+ACC_R = 1e-4              # lqr-acc's set-point acceleration weight (the loop's: 1e-5)
+KF_Q = 1e-6              # lqr-kf's one-step model error variance (rad^2) on theta and alpha (lqr-kf-q: 100 x)
 MS_HORIZON = 10           # steps of lqr-ms's output-error fit
+SIM_UPRIGHT_S = 16        # s of the simulator's balanced upright data (lqr-ms-sim, a diagnostic)
 ARX_FREE_TAU = 10.0       # lqr-arx-free's prior std on the theta row (rad per rad: broad, ridge)
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
@@ -169,6 +173,19 @@ class Candidates:
         self.mpc_ms = []                  # mpc-physics: CPU ms per step, all catches
         self.trajs = []                   # the loop's trajectories at the last fit (``run``)
         self._learned = {}                # (id(ctrl), name) -> (Balance | None, affine model, info)
+        self._gains = {}                  # (id(ctrl), name) -> (K, own gain (not the fallback), ..) of lqr-mm, lqr-acc
+
+    def gains(self, ctrl, names) -> dict:
+        """name -> the history-state gain K each candidate of ``names`` applies (lqr, the learned
+        linearisations' LQRs, lqr-mm, lqr-acc), for ``UM.true_closed_loop``."""
+        out = {"lqr": ctrl._bal.K} if "lqr" in names else {}
+        for n in names:
+            v = self._learned.get((id(ctrl), n))
+            if v is not None:
+                out[n] = v[0].K if v[0] is not None else ctrl._bal.K
+            if (id(ctrl), n) in self._gains:
+                out[n] = self._gains[(id(ctrl), n)][0]
+        return out
 
     def affine(self, ctrl, names) -> dict:
         """name -> (A, B, c, s* at pi, theta slice) of the learned-linearisation candidates of
@@ -181,6 +198,34 @@ class Candidates:
                 out[n] = (*v[1], sl)
         return out
 
+    def _sim_upright(self, ctrl):
+        """lqr-ms-sim's data (a diagnostic: the loop never has them): SIM_UPRIGHT_S seconds of the
+        plant balanced by the oracle on its true state with a random set-point offset of
+        +-0.15 rad switched every 0.2 s, from upright + 0.1 rad, 4 s per run; measured angles."""
+        if getattr(self, "_sim", None) is None:
+            from dfsb.data import Trajectory
+            from dfsb.plant.sim import FurutaPlant
+
+            t = self._oracle.setdefault(False, oracle_terms(self.p, ctrl.s))
+            rng, out = np.random.default_rng(12), []
+            for r in range(int(SIM_UPRIGHT_S / 4)):
+                plant = FurutaPlant(self.p, seed=100 + r)
+                obs = plant.reset(initial_theta=math.pi + (0.1 if r % 2 else -0.1))
+                th, al, sent = [obs[1]], [obs[0]], []
+                for j in range(int(4 / self.p.dt)):
+                    if j % 28 == 0:
+                        off = rng.uniform(-0.15, 0.15)
+                    prev = sent[-1] if sent else 0.0
+                    u = ctrl.lim.clamp(off + float(-(t["K"] @ oracle_deviation(t["zs"], plant, sent))[0]), prev)
+                    obs = plant.step(u)
+                    sent.append(u)
+                    al.append(obs[0])
+                    th.append(obs[1])
+                out.append(Trajectory(t=np.arange(len(th)) * self.p.dt, columns={
+                    "alpha": np.asarray(al), "theta": np.asarray(th), "u": np.asarray(sent + [sent[-1]])}))
+            self._sim = out
+        return self._sim
+
     def _learned_balance(self, ctrl, name):
         """The Balance (same weights, limits) on the ``name`` linearisation of this episode's
         data, or None where its DARE has no stabilising gain (the catch then plays the loop's LQR)."""
@@ -191,6 +236,9 @@ class Candidates:
                 d, info = UM.arx_dynamics(base, self.trajs, prior="physics")
             elif name == "lqr-arx-free":
                 d, info = UM.arx_dynamics(base, self.trajs, prior="zero", tau=ARX_FREE_TAU)
+            elif name in ("lqr-ms-sim", "lqr-ms-sim-full"):   # diagnostic: the fit on the simulator's upright data
+                d, info = UM.multistep_dynamics(base, self._sim_upright(ctrl), horizon=MS_HORIZON,
+                                                basis=name == "lqr-ms-sim")
             elif name in ("lqr-ms", "lqr-ms-full", "lqr-ms20"):
                 d, info = UM.multistep_dynamics(base, self.trajs, horizon=2 * MS_HORIZON if name == "lqr-ms20"
                                                 else MS_HORIZON, basis=name != "lqr-ms-full")
@@ -237,6 +285,31 @@ class Candidates:
             return self._mpc(ctrl, k, x, 3 if name.endswith("3") else self.iters)
         if name == "lqr-relin":
             return self._relin(ctrl)
+        if name == "lqr-mm":              # one gain for the physics part, lqr-pi-upright and lqr-arx
+            key = (id(ctrl), name)
+            if key not in self._gains:
+                t = M.lqr_terms(ctrl.balance_dyn, math.pi, ctrl.s, ctrl.lim.dt)
+                lins = [(t["A"], t["B"])]
+                for other in ("lqr-pi-upright", "lqr-arx"):
+                    self._learned_balance(ctrl, other)
+                    A, B, _, _ = self._learned[(id(ctrl), other)][1]
+                    lins.append((A, B.reshape(-1, 1)))
+                K = UM.multi_model_gain(lins, t["Q"], t["R"], t["N"], t["K"])
+                self._gains[key] = (K if K is not None else ctrl._bal.K, K is not None)
+            K, bal = self._gains[key][0], ctrl._bal
+            return lambda th, al, sent, plant: float(-(K @ bal._deviation(
+                ctrl.dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1])))[0])
+        if name == "lqr-acc":             # the loop's linearisation, set-point acceleration weight x10
+            key = (id(ctrl), name)
+            if key not in self._gains:
+                b = M.Balance(ctrl.balance_dyn, ctrl._bal.target, replace(ctrl.s, lqr_r_acc=ACC_R), ctrl.lim)
+                self._gains[key] = (b.K, True, b)
+            b = self._gains[key][2]
+            return lambda th, al, sent, plant: b.u(ctrl.dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1]))
+        if name in ("lqr-kf", "lqr-kf-q"):   # the loop's LQR on a Kalman filter of its own model
+            bal = ctrl._bal
+            return UM.HistoryKF(bal.A, bal.B, bal.c, bal.K, ctrl.balance_dyn, self.p,
+                                q=KF_Q * (100.0 if name == "lqr-kf-q" else 1.0))
         if name in LEARNED:
             bal = self._learned_balance(ctrl, name) or ctrl._bal
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
@@ -363,6 +436,9 @@ class Brancher:
             rec["eig"] = {n: float(np.abs(np.linalg.eigvals(v[0])).max())
                           for n, v in self.cands.affine(ctrl, self.names).items()}
             rec["eig"]["oracle"] = float(np.abs(np.linalg.eigvals(self.cands._oracle[False]["A"])).max())
+            Ao, Bo = self.cands._oracle[False]["A"], self.cands._oracle[False]["B"]
+            rec["rho"] = {n: float(np.abs(np.linalg.eigvals(UM.true_closed_loop(K, ctrl.balance_dyn, Ao, Bo))).max())
+                          for n, K in self.cands.gains(ctrl, self.names).items()}
             rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
                                                th, al, sent, i0, n, PRED_HORIZON)
         plant.restore(snap)
@@ -519,6 +595,17 @@ def summary(args) -> None:
                 print(f"| {n} | {1e3 * np.median([a for a, _ in v]):.2f} | {1e3 * np.median([b for _, b in v]):.1f} | "
                       f"{f'{sum(st)} / {len(st)}' if st else ''} | {_med(eig)} |")
         eo = [r["eig"]["oracle"] for r in main if "eig" in r]
+        rh = [r for r in main if "rho" in r]
+        if rh:
+            print(f"\n| gain on the simulator's linearised plant ({len(rh)} catches) | median spectral radius | "
+                  f"share below 1 (stabilising) | held when below 1 | held when 1 or above |")
+            print("| --- | --- | --- | --- | --- |")
+            for n in names:
+                v = [(r["rho"][n], r["cands"][n]["held"]) for r in rh if n in r["rho"]]
+                if v:
+                    lo, hi = [h for x, h in v if x < 1], [h for x, h in v if x >= 1]
+                    print(f"| {n} | {np.median([x for x, _ in v]):.4f} | {len(lo)} / {len(v)} | "
+                          f"{sum(lo)} / {len(lo)} | {sum(hi)} / {len(hi)} |")
         print(f"| oracle (the plant's sample map) | | | | {_med(eo)} |")
     for n in names:
         ms = [v for r in main for v in r["cands"][n].get("ms", [])]

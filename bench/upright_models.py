@@ -297,3 +297,99 @@ def prediction_errors(models: dict, state_fn, th, al, sent, i0: int, n: int, hor
             eh.append(d[sl.start] + math.pi - shift - th[i + horizon])
         out[name] = (float(np.sqrt(np.mean(np.square(e1)))), float(np.sqrt(np.mean(np.square(eh)))))
     return out
+
+
+class HistoryKF:
+    """u = -K d^ with d^ a Kalman filter's estimate of d = s - s* on the affine model in the
+    history state, d+ = c + A d + B u + w, y = [theta_k - pi, alpha_k] + v (the newest entries
+    of the theta and alpha histories): w on the two rows the model predicts (theta_{k+1},
+    alpha_{k+1}; variance ``q`` each: its one-step error), none on the shifts and the set-points
+    (known exactly), v ~ N(0, (encoder step^2 / 12 + noise_std^2) I).  Started ``start`` samples
+    before the first call from the measured history state (variance ``q`` on the measured
+    entries) and run through the history: the learned model with the loop's measurements, filtered
+    (oracle-lqg's estimate on the learned model instead of the simulator's)."""
+
+    def __init__(self, A, B, c, K, dyn, params, q: float = 1e-6, start: int = 20):
+        self.A, self.B, self.c, self.K = np.asarray(A), np.asarray(B).reshape(-1), np.asarray(c), np.asarray(K)
+        self.dyn, self.start = dyn, start
+        self.xs = dyn.rest_state(theta=math.pi)
+        n, it, ia = dyn.n, dyn.i_theta, dyn.i_alpha
+        self.C = np.eye(n)[[it, ia]]
+        self.W = np.zeros((n, n))
+        self.W[it, it] = self.W[ia, ia] = q
+        self.V = (params.encoder_step ** 2 / 12 + params.noise_std ** 2) * np.eye(2)
+        self.meas = np.zeros(n)
+        self.meas[dyn.slices["theta"]] = self.meas[dyn.slices["alpha"]] = q
+        self.d, self.shift = None, 0.0
+
+    def _update(self, th, al):
+        y = np.array([th + self.shift - math.pi, al])
+        S = self.C @ self.P @ self.C.T + self.V
+        G = self.P @ self.C.T @ np.linalg.inv(S)
+        self.d = self.d + G @ (y - self.C @ self.d)
+        self.P = (np.eye(len(self.d)) - G @ self.C) @ self.P
+
+    def _predict(self, u):
+        self.d = self.c + self.A @ self.d + self.B * u
+        self.P = self.A @ self.P @ self.A.T + self.W
+
+    def __call__(self, th, al, sent, plant) -> float:
+        if self.d is None:
+            self.shift = math.pi - M.nearest_upright(th[-1])
+            j0 = max(1, len(th) - 1 - self.start)
+            x = self.dyn.state_from_history(th[:j0 + 1], al[:j0 + 1], sent[:j0])
+            x[self.dyn.slices["theta"]] += self.shift
+            self.d, self.P = x - self.xs, np.diag(self.meas)
+            self._update(th[j0], al[j0])
+            for j in range(j0 + 1, len(th)):
+                self._predict(sent[j - 1])
+                self._update(th[j], al[j])
+        else:
+            self._predict(sent[-1])
+            self._update(th[-1], al[-1])
+        return float(-(self.K @ self.d)[0])
+
+
+def true_closed_loop(K, dyn, Ao, Bo) -> np.ndarray:
+    """The closed loop of a history-state gain u = -K (s - s*) on the simulator's linearised
+    sample map z+ = Ao z + Bo u (``sample_jacobians``: z = [alpha, beta, theta, rates,
+    u_{k-1}, u_{k-2}]), noise-free and unclamped: the matrix of [z_k; s_k - s*] whose s carries
+    the measured theta_k = z[2], alpha_k = z[0] and the set-points through ``dyn``'s history
+    shifts.  Its spectral radius below 1: the gain stabilises the plant at upright."""
+    n, nz = dyn.n, len(Ao)
+    Bo = np.asarray(Bo).reshape(-1)
+    it, ia, iu = dyn.i_theta, dyn.i_alpha, dyn.i_u
+    S = np.asarray(dyn.A, dtype=np.float64).copy()          # the shifts; model rows replaced
+    S[it], S[ia], S[iu] = 0.0, 0.0, 0.0
+    T = np.zeros((n, nz))
+    T[it], T[ia] = Ao[2], Ao[0]
+    bh = np.zeros(n)
+    bh[it], bh[ia], bh[iu] = Bo[2], Bo[0], 1.0
+    Acl = np.block([[Ao, np.zeros((nz, n))], [T, S]])
+    b = np.r_[Bo, bh]
+    return Acl - np.outer(b, np.r_[np.zeros(nz), np.asarray(K).reshape(-1)])
+
+
+def multi_model_gain(models, Q, R, N, K0, iters: int = 200, tol: float = 1e-9):
+    """One gain K for several linear models (A_i, B_i) of the same state (a multi-model LQR):
+    the fixed point of K = (sum_i R + B_i'P_i B_i)^-1 sum_i (B_i'P_i A_i + N'), P_i the cost of K
+    on model i (the Lyapunov equation P_i = Q_K + (A_i - B_i K)' P_i (A_i - B_i K), Q_K = Q - N K
+    - K'N' + K'RK), from K0; None where K0 or an iterate leaves a model unstable."""
+    import scipy.linalg as sl
+
+    K = np.asarray(K0, dtype=np.float64)
+    for _ in range(iters):
+        num, den = np.zeros_like(K), np.zeros((K.shape[0], K.shape[0]))
+        QK = Q - N @ K - K.T @ N.T + K.T @ R @ K
+        for A, B in models:
+            Acl = A - B @ K
+            if np.abs(np.linalg.eigvals(Acl)).max() >= 1.0:
+                return None
+            P = sl.solve_discrete_lyapunov(Acl.T, QK)
+            num += B.T @ P @ A + N.T
+            den += R + B.T @ P @ B
+        Kn = np.linalg.solve(den, num)
+        if np.abs(Kn - K).max() <= tol * max(1.0, np.abs(K).max()):
+            return Kn
+        K = Kn
+    return K
