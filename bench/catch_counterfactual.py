@@ -28,7 +28,19 @@ plant's own delay):
   balance="mpc", horizon 40, ``--mpc-iterations`` per step, warm-started from the running plan),
   its CPU time per step recorded, its compute counted as instant;
 - ``lqr-relin``: the LQR re-linearised at every step at the measured state (SDRE-like: the
-  DARE of the physics part's Jacobians at (x_k, u_{k-1}), u = -K(x_k) (x_k - s*)).
+  DARE of the physics part's Jacobians at (x_k, u_{k-1}), u = -K(x_k) (x_k - s*));
+- ``lqr-arx``, ``lqr-arx-free``, ``lqr-pi-upright``, ``lqr-ms`` (``-ms20``, ``-ms-full``),
+  ``lqr-ms-sim`` (``-sim-full``, a diagnostic on the simulator's upright data): the LQR (the
+  loop's weights) on an upright linearisation whose theta row is learned from the loop's data
+  (``upright_models``; docs/learn.md, "A better upright linearisation (session 12, uprightlin)");
+  ``lqr-kf`` (``-kf-q``): the loop's gain on a Kalman filter of its own model (``HistoryKF``);
+  ``lqr-mm``: one gain for the physics part, lqr-pi-upright and lqr-arx (``multi_model_gain``);
+  ``lqr-acc``: the loop's linearisation with the set-point acceleration weight ``ACC_R``.
+
+With ``oracle`` among the candidates each record also has ``pred`` (each affine model's theta RMS
+error 1 and 20 steps ahead on the oracle's branch, ``prediction_errors``), ``eig`` (largest
+abs(eig A)) and ``rho`` (each history gain's spectral radius on the simulator's linearised
+plant, ``true_closed_loop``).
 
 Per catch and candidate: held (never beyond 1 rad from the switch's upright, within 0.2 rad over
 the last 1 s), steps to the fall, max |u|, steps at the rate limit and at the box; the factual

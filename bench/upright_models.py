@@ -16,8 +16,15 @@ the theta row theta_{k+1} - pi = c_0 + a_0'(s - s*) + b_0 u_k, which they re-est
 - ``WeightedPart``: the physics kernel alone conditioned on the GP's windows and, once more, on
   the loop's near-upright windows with noise sigma^2 / ``weight`` (``lqr-pi-upright``; R&W
   eq. 2.25 with a heteroscedastic noise), then linearised as ``balance_candidates`` does.
+- ``multistep_dynamics``: the row corrected by a prediction-error fit, the MAP over
+  ``horizon``-step open-loop rollouts of the whole affine model on the loop's near-upright
+  ``segments`` (``lqr-ms``: four physical directions, ``theta_basis``; ``lqr-ms-full``: the row).
 - ``AffineDynamics``: a ``PlanningDynamics`` whose Jacobians are a fixed (A, B) and whose step
   is s+ = s* + c + A (s - s*) + B u: the input of ``Balance`` / ``lqr_terms``.
+- ``HistoryKF`` (``lqr-kf``): a Kalman filter of the history state on an affine model;
+  ``multi_model_gain`` (``lqr-mm``): one gain for several models; ``true_closed_loop``: a history
+  gain closing the loop around the simulator's linearisation (its spectral radius: does the gain
+  stabilise the plant?); ``prediction_errors``: the models' 1- and h-step errors on a trajectory.
 """
 from __future__ import annotations
 

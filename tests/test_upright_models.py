@@ -90,3 +90,34 @@ def test_multistep_fit_without_data_is_the_model_itself(tiny):  # noqa: F811
     assert info["rows"] == 0
     np.testing.assert_array_equal(A, A2)
     np.testing.assert_array_equal(B, B2)
+
+
+def test_true_closed_loop_predicts_the_plant_under_a_history_gain(tiny):  # noqa: F811
+    """The closed loop of ``true_closed_loop`` (the simulator's linearisation, the history shifts)
+    against MuJoCo under the same gain, ideal encoder, no noise, no Coulomb friction, no clamp,
+    from upright + 0.01 rad: theta agrees within 5 % of its excursion over 30 samples."""
+    from dfsb.control.mpc import MPCSettings, lqr_terms
+    from dfsb.plant.sim import FurutaPlant, sample_jacobians
+
+    prm = P.replace(friction2=0.0, counts_per_rev=0, noise_std=0.0)
+    Ao, Bo, zs = sample_jacobians(prm)
+    t = lqr_terms(tiny, math.pi, MPCSettings(), P.dt)
+    K, xs = t["K"], t["xs"]
+    Acl = UM.true_closed_loop(K, tiny, Ao, Bo)
+    X = np.zeros(len(Acl))
+    X[2] = 0.01
+    X[len(zs) + tiny.slices["theta"].start:len(zs) + tiny.slices["theta"].stop] = 0.01
+    plant = FurutaPlant(prm, seed=0)
+    obs = plant.reset(initial_theta=math.pi + 0.01)
+    th, al, sent, lin, true = [obs[1]], [obs[0]], [], [], []
+    for _ in range(30):
+        u = float(-(K @ (tiny.state_from_history(th, al, sent) - xs))[0])
+        obs = plant.step(u)
+        sent.append(u)
+        al.append(obs[0])
+        th.append(obs[1])
+        X = Acl @ X
+        lin.append(X[2])
+        true.append(plant.true_state()[2] - math.pi)
+    lin, true = np.asarray(lin), np.asarray(true)
+    assert np.abs(lin - true).max() < 0.05 * max(np.abs(true).max(), 0.01)
