@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -28,12 +29,10 @@ from dfsb.metrics import nrmse
 from dfsb.model import DynamicsModel
 from dfsb.testbeds import make_bed, noise_floor
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from recal_inregion import seeds_arg  # noqa: E402  (the benches' --seeds parser)
+
 SIMULATED = ("arm3-tau1", "arm3-tau2", "arm3-tau3", "furuta-whirl")
-
-
-def seeds_of(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def whirl_residuals(bed, quick: bool, seed: int) -> None:
@@ -98,7 +97,7 @@ def physics_limit(bed, steps) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seeds", default="0-2")
+    ap.add_argument("--seeds", type=seeds_arg, default=[0, 1, 2])
     ap.add_argument("--physics-limit", action="store_true",
                     help="the physics file's terms on the simulator's true state")
     ap.add_argument("--residuals", action="store_true", help="PI's whirl residual (fits PI)")
@@ -106,14 +105,15 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     print("| set | seed | bed | noise floor | reference | floor / reference |")
     print("| --- | --- | --- | --- | --- | --- |")
-    for seed in seeds_of(args.seeds):
+    for seed in args.seeds:
         for name in SIMULATED:
             bed = make_bed(name, seed=seed, quick=args.quick)
             model = DynamicsModel.create("np", bed.spec, bed.dt)    # only its windows are used
             w = model.windows([bed.test], max_points=None)
-            steps = w.origin[w.origin[:, 1] >= scoring_first_step(model), 1]
+            keep = w.origin[:, 1] >= scoring_first_step(model)
+            steps = w.origin[keep, 1]
             floor = noise_floor(bed, steps)
-            ref = nrmse(reference(bed, steps), bed_target(bed, steps))
+            ref = nrmse(reference(bed, steps), w.y[keep])
             print(f"| {'quick' if args.quick else 'full'} | {seed} | {name} | {floor:.4f} | "
                   f"{ref:.4f} | {floor / ref:.2f} |", flush=True)
             if args.physics_limit:
@@ -129,12 +129,6 @@ def reference(bed, steps):
     if bed.spec.task == "forward":
         return q[steps] - q[steps - 1]
     return np.full(len(steps), np.mean(np.concatenate([t.column(bed.spec.target) for t in bed.train])))
-
-
-def bed_target(bed, steps):
-    """The logged targets y of the windows at ``steps`` (forward: Delta q_{k+1})."""
-    q = bed.test.column(bed.spec.target)
-    return q[steps + 1] - q[steps] if bed.spec.task == "forward" else q[steps]
 
 
 if __name__ == "__main__":
