@@ -232,15 +232,17 @@ def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: flo
     return [(held, cond)], f"range edges ({share:.0%} most outlying), gap {span} steps"
 
 
-def held_out_predictions(gp, folds):
+def held_out_predictions(gp, folds, groups=None):
     """Per fold: (y, mean, latent) of its held-out windows in the targets' units, the GP
-    conditioned on the fold's other windows with its fitted hyperparameters (no refit)."""
+    conditioned on the fold's other windows with its fitted hyperparameters (no refit); with
+    ``groups``, also the windows' ``input_term`` under that conditioned GP."""
     out = []
     for held, cond in folds:
         sub = gp.conditioned_on(cond)
         idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
         mean, latent = sub.predict(gp.X[idx])
-        out.append((gp.targets()[idx], mean, latent))
+        row = (gp.targets()[idx], mean, latent)
+        out.append(row if groups is None else row + (input_term(sub, gp.X[idx], groups),))
     return out
 
 
@@ -355,7 +357,6 @@ def calibrate(gp, origin: np.ndarray, span: int, columns=None, rule: str = DEFAU
                        latent=latent)
 
 
-
 # ------------------------------------------------------------------ noise on the inputs (NIGP)
 def input_term(gp, X, groups) -> np.ndarray:
     """(n, len(groups)): per window of X (prepared, as the GP reads them) and column group p,
@@ -424,15 +425,9 @@ def input_noise_calibration(gp, origin: np.ndarray, span: int, columns, groups, 
     noise = gp.target_noise_var
     data = {}
     for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
-        parts = []
-        for held, cond in folds:
-            sub = gp.conditioned_on(cond)
-            idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
-            with torch.no_grad():
-                mean, latent = sub.predict(gp.X[idx])
-                y = gp.targets()[idx]
-            parts.append(((y - mean).cpu().numpy(), latent.cpu().numpy(),
-                          input_term(sub, gp.X[idx], groups)))
+        with torch.no_grad():        # input_term takes its own gradients
+            parts = [((y - mean).cpu().numpy(), latent.cpu().numpy(), term)
+                     for y, mean, latent, term in held_out_predictions(gp, folds, groups)]
         if parts:
             e, v, T = (np.concatenate(a) for a in zip(*parts))
             ok = np.isfinite(e) & np.isfinite(v) & np.all(np.isfinite(T), 1)
