@@ -181,8 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "variance, Sigma_x fitted on the held-out windows ('heldout') or the "
                         "positions' noise read from the data, the fitted noise reduced by the "
                         "term's training average ('resolution') or kept ('additive'); default: "
-                        "dfsb.model.INPUT_NOISE (off; docs/decisions.md, ## Noise on the inputs "
-                        "(session 12, nigp))")
+                        "dfsb.model.INPUT_NOISE ('resolution' for pi and sp, off for the other "
+                        "kinds; docs/decisions.md, ## Noise on the inputs (session 12, nigp))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "
