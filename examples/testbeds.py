@@ -31,6 +31,7 @@ sys.path.insert(0, str(HERE.parent / "src"))          # run from a checkout with
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from dfsb.data import describe_outside  # noqa: E402
 from dfsb.physics import MODEL_KINDS  # noqa: E402
 from dfsb.testbeds import BEDS, goals, make_bed, reliability, score_bed  # noqa: E402
 
@@ -96,6 +97,14 @@ def outside_lines(results: list[dict]) -> str:
             extra = (f"; time above horizontal train {a['train']:.0%}, test {a['test']:.0%}; "
                      f"passes over the top train {p['train']}, test {p['test']}")
         out.append(f"- {r['bed']}: test samples outside the training range: {', '.join(parts)}{extra}")
+        for kind, row in r["kinds"].items():
+            o = row.get("outside_training")
+            if not o:
+                continue
+            part = " / ".join(f"{p} {o[p]['n']}: " + (f"{o[p]['nrmse']:.3f} · {o[p]['coverage_2sigma']:.3f}"
+                                                    if o[p]["n"] else "-") for p in ("inside", "outside"))
+            out.append(f"  - {kind}: {o['share']:.0%} of the scored windows leave its training windows' "
+                       f"range ({describe_outside(o) or 'none'}); nRMSE · coverage {part}")
     return "\n".join(out)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.io
+from hypothesis import given, settings, strategies as st
 
 from dfsb import data as D
 from dfsb.data import (
@@ -501,3 +502,23 @@ def test_save_errors_and_atomicity(tmp_path, monkeypatch):
         assert path.read_bytes() == before
         assert {p.name for p in tmp_path.iterdir()} == kept
         np.testing.assert_array_equal(load_trajectory(path).column("a"), tr.column("a"))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 3), st.integers(0, 2), st.integers(2, 6), st.integers(0, 2 ** 31 - 1))
+def test_training_windows_never_leave_their_own_range(n_pos, n_inp, lags, seed):
+    """Property: any training windows lie inside their own range; a window moved beyond a
+    quantity's max by more than the margin is outside for that quantity, and in the share."""
+    rng = np.random.default_rng(seed)
+    positions = tuple(f"q{i}" for i in range(n_pos))
+    spec = WindowSpec(task="forward", target="q0", positions=positions,
+                      inputs=tuple(f"u{i}" for i in range(n_inp)), lags=lags)
+    X = rng.normal(size=(50, spec.dim)) * rng.uniform(0.1, 10.0, size=spec.dim)
+    ranges = D.window_ranges(X, spec, dt=0.01)
+    assert D.outside_ranges(X, spec, 0.01, ranges)["share"] == 0.0
+    lo, hi = ranges["q0"]["position"]
+    moved = X[:5].copy()
+    moved[:, 0] += (hi - lo) * 1.2 + (hi - moved[:, 0])   # q0 newest, velocity grows as well
+    out = D.outside_ranges(np.vstack([X, moved]), spec, 0.01, ranges)
+    assert out["by"]["q0"]["position"] == pytest.approx(5 / 55)
+    assert out["share"] >= 5 / 55 and set(out["by"]) == set(spec.layout)

@@ -140,4 +140,49 @@ def test_a_model_worse_than_its_reference_warns_in_one_line(fitted, capsys):
     res = json.loads(out.out)
     assert res["nrmse"] > res["reference"]["nrmse"]
     lines = out.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("dfsb: warning: ") and "reference" in lines[0]
+    assert all(line.startswith("dfsb: warning: ") for line in lines)
+    # one line each: the windows leave the training range, and the model loses to the reference
+    assert len(lines) == 2 and "training range" in lines[0] and "reference" in lines[1]
+    assert res["outside_training"]["share"] == 1.0
+
+
+def test_windows_leaving_the_training_range_are_counted_against_numpy(fitted, capsys):
+    """The stored range is the training windows' [min, max] of q_k, (q_k - q_{k-1}) / dt,
+    the second difference / dt^2 and the force; the test file's share outside it (with the 5 %
+    margin) is counted here by hand on the same windows."""
+    models, test, tmp = fitted
+    model = DynamicsModel.load(models["pi"])
+    train = mass_spring(seed=0)
+    fitted_X = model.windows([train], max_points=150).X                       # --max-points 150
+    dt = 0.01
+    q0, q1, q2 = fitted_X[:, 0], fitted_X[:, 1], fitted_X[:, 2]
+    ranges = model.config.extra["training_range"]
+    assert ranges["q"]["position"] == pytest.approx([q0.min(), q0.max()], abs=1e-9)
+    assert ranges["q"]["acceleration"] == pytest.approx(
+        [((q0 - 2 * q1 + q2) / dt ** 2).min(), ((q0 - 2 * q1 + q2) / dt ** 2).max()], rel=1e-9)
+    # a test run at 1.6x the force: some windows leave the range, counted by hand
+    big = mass_spring(seed=1)
+    big = Trajectory(t=big.t, columns={"q": 1.6 * big.column("q"), "f": 1.6 * big.column("f")},
+                     source="big")
+    X = model.windows([big], max_points=None).X
+    by_hand = np.zeros(len(X), dtype=bool)
+    for values, (lo, hi) in [(X[:, 0], ranges["q"]["position"]),
+                             ((X[:, 0] - X[:, 1]) / dt, ranges["q"]["velocity"]),
+                             ((X[:, 0] - 2 * X[:, 1] + X[:, 2]) / dt ** 2, ranges["q"]["acceleration"]),
+                             (X[:, model.layout["f"].start], ranges["f"]["value"])]:
+        pad = 0.05 * (hi - lo)
+        by_hand |= (values < lo - pad) | (values > hi + pad)
+    out = model.outside_training(X)
+    assert out["share"] == pytest.approx(by_hand.mean(), abs=1e-12) and 0.1 < out["share"] < 1
+    inside = model.outside_training(fitted_X)
+    assert inside["share"] == 0.0 and set(inside["by"]) == {"q", "f"}
+    # dfsb evaluate reports it and says it in one line; an older file (no range) reports null
+    path = tmp / "big.csv"
+    save_trajectory(big, path)
+    assert main(["evaluate", "--model", str(models["pi"]), "--data", str(path), "--json"]) == 0
+    out = capsys.readouterr()
+    scored = model.windows([big], max_points=None).origin[:, 1] >= scoring_first_step(model)
+    assert json.loads(out.out)["outside_training"]["share"] == pytest.approx(by_hand[scored].mean())
+    assert "leave the training range (q " in out.err
+    model.config.extra.pop("training_range")
+    assert one_step_scores(model, big)["outside_training"] is None

@@ -54,8 +54,11 @@ __all__ = [
     "Windows",
     "load_trajectory",
     "make_windows",
+    "outside_ranges",
+    "outside_windows",
     "resample_columns",
     "save_trajectory",
+    "window_ranges",
 ]
 
 #: Default cap on the number of training windows. Exact GP training on 2 cores costs
@@ -827,3 +830,71 @@ def make_windows(
         origin[rows, 0] = i
         origin[rows, 1] = k
     return Windows(X=X, y=y, spec=spec, dt=dt0, origin=origin)
+
+
+# ---------------------------------------------------------------------------- the training range
+# A window "leaves the training range" where one of its quantities lies beyond the training
+# windows' [min, max] by more than RANGE_MARGIN of that span (docs/decisions.md, "Where the
+# windows leave the training range (session 13, lead)").
+RANGE_MARGIN = 0.05
+
+
+def window_quantities(X: np.ndarray, spec: WindowSpec, dt: float) -> dict[str, dict[str, np.ndarray]]:
+    """The quantities a range check reads from windows X (eq. 5's layout, newest first): per
+    position its newest sample q_k, velocity (q_k - q_{k-1}) / dt and acceleration (q_k - 2
+    q_{k-1} + q_{k-2}) / dt^2 (backward differences; M >= 2 for the last); per input its
+    newest value."""
+    X = np.asarray(X, dtype=np.float64)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for name, sl in spec.layout.items():
+        x = X[:, sl]
+        if name in spec.inputs:
+            out[name] = {"value": x[:, 0]}
+            continue
+        out[name] = {"position": x[:, 0], "velocity": (x[:, 0] - x[:, 1]) / dt}
+        if x.shape[1] > 2:
+            out[name]["acceleration"] = (x[:, 0] - 2 * x[:, 1] + x[:, 2]) / dt ** 2
+    return out
+
+
+def window_ranges(X: np.ndarray, spec: WindowSpec, dt: float) -> dict[str, dict[str, list[float]]]:
+    """{block: {quantity: [min, max]}} of ``window_quantities`` over training windows X."""
+    return {name: {q: [float(np.min(v)), float(np.max(v))] for q, v in qs.items()}
+            for name, qs in window_quantities(X, spec, dt).items()}
+
+
+def outside_windows(X: np.ndarray, spec: WindowSpec, dt: float, ranges: dict,
+                    margin: float = RANGE_MARGIN) -> dict[str, dict[str, np.ndarray]]:
+    """{block: {quantity: (n,) bool}}: where windows X leave ``ranges`` (``window_ranges`` of the
+    training windows), a quantity outside [lo - margin (hi - lo), hi + margin (hi - lo)]."""
+    qs = window_quantities(X, spec, dt)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for name, rng in ranges.items():
+        for q, (lo, hi) in rng.items():
+            if name in qs and q in qs[name]:
+                pad = margin * (hi - lo)
+                v = qs[name][q]
+                out.setdefault(name, {})[q] = (v < lo - pad) | (v > hi + pad)
+    return out
+
+
+def outside_ranges(X: np.ndarray, spec: WindowSpec, dt: float, ranges: dict,
+                   margin: float = RANGE_MARGIN) -> dict:
+    """``outside_windows`` summarised: {"share": the share of windows with any quantity outside,
+    "n", "margin", "by": {block: {quantity: share}}}."""
+    flags = outside_windows(X, spec, dt, ranges, margin)
+    n = int(np.asarray(X).shape[0])
+    any_out = np.zeros(n, dtype=bool)
+    for qs in flags.values():
+        for f in qs.values():
+            any_out |= f
+    by = {name: {q: float(f.mean()) if n else 0.0 for q, f in qs.items()} for name, qs in flags.items()}
+    return {"share": float(any_out.mean()) if n else 0.0, "n": n, "margin": margin, "by": by}
+
+
+def describe_outside(outside: dict, top: int = 3) -> str:
+    """The largest shares of ``outside_ranges``'s "by" as a clause: 'theta position 38 %, theta
+    velocity 13 %'."""
+    items = sorted(((s, f"{name} {q}") for name, qs in outside["by"].items()
+                    for q, s in qs.items() if s > 0), reverse=True)[:top]
+    return ", ".join(f"{what} {100 * s:.0f} %" for s, what in items)

@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .data import Trajectory, load_trajectory
+from .data import Trajectory, describe_outside, load_trajectory
 from .errors import DataError
 from .metrics import coverage, kstep_rmse, nlpd, nrmse, rmse
 from .model import DynamicsModel
@@ -26,6 +26,9 @@ from .physics import lags_needed
 from .rollout import rollout
 
 DEFAULT_RETRAIN_ITER = 30
+#: ``one_step_scores`` warns where at least this share of the scored windows leaves the training
+#: range (``DynamicsModel.outside_training``).
+OUTSIDE_WARNING = 0.10
 
 
 @dataclass
@@ -186,14 +189,27 @@ def reference_prediction(model: DynamicsModel, traj: Trajectory, steps: np.ndarr
     return "training_mean", None if mean is None else np.full(len(steps), mean)
 
 
+def outside_training(model: DynamicsModel, X, source: str) -> dict | None:
+    """``DynamicsModel.outside_training`` of windows X, with a warning naming `source` where at
+    least ``OUTSIDE_WARNING`` of them leave the training range (one warning location: `dfsb
+    evaluate --plot` scores and plots the same windows, and says it once)."""
+    outside = model.outside_training(X)
+    if outside is not None and outside["share"] >= OUTSIDE_WARNING:
+        warnings.warn(f"{source}: {100 * outside['share']:.0f} % of the windows leave the "
+                      f"training range ({describe_outside(outside)}): the model extrapolates there")
+    return outside
+
+
 def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool = True) -> dict:
     """nRMSE, RMSE, NLPD and 2-sigma coverage of the one-step predictive distribution
     N(mean, c(x)^2 (latent var + noise var)) (c: the model's held-out ``calibration_scale``, per
     window c(x) >= c with ``calibration_method`` "latent"; 1 and "none" with ``calibrated``
     False; ``DynamicsModel.predictive``; plus g^T Sigma_x g where ``input_noise`` names its
     source), and the reference's nRMSE, on the scored
-    windows of `traj` (steps >= `scoring_first_step`). Warns when the model is worse than the
-    reference."""
+    windows of `traj` (steps >= `scoring_first_step`), and which of those windows leave the
+    training range (``DynamicsModel.outside_training``; None for older files). Warns when the
+    model is worse than the reference, and where ``OUTSIDE_WARNING`` of the windows leave the
+    training range."""
     w = model.windows([traj], max_points=None)
     keep = w.origin[:, 1] >= scoring_first_step(model)
     if not keep.any():
@@ -209,6 +225,7 @@ def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool 
                            if calibrated and model.calibration.input_noise else "none")}
     kind, ref = reference_prediction(model, traj, steps)
     out["reference"] = {"kind": kind, "nrmse": None if ref is None else nrmse(ref, y)}
+    out["outside_training"] = outside_training(model, X, traj.source)
     if ref is None:
         warnings.warn("the model file holds no training targets: no training-mean reference")
     elif out["nrmse"] > out["reference"]["nrmse"]:
@@ -224,7 +241,7 @@ def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Seq
                   retrain_every: int | None = None,
                   retrain_iter: int = DEFAULT_RETRAIN_ITER) -> dict:
     """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale",
-    "calibration_method", "input_noise", "reference"} of
+    "calibration_method", "input_noise", "reference", "outside_training"} of
     one-step predictions on
     the scored windows (`one_step_scores`: the same windows for every kind), plus "kstep_rmse"
     (K floats) with kstep, plus with `online` the prequential "online_nrmse", "online_rmse" (on

@@ -21,7 +21,8 @@ import torch
 
 from . import __version__
 from . import calibration as cal
-from .data import DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows
+from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
+                   window_ranges)
 from .errors import ModelError
 from .gp import ExactGP, TrainReport
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
@@ -380,6 +381,7 @@ class DynamicsModel:
         X = self.prepare(X)
         self._check_offset(X, y, stacklevel=2 + _caller_depth)  # the warning names the user's line
         self.config.extra["target_mean"] = float(np.mean(y))   # the inverse models' reference
+        self.config.extra["training_range"] = window_ranges(X.numpy(), self.spec, self.config.dt)
         self.config.extra.pop("calibration", None)   # measured for a fit (``fit``), not kept over one
         torch.manual_seed(seed)
         options = {"device": device} if device != "cpu" else {}
@@ -411,6 +413,16 @@ class DynamicsModel:
             warnings.warn(f"the training targets have mean {mean:.4g}, {times} "
                           f"their spread, and the physical model has no constant term: add an empty "
                           f"[[term]] (factors = []) if the offset is real", stacklevel=stacklevel)
+
+    def outside_training(self, X) -> dict | None:
+        """Which windows X leave the training windows' range (``data.outside_ranges`` of the
+        ranges stored at fit, ``config.extra["training_range"]``: per position its newest
+        sample, velocity and acceleration by backward differences, per input its value; X
+        prepared as the GP reads it); None for a file written before dfsb stored them."""
+        ranges = self.config.extra.get("training_range")
+        if ranges is None:
+            return None
+        return outside_ranges(self.prepare(X).numpy(), self.spec, self.config.dt, ranges)
 
     def training_target_mean(self) -> float | None:
         """Mean of the training targets: stored at fit; for files written before that, the mean

@@ -45,7 +45,8 @@ class OneStep:
 
 def one_step(model: DynamicsModel, traj: Trajectory) -> OneStep:
     """Predictive mean and std (noise included, times the held-out calibration scale c:
-    ``DynamicsModel.predictive``) of every window of `traj`."""
+    ``DynamicsModel.predictive``) of every window of `traj`; warns where many leave the
+    training range (``evaluation.outside_training``)."""
     spec = model.spec
     has_target = spec.target in traj.columns
     if not has_target:
@@ -55,6 +56,8 @@ def one_step(model: DynamicsModel, traj: Trajectory) -> OneStep:
         traj = Trajectory(t=traj.t, columns={**traj.columns, spec.target: np.zeros(len(traj))},
                           source=traj.source, meta=traj.meta)
     w = model.windows([traj], max_points=None)
+    from .evaluation import outside_training   # evaluation imports the rollouts: only when used
+    outside_training(model, w.X, traj.source)
     y_mean, var = model.predictive(w.X)
     std = np.sqrt(var)
     k = w.origin[:, 1]
@@ -162,6 +165,7 @@ def model_info(model: DynamicsModel) -> dict:
         "calibration": model.calibration.to_json(),
         "rbf_guard": cfg.extra.get("rbf_guard"),
         "range_guard": cfg.extra.get("range_guard"),
+        "training_range": cfg.extra.get("training_range"),
     }
 
 
@@ -228,4 +232,7 @@ def format_info(info: dict) -> str:
                      + " + ".join(f"[{t}]" for t in info["physics"]["terms"]))
     if info["arx"]:
         lines.append(f"arx         {', '.join(info['arx'])}")
+    for i, (name, qs) in enumerate((info.get("training_range") or {}).items()):
+        ranges = ", ".join(f"{q} [{lo:.4g}, {hi:.4g}]" for q, (lo, hi) in qs.items())
+        lines.append(f"{'trained on' if i == 0 else '':<11} {name}: {ranges}")
     return "\n".join(lines)

@@ -33,7 +33,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import calibration as cal
-from .data import Trajectory, WindowSpec, load_trajectory
+from .data import Trajectory, WindowSpec, load_trajectory, outside_windows
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
 from .metrics import coverage, nlpd, nrmse
@@ -81,6 +81,25 @@ def outside_share(train: Sequence[Trajectory], test: Trajectory, columns: Sequen
         x = test.column(c)
         out[c] = float(np.mean((x < lo) | (x > hi)))
     return out
+
+
+def by_range(model: DynamicsModel, X, y, mean, var) -> dict:
+    """{"inside", "outside"}: the scored windows X inside and outside the model's training range
+    (``data.outside_windows``, any quantity outside), each with "n", the RMSE over the whole
+    test's target std ("nrmse", so the two add up to the bed's) and the 2-sigma coverage."""
+    flags = outside_windows(model.prepare(X).numpy(), model.spec, model.config.dt,
+                            model.config.extra["training_range"])
+    out_mask = np.zeros(len(y), dtype=bool)
+    for qs in flags.values():
+        for f in qs.values():
+            out_mask |= f
+    spread = float(np.std(y))
+    res = {}
+    for part, m in (("inside", ~out_mask), ("outside", out_mask)):
+        res[part] = {"n": int(m.sum()),
+                     "nrmse": float(np.sqrt(np.mean((mean[m] - y[m]) ** 2)) / spread) if m.any() else None,
+                     "coverage_2sigma": coverage(mean[m], var[m], y[m]) if m.any() else None}
+    return res
 
 
 # ----------------------------------------------------------------------------- the beds
@@ -284,6 +303,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                       "windows": int(model.gp.X.shape[0])}
         if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
             rows[kind]["range_guard"] = model.config.extra["range_guard"]
+        rows[kind]["outside_training"] = {**scores["outside_training"],
+                                          **by_range(model, w.X[keep], y, mean, v_default)}
         predictions[kind] = {"y": y, "mean": mean, "std": np.sqrt(v_default),
                              "std_uncalibrated": std, "ratio": latent / noise,
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
