@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=seeds_arg, default=[0])
     ap.add_argument("--kinds", default="der,np,pi,sp")
     ap.add_argument("--full", action="store_true", help="the full study's data and settings")
-    ap.add_argument("--prior-mean", choices=("constant", "reference"), default=None)
+    ap.add_argument("--prior-mean", choices=("constant", "reference", "heldout"), default=None)
     ap.add_argument("--kstep", action="store_true", help="also RMSE^k of the study's rollouts")
     ap.add_argument("--input-noise", default=None, metavar="SOURCE",
                     help="every kind's dfsb.model.INPUT_NOISE (heldout, resolution, additive or "

@@ -150,7 +150,7 @@ def main(argv=None) -> int:
     ap.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                     help="dfsb.model.RANGE_GUARD (default on): np keeps the range-bounded refit where "
                          "it predicts held-out training windows better (DynamicsModel.guard_range)")
-    ap.add_argument("--prior-mean", choices=("constant", "reference"), default=None,
+    ap.add_argument("--prior-mean", choices=("constant", "reference", "heldout"), default=None,
                     help="every kind's prior mean of a forward model (dfsb.model.PRIOR_MEAN, as "
                          "dfsb fit --prior-mean; default: the library's per kind)")
     ap.add_argument("--input-noise", default=None, metavar="SOURCE",

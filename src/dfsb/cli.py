@@ -189,12 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "(geometric mean over the calibration's designs; default on, "
                         "dfsb.model.RANGE_GUARD: docs/decisions.md, ## The range guard on by default "
                         "(session 10, lead))")
-    p.add_argument("--prior-mean", choices=("constant", "reference"), default=None,
+    p.add_argument("--prior-mean", choices=("constant", "reference", "heldout"), default=None,
                    help="forward models: the GP's prior mean, 'constant' (the training targets' "
                         "mean; 0 for pi/sp) or 'reference', the constant-velocity guess "
                         "target_k - target_{k-1} that dfsb evaluate's reference makes (where the "
-                        "data end the model falls back to it); default: dfsb.model.PRIOR_MEAN "
-                        "(docs/decisions.md, ## The reference as prior mean (session 11, cvmean))")
+                        "data end the model falls back to it), or 'heldout': fit both and keep the "
+                        "one that predicts held-out training windows better (the file holds the "
+                        "one kept); default: dfsb.model.PRIOR_MEAN (docs/decisions.md, ## The "
+                        "reference as prior mean (session 11, cvmean), ## The prior mean chosen on "
+                        "held-out data (session 13, cvchoice))")
     p.add_argument("--max-iter", type=_positive_int, default=200, help="L-BFGS iterations")
     p.add_argument("--restarts", type=int, default=0, help="extra random restarts")
     p.add_argument("--arx", action="append", default=[], metavar="POS:INPUT",

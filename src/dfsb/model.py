@@ -51,6 +51,15 @@ RANGE_CAP = 1.0          # the candidate's lengthscales l_d <= RANGE_CAP x the r
 # the prior mean already, so "reference" changes nothing. The default per kind (docs/decisions.md,
 # "The reference as prior mean (session 11, cvmean)")
 PRIOR_MEANS = ("constant", "reference")
+# "heldout" (a setting, never what a file holds): ``fit`` fits both PRIOR_MEANS and keeps the one
+# that predicts the held-out training windows better (``choose_prior_mean``); PRIOR_MEAN may name it
+# per kind. Off by default (docs/decisions.md, "The prior mean chosen on held-out data (session
+# 13, cvchoice)")
+PRIOR_MEAN_CHOICE = "heldout"
+# the fold designs of the choice: the calibration's (another recording / the last fifth in time,
+# the position range's edges) and the 20 % of windows fastest in some position ("speed", ``speed_folds``)
+PRIOR_MEAN_DESIGNS = ("recording", "edge", "speed")
+SPEED_GAP_KEPT = 0.6   # "speed-gap" (measured, not in PRIOR_MEAN_DESIGNS): conditioned on the 60 % slowest
 PRIOR_MEAN: dict[str, str] = {}   # kind -> default where not "constant". pi and sp met the
 # adoption rule (prediction within 0.5 % everywhere measured) but stay "constant": as a default it
 # changes the SP model that control and dfsb learn plan on, which the rule did not measure (9 tests
@@ -139,9 +148,13 @@ class DynamicsModel:
                         if cfg.physics_text else None)
         if cfg.prior_mean is None:
             cfg.prior_mean = PRIOR_MEAN.get(cfg.kind, "constant")
+        # "heldout": fit() chooses (choose_prior_mean); the model is "constant" until it has
+        self.chooses_prior_mean = cfg.prior_mean == PRIOR_MEAN_CHOICE and cfg.spec.task == "forward"
+        if cfg.prior_mean == PRIOR_MEAN_CHOICE:
+            cfg.prior_mean = "constant"
         if cfg.prior_mean not in PRIOR_MEANS:
-            raise ModelError(f"prior_mean must be one of {', '.join(PRIOR_MEANS)}, got "
-                             f"{cfg.prior_mean!r}")
+            raise ModelError(f"prior_mean must be one of {', '.join(PRIOR_MEANS + (PRIOR_MEAN_CHOICE,))}, "
+                             f"got {cfg.prior_mean!r}")
         self.spec = replace(cfg.spec, lags=lags_needed(cfg.kind, cfg.spec.lags, cfg.der_pole))
         kernel = build_kernel(cfg.kind, self.spec.layout, self.spec.positions, self.spec.inputs,
                               cfg.dt, physics=self.physics, r_kind=cfg.r_kind,
@@ -224,25 +237,55 @@ class DynamicsModel:
         (a fit without the guard keeps the bound). `inducing_rule` (None:
         ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows.
         `input_noise` (None: ``INPUT_NOISE`` of the kind; "off": none): the calibration adds the
-        input-noise term of that source (``calibrate``)."""
+        input-noise term of that source (``calibrate``). A model made with prior_mean "heldout"
+        fits both prior means this way and keeps one (``choose_prior_mean``)."""
         w = self.windows(trajs, max_points=max_points)
         guard = RANGE_GUARD if range_guard is None else range_guard
         if guard and self._range_guarded:   # the guard decides the bound anew: ML-II unbounded
             self.gp.lengthscale_cap = None
             self.config.extra.pop("lengthscale_cap", None)
-        report = self.fit_windows(w.X, w.y, max_iter=max_iter, restarts=restarts, seed=seed,
-                                  progress=progress, device=device,
-                                  optimise_inducing=optimise_inducing,
-                                  inducing_rule=inducing_rule, _caller_depth=2)
-        if RBF_GUARD:
-            self.guard_rbf(w.origin)
-        if guard:
-            self.guard_range(w.X, w.y, w.origin, max_iter=max_iter, restarts=restarts, seed=seed)
+        options = dict(max_iter=max_iter, restarts=restarts, seed=seed, progress=progress,
+                       device=device, optimise_inducing=optimise_inducing,
+                       inducing_rule=inducing_rule)
+        other = None
+        if self.chooses_prior_mean:   # the other candidate, from the description before the fit
+            other = DynamicsModel(ModelConfig.from_json(
+                {**self.config.to_json(), "prior_mean": "reference"}))
+        report = self._fit_guarded(w, guard, options)
+        if other is not None:
+            other._fit_guarded(w, guard, options)
+            if self.choose_prior_mean({"constant": self, "reference": other}, w.origin) == "reference":
+                self.gp, self.report = other.gp, other.report
+                self.config.prior_mean, self.config.extra = "reference", other.config.extra
+                report = other.report
         if cal.CALIBRATE if calibrate is None else calibrate:
             source = INPUT_NOISE.get(self.config.kind) if input_noise is None else input_noise
             self.calibrate(w.origin, method=calibration_method,
                            input_noise=None if source == "off" else source)
         return report
+
+    def _fit_guarded(self, w: Windows, guard: bool, options: dict) -> TrainReport:
+        """``fit_windows`` on windows `w`, then the RBF guard and (`guard`) the range guard."""
+        report = self.fit_windows(w.X, w.y, **options, _caller_depth=3)
+        if RBF_GUARD:
+            self.guard_rbf(w.origin)
+        if guard:
+            self.guard_range(w.X, w.y, w.origin, max_iter=options["max_iter"],
+                             restarts=options["restarts"], seed=options["seed"])
+        return report
+
+    def choose_prior_mean(self, models: dict, origin: np.ndarray) -> str:
+        """Of `models` ({"constant": fitted model, "reference": the same fitted with the reference
+        prior mean}, on the same windows from ``origin``), the prior mean whose fit predicts the
+        held-out windows of the fold designs better (``prior_mean_record``): "reference" where
+        mean_d log(RMSE_reference,d / RMSE_constant,d) < 0 over the designs d of
+        ``PRIOR_MEAN_DESIGNS`` (each weighted alike, as ``guard_range``), else "constant" (also
+        where no design has folds). The record is stored as ``config.extra["prior_mean_choice"]``
+        of every model in `models` (so also of the one kept)."""
+        record = prior_mean_record(models, origin)
+        for m in models.values():
+            m.config.extra["prior_mean_choice"] = record
+        return record["chosen"]
 
     def guard_rbf(self, origin: np.ndarray) -> dict | None:
         """A sparse SP keeps its RBF part only where it predicts held-out training windows no
@@ -326,6 +369,13 @@ class DynamicsModel:
     def _range_guarded(self) -> bool:
         """Whether ``guard_range`` applies: an exact GP of a ``RANGE_GUARD_KINDS`` kind."""
         return self.config.kind in RANGE_GUARD_KINDS and not self.config.sparse
+
+    def speed_columns(self) -> np.ndarray:
+        """(n, positions) each position's newest difference x_k - x_(k-1) of the GP's training
+        windows (the constant-velocity reference's reading; ``speed_folds``)."""
+        X = self.gp.X.cpu().numpy()
+        newest = [self.layout[p].start for p in self.spec.positions]
+        return X[:, newest] - X[:, [c + 1 for c in newest]]
 
     def _fold_span_columns(self) -> tuple[int, list[int]]:
         """The held-out folds' gap (a window's span, so no held-out window shares a sample with
@@ -511,3 +561,64 @@ class DynamicsModel:
                              f"{_brief(exc)}); refit the model") from None
         model.report = report
         return model
+
+
+def prior_mean_record(models: dict, origin: np.ndarray, designs=PRIOR_MEAN_DESIGNS) -> dict:
+    """Held-out RMSE and NLPD (mean of 0.5 log(2 pi v) + (y - mean)^2 / 2v, v = latent + noise,
+    uncalibrated) of each fitted model of `models` ({prior mean: DynamicsModel}, the same windows)
+    on the fold `designs`: "recording" and "edge" (``calibration.design_folds``), "speed" (the
+    windows fastest in some position, ``speed_folds``); each fold conditioned on the rest with
+    the model's fitted hyperparameters (``calibration.held_out_predictions``). {"chosen",
+    "log_ratio": mean_d log(RMSE_reference,d / RMSE_constant,d), "nlpd_diff": mean_d
+    (NLPD_reference,d - NLPD_constant,d), "held_out": {design: {prior mean: {"rmse", "nlpd"}}}};
+    "chosen" is "reference" where log_ratio < 0."""
+    base = models["constant"]
+    span, newest = base._fold_span_columns()
+    folds = {name: f for name, (f, _how) in cal.design_folds(base.gp, origin, span, newest).items()
+             if f and name in designs}
+    for name, kept in (("speed", 1.0), ("speed-gap", SPEED_GAP_KEPT)):
+        if name in designs:
+            f, _how = speed_folds(base, origin, kept)
+            if f:
+                folds[name] = f
+    held_out = {}
+    with torch.no_grad():
+        for name, f in folds.items():
+            held_out[name] = {}
+            for pm, m in models.items():
+                rows = cal.held_out_predictions(m.gp, f)
+                err = torch.cat([y - mean for y, mean, _ in rows]).cpu().numpy()
+                var = torch.cat([lat for _, _, lat in rows]).cpu().numpy() + m.gp.target_noise_var
+                held_out[name][pm] = {"rmse": float(np.sqrt(np.mean(err ** 2))),
+                                      "nlpd": float(np.mean(0.5 * np.log(2 * math.pi * var)
+                                                            + 0.5 * err ** 2 / var))}
+    if not held_out:
+        return {"chosen": "constant", "log_ratio": None, "nlpd_diff": None, "held_out": {}}
+    log_ratio = float(np.mean([math.log(r["reference"]["rmse"] / r["constant"]["rmse"])
+                               for r in held_out.values()]))
+    nlpd_diff = float(np.mean([r["reference"]["nlpd"] - r["constant"]["nlpd"]
+                               for r in held_out.values()]))
+    return {"chosen": "reference" if log_ratio < 0.0 else "constant", "log_ratio": log_ratio,
+            "nlpd_diff": nlpd_diff, "held_out": held_out}
+
+
+def speed_folds(model: DynamicsModel, origin: np.ndarray, kept: float = 1.0):
+    """The ``calibration.edge_folds`` fold of the windows most outlying in some position's newest
+    difference x_k - x_(k-1) (``DynamicsModel.speed_columns``): the fastest 20 % held out, as a
+    test run faster than the training data leaves it; ``kept`` < 1: conditioned only on the
+    ``kept`` share of windows least outlying (a band between them dropped: "speed-gap")."""
+    speed = model.speed_columns()
+    span = model._fold_span_columns()[0]
+    folds, how = cal.edge_folds(speed, origin, range(speed.shape[1]), span)
+    if kept >= 1.0 or not folds:
+        return folds, how
+    n = len(speed)
+    ranks = np.argsort(np.argsort(speed, axis=0, kind="stable"), axis=0) / max(n - 1, 1)
+    order = np.argsort(np.max(np.abs(ranks - 0.5), axis=1), kind="stable")
+    slow = np.zeros(n, dtype=bool)
+    slow[order[:int(kept * n)]] = True
+    (held, cond), = folds
+    cond = cond[slow[cond]]
+    if len(cond) < cal.MIN_WINDOWS:
+        return [], "none (too few windows)"
+    return [(held, cond)], f"{how}, conditioned on the {kept:.0%} slowest"

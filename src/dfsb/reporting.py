@@ -162,6 +162,7 @@ def model_info(model: DynamicsModel) -> dict:
         "calibration": model.calibration.to_json(),
         "rbf_guard": cfg.extra.get("rbf_guard"),
         "range_guard": cfg.extra.get("range_guard"),
+        "prior_mean_choice": cfg.extra.get("prior_mean_choice"),
     }
 
 
@@ -189,6 +190,12 @@ def format_info(info: dict) -> str:
     if info.get("prior_mean") == "reference" and info["task"] == "forward":
         lines.append(f"prior mean  the constant-velocity reference, {info['target']}_k - "
                      f"{info['target']}_(k-1)")
+    choice = info.get("prior_mean_choice")
+    if choice and choice["held_out"]:
+        lines.append(f"prior mean  {choice['chosen']} chosen on held-out windows (RMSE constant / "
+                     "reference: " + "; ".join(f"{d} {r['constant']['rmse']:.4g} / "
+                                               f"{r['reference']['rmse']:.4g}"
+                                               for d, r in choice["held_out"].items()) + ")")
     if info["nll"] is not None:
         lines.append(f"fit         NLL/n {info['nll']:.4f}, {info['fit_seconds']:.1f} s, "
                      f"{info['evaluations']} evaluations")

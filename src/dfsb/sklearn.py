@@ -173,6 +173,9 @@ class DFSBRegressor(RegressorMixin, BaseEstimator):
                                  f"target={target!r}")
             spec = WindowSpec(task=self.task, target=target, positions=positions, inputs=inputs,
                               lags=int(lags), input_lags=int(self.input_lags))
+            if self.prior_mean == "heldout":   # the choice needs the recordings' fold designs
+                raise ValueError('prior_mean="heldout" chooses on held-out recordings: use dfsb '
+                                 'fit (DynamicsModel.fit); here "constant" or "reference"')
             model = DynamicsModel.create(self.kind, spec, float(self.dt), physics=physics,
                                          r_kind=self.r, rank=int(self.rank),
                                          der_pole=float(self.der_pole),

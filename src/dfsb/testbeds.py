@@ -284,6 +284,9 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                       "windows": int(model.gp.X.shape[0])}
         if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
             rows[kind]["range_guard"] = model.config.extra["range_guard"]
+        if "prior_mean_choice" in model.config.extra:   # DynamicsModel.choose_prior_mean's
+            rows[kind]["prior_mean_choice"] = model.config.extra["prior_mean_choice"]
+        rows[kind]["prior_mean"] = model.config.prior_mean
         predictions[kind] = {"y": y, "mean": mean, "std": np.sqrt(v_default),
                              "std_uncalibrated": std, "ratio": latent / noise,
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
