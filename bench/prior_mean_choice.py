@@ -173,15 +173,14 @@ def summary(rows: list[dict]) -> str:
     rule's verdict; then per rule and kind: agreement with the test and the chosen fit's change
     against "constant"."""
     lines = ["| set | bed | kind | ref | constant nRMSE (x ref) · cov | reference nRMSE (x ref) · cov "
-             "| test says | held-out RMSE c / r: " + " · ".join(DESIGNS)
+             "| test says | held-out RMSE change r / c, %: " + " · ".join(DESIGNS)
              + " | log ratio | NLPD diff | rule picks |",
              "| --- " * 10 + "| --- |"]
     for r in rows:
         c, f = r["constant"]["test"], r["reference"]["test"]
         rec = r["record"] or {"held_out": {}}
-        held = " · ".join(f"{v['constant']['rmse']:.3g} / {v['reference']['rmse']:.3g}"
-                          if (v := rec["held_out"].get(d)) else "-"
-                          for d in DESIGNS)
+        held = " · ".join(f"{100 * (v['reference']['rmse'] / v['constant']['rmse'] - 1):+.0f}"
+                          if (v := rec["held_out"].get(d)) else "-" for d in DESIGNS)
         test = "reference" if f["nrmse"] < c["nrmse"] else "constant"
         lines.append(f"| {r['set']} | {r['bed']} | {r['kind']} | {c['reference']:.3f} | "
                      f"{c['nrmse']:.4f} ({c['nrmse'] / c['reference']:.2f}) · {c['coverage']:.3f} | "
@@ -210,6 +209,13 @@ def summary(rows: list[dict]) -> str:
                          + (f"{100 * sum(k100) / len(k100):+.1f} %" if k100 else "-")
                          + f" | {over} | {sum(inside(r['constant']) for r in sel)} -> "
                            f"{sum(inside(p) for p in ch)} |")
+    lines += ["", "| kind | fits | fit s constant | fit s reference | record s | the choice / constant |",
+              "| --- " * 6 + "|"]
+    for kind in sorted({r["kind"] for r in rows}):
+        fits = {(r["set"], r["kind"]): r for r in rows if r["kind"] == kind}.values()   # one per fit
+        tc, tr = (sum(r[pm]["fit_s"] for r in fits) for pm in PRIOR_MEANS)
+        rec = sum(r["record_s"] for r in fits)
+        lines.append(f"| {kind} | {len(fits)} | {tc:.1f} | {tr:.1f} | {rec:.1f} | {(tc + tr + rec) / tc:.2f} |")
     return "\n".join(lines)
 
 

@@ -53,7 +53,9 @@ RANGE_CAP = 1.0          # the candidate's lengthscales l_d <= RANGE_CAP x the r
 PRIOR_MEANS = ("constant", "reference")
 # "heldout" (a setting, never what a file holds): ``fit`` fits both PRIOR_MEANS and keeps the one
 # that predicts the held-out training windows better (``choose_prior_mean``); PRIOR_MEAN may name it
-# per kind. Off by default (docs/decisions.md, "The prior mean chosen on held-out data (session
+# per kind. Off by default: the held-out designs favour the reference on nearly every der/np fit,
+# in region too (the in-region costs stay: np +60 % on one cell), and keep "constant" on the quick
+# whirl der cell that needs it (docs/decisions.md, "The prior mean chosen on held-out data (session
 # 13, cvchoice)")
 PRIOR_MEAN_CHOICE = "heldout"
 # the fold designs of the choice: the calibration's (another recording / the last fifth in time,
@@ -274,7 +276,8 @@ class DynamicsModel:
                              restarts=options["restarts"], seed=options["seed"])
         return report
 
-    def choose_prior_mean(self, models: dict, origin: np.ndarray) -> str:
+    @staticmethod
+    def choose_prior_mean(models: dict, origin: np.ndarray) -> str:
         """Of `models` ({"constant": fitted model, "reference": the same fitted with the reference
         prior mean}, on the same windows from ``origin``), the prior mean whose fit predicts the
         held-out windows of the fold designs better (``prior_mean_record``): "reference" where
