@@ -8,10 +8,12 @@ scored on the test runs as ``dfsb evaluate`` does (``evaluation.one_step_scores`
 RMSE^k of the study's rollouts, ``bench/recal_inregion.py``), and the choice's record on the two
 fits (``model.prior_mean_record``: held-out RMSE and NLPD of both per fold design), so every rule
 on the designs can be scored against the test's verdict without fitting again. The fit seconds of
-each and of the record (the choice costs both fits and the record).
+each and of the record (the choice costs both fits and the record). --warm: the reference fit
+starts at the constant fit's hyperparameters (``warm_start``; the second lever, not the library's).
 
     python bench/prior_mean_choice.py --out DIR [--quick] [--seed S] [--beds furuta-whirl] [--kinds der,np]
     python bench/prior_mean_choice.py --out DIR --inregion --seeds 0-4 --kinds der,np [--kstep]
+    python bench/prior_mean_choice.py --out DIR --inregion --seeds 0-4 --kinds np --kstep --warm std
     python bench/prior_mean_choice.py --summary DIR/*.jsonl
 
 Writes DIR/prior_mean_choice.jsonl (one line per set and kind; --inregion: per seed and kind,
