@@ -305,6 +305,9 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             rows[kind]["range_guard"] = model.config.extra["range_guard"]
         rows[kind]["outside_training"] = {**scores["outside_training"],
                                           **by_range(model, w.X[keep], y, mean, v_default)}
+        if "prior_mean_choice" in model.config.extra:   # DynamicsModel.choose_prior_mean's
+            rows[kind]["prior_mean_choice"] = model.config.extra["prior_mean_choice"]
+        rows[kind]["prior_mean"] = model.config.prior_mean
         predictions[kind] = {"y": y, "mean": mean, "std": np.sqrt(v_default),
                              "std_uncalibrated": std, "ratio": latent / noise,
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
