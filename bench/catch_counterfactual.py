@@ -85,6 +85,9 @@ KF_Q = 1e-6              # lqr-kf's one-step model error variance (rad^2) on the
 MS_HORIZON = 10           # steps of lqr-ms's output-error fit
 SIM_UPRIGHT_S = 16        # s of the simulator's balanced upright data (lqr-ms-sim, a diagnostic)
 ARX_FREE_TAU = 10.0       # lqr-arx-free's prior std on the theta row (rad per rad: broad, ridge)
+ROBUST = ("lqr-post", "lqr-jerk", "lqr-post-pick", "lqr-margin")   # session 13's (``Candidates._robust``)
+POST_SAMPLES = 8          # posterior models of lqr-post, lqr-post-pick
+JERK_R = 1e-8             # lqr-jerk's weight on ((u_k - 3 u_{k-1} + 3 u_{k-2} - u_{k-3}) / dt^3)^2
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
 #   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
@@ -186,6 +189,7 @@ class Candidates:
         self.trajs = []                   # the loop's trajectories at the last fit (``run``)
         self._learned = {}                # (id(ctrl), name) -> (Balance | None, affine model, info)
         self._gains = {}                  # (id(ctrl), name) -> (K, own gain (not the fallback), ..) of lqr-mm, lqr-acc
+        self._views = {}                  # (id(ctrl), name) -> the augmented state's view (``true_closed_loop``)
 
     def gains(self, ctrl, names) -> dict:
         """name -> the history-state gain K each candidate of ``names`` applies (lqr, the learned
@@ -318,6 +322,14 @@ class Candidates:
                 self._gains[key] = (b.K, True, b)
             b = self._gains[key][2]
             return lambda th, al, sent, plant: b.u(ctrl.dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1]))
+        if name in ROBUST:                # session 13's robust gains (``_robust``)
+            K, aug = self._robust(ctrl, name)
+            dyn, bal = ctrl.dyn, ctrl._bal
+            if not aug:
+                return lambda th, al, sent, plant: float(-(K @ bal._deviation(
+                    dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1])))[0])
+            return lambda th, al, sent, plant: float(-(K @ (UM.augmented_state(dyn, th, al, sent) - np.r_[
+                bal.rest_state(M.nearest_upright(th[-1])), 0.0]))[0])
         if name in ("lqr-kf", "lqr-kf-q"):   # the loop's LQR on a Kalman filter of its own model
             bal = ctrl._bal
             return UM.HistoryKF(bal.A, bal.B, bal.c, bal.K, ctrl.balance_dyn, self.p,
@@ -327,6 +339,45 @@ class Candidates:
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
         raise SystemExit(f"unknown candidate {name!r}")
+
+    def _robust(self, ctrl, name):
+        """(K, augmented?) of a robust-gain candidate for this episode's controller, cached; its
+        choice (family member, worst model radius) in ``self._gains[key][2]``:
+
+        - ``lqr-post``: ``multi_model_gain`` (average cost) over POST_SAMPLES models whose theta
+          rows are drawn from the physics part's posterior (``posterior_models``), from the loop's K;
+        - ``lqr-jerk``: the loop's weights plus the set-point jerk weight JERK_R (``shaped_weights``);
+        - ``lqr-post-pick`` / ``lqr-margin``: the ``gain_family`` member with the smallest worst
+          closed-loop radius on POST_SAMPLES posterior models / on the ``structural_models``."""
+        key = (id(ctrl), name)
+        if key not in self._gains:
+            bd, dt = ctrl.balance_dyn, ctrl.lim.dt
+            info = {}
+            if name == "lqr-post":
+                t = M.lqr_terms(bd, math.pi, ctrl.s, dt)
+                K = UM.multi_model_gain(UM.posterior_models(bd, POST_SAMPLES, seed=13), t["Q"], t["R"], t["N"], t["K"])
+                info["own"] = K is not None
+                self._gains[key] = (K if K is not None else ctrl._bal.K, False, info)
+            else:
+                A, B, fam = UM.gain_family(bd, ctrl.s, dt)
+                if name == "lqr-jerk":
+                    lab = f"acc {UM.FAMILY_ACC[0]:g} jerk {JERK_R:g}"
+                    pick = [f for f in fam if f[0] == lab] or fam[:1]
+                    lab, K = pick[0]
+                else:
+                    if name == "lqr-margin":
+                        models = UM.structural_models(A, B, bd)
+                    else:
+                        models = [UM.augment_u_lags(Ai, Bi, bd) for Ai, Bi in
+                                  UM.posterior_models(bd, POST_SAMPLES, seed=13)]
+                    worst = [(UM.worst_radius(K, models), lab, K) for lab, K in fam]
+                    w, lab, K = min(worst, key=lambda v: v[0])
+                    info["worst"] = w
+                    info["worst_nominal"] = worst[0][0]
+                info["member"] = lab
+                self._gains[key] = (K, True, info)
+                self._views[key] = UM.augmented_view(bd)
+        return self._gains[key][0], self._gains[key][1]
 
     def _mpc(self, ctrl, k, x, iters):
         bd = ctrl.balance_dyn
@@ -449,8 +500,10 @@ class Brancher:
                           for n, v in self.cands.affine(ctrl, self.names).items()}
             rec["eig"]["oracle"] = float(np.abs(np.linalg.eigvals(self.cands._oracle[False]["A"])).max())
             Ao, Bo = self.cands._oracle[False]["A"], self.cands._oracle[False]["B"]
-            rec["rho"] = {n: float(np.abs(np.linalg.eigvals(UM.true_closed_loop(K, ctrl.balance_dyn, Ao, Bo))).max())
-                          for n, K in self.cands.gains(ctrl, self.names).items()}
+            rec["rho"] = {n: float(np.abs(np.linalg.eigvals(UM.true_closed_loop(
+                K, self.cands._views.get((id(ctrl), n), ctrl.balance_dyn), Ao, Bo))).max())
+                for n, K in self.cands.gains(ctrl, self.names).items()}
+            rec["robust"] = {n: self.cands._gains[(id(ctrl), n)][2] for n in self.names if n in ROBUST}
             rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
                                                th, al, sent, i0, n, PRED_HORIZON)
         plant.restore(snap)

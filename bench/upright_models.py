@@ -400,3 +400,204 @@ def multi_model_gain(models, Q, R, N, K0, iters: int = 200, tol: float = 1e-9):
             return Kn
         K = Kn
     return K
+
+
+def posterior_theta_row(dyn) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (n + 1,) and covariance (n + 1, n + 1) of the theta row's model part [a, b] of
+    ``dyn`` (a PlanningDynamics on a GP, e.g. the physics part ``balance_dyn``) at the upright
+    rest state s*, u = 0: the GP posterior of the gradient of f at the window w* (R&W eq. 9.1's
+    derivative observations, conditioned on the data instead),
+    E[grad f] = dk(w*, X)/dw* alpha,  Cov[grad f] = d2k(a, b)/da db|_(w*, w*) - G'(K + s^2 I)^-1 G,
+    G = dk(X, w*)/dw*, in target units (x y_scale, x y_scale^2; a prior mean m0 adds its fixed
+    gradient to the mean), mapped onto the state and the control as ``jacobians`` maps the mean's
+    gradient.  The shifts (theta_k -> theta_{k+1}) are not in it: A's theta row = e_theta' + a."""
+    gp = dyn.model.gp
+    kern = gp.kernel
+    L, alpha = gp._factor()
+    X = gp.X
+    xs = dyn.rest_state(theta=math.pi)
+    w0 = dyn.window(torch.from_numpy(xs[None]), torch.zeros((1, 1), dtype=torch.float64))
+    ws = dyn.model.prepare(w0)[0].detach()
+    D = ws.numel()
+    params = [p for p in gp.parameters() if p.requires_grad]
+    try:
+        for p in params:
+            p.requires_grad_(False)
+        with torch.enable_grad():
+            G = torch.autograd.functional.jacobian(lambda a: kern(a[None], X)[0], ws)      # (N, D)
+            H = torch.autograd.functional.jacobian(
+                lambda b: torch.autograd.functional.jacobian(lambda a: kern(a[None], b[None])[0, 0], ws,
+                                                             create_graph=True), ws)      # (D, D)
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+    scale = float(gp.y_scale)
+    mean_w = (G.T @ alpha).numpy() * scale
+    if getattr(gp, "prior_w", None) is not None:
+        mean_w = mean_w + gp.prior_w.detach().numpy()
+    V = torch.linalg.solve_triangular(L, G, upper=False)
+    cov_w = ((H - V.T @ V).numpy()) * scale ** 2
+    cov_w = 0.5 * (cov_w + cov_w.T)
+    M_ = np.zeros((dyn.n + 1, D))          # window column -> [state, u]
+    M_[dyn._state_idx, dyn._state_cols] = 1.0
+    M_[dyn.n, dyn._ctrl_col] = 1.0
+    return M_ @ mean_w, M_ @ cov_w @ M_.T
+
+
+def posterior_models(dyn, n_samples: int, seed: int = 0, inflate: float = 1.0):
+    """``n_samples`` linear models (A_i, B_i (n, 1)) of ``dyn`` at upright whose theta rows
+    [a_i, b_i] are drawn from ``posterior_theta_row`` (covariance x ``inflate``^2), every other
+    row (shifts, ARX) the nominal linearisation's."""
+    A, B, _ = linearisation(dyn)
+    m, C = posterior_theta_row(dyn)
+    it = dyn.i_theta
+    lam, V = np.linalg.eigh(C)
+    Lc = V * np.sqrt(np.clip(lam, 0.0, None)) * inflate
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_samples):
+        r = m + Lc @ rng.standard_normal(len(m))
+        Ai, Bi = A.copy(), B.copy()
+        Ai[it] = A[it] - m[:-1] + r[:-1]       # the nominal row carries the shift; replace its GP part
+        Bi[it] = B[it] - m[-1] + r[-1]
+        out.append((Ai, Bi.reshape(-1, 1)))
+    return out
+
+
+# --------------------------------------------------------------------------- robust gains
+# (docs/learn.md, "A robust balance gain (session 13, robustgain)")
+
+
+def augment_u_lags(A, B, dyn, extra: int = 1):
+    """(A, B) of ``dyn``'s history state with ``extra`` older set-points u_{k-nu-1}.. appended
+    (shifted in from the oldest u_past entry; no model row reads them): the state a gain on
+    the set-point's third difference needs when u_past holds only two."""
+    n = A.shape[0]
+    Aa = np.zeros((n + extra, n + extra))
+    Aa[:n, :n] = A
+    last = dyn.slices["u_past"].stop - 1
+    for j in range(extra):
+        Aa[n + j, last if j == 0 else n + j - 1] = 1.0
+    Ba = np.r_[np.asarray(B, dtype=np.float64).reshape(n, -1), np.zeros((extra, 1))]
+    return Aa, Ba
+
+
+def augmented_view(dyn, extra: int = 1):
+    """What ``true_closed_loop`` reads of ``dyn`` (n, the indices, the shift matrix A) for the
+    state of ``augment_u_lags``."""
+    import types
+
+    A, _ = augment_u_lags(np.asarray(dyn.A, dtype=np.float64), dyn.B, dyn, extra)
+    return types.SimpleNamespace(n=dyn.n + extra, i_theta=dyn.i_theta, i_alpha=dyn.i_alpha, i_u=dyn.i_u, A=A)
+
+
+def augmented_state(dyn, th, al, sent, extra: int = 1) -> np.ndarray:
+    """The history state of ``augment_u_lags`` from the measured histories: ``state_from_history``
+    plus the ``extra`` set-points before u_past's oldest (0 before the start)."""
+    x = dyn.state_from_history(th, al, sent)
+    nu = dyn.slices["u_past"].stop - dyn.slices["u_past"].start
+    old = [sent[-(nu + 1 + j)] if len(sent) >= nu + 1 + j else 0.0 for j in range(extra)]
+    return np.r_[x, old]
+
+
+def shaped_weights(Q, R, N, dyn, dt: float, r_jerk: float, extra: int = 1):
+    """(Q, R, N) of the LQR stage cost on the ``augment_u_lags`` state (zeros for the added
+    lags) plus r_jerk ((u_k - 3 u_{k-1} + 3 u_{k-2} - u_{k-3}) / dt^3)^2: a weight that grows as
+    omega^6 with frequency, against loop gain where the model is not identified."""
+    n = Q.shape[0]
+    na = n + extra
+    Qz = np.zeros((na + 1, na + 1))
+    Qz[:n, :n], Qz[:n, na:], Qz[na:, :n], Qz[na:, na:] = Q, N, N.T, R
+    Qz[n:na, n:na] = 1e-6 * np.eye(extra)          # lqr_terms' regularisation on the added lags
+    if r_jerk:
+        iu = dyn.i_u
+        lag = [iu, iu + 1, iu + 2] if dyn.slices["u_past"].stop - iu >= 3 else [iu, iu + 1, n]
+        v = np.zeros(na + 1)
+        v[na], v[lag[0]], v[lag[1]], v[lag[2]] = 1.0, -3.0, 3.0, -1.0
+        Qz += r_jerk / dt ** 6 * np.outer(v, v)
+    return Qz[:na, :na], Qz[na:, na:], Qz[:na, na:]
+
+
+def dare_gain(A, B, Q, R, N):
+    """K of the discrete Riccati equation (cross term N), or None where it has no stabilising one."""
+    import scipy.linalg as sl
+
+    try:
+        P = sl.solve_discrete_are(A, B, Q, R, s=N)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + N.T)
+    if not np.isfinite(K).all() or np.abs(np.linalg.eigvals(A - B @ K)).max() >= 1.0:
+        return None
+    return K
+
+
+def worst_radius(K, models) -> float:
+    """max_i of the spectral radius of A_i - B_i K over ``models`` [(A_i, B_i)]."""
+    return max(float(np.abs(np.linalg.eigvals(A - B @ K)).max()) for A, B in models)
+
+
+def _shift_lags(c: np.ndarray, f: float) -> np.ndarray:
+    """Coefficients c_j on lags j = 0, 1, .. moved a fraction f of a sample older (f < 0: newer),
+    (1 - f) c_j + f c_{j-1} for f > 0, their sum kept (what leaves the last lag stays there)."""
+    out = (1.0 - abs(f)) * c
+    if f > 0:
+        out[1:] += f * c[:-1]
+        out[-1] += f * c[-1]
+    else:
+        out[:-1] += -f * c[1:]
+        out[0] += -f * c[0]
+    return out
+
+
+def structural_models(A, B, dyn, coupling_shift: float = 0.5, input_gain: float = 0.1,
+                      input_shift: float = 0.5):
+    """The learned linearisation with the mismatches a history model cannot pin down from data
+    that pass upright fast, each alone: the theta row's wrist (alpha) coefficients a fraction
+    ``coupling_shift`` of a sample older and newer (the compliance's and the delay's timing), the
+    ARX row's set-point coefficients x (1 -+ ``input_gain``) (the servo's gain) and
+    ``input_shift`` of a sample older (its delay).  A, B may carry ``augment_u_lags``' extra lags."""
+    B = np.asarray(B, dtype=np.float64).reshape(A.shape[0], -1)
+    it, ia, iu = dyn.i_theta, dyn.i_alpha, dyn.i_u
+    sa, su = dyn.slices["alpha"], dyn.slices["u_past"]
+    out = []
+    for f in (-coupling_shift, coupling_shift):
+        A2 = A.copy()
+        A2[it, sa] = _shift_lags(A[it, sa], f)
+        out.append((A2, B))
+    for g in (1.0 - input_gain, 1.0 + input_gain):
+        A2, B2 = A.copy(), B.copy()
+        A2[ia, su] *= g
+        B2[ia] *= g
+        out.append((A2, B2))
+    A2, B2 = A.copy(), B.copy()
+    c = _shift_lags(np.r_[B[ia, 0], A[ia, su]], input_shift)
+    B2[ia, 0], A2[ia, su] = c[0], c[1:]
+    out.append((A2, B2))
+    return out
+
+
+# the family a robust gain is picked from (``gain_family``): set-point acceleration weights
+# (the loop's 1e-5 first) and third-difference (jerk) weights, fixed before any measurement
+FAMILY_ACC = (1e-5, 3e-5, 1e-4)
+FAMILY_JERK = (1e-9, 3e-9, 1e-8, 3e-8, 1e-7)
+
+
+def gain_family(dyn, s, dt: float, extra: int = 1):
+    """(A, B, [(label, K)]) on the ``augment_u_lags`` state: the LQR of ``dyn``'s upright
+    linearisation with the loop's weights (``lqr_terms``) but the set-point acceleration weight
+    of each FAMILY_ACC, then the loop's with each FAMILY_JERK third-difference weight
+    (``shaped_weights``); members without a stabilising gain are left out."""
+    from dataclasses import replace
+
+    out, AB = [], None
+    for r_acc in FAMILY_ACC:
+        t = M.lqr_terms(dyn, math.pi, replace(s, lqr_r_acc=r_acc), dt)
+        A, B = augment_u_lags(t["A"], t["B"], dyn, extra)
+        AB = AB or (A, B)
+        jerks = (0.0,) + (FAMILY_JERK if r_acc == FAMILY_ACC[0] else ())
+        for r_jerk in jerks:
+            K = dare_gain(A, B, *shaped_weights(t["Q"], t["R"], t["N"], dyn, dt, r_jerk, extra))
+            if K is not None:
+                out.append((f"acc {r_acc:g}" + (f" jerk {r_jerk:g}" if r_jerk else ""), K))
+    return AB[0], AB[1], out
