@@ -601,3 +601,4 @@ def gain_family(dyn, s, dt: float, extra: int = 1):
             if K is not None:
                 out.append((f"acc {r_acc:g}" + (f" jerk {r_jerk:g}" if r_jerk else ""), K))
     return AB[0], AB[1], out
+
