@@ -36,6 +36,12 @@ plant's own delay):
   ``lqr-kf`` (``-kf-q``): the loop's gain on a Kalman filter of its own model (``HistoryKF``);
   ``lqr-mm``: one gain for the physics part, lqr-pi-upright and lqr-arx (``multi_model_gain``);
   ``lqr-acc``: the loop's linearisation with the set-point acceleration weight ``ACC_R``.
+- ``lqr-post``, ``lqr-post-pick``, ``lqr-margin``, ``lqr-jerk``: gains with a margin from the
+  loop's own model (``Candidates._robust``; docs/learn.md, "A robust balance gain (session 13,
+  robustgain)");
+- ``A+B@N`` (e.g. ``lqr+oracle@105``; ``oracle-firstN`` = oracle+lqr@N, ``lqr-firstN`` =
+  lqr+oracle@N): candidate A's set-points for the first N steps, then B's (which phase of a
+  catch a controller loses).
 
 With ``oracle`` among the candidates each record also has ``pred`` (each affine model's theta RMS
 error 1 and 20 steps ahead on the oracle's branch, ``prediction_errors``), ``eig`` (largest
@@ -271,6 +277,22 @@ class Candidates:
         return self._learned[key][0]
 
     def make(self, name, ctrl, k, x, prev):
+        if "@" in name or name.startswith(("oracle-first", "lqr-first")):
+            # a hand-over: A's set-points for the first N steps, then B's ("A+B@N"; the diagnostic
+            # "oracle-firstN" is oracle+lqr@N, "lqr-firstN" lqr+oracle@N)
+            if "@" in name:
+                pair, n_first = name.split("@")
+                first, then = pair.split("+")
+            else:
+                first, n_first = name.split("-first")
+                then = "lqr" if first == "oracle" else "oracle"
+            a, b = self.make(first, ctrl, k, x, prev), self.make(then, ctrl, k, x, prev)
+            count = [0]
+
+            def pi(th, al, sent, plant):
+                count[0] += 1
+                return (a if count[0] <= int(n_first) else b)(th, al, sent, plant)
+            return pi
         if name == "lqr":
             bal = ctrl._bal
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),

@@ -25,6 +25,12 @@ the theta row theta_{k+1} - pi = c_0 + a_0'(s - s*) + b_0 u_k, which they re-est
   ``multi_model_gain`` (``lqr-mm``): one gain for several models; ``true_closed_loop``: a history
   gain closing the loop around the simulator's linearisation (its spectral radius: does the gain
   stabilise the plant?); ``prediction_errors``: the models' 1- and h-step errors on a trajectory.
+
+Robust gains (docs/learn.md, "A robust balance gain (session 13, robustgain)"):
+``posterior_theta_row`` / ``posterior_models`` (the physics part's GP posterior of the theta row's
+gradient at upright, and models sampled from it), ``gain_family`` (acceleration and jerk weights,
+``shaped_weights``, on the ``augment_u_lags`` state), ``structural_models`` (the mismatches a
+history model cannot pin down), ``worst_radius``, ``dare_gain``.
 """
 from __future__ import annotations
 

@@ -162,3 +162,22 @@ def test_oracle_lqg_holds_the_plant_from_its_measurements_alone():
         th.append(obs[1])
     err = np.abs(np.asarray(th[26:]) - math.pi)
     assert err.max() < 0.2 and err[-140:].max() < 0.03
+
+
+def test_a_hand_over_plays_the_first_candidate_for_n_steps_then_the_second():
+    """``A+B@N``: A's set-points on the first N calls of the catch, B's after; ``oracle-firstN``
+    is oracle+lqr@N and ``lqr-firstN`` lqr+oracle@N."""
+
+    class Fake(CF.Candidates):
+        def make(self, name, *a):
+            if name in ("x", "y", "lqr", "oracle"):
+                return lambda *q, _n=name: _n
+            return super().make(name, *a)
+
+    c = Fake(MPCSettings(), FurutaParams(), 1)
+    pi = c.make("x+y@3", None, 0, None, 0.0)
+    assert [pi(None, None, None, None) for _ in range(5)] == ["x", "x", "x", "y", "y"]
+    pi = c.make("oracle-first2", None, 0, None, 0.0)
+    assert [pi(None, None, None, None) for _ in range(3)] == ["oracle", "oracle", "lqr"]
+    pi = c.make("lqr-first1", None, 0, None, 0.0)
+    assert [pi(None, None, None, None) for _ in range(2)] == ["lqr", "oracle"]
