@@ -20,7 +20,8 @@ plant's own delay):
   (``measured_deviation``: one-step differences for the rates, the arm behind the compliance
   taken as the wrist): a perfect linear model with the loop's information;
 - ``oracle-lqg``: the oracle's gain on a Kalman filter of the measurements on the same
-  linearisation (``OracleKF``): a perfect linear model, the loop's information, a proper estimate;
+  linearisation (``OracleKF``): a perfect linear model, the loop's information, a proper estimate
+  (``oracle-lqgS``: the filter started S samples before the switch, 20 by default);
 - ``oracle-agile``, ``oracle-qp-agile``: the same with the set-point rate weight of before
   session 4 (1e-4) and no acceleration weight (``AGILE``): the true state has no noise to chatter on;
 - ``mpc-physics`` (``mpc-physics3``: 3 iterations per step): receding-horizon iLQG on the physics part the LQR is linearised from (the
@@ -306,8 +307,8 @@ class Candidates:
         if name in ("oracle", "oracle-agile"):
             K, zs = t["K"], t["zs"]
             return lambda th, al, sent, plant: float(-(K @ oracle_deviation(zs, plant, sent))[0])
-        if name == "oracle-lqg":
-            return OracleKF(t, self.p)
+        if name.startswith("oracle-lqg"):   # oracle-lqgS: the filter started S samples before the switch (20)
+            return OracleKF(t, self.p, start=int(name[len("oracle-lqg"):] or 20))
         if name == "oracle-measured":
             K, zs, dt = t["K"], t["zs"], self.p.dt
             return lambda th, al, sent, plant: float(-(K @ measured_deviation(zs, th, al, sent, dt))[0])
