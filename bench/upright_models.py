@@ -564,7 +564,7 @@ def structural_models(A, B, dyn, coupling_shift: float = 0.5, input_gain: float 
     ARX row's set-point coefficients x (1 -+ ``input_gain``) (the servo's gain) and
     ``input_shift`` of a sample older (its delay).  A, B may carry ``augment_u_lags``' extra lags."""
     B = np.asarray(B, dtype=np.float64).reshape(A.shape[0], -1)
-    it, ia, iu = dyn.i_theta, dyn.i_alpha, dyn.i_u
+    it, ia = dyn.i_theta, dyn.i_alpha
     sa, su = dyn.slices["alpha"], dyn.slices["u_past"]
     out = []
     for f in (-coupling_shift, coupling_shift):
