@@ -5,11 +5,14 @@ evaluate --json`` does, with the calibration scale c and with c = 1 (the same fi
     python bench/recal_inregion.py --seeds 0-2 [--kinds der,np,pi,sp] [--full] > out.jsonl
     python bench/recal_inregion.py --seeds 0-4 --prior-mean reference --kstep > ref.jsonl
     python bench/recal_inregion.py --seeds 0-4 --input-noise off > nigp.jsonl   # session 12's
+    python bench/recal_inregion.py --seeds 0-4 > lowspeed.jsonl                 # session 13's
 
 One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
 the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
 "latent"; the same fit, ``Calibration.with_method``) and each source of the input-noise term
-(by_input: "heldout", "resolution"; the same fit, ``DynamicsModel.measure_input_noise``), c, the
+(by_input: "heldout", "resolution"; the same fit, ``DynamicsModel.measure_input_noise``) and
+each variant of the low-speed noise factor on top of the default (by_low_speed; the same fit,
+``DynamicsModel.measure_low_speed``), c, the
 latent correction and its folds. The study's settings (quick: 800 windows, 80
 iterations, M = 10). --prior-mean: every kind's ``dfsb.model.PRIOR_MEAN`` (as ``dfsb fit
 --prior-mean``); --kstep: also "kstep_rmse", RMSE^k (k = 1..100) of the mean open-loop rollouts
@@ -90,8 +93,9 @@ def main(argv=None) -> int:
         for kind in args.kinds.split(","):
             model = ex.fit_model(kind, [train], train.dt, settings, seed, lags=10)
             c = model.calibration
-            measured = model.measure_input_noise(
-                model.windows([train], max_points=settings.max_points).origin)
+            origin = model.windows([train], max_points=settings.max_points).origin
+            measured = model.measure_input_noise(origin)
+            low = model.measure_low_speed(origin, c)
             for name in ("D_sin", "D_trw"):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -107,11 +111,17 @@ def main(argv=None) -> int:
                         by_input[source] = {"nlpd": si["nlpd"], "coverage_2sigma": si["coverage_2sigma"],
                                             "scale": entry["scale"], "var": entry["var"],
                                             "beta": entry["beta"]}
+                    by_low = {}
+                    for variant, entry in low.items():
+                        sl = one_step_scores_with(model, data[name], c.with_low_speed(entry))
+                        by_low[variant] = {"nlpd": sl["nlpd"], "coverage_2sigma": sl["coverage_2sigma"],
+                                           "scale": entry["scale"], "a": entry["a"], "s": entry["s"],
+                                           "norm": entry["norm"]}
                 extra = {"kstep_rmse": study_kstep(model, data[name], arx, settings)} if arx else {}
                 print(json.dumps({**extra, "prior_mean": model.config.prior_mean, "seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                                   "nlpd_c1": r["nlpd"], "coverage_c1": r["coverage_2sigma"],
-                                  "by_method": by_method, "by_input": by_input, "method": c.method, "latent": c.latent,
+                                  "by_method": by_method, "by_input": by_input, "by_low_speed": by_low, "method": c.method, "latent": c.latent,
                                   "c": c.scale, "c_raw": c.raw, "folds": c.folds}), flush=True)
     return 0
 

@@ -139,6 +139,19 @@ def test_off_is_todays_predictive_and_stores_nothing(toy_model, tmp_path):   # n
     np.testing.assert_array_equal(back.predictive(X)[1], var)
 
 
+def cli_fit_info(tmp_path, capsys, traj, *options):
+    """``dfsb fit`` of an np inverse model of the toy ``traj`` with ``options``, then ``dfsb
+    info``: (the model file, the data file, info's output)."""
+    data = tmp_path / "train.csv"
+    save_trajectory(traj, data)
+    path = tmp_path / "cli.pt"
+    assert main(["fit", "--data", str(data), "--task", "inverse", "--target", "f", "--positions", "q",
+                 "--lags", "4", "--model", "np", "--max-points", "150", "--max-iter", "15", "--quiet",
+                 "--out", str(path), *options]) == 0
+    assert main(["info", str(path)]) == 0
+    return path, data, capsys.readouterr().out
+
+
 def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
     trajs = [toy(seed=0), toy(seed=1)]
@@ -157,14 +170,8 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     assert DynamicsModel.load(tmp_path / "m.pt").calibration.input_noise == inp
     with pytest.raises(Exception, match="input_noise must be one of"):
         model.calibrate(model.windows(trajs, max_points=200).origin, input_noise="wrong")
-    data = tmp_path / "train.csv"
-    save_trajectory(trajs[0], data)
-    path = tmp_path / "cli.pt"
-    assert main(["fit", "--data", str(data), "--task", "inverse", "--target", "f", "--positions", "q",
-                 "--lags", "4", "--model", "np", "--max-points", "150", "--max-iter", "15", "--quiet",
-                 "--out", str(path), "--input-noise", "heldout"]) == 0
-    assert main(["info", str(path)]) == 0
-    assert "input noise (heldout)" in capsys.readouterr().out
+    path, _data, info = cli_fit_info(tmp_path, capsys, trajs[0], "--input-noise", "heldout")
+    assert "input noise (heldout)" in info
     assert main(["info", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["calibration"]["input_noise"]["source"] == "heldout"
 

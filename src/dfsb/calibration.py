@@ -81,6 +81,15 @@ RHO_GRID = np.concatenate([[1.0], np.geomspace(1.05, RHO_MAX, 60)])
 INPUT_SOURCES = ("heldout", "resolution", "additive")
 INPUT_CHUNK = 2048        # windows per backward pass of ``input_term``
 BETA_MIN = 0.05           # the output noise keeps at least this share of the fitted noise
+# Noise that rises as a joint stops (module doc): where ``low_speed_calibration``'s a_p, s_p come
+# from, and whether the fitted noise stays the training windows' average ("mean") or is only added to
+LOW_SPEED_SOURCES = ("heldout", "train")
+LOW_SPEED_FORMS = ("add", "mean")
+LOW_SPEED_VARIANTS = tuple(f"{s}-{f}" for s in LOW_SPEED_SOURCES for f in LOW_SPEED_FORMS)
+LOW_SPEED_SPAN = 2        # v_p = |x_p,k - x_p,k-2| / (2 dt)
+LOW_SPEED_GRID_N = 12     # candidate widths s_p per position (``speed_grid``)
+LOW_SPEED_A_MAX = 1e3     # a_p <= this: a stuck joint's noise variance at most ~1000x the fitted one
+LOW_SPEED_BINS = (0.0, 0.05, 0.10, 0.25, 0.5, 1.0)   # training-speed quantiles of ``speed_bins``
 
 
 @dataclass
@@ -99,6 +108,9 @@ class Calibration:
     # the input-noise term (module doc) where on: {source, positions, var (s_p per position, in
     # position units^2), beta (output-noise share), scale (c_in), raw, by_fold}; None: off
     input_noise: dict | None = None
+    # the low-speed noise factor (module doc) where on: {variant, source, form, positions, span,
+    # a, s, norm, scale (c_ls), raw, by_fold, by_speed}; None: off
+    low_speed: dict | None = None
 
     def with_method(self, method: str) -> "Calibration":
         """The same measurement, applied by ``method`` ("scale" or "latent")."""
@@ -118,12 +130,25 @@ class Calibration:
             c = np.maximum(c, np.sqrt(a * (1.0 + rho * ratio) / (1.0 + ratio)))
         return c
 
-    def variance(self, latent, noise: float, term=None) -> np.ndarray:
+    def variance(self, latent, noise: float, term=None, speed=None) -> np.ndarray:
         """The calibrated predictive variance at windows with the GP's ``latent`` variance and
         ``noise`` variance: c(x)^2 (latent + noise) (``scales``), or, with ``input_noise`` on,
         c_in^2 (latent + beta noise + term @ s), ``term`` the (n, positions) |g_p(x)|^2 of
-        ``input_term``."""
+        ``input_term``; with ``low_speed`` on, c_ls^2 (latent [+ term @ s] + n0 f(x) / m), n0 =
+        [beta] noise, f = ``low_speed_factor`` at the windows' ``speed`` (``window_speeds``)."""
         latent = np.asarray(latent, dtype=np.float64)
+        if self.low_speed is not None:
+            if speed is None:
+                raise ValueError("the low-speed noise needs the windows' speeds")
+            ls, inp = self.low_speed, self.input_noise
+            u, n0 = latent, noise
+            if inp is not None:
+                if term is None:
+                    raise ValueError("the input-noise calibration needs the mean's input term")
+                u = latent + np.asarray(term) @ np.asarray(inp["var"], dtype=np.float64)
+                n0 = noise * float(inp.get("beta", 1.0))
+            f = low_speed_factor(speed, ls["a"], ls["s"]) / float(ls.get("norm", 1.0))
+            return (u + n0 * f) * float(ls["scale"]) ** 2
         if self.input_noise is None:
             return (latent + noise) * self.scales(latent / noise) ** 2
         if term is None:
@@ -137,6 +162,11 @@ class Calibration:
         ``input_noise_calibration``) on, or off (None)."""
         return replace(self, input_noise=dict(measured) if measured else None)
 
+    def with_low_speed(self, measured: dict | None) -> "Calibration":
+        """The same measurement with the low-speed noise ``measured`` (one variant's entry of
+        ``low_speed_calibration``) on, or off (None)."""
+        return replace(self, low_speed=dict(measured) if measured else None)
+
     @property
     def n(self) -> int:
         return int(sum(f["n"] for f in self.by_fold.values()))
@@ -148,8 +178,9 @@ class Calibration:
     def to_json(self) -> dict:
         d = asdict(self)
         d.update(n=self.n, folds=self.folds)
-        if d["input_noise"] is None:    # off: the file is what a dfsb without the term wrote
-            del d["input_noise"]
+        for key in ("input_noise", "low_speed"):   # off: the file is what a dfsb without it wrote
+            if d[key] is None:
+                del d[key]
         return d
 
     @classmethod
@@ -160,7 +191,8 @@ class Calibration:
         return cls(scale=float(d["scale"]), raw=float(d["raw"]), rule=d.get("rule", DEFAULT_RULE),
                    by_fold=dict(d.get("by_fold", {})), method=d.get("method", "scale"),
                    latent=dict(d["latent"]) if d.get("latent") else None,
-                   input_noise=dict(d["input_noise"]) if d.get("input_noise") else None)
+                   input_noise=dict(d["input_noise"]) if d.get("input_noise") else None,
+                   low_speed=dict(d["low_speed"]) if d.get("low_speed") else None)
 
 
 def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -454,4 +486,176 @@ def input_noise_calibration(gp, origin: np.ndarray, span: int, columns, groups, 
                        "var": [float(x) for x in s], "beta": float(beta),
                        "scale": max(1.0, raw), "raw": raw,
                        "by_fold": by_fold}
+    return out
+
+
+# ------------------------------------------------------------------ noise that rises as a joint stops
+def window_speeds(X, groups, dt: float, span: int = None) -> np.ndarray:
+    """(n, len(groups)): per window and position p (its history's columns ``groups[p]``, newest
+    first) the speed |x_p,k - x_p,k-span| / (span dt) of its newest samples (``LOW_SPEED_SPAN``:
+    a difference over two steps, which halves a quantised encoder's speed noise of one step)."""
+    span = LOW_SPEED_SPAN if span is None else int(span)
+    X = np.asarray(X.cpu() if torch.is_tensor(X) else X, dtype=np.float64)
+    return np.stack([np.abs(X[:, g.start] - X[:, g.start + span]) / (span * dt) for g in groups], 1)
+
+
+def low_speed_factor(speed, a, s) -> np.ndarray:
+    """f(x) = 1 + sum_p a_p exp(-(v_p / s_p)^2): the noise variance's factor at windows with
+    speeds ``speed`` (n, P): 1 + a_p where position p stands still, 1 where all move fast."""
+    speed = np.asarray(speed, dtype=np.float64)
+    a, s = np.asarray(a, dtype=np.float64), np.asarray(s, dtype=np.float64)
+    return 1.0 + np.exp(-(speed / s) ** 2) @ a
+
+
+def speed_grid(speed: np.ndarray) -> list[np.ndarray]:
+    """Per position the candidate widths s_p of ``fit_low_speed``: ``LOW_SPEED_GRID_N`` values
+    geometrically between the 1 % and 50 % quantiles of its |speed| on the training windows
+    (a stuck joint's speeds: the lowest ones; a width above the median would make the term a
+    second homoscedastic noise)."""
+    out = []
+    for v in np.asarray(speed, dtype=np.float64).T:
+        pos = v[v > 0]
+        lo = max(np.quantile(v, 0.01), pos.min() if len(pos) else 1e-12)
+        hi = max(np.quantile(v, 0.5), 2 * lo)
+        out.append(np.geomspace(lo, hi, LOW_SPEED_GRID_N))
+    return out
+
+
+def fit_low_speed(e, base, n0: float, speed, grid, train_speed=None, free_scale: bool = False,
+                  sweeps: int = 2):
+    """(a, s): a_p in [0, ``LOW_SPEED_A_MAX``], s_p in ``grid[p]`` maximising the Gaussian
+    likelihood of residuals e (minimising sum log w + e^2 / w) with variances w = base + n0
+    f(x) / m, f = ``low_speed_factor``; m = mean f over ``train_speed`` (form "mean": the fitted
+    noise stays the training windows' average) or 1 (form "add"); ``free_scale``: w = b f / m with
+    b = mean(e^2 m / f) (source "train": in-sample residuals, their level shrunk by the fit).
+    s by coordinate sweeps over the grid, a by L-BFGS-B at each candidate."""
+    from scipy.optimize import minimize
+
+    e2 = np.asarray(e, dtype=np.float64) ** 2
+    base = np.asarray(base, dtype=np.float64)
+    speed = np.asarray(speed, dtype=np.float64)
+    P = speed.shape[1]
+
+    def parts(s):
+        phi = np.exp(-(speed / s) ** 2)
+        mphi = None if train_speed is None else np.exp(-(train_speed / s) ** 2).mean(0)
+        return phi, mphi
+
+    def nll(a, phi, mphi):
+        f = 1.0 + phi @ a
+        if mphi is not None:
+            f = f / (1.0 + mphi @ a)
+        w = np.mean(e2 / f) * f if free_scale else base + n0 * f
+        return float(np.sum(np.log(w) + e2 / w))
+
+    def best_a(s, start):
+        phi, mphi = parts(s)
+        r = minimize(nll, start, args=(phi, mphi), method="L-BFGS-B",
+                     bounds=[(0.0, LOW_SPEED_A_MAX)] * P)
+        return r.fun, np.clip(r.x, 0.0, LOW_SPEED_A_MAX)
+
+    s = np.array([g[len(g) // 2] for g in grid])
+    a = np.zeros(P)
+    best = best_a(s, a)
+    for _ in range(sweeps):
+        for p in range(P):
+            for cand in grid[p]:
+                trial = s.copy()
+                trial[p] = cand
+                for start in (best[1], np.where(np.arange(P) == p, 1.0, best[1])):
+                    got = best_a(trial, start)
+                    if got[0] < best[0] - 1e-9:
+                        best, s = got, trial
+    # then a and log s together from the grid's best (the grid is coarse: 1.4x steps)
+    lo, hi = np.log([g[0] for g in grid]), np.log([g[-1] for g in grid])
+
+    def joint(t):
+        return nll(t[:P], *parts(np.exp(t[P:])))
+
+    r = minimize(joint, np.concatenate([best[1], np.log(s)]), method="L-BFGS-B",
+                 bounds=[(0.0, LOW_SPEED_A_MAX)] * P + list(zip(lo, hi)))
+    if r.fun < best[0]:
+        return np.clip(r.x[:P], 0.0, LOW_SPEED_A_MAX), np.exp(r.x[P:])
+    return best[1], s
+
+
+def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, positions, dt: float,
+                          base: Calibration, rule: str = DEFAULT_RULE, designs=None) -> dict:
+    """{variant: entry} for every ``LOW_SPEED_VARIANTS`` (module doc): the noise part of the
+    predictive variance ``base`` (with its input-noise term where on: v = latent + term s +
+    n0, n0 = beta noise; else v = latent + n0, n0 = noise) times f(x) / m (``low_speed_factor``
+    of the window's speeds, ``window_speeds``), a_p and s_p by ``fit_low_speed`` on the held-out
+    designs' residuals (source "heldout") or the training windows' in-sample residuals ("train"),
+    m = 1 (form "add") or f's mean over the training windows ("mean"); then c_ls = max(1, the
+    largest design's rule scale of z = (y - mean) / sqrt(v)). Each entry: {variant, source, form,
+    positions, span, a, s, norm, scale, raw, by_fold, by_speed}; by_speed: per design and
+    position mean z^2 before / after in bins of the training speeds' quantiles. {} without a
+    fold design."""
+    inp = base.input_noise
+    noise = gp.target_noise_var
+    n0 = noise * (float(inp.get("beta", 1.0)) if inp else 1.0)
+    s_in = np.asarray(inp["var"], dtype=np.float64) if inp else None
+    Xall = gp.X.cpu().numpy()
+    train_speed = window_speeds(Xall, groups, dt)
+    grid = speed_grid(train_speed)
+    data = {}
+    for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
+        with torch.no_grad():
+            rows = held_out_predictions(gp, folds, groups if inp else None)
+        e, u, V = [], [], []
+        for (held, _cond), row in zip(folds, rows):
+            y, mean, latent = row[:3]
+            e.append((y - mean).cpu().numpy())
+            u.append(latent.cpu().numpy() + (row[3] @ s_in if inp else 0.0))
+            V.append(train_speed[held])
+        e, u, V = (np.concatenate(a) for a in (e, u, V))
+        ok = np.isfinite(e) & np.isfinite(u)
+        if ok.any():
+            data[name] = (e[ok], u[ok], V[ok], how)
+    if not data:
+        return {}
+    pooled = [np.concatenate([d[i] for d in data.values()]) for i in range(3)]
+    with torch.no_grad():
+        e_train = (gp.targets() - gp.predict(gp.X, with_var=False)[0]).cpu().numpy()
+    edges = np.quantile(train_speed, LOW_SPEED_BINS, axis=0)       # (bins, P)
+    out = {}
+    for source in LOW_SPEED_SOURCES:
+        for form in LOW_SPEED_FORMS:
+            norm_speed = train_speed if form == "mean" else None
+            if source == "heldout":
+                a, s = fit_low_speed(pooled[0], pooled[1], n0, pooled[2], grid, norm_speed)
+            else:
+                a, s = fit_low_speed(e_train, np.zeros(len(e_train)), n0, train_speed, grid,
+                                     norm_speed, free_scale=True)
+            norm = float(np.mean(low_speed_factor(train_speed, a, s))) if form == "mean" else 1.0
+            by_fold, by_speed = {}, {}
+            for name, (e, u, V, how) in data.items():
+                z0 = e / np.sqrt(u + n0)
+                z = e / np.sqrt(u + n0 * low_speed_factor(V, a, s) / norm)
+                by_fold[name] = {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
+                                 "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)),
+                                 "n": int(len(z)), "how": how}
+                by_speed[name] = speed_bins(V, edges, z0, z)
+            raw = max(f["raw"] for f in by_fold.values())
+            variant = f"{source}-{form}"
+            out[variant] = {"variant": variant, "source": source, "form": form,
+                            "positions": list(positions), "span": LOW_SPEED_SPAN,
+                            "a": [float(x) for x in a], "s": [float(x) for x in s], "norm": norm,
+                            "scale": max(1.0, raw), "raw": raw, "by_fold": by_fold,
+                            "by_speed": by_speed}
+    return out
+
+
+def speed_bins(V, edges, *z) -> list:
+    """Per position p: [[upper speed, windows, mean z^2 of each of ``z``], ...] over the bins
+    between ``edges[:, p]`` (speed quantiles of the training windows; the last bin is open)."""
+    out = []
+    for p in range(V.shape[1]):
+        rows, lo = [], -np.inf
+        for i, hi in enumerate(list(edges[1:-1, p]) + [np.inf]):
+            m = (V[:, p] >= lo) & (V[:, p] < hi) if i else V[:, p] < hi
+            rows.append([float(hi), int(m.sum())] + [float(np.mean(zz[m] ** 2)) if m.any() else None
+                                                       for zz in z])
+            lo = hi
+        out.append(rows)
     return out

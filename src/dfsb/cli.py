@@ -35,6 +35,9 @@ AUTO_SPARSE_ABOVE = 4000
 # that lost its precision (session 8, lead)")
 AUTO_INDUCING = 128
 EVERY_WINDOW_KINDS = ("pi", "sp")
+# dfsb fit --low-speed-noise: calibration.LOW_SPEED_VARIANTS and "off" (spelled out: the parser
+# imports no torch; a test checks they agree)
+LOW_SPEED_CHOICES = ("heldout-add", "heldout-mean", "train-add", "train-mean", "off")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -183,6 +186,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "term's training average ('resolution') or kept ('additive'); default: "
                         "dfsb.model.INPUT_NOISE ('resolution' for pi and sp, off for the other "
                         "kinds; docs/decisions.md, ## Noise on the inputs (session 12, nigp))")
+    p.add_argument("--low-speed-noise", choices=LOW_SPEED_CHOICES, default=None,
+                   help="multiply the one-step predictive's noise variance by f(x) = 1 + sum_p a_p "
+                        "exp(-(v_p / s_p)^2), v_p the speed of position p at the window's newest "
+                        "samples (a joint that sticks: its torque anywhere within the friction "
+                        "band), a_p, s_p fitted on the held-out windows ('heldout-*') or the "
+                        "training residuals ('train-*'), the fitted noise only added to ('*-add') "
+                        "or kept as the training windows' average ('*-mean'); default: "
+                        "dfsb.model.LOW_SPEED (off for every kind; docs/decisions.md, ## Noise "
+                        "that rises as a joint stops (session 13, lowspeed))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "
@@ -405,7 +417,7 @@ def cmd_fit(args) -> int:
                            calibrate=False if args.no_calibration else None,
                            calibration_method=args.calibration,
                            range_guard=args.range_guard, inducing_rule=args.inducing_rule,
-                           input_noise=args.input_noise)
+                           input_noise=args.input_noise, low_speed=args.low_speed_noise)
     finally:
         progress.close()
     model.save(args.out)

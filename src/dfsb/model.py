@@ -64,6 +64,11 @@ PRIOR_MEAN: dict[str, str] = {}   # kind -> default where not "constant". pi and
 # than 0.005 nats; in region none pushed out); der and np did not with any source (EMPS der
 # +0.70 nats, cells pushed out) (docs/decisions.md, "Noise on the inputs (session 12, nigp)")
 INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
+# Noise that rises as a joint stops (``calibration.low_speed_calibration``): kind -> the variant
+# (``calibration.LOW_SPEED_VARIANTS``) whose factor f(x) = 1 + sum_p a_p exp(-(v_p / s_p)^2) on
+# the noise part ``fit`` adds to the one-step predictive variance; a kind not named has none
+# (docs/decisions.md, "Noise that rises as a joint stops (session 13, lowspeed)")
+LOW_SPEED: dict[str, str] = {}
 
 
 @dataclass
@@ -212,7 +217,7 @@ class DynamicsModel:
             device: str = "cpu", optimise_inducing: bool = False,
             calibrate: bool | None = None, calibration_method: str | None = None,
             range_guard: bool | None = None, inducing_rule: str | None = None,
-            input_noise: str | None = None) -> TrainReport:
+            input_noise: str | None = None, low_speed: str | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
@@ -224,7 +229,8 @@ class DynamicsModel:
         (a fit without the guard keeps the bound). `inducing_rule` (None:
         ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows.
         `input_noise` (None: ``INPUT_NOISE`` of the kind; "off": none): the calibration adds the
-        input-noise term of that source (``calibrate``)."""
+        input-noise term of that source (``calibrate``); `low_speed` (None: ``LOW_SPEED`` of the
+        kind; "off": none): and the low-speed noise factor of that variant."""
         w = self.windows(trajs, max_points=max_points)
         guard = RANGE_GUARD if range_guard is None else range_guard
         if guard and self._range_guarded:   # the guard decides the bound anew: ML-II unbounded
@@ -240,8 +246,10 @@ class DynamicsModel:
             self.guard_range(w.X, w.y, w.origin, max_iter=max_iter, restarts=restarts, seed=seed)
         if cal.CALIBRATE if calibrate is None else calibrate:
             source = INPUT_NOISE.get(self.config.kind) if input_noise is None else input_noise
+            slow = LOW_SPEED.get(self.config.kind) if low_speed is None else low_speed
             self.calibrate(w.origin, method=calibration_method,
-                           input_noise=None if source == "off" else source)
+                           input_noise=None if source == "off" else source,
+                           low_speed=None if slow == "off" else slow)
         return report
 
     def guard_rbf(self, origin: np.ndarray) -> dict | None:
@@ -333,11 +341,14 @@ class DynamicsModel:
         return self.spec.first_step + 2, [self.layout[p].start for p in self.spec.positions]
 
     def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
-                  method: str | None = None, input_noise: str | None = None) -> cal.Calibration:
+                  method: str | None = None, input_noise: str | None = None,
+                  low_speed: str | None = None) -> cal.Calibration:
         """Measure and store the held-out scale of the predictive std (``dfsb.calibration``)
         for the fitted GP, whose training windows came from (file, step) ``origin``;
         ``input_noise`` (one of ``calibration.INPUT_SOURCES``, None: off): with that source's
-        input-noise term (``measure_input_noise``)."""
+        input-noise term (``measure_input_noise``); ``low_speed`` (one of
+        ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
+        (``measure_low_speed``)."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
@@ -347,6 +358,11 @@ class DynamicsModel:
                 raise ModelError(f"input_noise must be one of {', '.join(cal.INPUT_SOURCES)} or "
                                  f"off, got {input_noise!r}")
             result = result.with_input_noise(self.measure_input_noise(origin, rule).get(input_noise))
+        if low_speed is not None:
+            if low_speed not in cal.LOW_SPEED_VARIANTS:
+                raise ModelError(f"low_speed must be one of {', '.join(cal.LOW_SPEED_VARIANTS)} or "
+                                 f"off, got {low_speed!r}")
+            result = result.with_low_speed(self.measure_low_speed(origin, result, rule).get(low_speed))
         self.config.extra["calibration"] = result.to_json()
         return result
 
@@ -355,6 +371,19 @@ class DynamicsModel:
         (``calibration.input_noise_calibration``; nothing stored: ``calibrate`` stores one)."""
         return cal.input_noise_calibration(self.gp, origin, *self._fold_span_columns(),
                                            self.input_groups, self.spec.positions, rule)
+
+    def measure_low_speed(self, origin: np.ndarray, base: cal.Calibration,
+                          rule: str = cal.DEFAULT_RULE) -> dict:
+        """{variant: low-speed noise factor} of every ``calibration.LOW_SPEED_VARIANTS`` on top of
+        the calibration ``base`` (its input-noise term where on) for the fitted GP
+        (``calibration.low_speed_calibration``; nothing stored: ``calibrate`` stores one)."""
+        return cal.low_speed_calibration(self.gp, origin, *self._fold_span_columns(),
+                                         self.input_groups, self.spec.positions, self.config.dt,
+                                         base, rule)
+
+    def window_speeds(self, X, span: int | None = None) -> np.ndarray:
+        """(n, positions) |x_p,k - x_p,k-span| / (span dt) at windows X (``calibration.window_speeds``)."""
+        return cal.window_speeds(self.prepare(X), self.input_groups, self.config.dt, span)
 
     @property
     def input_groups(self) -> list[range]:
@@ -432,15 +461,17 @@ class DynamicsModel:
         noise variance, times c(x)^2 (``calibration.scales``: the single scale c, or with method
         "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False;
         with the input-noise term on, c_in^2 (latent + noise + g(x)^T Sigma_x g(x))
-        (``Calibration.variance``, ``input_term``). ``calibration``: that one instead of the
-        stored one (the same fit scored another way)."""
+        (``Calibration.variance``, ``input_term``); with the low-speed noise on, its noise part
+        times f(x) / m at the windows' speeds (``window_speeds``). ``calibration``: that one
+        instead of the stored one (the same fit scored another way)."""
         mean, latent = self.predict(X)
         latent = latent.numpy()
         noise = self.gp.target_noise_var
         var = latent + noise
         if calibrated:
             c = self.calibration if calibration is None else calibration
-            var = c.variance(latent, noise, self.input_term(X) if c.input_noise else None)
+            speed = self.window_speeds(X, c.low_speed["span"]) if c.low_speed else None
+            var = c.variance(latent, noise, self.input_term(X) if c.input_noise else None, speed)
         return mean.numpy(), var
 
     # ------------------------------------------------------------------ persistence

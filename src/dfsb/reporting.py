@@ -217,6 +217,12 @@ def format_info(info: dict) -> str:
             sx = ", ".join(f"{p} {math.sqrt(v):.3g}" for p, v in zip(inp["positions"], inp["var"]))
             lines.append(f"            input noise ({inp['source']}): std x {inp['scale']:.3g} of "
                          f"sqrt(latent + {inp['beta']:.3g} noise + g^T Sigma_x g), Sigma_x std {sx}")
+        slow = c.get("low_speed")
+        if slow:
+            parts = ", ".join(f"{p} a {a:.3g} s {s:.3g}/s" for p, a, s in
+                              zip(slow["positions"], slow["a"], slow["s"]))
+            lines.append(f"            low-speed noise ({slow['variant']}): std x {slow['scale']:.3g}, "
+                         f"noise x (1 + sum a exp(-(v / s)^2)) / {slow['norm']:.3g}: {parts}")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():

@@ -16,7 +16,8 @@ included) and the share of targets within mean +- 2 std, with the predictive std
 model's held-out calibration c (``dfsb.calibration``, its default method), the same without
 (``uncalibrated``) and with each method (``by_method``: "scale", "latent"; the same fit) and
 each source of the input-noise term (``by_input``: ``calibration.INPUT_SOURCES``; the same fit,
-``DynamicsModel.measure_input_noise``); plus z_rms = RMS of (y - mean) / std
+``DynamicsModel.measure_input_noise``) and each variant of the low-speed noise factor on top of
+the default (``by_low_speed``: ``calibration.LOW_SPEED_VARIANTS``, ``DynamicsModel.measure_low_speed``); plus z_rms = RMS of (y - mean) / std
 (1 for an honest Gaussian; 10: errors ten times the predicted std). ``outside_share`` measures
 how far a test run leaves the training region: per position, the share of test samples outside the training range.
 """
@@ -252,7 +253,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              "c_median": float(np.median(c)), "c_max": float(np.max(c))}
                          for m, c in scale_x.items()}
             # the input-noise term of each source, measured on the fit's own training windows
-            measured = model.measure_input_noise(model.windows(bed.train, max_points=max_points).origin)
+            origin = model.windows(bed.train, max_points=max_points).origin
+            measured = model.measure_input_noise(origin)
             term = model.input_term(w.X[keep])
             by_input, std_input = {}, {}
             for source, entry in measured.items():
@@ -261,7 +263,18 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 by_input[source] = {"nlpd": nlpd(mean, v_in, y), "coverage_2sigma": coverage(mean, v_in, y),
                                     "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_in))),
                                     "scale": entry["scale"], "var": entry["var"], "beta": entry["beta"]}
-            v_default = calib.variance(latent, noise, term)   # what one_step_scores scored
+            # the low-speed noise factor of each variant on top of the default, the same fit
+            speed = model.window_speeds(w.X[keep])
+            by_low, std_low = {}, {}
+            for variant, entry in model.measure_low_speed(origin, calib).items():
+                v_ls = calib.with_low_speed(entry).variance(latent, noise, term, speed)
+                std_low[variant] = np.sqrt(v_ls)
+                by_low[variant] = {"nlpd": nlpd(mean, v_ls, y), "coverage_2sigma": coverage(mean, v_ls, y),
+                                   "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_ls))),
+                                   **{k: entry[k] for k in ("scale", "a", "s", "norm", "by_fold",
+                                                            "by_speed")}}
+            v_default = calib.variance(latent, noise, term,
+                                       speed if calib.low_speed else None)   # what one_step_scores scored
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
@@ -279,7 +292,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                       "calibration": calib.to_json(),
                       "uncalibrated": {"nlpd": raw["nlpd"], "coverage_2sigma": raw["coverage_2sigma"],
                                        "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
-                      "by_method": by_method, "by_input": by_input,
+                      "low_speed": calib.low_speed["variant"] if calib.low_speed else "none",
+                      "by_method": by_method, "by_input": by_input, "by_low_speed": by_low,
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
                       "windows": int(model.gp.X.shape[0])}
         if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
@@ -288,7 +302,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              "std_uncalibrated": std, "ratio": latent / noise,
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
                              **{f"std_input_{k}": v for k, v in std_input.items()},
-                             "input_term": term}
+                             **{f"std_low_{k}": v for k, v in std_low.items()},
+                             "input_term": term, "speed": speed}
         say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
     if reference is None:
         raise DfsbError(f"{bed.name}: no kind could be fitted ({rows})")
