@@ -125,6 +125,9 @@ def test_off_by_default_is_todays_predictive_to_the_bit_and_an_old_file_predicts
     expect = (latent.numpy() + model.input_term(X) @ np.asarray(inp["var"])
               + float(inp["beta"]) * noise * f) * entry["scale"] ** 2
     np.testing.assert_allclose(v_on, expect, rtol=1e-12)
+    keep = model.measure_low_speed(origin, c)["train-keep"]     # only widens: never below today
+    assert keep["scale"] >= inp["scale"]
+    assert np.all(model.predictive(X, calibration=c.with_low_speed(keep))[1] >= var * (1 - 1e-12))
 
 
 def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):

@@ -46,6 +46,21 @@ windows (NIGP's noise refit with the input term, one step, the kernel kept); "ad
 same s_p with beta = 1 (the term only adds). c_in: the "quantile" rule on the held-out z with
 the term, floored at 1, as c.
 
+Noise that rises as a joint stops (``low_speed_calibration``, ``Calibration.low_speed``; off by
+default, ``model.LOW_SPEED``; docs/decisions.md, "Noise that rises as a joint stops (session
+13, lowspeed)"): a joint held by static friction (stiction) has its torque anywhere within the
+friction band, which no function of the motion says, so the noise part of the predictive
+variance is made input-dependent: v(x) = c_ls^2 (latent [+ term s] + n0 f(x) / m), f(x) = 1 +
+sum_p a_p exp(-(v_p / s_p)^2), v_p = |x_p,k - x_p,k-2| / (2 dt) the speed of position p at the
+window's newest samples (``window_speeds``), n0 the noise part of the calibration below it
+([beta] noise). a_p >= 0, s_p > 0 maximise the Gaussian likelihood (``fit_low_speed``) of the
+held-out designs' residuals (source "heldout") or of the training windows' in-sample residuals
+with a free level (source "train": a parametric fit to the squared residuals, as the "most
+likely heteroscedastic GP", Kersting et al. 2007, fits a second GP); m = 1 (form "add": f only
+widens) or f's mean over the training windows (form "mean": the ML-II noise stays their average).
+c_ls: the quantile rule on the held-out z with the factor, floored at 1; form "keep" (m = 1):
+floored at the calibration's own scale (c_in or c) as well, so no window's variance falls.
+
 Where c acts (``DynamicsModel.predictive``): one-step predictive distributions, i.e. ``dfsb
 evaluate`` (NLPD, coverage_2sigma), ``dfsb predict``'s std, the test beds. Where it does not:
 ``DynamicsModel.predict`` (latent variance) and everything built on it, rollouts' particles and
@@ -82,9 +97,10 @@ INPUT_SOURCES = ("heldout", "resolution", "additive")
 INPUT_CHUNK = 2048        # windows per backward pass of ``input_term``
 BETA_MIN = 0.05           # the output noise keeps at least this share of the fitted noise
 # Noise that rises as a joint stops (module doc): where ``low_speed_calibration``'s a_p, s_p come
-# from, and whether the fitted noise stays the training windows' average ("mean") or is only added to
+# from, and whether the fitted noise stays the training windows' average ("mean") or is only added
+# to ("add"; "keep": and the std scale is never below the calibration's without the factor)
 LOW_SPEED_SOURCES = ("heldout", "train")
-LOW_SPEED_FORMS = ("add", "mean")
+LOW_SPEED_FORMS = ("add", "mean", "keep")
 LOW_SPEED_VARIANTS = tuple(f"{s}-{f}" for s in LOW_SPEED_SOURCES for f in LOW_SPEED_FORMS)
 LOW_SPEED_SPAN = 2        # v_p = |x_p,k - x_p,k-2| / (2 dt)
 LOW_SPEED_GRID_N = 12     # candidate widths s_p per position (``speed_grid``)
@@ -586,8 +602,9 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     n0, n0 = beta noise; else v = latent + n0, n0 = noise) times f(x) / m (``low_speed_factor``
     of the window's speeds, ``window_speeds``), a_p and s_p by ``fit_low_speed`` on the held-out
     designs' residuals (source "heldout") or the training windows' in-sample residuals ("train"),
-    m = 1 (form "add") or f's mean over the training windows ("mean"); then c_ls = max(1, the
-    largest design's rule scale of z = (y - mean) / sqrt(v)). Each entry: {variant, source, form,
+    m = 1 (forms "add", "keep") or f's mean over the training windows ("mean"); then c_ls = max(1,
+    the largest design's rule scale of z = (y - mean) / sqrt(v)); form "keep": c_ls at least the
+    scale of ``base`` (c_in with the input term, else c): the factor only widens. Each entry: {variant, source, form,
     positions, span, a, s, norm, scale, raw, by_fold, by_speed}; by_speed: per design and
     position mean z^2 before / after in bins of the training speeds' quantiles. {} without a
     fold design."""
@@ -595,6 +612,7 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     noise = gp.target_noise_var
     n0 = noise * (float(inp.get("beta", 1.0)) if inp else 1.0)
     s_in = np.asarray(inp["var"], dtype=np.float64) if inp else None
+    base_scale = float(inp["scale"]) if inp else float(base.scale)   # form "keep"'s floor
     Xall = gp.X.cpu().numpy()
     train_speed = window_speeds(Xall, groups, dt)
     grid = speed_grid(train_speed)
@@ -618,15 +636,17 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     with torch.no_grad():
         e_train = (gp.targets() - gp.predict(gp.X, with_var=False)[0]).cpu().numpy()
     edges = np.quantile(train_speed, LOW_SPEED_BINS, axis=0)       # (bins, P)
-    out = {}
+    out, fits = {}, {}
     for source in LOW_SPEED_SOURCES:
         for form in LOW_SPEED_FORMS:
             norm_speed = train_speed if form == "mean" else None
-            if source == "heldout":
-                a, s = fit_low_speed(pooled[0], pooled[1], n0, pooled[2], grid, norm_speed)
-            else:
-                a, s = fit_low_speed(e_train, np.zeros(len(e_train)), n0, train_speed, grid,
-                                     norm_speed, free_scale=True)
+            key = (source, form == "mean")       # "add" and "keep" share their fit
+            if key not in fits and source == "heldout":
+                fits[key] = fit_low_speed(pooled[0], pooled[1], n0, pooled[2], grid, norm_speed)
+            elif key not in fits:
+                fits[key] = fit_low_speed(e_train, np.zeros(len(e_train)), n0, train_speed, grid,
+                                          norm_speed, free_scale=True)
+            a, s = fits[key]
             norm = float(np.mean(low_speed_factor(train_speed, a, s))) if form == "mean" else 1.0
             by_fold, by_speed = {}, {}
             for name, (e, u, V, how) in data.items():
@@ -637,11 +657,12 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
                                  "n": int(len(z)), "how": how}
                 by_speed[name] = speed_bins(V, edges, z0, z)
             raw = max(f["raw"] for f in by_fold.values())
+            floor = base_scale if form == "keep" else 1.0
             variant = f"{source}-{form}"
             out[variant] = {"variant": variant, "source": source, "form": form,
                             "positions": list(positions), "span": LOW_SPEED_SPAN,
                             "a": [float(x) for x in a], "s": [float(x) for x in s], "norm": norm,
-                            "scale": max(1.0, raw), "raw": raw, "by_fold": by_fold,
+                            "scale": max(1.0, floor, raw), "raw": raw, "by_fold": by_fold,
                             "by_speed": by_speed}
     return out
 

@@ -37,7 +37,8 @@ AUTO_INDUCING = 128
 EVERY_WINDOW_KINDS = ("pi", "sp")
 # dfsb fit --low-speed-noise: calibration.LOW_SPEED_VARIANTS and "off" (spelled out: the parser
 # imports no torch; a test checks they agree)
-LOW_SPEED_CHOICES = ("heldout-add", "heldout-mean", "train-add", "train-mean", "off")
+LOW_SPEED_CHOICES = ("heldout-add", "heldout-mean", "heldout-keep", "train-add", "train-mean",
+                     "train-keep", "off")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -191,8 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "exp(-(v_p / s_p)^2), v_p the speed of position p at the window's newest "
                         "samples (a joint that sticks: its torque anywhere within the friction "
                         "band), a_p, s_p fitted on the held-out windows ('heldout-*') or the "
-                        "training residuals ('train-*'), the fitted noise only added to ('*-add') "
-                        "or kept as the training windows' average ('*-mean'); default: "
+                        "training residuals ('train-*'), the fitted noise only added to ('*-add'; "
+                        "'*-keep': and the std scale kept at least the calibration's) or kept as "
+                        "the training windows' average ('*-mean'); default: "
                         "dfsb.model.LOW_SPEED (off for every kind; docs/decisions.md, ## Noise "
                         "that rises as a joint stops (session 13, lowspeed))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
