@@ -107,7 +107,8 @@ def main(argv=None) -> int:
                         by_method[m] = {"nlpd": sm["nlpd"], "coverage_2sigma": sm["coverage_2sigma"]}
                     by_input = {}
                     for source, entry in measured.items():
-                        si = one_step_scores_with(model, data[name], c.with_input_noise(entry))
+                        si = one_step_scores_with(model, data[name],
+                                                  c.with_low_speed(None).with_input_noise(entry))
                         by_input[source] = {"nlpd": si["nlpd"], "coverage_2sigma": si["coverage_2sigma"],
                                             "scale": entry["scale"], "var": entry["var"],
                                             "beta": entry["beta"]}

@@ -1,7 +1,8 @@
 """Noise that rises as a joint stops (dfsb.calibration's low-speed factor): on windows whose noise
 std is known to rise as a speed goes to 0 the fit recovers the shape and covers the slow windows
 that one homoscedastic noise under-covers; off by default (today's predictive to the bit, nothing
-stored, an older file predicts as before); on through fit, the file and the CLI."""
+stored, an older file predicts as before); on through fit, the file and the CLI; on by default
+for sp ("heldout-keep")."""
 
 import json
 
@@ -94,9 +95,7 @@ def pi_model():
 
 
 def test_off_by_default_is_todays_predictive_to_the_bit_and_an_old_file_predicts_as_before(pi_model, tmp_path):
-    from dfsb import model as model_module
-    assert model_module.LOW_SPEED == {}
-    model = pi_model
+    model = pi_model                          # pi: no low-speed factor by default
     c = model.calibration
     assert c.low_speed is None and "low_speed" not in model.config.extra["calibration"]
     inp = c.input_noise                       # pi: the input-noise term on (session 12)
@@ -150,3 +149,17 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     assert "low-speed noise (heldout-add)" in info
     assert main(["evaluate", "--model", str(path), "--data", str(data), "--json"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["low_speed"] == "heldout-add"
+
+
+def test_the_default_is_heldout_keep_for_sp_only_and_off_on_request():
+    from dfsb import model as model_module
+    assert model_module.LOW_SPEED == {"sp": "heldout-keep"}
+    physics = PhysicalModel.from_toml(PHYSICS.replace('target = "q"', 'target = "f"'))
+    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
+    for option, variant in ((None, "heldout-keep"), ("off", None)):
+        model = DynamicsModel.create("sp", spec, 0.01, physics=physics)
+        model.fit([toy(seed=0), toy(seed=1)], max_points=150, max_iter=10, low_speed=option)
+        ls = model.calibration.low_speed
+        assert (ls["variant"] if ls else None) == variant
+        if ls:   # "keep": the std scale at least the input-noise calibration's c_in
+            assert ls["scale"] >= model.calibration.input_noise["scale"]

@@ -46,8 +46,8 @@ windows (NIGP's noise refit with the input term, one step, the kernel kept); "ad
 same s_p with beta = 1 (the term only adds). c_in: the "quantile" rule on the held-out z with
 the term, floored at 1, as c.
 
-Noise that rises as a joint stops (``low_speed_calibration``, ``Calibration.low_speed``; off by
-default, ``model.LOW_SPEED``; docs/decisions.md, "Noise that rises as a joint stops (session
+Noise that rises as a joint stops (``low_speed_calibration``, ``Calibration.low_speed``; on for
+sp with the variant "heldout-keep", ``model.LOW_SPEED``; docs/decisions.md, "Noise that rises as a joint stops (session
 13, lowspeed)"): a joint held by static friction (stiction) has its torque anywhere within the
 friction band, which no function of the motion says, so the noise part of the predictive
 variance is made input-dependent: v(x) = c_ls^2 (latent [+ term s] + n0 f(x) / m), f(x) = 1 +
@@ -596,7 +596,8 @@ def fit_low_speed(e, base, n0: float, speed, grid, train_speed=None, free_scale:
 
 
 def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, positions, dt: float,
-                          base: Calibration, rule: str = DEFAULT_RULE, designs=None) -> dict:
+                          base: Calibration, rule: str = DEFAULT_RULE, designs=None,
+                          variants=None) -> dict:
     """{variant: entry} for every ``LOW_SPEED_VARIANTS`` (module doc): the noise part of the
     predictive variance ``base`` (with its input-noise term where on: v = latent + term s +
     n0, n0 = beta noise; else v = latent + n0, n0 = noise) times f(x) / m (``low_speed_factor``
@@ -606,8 +607,8 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     the largest design's rule scale of z = (y - mean) / sqrt(v)); form "keep": c_ls at least the
     scale of ``base`` (c_in with the input term, else c): the factor only widens. Each entry: {variant, source, form,
     positions, span, a, s, norm, scale, raw, by_fold, by_speed}; by_speed: per design and
-    position mean z^2 before / after in bins of the training speeds' quantiles. {} without a
-    fold design."""
+    position mean z^2 before / after in bins of the training speeds' quantiles; ``variants``
+    (None: all): only those. {} without a fold design."""
     inp = base.input_noise
     noise = gp.target_noise_var
     n0 = noise * (float(inp.get("beta", 1.0)) if inp else 1.0)
@@ -618,6 +619,8 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     grid = speed_grid(train_speed)
     data = {}
     for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
+        if not folds:
+            continue
         with torch.no_grad():
             rows = held_out_predictions(gp, folds, groups if inp else None)
         e, u, V = [], [], []
@@ -633,12 +636,17 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     if not data:
         return {}
     pooled = [np.concatenate([d[i] for d in data.values()]) for i in range(3)]
-    with torch.no_grad():
-        e_train = (gp.targets() - gp.predict(gp.X, with_var=False)[0]).cpu().numpy()
+    variants = LOW_SPEED_VARIANTS if variants is None else tuple(variants)
+    e_train = None
+    if any(v.startswith("train") for v in variants):
+        with torch.no_grad():
+            e_train = (gp.targets() - gp.predict(gp.X, with_var=False)[0]).cpu().numpy()
     edges = np.quantile(train_speed, LOW_SPEED_BINS, axis=0)       # (bins, P)
     out, fits = {}, {}
     for source in LOW_SPEED_SOURCES:
         for form in LOW_SPEED_FORMS:
+            if f"{source}-{form}" not in variants:
+                continue
             norm_speed = train_speed if form == "mean" else None
             key = (source, form == "mean")       # "add" and "keep" share their fit
             if key not in fits and source == "heldout":

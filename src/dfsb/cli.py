@@ -195,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "training residuals ('train-*'), the fitted noise only added to ('*-add'; "
                         "'*-keep': and the std scale kept at least the calibration's) or kept as "
                         "the training windows' average ('*-mean'); default: "
-                        "dfsb.model.LOW_SPEED (off for every kind; docs/decisions.md, ## Noise "
-                        "that rises as a joint stops (session 13, lowspeed))")
+                        "dfsb.model.LOW_SPEED ('heldout-keep' for sp, off for the other kinds; "
+                        "docs/decisions.md, ## Noise that rises as a joint stops (session 13, "
+                        "lowspeed))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "

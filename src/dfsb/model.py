@@ -67,8 +67,11 @@ INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 # Noise that rises as a joint stops (``calibration.low_speed_calibration``): kind -> the variant
 # (``calibration.LOW_SPEED_VARIANTS``) whose factor f(x) = 1 + sum_p a_p exp(-(v_p / s_p)^2) on
 # the noise part ``fit`` adds to the one-step predictive variance; a kind not named has none
-# (docs/decisions.md, "Noise that rises as a joint stops (session 13, lowspeed)")
-LOW_SPEED: dict[str, str] = {}
+# (docs/decisions.md, "Noise that rises as a joint stops (session 13, lowspeed)"). sp met the
+# adoption rule with "heldout-keep" (off the region: cells in 0.90-0.98 13 -> 14 of 25, mean NLPD
+# 0.338 -> 0.296, no cell worse by more than 0.001 nats; in region none pushed out); pi (15 -> 15),
+# der and np did not with any variant
+LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 
 
 @dataclass
@@ -362,7 +365,8 @@ class DynamicsModel:
             if low_speed not in cal.LOW_SPEED_VARIANTS:
                 raise ModelError(f"low_speed must be one of {', '.join(cal.LOW_SPEED_VARIANTS)} or "
                                  f"off, got {low_speed!r}")
-            result = result.with_low_speed(self.measure_low_speed(origin, result, rule).get(low_speed))
+            result = result.with_low_speed(
+                self.measure_low_speed(origin, result, rule, (low_speed,)).get(low_speed))
         self.config.extra["calibration"] = result.to_json()
         return result
 
@@ -373,13 +377,13 @@ class DynamicsModel:
                                            self.input_groups, self.spec.positions, rule)
 
     def measure_low_speed(self, origin: np.ndarray, base: cal.Calibration,
-                          rule: str = cal.DEFAULT_RULE) -> dict:
-        """{variant: low-speed noise factor} of every ``calibration.LOW_SPEED_VARIANTS`` on top of
-        the calibration ``base`` (its input-noise term where on) for the fitted GP
-        (``calibration.low_speed_calibration``; nothing stored: ``calibrate`` stores one)."""
+                          rule: str = cal.DEFAULT_RULE, variants=None) -> dict:
+        """{variant: low-speed noise factor} of every ``calibration.LOW_SPEED_VARIANTS`` (or of
+        ``variants``) on top of the calibration ``base`` (its input-noise term where on) for the
+        fitted GP (``calibration.low_speed_calibration``; nothing stored: ``calibrate`` stores one)."""
         return cal.low_speed_calibration(self.gp, origin, *self._fold_span_columns(),
                                          self.input_groups, self.spec.positions, self.config.dt,
-                                         base, rule)
+                                         base, rule, variants=variants)
 
     def window_speeds(self, X, span: int | None = None) -> np.ndarray:
         """(n, positions) |x_p,k - x_p,k-span| / (span dt) at windows X (``calibration.window_speeds``)."""

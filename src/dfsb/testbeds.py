@@ -252,13 +252,14 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              "z_rms": float(np.sqrt(np.mean(((y - mean) / (c * std)) ** 2))),
                              "c_median": float(np.median(c)), "c_max": float(np.max(c))}
                          for m, c in scale_x.items()}
-            # the input-noise term of each source, measured on the fit's own training windows
+            # the input-noise term of each source (alone: no low-speed factor), measured on the
+            # fit's own training windows
             origin = model.windows(bed.train, max_points=max_points).origin
             measured = model.measure_input_noise(origin)
             term = model.input_term(w.X[keep])
             by_input, std_input = {}, {}
             for source, entry in measured.items():
-                v_in = calib.with_input_noise(entry).variance(latent, noise, term)
+                v_in = calib.with_low_speed(None).with_input_noise(entry).variance(latent, noise, term)
                 std_input[source] = np.sqrt(v_in)
                 by_input[source] = {"nlpd": nlpd(mean, v_in, y), "coverage_2sigma": coverage(mean, v_in, y),
                                     "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_in))),
