@@ -176,13 +176,18 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["calibration"]["input_noise"]["source"] == "heldout"
 
 
+def fit_physics_toy(kind, **options):
+    """A ``kind`` physics model (mass-spring file) of the toy's force, fitted briefly."""
+    physics = PhysicalModel.from_toml(PHYSICS.replace('target = "q"', 'target = "f"'))
+    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
+    model = DynamicsModel.create(kind, spec, 0.01, physics=physics)
+    model.fit([toy(seed=0), toy(seed=1)], max_points=150, max_iter=10, **options)
+    return model
+
+
 def test_the_default_is_per_kind_resolution_for_pi_and_sp_and_off_on_request():
     from dfsb import model as model_module
     assert model_module.INPUT_NOISE == {"pi": "resolution", "sp": "resolution"}
-    physics = PhysicalModel.from_toml(PHYSICS.replace('target = "q"', 'target = "f"'))
-    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
     for option, source in ((None, "resolution"), ("off", None)):
-        model = DynamicsModel.create("pi", spec, 0.01, physics=physics)
-        model.fit([toy(seed=0), toy(seed=1)], max_points=150, max_iter=10, input_noise=option)
-        inp = model.calibration.input_noise
+        inp = fit_physics_toy("pi", input_noise=option).calibration.input_noise
         assert (inp["source"] if inp else None) == source

@@ -18,7 +18,7 @@ from dfsb.kernels import RBF, Block
 from dfsb.model import DynamicsModel
 from dfsb.physics import PhysicalModel
 from test_cli import PHYSICS   # a mass-spring physics file
-from test_input_noise import cli_fit_info   # dfsb fit + dfsb info of an np toy model
+from test_input_noise import cli_fit_info, fit_physics_toy   # the toy fitted by the CLI / briefly
 from test_recalibration import toy   # a forced oscillator, position noise 1e-4 rad
 
 DT = 0.01
@@ -154,11 +154,8 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
 def test_the_default_is_heldout_keep_for_sp_only_and_off_on_request():
     from dfsb import model as model_module
     assert model_module.LOW_SPEED == {"sp": "heldout-keep"}
-    physics = PhysicalModel.from_toml(PHYSICS.replace('target = "q"', 'target = "f"'))
-    spec = WindowSpec(task="inverse", target="f", positions=("q",), lags=4)
     for option, variant in ((None, "heldout-keep"), ("off", None)):
-        model = DynamicsModel.create("sp", spec, 0.01, physics=physics)
-        model.fit([toy(seed=0), toy(seed=1)], max_points=150, max_iter=10, low_speed=option)
+        model = fit_physics_toy("sp", low_speed=option)
         ls = model.calibration.low_speed
         assert (ls["variant"] if ls else None) == variant
         if ls:   # "keep": the std scale at least the input-noise calibration's c_in
