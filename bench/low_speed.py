@@ -13,7 +13,7 @@ coverage today (the default calibration) and with each variant of the factor (th
 ``by_low_speed``), the rule's verdict per variant and kind, the held-out and training windows'
 mean z^2 in the slowest speed bins (``by_speed``, the calibration's record) and the test windows'
 coverage at |v_j| < 0.05 (arm3: the target's own joint j) and above, before / after. --plots: DIR/reliability_<set>_<bed>.png,
-today (solid) against each variant's (dashed), per kind.
+today (solid) against heldout-mean's and heldout-keep's (dashed; sp's default), per kind.
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def slow_lines(root: Path) -> list[str]:
     """Mean z^2 in the slowest 5 % (by the training speeds) of the held-out and training
     windows (the calibration's by_speed), and the test windows' 2-sigma coverage at |v_j| < SLOW
     and above, before / after (heldout-mean), for pi and the arm's own joint."""
-    lines = ["| set | bed | kind | held-out z^2 slowest 5 % / rest (today -> heldout-mean) | test windows at \\|v_j\\| < 0.05: n, cov today -> heldout-mean -> train-keep | rest: cov today -> heldout-mean -> train-keep |",
+    lines = ["| set | bed | kind | held-out z^2 slowest 5 % / rest (today -> heldout-mean) | test windows at \\|v_j\\| < 0.05: n, cov today -> heldout-mean -> heldout-keep | rest: cov today -> heldout-mean -> heldout-keep |",
              "| --- | --- | --- | --- | --- | --- |"]
     for s in SETS:
         d = root / s
@@ -133,8 +133,8 @@ def slow_lines(root: Path) -> list[str]:
 
                 lines.append(f"| {s} | {name} | {kind} | {'; '.join(held)} | {int(slow.sum())}: "
                              f"{cov('std', slow):.2f} -> {cov('std_low_heldout-mean', slow):.2f} -> "
-                             f"{cov('std_low_train-keep', slow):.2f} | {cov('std', ~slow):.3f} -> "
-                             f"{cov('std_low_heldout-mean', ~slow):.3f} -> {cov('std_low_train-keep', ~slow):.3f} |")
+                             f"{cov('std_low_heldout-keep', slow):.2f} | {cov('std', ~slow):.3f} -> "
+                             f"{cov('std_low_heldout-mean', ~slow):.3f} -> {cov('std_low_heldout-keep', ~slow):.3f} |")
     return lines
 
 
@@ -153,7 +153,7 @@ def plots(root: Path) -> None:
             p = np.load(f)
             kinds = sorted({k.split("__")[0] for k in p.files})
             fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
-            for ax, variant in zip(axes, ("heldout-mean", "train-keep")):
+            for ax, variant in zip(axes, ("heldout-mean", "heldout-keep")):
                 lo, hi = np.inf, 0.0
                 for kind in kinds:
                     err = np.abs(p[f"{kind}__y"] - p[f"{kind}__mean"])
