@@ -10,7 +10,9 @@ latent correction where not the default) and DIR/predictions_<bed>.npz (per kind
 means and stds: KIND__y, KIND__mean, KIND__std (calibrated, default method),
 KIND__std_uncalibrated, KIND__std_scale, KIND__std_latent, KIND__std_input_heldout,
 KIND__std_input_resolution, KIND__std_input_additive (the input-noise term of each source,
-dfsb.calibration), KIND__input_term (per window and position |d mean / d x_p|^2), KIND__ratio:
+dfsb.calibration), KIND__input_term (per window and position |d mean / d x_p|^2),
+KIND__std_low_VARIANT (each variant of the low-speed noise factor on top of the default,
+calibration.LOW_SPEED_VARIANTS), KIND__speed (per window and position its speed), KIND__ratio:
 the GP's latent / noise variance ratio r at each window, so another rule c(r) can be scored offline). The table shows each kind's
 calibration scale c and NLPD · coverage with c = 1, the single scale and the latent correction
 (dfsb.calibration's methods; the same fit). --quick: shorter arm3/Furuta runs and fewer training windows.
