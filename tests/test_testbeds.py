@@ -110,6 +110,11 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
         np.testing.assert_allclose(p["std"], p[f"std_{cal.DEFAULT_METHOD}"], rtol=1e-14)
         for source, entry in row["by_input"].items():   # each input-noise source, the same fit
             assert entry["coverage_2sigma"] == coverage(p["mean"], p[f"std_input_{source}"] ** 2, p["y"])
+        assert row["low_speed"] == "none" and set(row["by_low_speed"]) == set(cal.LOW_SPEED_VARIANTS)
+        for variant, entry in row["by_low_speed"].items():   # each low-speed variant, the same fit
+            assert entry["coverage_2sigma"] == coverage(p["mean"], p[f"std_low_{variant}"] ** 2, p["y"])
+            if variant.endswith("keep"):                     # only widens
+                assert np.all(p[f"std_low_{variant}"] >= p["std"] * (1 - 1e-12))
         assert row["by_method"]["latent"]["coverage_2sigma"] >= row["by_method"]["scale"]["coverage_2sigma"]
     # the reference of an inverse model: a constant, the training targets' mean
     y = scores.predictions["np"]["y"]
@@ -187,7 +192,8 @@ def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprio
         old = ExactGP.hyperprior_width, ExactGP.hyperprior_floor
         ExactGP.hyperprior_width, ExactGP.hyperprior_floor = width, floor
         try:
-            rows[name] = score_bed(bed, ("pi",), max_points=500, max_iter=80).summary["kinds"]["pi"]
+            rows[name] = score_bed(bed, ("pi",), max_points=500, max_iter=80,
+                                   low_speed=False).summary["kinds"]["pi"]
         finally:
             ExactGP.hyperprior_width, ExactGP.hyperprior_floor = old
     assert rows["ml"]["coverage_2sigma"] < 0.88 and rows["ml"]["z_rms"] > 1.3

@@ -209,13 +209,14 @@ class Scores:
 
 def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
               max_iter: int = 200, seed: int = 0, floor: float | None = None,
-              progress: Callable[[str], None] | None = None) -> Scores:
+              progress: Callable[[str], None] | None = None, low_speed: bool = True) -> Scores:
     """Fit every kind on ``bed.train`` and score it on the test file as ``dfsb evaluate --json``
     does (``evaluation.one_step_scores``: the same windows for every kind, the reference, NLPD
     and 2-sigma coverage with the noise and the held-out calibration scale c, dfsb.calibration),
     plus z_rms, the same scores with c = 1 (``uncalibrated``: the same fit, so the same means)
     and the predictions for the reliability plot. ``floor``: ``ExactGP.hyperprior_floor`` of the
-    physics kinds (None: the default, none).
+    physics kinds (None: the default, none). ``low_speed`` False: no ``by_low_speed`` (each
+    variant's measurement, about 2 s a kind).
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
@@ -267,7 +268,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             # the low-speed noise factor of each variant on top of the default, the same fit
             speed = model.window_speeds(w.X[keep])
             by_low, std_low = {}, {}
-            for variant, entry in model.measure_low_speed(origin, calib).items():
+            for variant, entry in (model.measure_low_speed(origin, calib) if low_speed else {}).items():
                 v_ls = calib.with_low_speed(entry).variance(latent, noise, term, speed)
                 std_low[variant] = np.sqrt(v_ls)
                 by_low[variant] = {"nlpd": nlpd(mean, v_ls, y), "coverage_2sigma": coverage(mean, v_ls, y),
