@@ -230,10 +230,10 @@ def format_info(info: dict) -> str:
                          f"sqrt(latent + {inp['beta']:.3g} noise + g^T Sigma_x g), Sigma_x std {sx}")
         slow = c.get("low_speed")
         if slow:
-            parts = ", ".join(f"{p} a {a:.3g} s {s:.3g}/s" for p, a, s in
+            parts = ", ".join(f"{p} a = {a:.3g}, s = {s:.3g} {p} units per s" for p, a, s in
                               zip(slow["positions"], slow["a"], slow["s"]))
             lines.append(f"            low-speed noise ({slow['variant']}): std x {slow['scale']:.3g}, "
-                         f"noise x (1 + sum a exp(-(v / s)^2)) / {slow['norm']:.3g}: {parts}")
+                         f"noise x (1 + sum a exp(-(v / s)^2)) / {slow['norm']:.3g}; {parts}")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():
