@@ -52,6 +52,7 @@ __all__ = [
     "Trajectory",
     "WindowSpec",
     "Windows",
+    "any_outside",
     "load_trajectory",
     "make_windows",
     "outside_ranges",
@@ -878,16 +879,22 @@ def outside_windows(X: np.ndarray, spec: WindowSpec, dt: float, ranges: dict,
     return out
 
 
+def any_outside(flags: dict[str, dict[str, np.ndarray]], n: int) -> np.ndarray:
+    """(n,) bool: the windows with any quantity outside (``outside_windows``'s flags)."""
+    out = np.zeros(n, dtype=bool)
+    for qs in flags.values():
+        for f in qs.values():
+            out |= f
+    return out
+
+
 def outside_ranges(X: np.ndarray, spec: WindowSpec, dt: float, ranges: dict,
                    margin: float = RANGE_MARGIN) -> dict:
     """``outside_windows`` summarised: {"share": the share of windows with any quantity outside,
     "n", "margin", "by": {block: {quantity: share}}}."""
     flags = outside_windows(X, spec, dt, ranges, margin)
     n = int(np.asarray(X).shape[0])
-    any_out = np.zeros(n, dtype=bool)
-    for qs in flags.values():
-        for f in qs.values():
-            any_out |= f
+    any_out = any_outside(flags, n)
     by = {name: {q: float(f.mean()) if n else 0.0 for q, f in qs.items()} for name, qs in flags.items()}
     return {"share": float(any_out.mean()) if n else 0.0, "n": n, "margin": margin, "by": by}
 

@@ -34,10 +34,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import calibration as cal
-from .data import Trajectory, WindowSpec, load_trajectory, outside_windows
+from .data import Trajectory, WindowSpec, any_outside, load_trajectory, outside_windows
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
-from .metrics import coverage, nlpd, nrmse
+from .metrics import coverage, nlpd, nrmse, rmse
 from .model import DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
 
@@ -90,15 +90,12 @@ def by_range(model: DynamicsModel, X, y, mean, var) -> dict:
     test's target std ("nrmse", so the two add up to the bed's) and the 2-sigma coverage."""
     flags = outside_windows(model.prepare(X).numpy(), model.spec, model.config.dt,
                             model.config.extra["training_range"])
-    out_mask = np.zeros(len(y), dtype=bool)
-    for qs in flags.values():
-        for f in qs.values():
-            out_mask |= f
+    out_mask = any_outside(flags, len(y))
     spread = float(np.std(y))
     res = {}
     for part, m in (("inside", ~out_mask), ("outside", out_mask)):
         res[part] = {"n": int(m.sum()),
-                     "nrmse": float(np.sqrt(np.mean((mean[m] - y[m]) ** 2)) / spread) if m.any() else None,
+                     "nrmse": rmse(mean[m], y[m]) / spread if m.any() else None,
                      "coverage_2sigma": coverage(mean[m], var[m], y[m]) if m.any() else None}
     return res
 
