@@ -22,7 +22,7 @@ import torch
 from . import __version__
 from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
-                   window_ranges)
+                   window_quantities, window_ranges)
 from .errors import ModelError
 from .gp import ExactGP, TrainReport
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
@@ -386,11 +386,11 @@ class DynamicsModel:
         return self.config.kind in RANGE_GUARD_KINDS and not self.config.sparse
 
     def speed_columns(self) -> np.ndarray:
-        """(n, positions) each position's newest difference x_k - x_(k-1) of the GP's training
-        windows (the constant-velocity reference's reading; ``speed_folds``)."""
-        X = self.gp.X.cpu().numpy()
-        newest = [self.layout[p].start for p in self.spec.positions]
-        return X[:, newest] - X[:, [c + 1 for c in newest]]
+        """(n, positions) each position's velocity (x_k - x_(k-1)) / dt on the GP's training
+        windows (``data.window_quantities``, the training range's; the constant-velocity
+        reference's reading; ``speed_folds`` ranks it)."""
+        q = window_quantities(self.gp.X.cpu().numpy(), self.spec, self.config.dt)
+        return np.stack([q[p]["velocity"] for p in self.spec.positions], 1)
 
     def _fold_span_columns(self) -> tuple[int, list[int]]:
         """The held-out folds' gap (a window's span, so no held-out window shares a sample with
@@ -654,7 +654,7 @@ def prior_mean_record(models: dict, origin: np.ndarray, designs=PRIOR_MEAN_DESIG
 
 def speed_folds(model: DynamicsModel, origin: np.ndarray, kept: float = 1.0):
     """The ``calibration.edge_folds`` fold of the windows most outlying in some position's newest
-    difference x_k - x_(k-1) (``DynamicsModel.speed_columns``): the fastest 20 % held out, as a
+    velocity (x_k - x_(k-1)) / dt (``DynamicsModel.speed_columns``): the fastest 20 % held out, as a
     test run faster than the training data leaves it; ``kept`` < 1: conditioned only on the
     ``kept`` share of windows least outlying (a band between them dropped: "speed-gap")."""
     speed = model.speed_columns()
