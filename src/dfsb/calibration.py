@@ -350,6 +350,13 @@ def scale_from_z(z: np.ndarray, rule: str = DEFAULT_RULE) -> float:
     return float(np.quantile(np.abs(z), COVERAGE) / Z_COVERAGE)
 
 
+def z_summary(z: np.ndarray, rule: str, how: str) -> dict:
+    """{raw (the rule's scale, ``scale_from_z``), z_rms, coverage_2sigma, n, how} of one fold
+    design's held-out z (every calibration's per-design record)."""
+    return {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
+            "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)), "how": how}
+
+
 def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE, _zr: list | None = None) -> dict | None:
     """{raw, z_rms, coverage_2sigma, n, how} of one fold design; None without finite z.
     ``_zr``: a list to which the design's (z, latent / noise ratio) is appended."""
@@ -363,8 +370,7 @@ def fold_summary(gp, folds, how: str, rule: str = DEFAULT_RULE, _zr: list | None
         return None
     if _zr is not None:
         _zr.append((z, ratio))
-    return {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
-            "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)), "how": how}
+    return z_summary(z, rule, how)
 
 
 def design_folds(gp, origin: np.ndarray, span: int, columns=None, designs=None) -> dict:
@@ -494,9 +500,7 @@ def input_noise_calibration(gp, origin: np.ndarray, span: int, columns, groups, 
         by_fold = {}
         for name, (e, v, T, how) in data.items():
             z = e / np.sqrt(v + beta * noise + T @ s)
-            by_fold[name] = {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
-                             "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)), "n": int(len(z)),
-                             "how": how}
+            by_fold[name] = z_summary(z, rule, how)
         raw = max(f["raw"] for f in by_fold.values())
         out[source] = {"source": source, "positions": list(positions),
                        "var": [float(x) for x in s], "beta": float(beta),
@@ -660,9 +664,7 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
             for name, (e, u, V, how) in data.items():
                 z0 = e / np.sqrt(u + n0)
                 z = e / np.sqrt(u + n0 * low_speed_factor(V, a, s) / norm)
-                by_fold[name] = {"raw": scale_from_z(z, rule), "z_rms": float(np.sqrt(np.mean(z * z))),
-                                 "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)),
-                                 "n": int(len(z)), "how": how}
+                by_fold[name] = z_summary(z, rule, how)
                 by_speed[name] = speed_bins(V, edges, z0, z)
             raw = max(f["raw"] for f in by_fold.values())
             floor = base_scale if form == "keep" else 1.0
