@@ -214,6 +214,13 @@ def noise_floor(bed: Bed, steps: np.ndarray) -> float | None:
     return nrmse(oracle, y)
 
 
+def variance_scores(mean, var, y) -> dict:
+    """{nlpd, coverage_2sigma, z_rms} of targets y under N(mean, var): one variance of a fit
+    scored (the beds' per-source and per-variant columns)."""
+    return {"nlpd": nlpd(mean, var, y), "coverage_2sigma": coverage(mean, var, y),
+            "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / var)))}
+
+
 @dataclass
 class Scores:
     """``summary``: the JSON-ready scores of a bed; ``predictions``: per kind the test targets,
@@ -278,8 +285,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             for source, entry in measured.items():
                 v_in = calib.with_low_speed(None).with_input_noise(entry).variance(latent, noise, term)
                 std_input[source] = np.sqrt(v_in)
-                by_input[source] = {"nlpd": nlpd(mean, v_in, y), "coverage_2sigma": coverage(mean, v_in, y),
-                                    "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_in))),
+                by_input[source] = {**variance_scores(mean, v_in, y),
                                     "scale": entry["scale"], "var": entry["var"], "beta": entry["beta"]}
             # the low-speed noise factor of each variant on top of the default, the same fit
             speed = model.window_speeds(w.X[keep])
@@ -287,8 +293,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
             for variant, entry in (model.measure_low_speed(origin, calib) if low_speed else {}).items():
                 v_ls = calib.with_low_speed(entry).variance(latent, noise, term, speed)
                 std_low[variant] = np.sqrt(v_ls)
-                by_low[variant] = {"nlpd": nlpd(mean, v_ls, y), "coverage_2sigma": coverage(mean, v_ls, y),
-                                   "z_rms": float(np.sqrt(np.mean((y - mean) ** 2 / v_ls))),
+                by_low[variant] = {**variance_scores(mean, v_ls, y),
                                    **{k: entry[k] for k in ("scale", "a", "s", "norm", "by_fold",
                                                             "by_speed")}}
             v_default = calib.variance(latent, noise, term,
