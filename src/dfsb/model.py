@@ -25,6 +25,7 @@ from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_win
                    window_quantities, window_ranges)
 from .errors import ModelError
 from .gp import ExactGP, TrainReport
+from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
 FORMAT = "dfsb-model"
@@ -637,11 +638,9 @@ def prior_mean_record(models: dict, origin: np.ndarray, designs=PRIOR_MEAN_DESIG
             held_out[name] = {}
             for pm, m in models.items():
                 rows = cal.held_out_predictions(m.gp, f)
-                err = torch.cat([y - mean for y, mean, _ in rows]).cpu().numpy()
-                var = torch.cat([lat for _, _, lat in rows]).cpu().numpy() + m.gp.target_noise_var
-                held_out[name][pm] = {"rmse": float(np.sqrt(np.mean(err ** 2))),
-                                      "nlpd": float(np.mean(0.5 * np.log(2 * math.pi * var)
-                                                            + 0.5 * err ** 2 / var))}
+                y, mean, latent = (torch.cat(part).cpu().numpy() for part in zip(*rows))
+                var = latent + m.gp.target_noise_var
+                held_out[name][pm] = {"rmse": rmse(mean, y), "nlpd": nlpd(mean, var, y)}
     if not held_out:
         return {"chosen": "constant", "log_ratio": None, "nlpd_diff": None, "held_out": {}}
     log_ratio = float(np.mean([math.log(r["reference"]["rmse"] / r["constant"]["rmse"])
