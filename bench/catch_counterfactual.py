@@ -79,7 +79,9 @@ import upright_models as UM  # noqa: E402  (the lqr-arx, lqr-pi-upright linearis
 
 from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
+from dfsb.control import estimate as E  # noqa: E402
 from dfsb.plant.sim import sample_jacobians  # noqa: E402
+from dfsb.arx import ARXModel  # noqa: E402
 
 FALL = 1.0          # rad from the switch's upright: fallen
 HOLD_TOL = 0.2      # rad over the last second: held
@@ -95,6 +97,8 @@ ARX_FREE_TAU = 10.0       # lqr-arx-free's prior std on the theta row (rad per r
 ROBUST = ("lqr-post", "lqr-jerk", "lqr-post-pick", "lqr-margin")   # session 13's (``Candidates._robust``)
 POST_SAMPLES = 8          # posterior models of lqr-post, lqr-post-pick
 JERK_R = 1e-8             # lqr-jerk's weight on ((u_k - 3 u_{k-1} + 3 u_{k-2} - u_{k-3}) / dt^3)^2
+EKF_START = 100          # samples before the switch that lqr-ekf's filter starts (0.71 s)
+EST_STEPS = 25           # steps after the switch of the estimate-error table
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
 #   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
@@ -158,6 +162,7 @@ class OracleKF:
         self.W = np.diag(np.r_[1e-8, 1e-8, 1e-8, 2.5e-3, 2.5e-3, 2.5e-3, np.zeros(n - 6)])
         self.V = (params.encoder_step ** 2 / 12 + params.noise_std ** 2) * np.eye(2)
         self.dt, self.start, self.d = params.dt, start, None
+        self.est = []
 
     def _update(self, th, al):
         y = np.array([al, M.wrap_angle(th - math.pi)])
@@ -183,7 +188,53 @@ class OracleKF:
         else:
             self._predict(sent[-1], sent[-2] if len(sent) > 1 else 0.0)
             self._update(th[-1], al[-1])
+        self.est.append((self.d[2] + math.pi, self.d[5], self.d[3]))   # theta, its rate, alpha's rate
         return float(-(self.K @ self.d)[0])
+
+
+class HistoryEKF:
+    """lqr-ekf / oracle-ekf: the learned model's nonlinear mean as an extended Kalman filter of
+    the history state (``dfsb.control.estimate.history_ekf``: the planner's model ``ctrl.dyn``,
+    or with ``physics`` the balance LQR's ``balance_dyn``; process noise its GP variance and the
+    ARX's one-step residual variance less the readings' share V (1 + sum a_i^2), at least V / 100
+    (``q_alpha``); measurement noise V = ``encoder_variance``),
+    started ``start`` samples before the switch from the measured history state and run through
+    the measured history (the same start for every candidate: one filter to the switch, cached,
+    ``Candidates._ekf_at``).  Its estimate s^ feeds the loop's gain (u = -K (s^ - s*),
+    ``lqr-ekf``; ``lqr-ekfv``: the process noise on theta with the GP's latent variance at the
+    window, not its noise alone; ``lqr-ekfp``: the filter on ``balance_dyn``) or, as a diagnostic, the oracle's on the physical state read from s^ (the
+    filtered angles, their rates by ``estimate.rate``, the wrist for the arm: ``oracle-ekf``)."""
+
+    def __init__(self, filt, ctrl, dt, oracle=None):
+        self.filt, self.ctrl, self.dt, self.oracle = filt, ctrl, dt, oracle
+        self.first, self.est, self.ms = True, [], []
+
+    def state(self, th, al, sent) -> np.ndarray:
+        t0 = time.process_time()
+        if not self.first:
+            self.filt.predict(sent[-1])
+            self.filt.update([th[-1], al[-1]])
+        self.first = False
+        x = self.filt.x
+        d = self.ctrl.balance_dyn
+        h_t, h_a = x[d.slices["theta"]], x[d.slices["alpha"]]
+        rt = E.rate(h_t, self.dt) if len(h_t) >= 3 else (h_t[0] - h_t[1]) / self.dt
+        self.est.append((h_t[0], rt, E.rate(h_a, self.dt)))
+        self.ms.append(1e3 * (time.process_time() - t0))
+        return x
+
+    def __call__(self, th, al, sent, plant) -> float:
+        x = self.state(th, al, sent)
+        if self.oracle is None:
+            return self.ctrl._bal.u(x, M.nearest_upright(th[-1]))
+        t = self.oracle
+        theta, th_dot, al_dot = self.est[-1]
+        a0 = x[self.ctrl.balance_dyn.slices["alpha"]][0]
+        z = np.array([a0, a0, theta, al_dot, al_dot, th_dot,
+                      sent[-1] if sent else 0.0, sent[-2] if len(sent) > 1 else 0.0])
+        dz = z - t["zs"]
+        dz[2] = M.wrap_angle(theta - math.pi)
+        return float(-(t["K"] @ dz)[0])
 
 
 class Candidates:
@@ -197,6 +248,8 @@ class Candidates:
         self._learned = {}                # (id(ctrl), name) -> (Balance | None, affine model, info)
         self._gains = {}                  # (id(ctrl), name) -> (K, own gain (not the fallback), ..) of lqr-mm, lqr-acc
         self._views = {}                  # (id(ctrl), name) -> the augmented state's view (``true_closed_loop``)
+        self._ekfs = {}                   # (id(ctrl), k, physics, variance) -> the EKF at the switch (``_ekf_at``)
+        self.truth = []                   # the plant's [alpha, theta] at each sample of the episode (lqr-true)
 
     def gains(self, ctrl, names) -> dict:
         """name -> the history-state gain K each candidate of ``names`` applies (lqr, the learned
@@ -298,6 +351,22 @@ class Candidates:
             bal = ctrl._bal
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
+        if name == "lqr-true":            # diagnostic: the loop's gain on the plant's noise-free positions
+            bal, dyn = ctrl._bal, ctrl.dyn
+            tt, ta = [v[1] for v in self.truth[:-1]], [v[0] for v in self.truth[:-1]]
+
+            def pi(th, al, sent, plant):
+                z = plant.true_state()
+                tt.append(float(z[2]))
+                ta.append(float(z[0]))
+                return bal.u(dyn.state_from_history(tt, ta, sent), M.nearest_upright(th[-1]))
+            return pi
+        if name in ("lqr-ekf", "lqr-ekfv", "lqr-ekfp", "oracle-ekf"):
+            ora = None
+            if name == "oracle-ekf":
+                ora = self._oracle.setdefault(False, oracle_terms(self.p, ctrl.s))
+            return HistoryEKF(self._ekf_at(ctrl, k, physics=name == "lqr-ekfp", variance=name == "lqr-ekfv"),
+                              ctrl, self.p.dt, ora)
         if name.startswith("oracle"):
             agile = name.endswith("-agile")
             if agile not in self._oracle:
@@ -362,6 +431,34 @@ class Candidates:
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
         raise SystemExit(f"unknown candidate {name!r}")
+
+    def _ekf_at(self, ctrl, k, physics: bool = False, variance: bool = False):
+        """A copy of the EKF (``HistoryEKF``) run from EKF_START samples before step k through
+        the measured history to step k (cached per controller, step and model)."""
+        key = (id(ctrl), k, physics, variance)
+        if key not in self._ekfs:
+            dyn = ctrl.balance_dyn if physics else ctrl.dyn
+            arx = ctrl.dyn.arx
+            res = []
+            for tr in self.trajs:
+                A, b = ARXModel._regressors(tr.column(arx.output), tr.column(arx.input), arx.na, arx.nb)
+                res.append(b - A @ arx.coef)
+            # the residual of an ARX row on noisy readings carries V (1 + sum a_i^2) of them
+            v = E.encoder_variance(self.p)
+            share = v * (1.0 + float(np.sum(np.asarray(arx.coef[:arx.na]) ** 2)))
+            q_alpha = max(float(np.var(np.concatenate(res))) - share, 0.01 * v) if res else v
+            th, al, sent = ctrl.theta, ctrl.alpha, ctrl.sent
+            j0 = max(1, len(th) - 1 - EKF_START)
+            f = E.history_ekf(dyn, ctrl.dyn.state_from_history(th[:j0 + 1], al[:j0 + 1], sent[:j0]),
+                              E.encoder_variance(self.p), q_alpha, variance=variance)
+            f.q_alpha = q_alpha
+            for j in range(j0 + 1, len(th)):
+                f.predict(sent[j - 1])
+                f.update([th[j], al[j]])
+            self._ekfs[key] = f
+        f = copy.copy(self._ekfs[key])
+        f.x, f.P = f.x.copy(), f.P.copy()
+        return f
 
     def _robust(self, ctrl, name):
         """(K, augmented?) of a robust-gain candidate for this episode's controller, cached; its
@@ -436,11 +533,15 @@ class Candidates:
 def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
     """``steps`` steps of ``policy`` from the plant as it is, the controller's histories
     continued; stops at the fall."""
-    lim = ctrl.lim
+    lim, dt = ctrl.lim, ctrl.lim.dt
     th, al, sent = list(ctrl.theta), list(ctrl.alpha), list(ctrl.sent)
-    us, trace = [], []
+    us, trace, truth, meas = [], [], [], []
     for j in range(steps):
         prev = sent[-1] if sent else 0.0
+        if j < EST_STEPS:                 # the true (theta, its rate, alpha's rate) and the measured-difference one
+            z = plant.true_state()
+            truth.append((z[2], z[5], z[3]))
+            meas.append((th[-1], (th[-1] - th[-2]) / dt, (al[-1] - al[-2]) / dt))
         u = lim.clamp(policy(th, al, sent, plant), prev)
         obs = plant.step(u)
         sent.append(u)
@@ -452,7 +553,20 @@ def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
             break
     out = outcome(np.asarray(trace), np.asarray(us), ctrl.sent[-1] if ctrl.sent else 0.0, tgt, steps, lim)
     out["_hist"] = (th, al, sent)
+    out["sq_meas"] = _sq_errors(meas, truth)
+    if getattr(policy, "est", None):
+        out["sq_est"] = _sq_errors(policy.est[:len(truth)], truth)
+    if getattr(policy, "ms", None):
+        out["ms"] = policy.ms
     return out
+
+
+def _sq_errors(est, truth) -> list:
+    """[n, sum of squared errors of theta (wrapped), its rate, alpha's rate] of estimates against
+    the true values, step by step."""
+    e = np.asarray(est, dtype=np.float64)[:, :3] - np.asarray(truth, dtype=np.float64)[:len(est)]
+    e[:, 0] = M.wrap_angle(e[:, 0])
+    return [int(len(e)), *map(float, (e ** 2).sum(0))]
 
 
 def outcome(theta, u, prev0, tgt, steps, lim) -> dict:
@@ -494,6 +608,20 @@ class Brancher:
         self.plant, self.cands, self.names, self.steps, self.seed = plant, cands, list(names), steps, seed
         self.episode = 0
         self.records = []                 # (controller, upright, record)
+        self.truth, self.branching = [], False   # the plant's [alpha, theta] at each sample (lqr-true)
+        step, reset = plant.step, plant.reset
+
+        def stepping(u):
+            obs = step(u)
+            if not self.branching:
+                self.truth.append(plant.true_state()[[0, 2]])
+            return obs
+
+        def resetting(*a, **kw):
+            obs = reset(*a, **kw)
+            self.truth = [plant.true_state()[[0, 2]]]
+            return obs
+        plant.step, plant.reset = stepping, resetting
 
     def __call__(self, ctrl, k, x, prev) -> None:
         plant = self.plant
@@ -504,6 +632,9 @@ class Brancher:
                "rate": float(ctrl.switches[-1][2]), "jump": float(ctrl.switches[-1][3]),
                "true_theta_dot": float(plant.true_state()[5]), "cands": {}}
         t0 = time.perf_counter()
+        self.branching = True
+        self.cands.truth = list(self.truth)
+        rec["truth_aligned"] = len(self.truth) == len(ctrl.theta)
         for name in self.names:
             plant.restore(snap)
             plant.rng.bit_generator.state = copy.deepcopy(rs)
@@ -531,6 +662,7 @@ class Brancher:
                                                th, al, sent, i0, n, PRED_HORIZON)
         plant.restore(snap)
         plant.rng.bit_generator.state = rs
+        self.branching = False
         rec["branch_s"] = time.perf_counter() - t0
         self.records.append((ctrl, tgt, rec))
 
@@ -695,11 +827,34 @@ def summary(args) -> None:
                     print(f"| {n} | {np.median([x for x, _ in v]):.4f} | {len(lo)} / {len(v)} | "
                           f"{sum(lo)} / {len(lo)} | {sum(hi)} / {len(hi)} |")
         print(f"| oracle (the plant's sample map) | | | | {_med(eo)} |")
+    _estimate_table(main, names)
     for n in names:
         ms = [v for r in main for v in r["cands"][n].get("ms", [])]
         if ms:
             print(f"{n} CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
                   f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+
+
+def _estimate_table(main, names) -> None:
+    """RMS error of each candidate's state estimate against the true state over the first
+    EST_STEPS steps of its branch (pooled over catches; until the fall where earlier), beside the
+    measured-difference state's on the same branch."""
+    rows = [("measured (one-step differences), lqr's branch", [r["cands"]["lqr"]["sq_meas"] for r in main
+                                                               if "sq_meas" in r["cands"].get("lqr", {})])]
+    rows += [(n, [r["cands"][n]["sq_est"] for r in main if "sq_est" in r["cands"][n]]) for n in names]
+    rows += [(f"measured, {n}'s branch", [r["cands"][n]["sq_meas"] for r in main]) for n in names
+             if any("sq_est" in r["cands"][n] for r in main)]
+    rows = [(n, v) for n, v in rows if v]
+    if len(rows) < 2:
+        return
+    print(f"\n| estimate over the first {EST_STEPS} steps (pooled RMS) | theta (mrad) | theta rate (rad/s) | "
+          f"alpha rate (rad/s) | steps |")
+    print("| --- | --- | --- | --- | --- |")
+    for n, v in rows:
+        a = np.asarray(v, dtype=np.float64)
+        tot = a[:, 0].sum()
+        rms = np.sqrt(a[:, 1:].sum(0) / tot)
+        print(f"| {n} | {1e3 * rms[0]:.2f} | {rms[1]:.3f} | {rms[2]:.3f} | {int(tot)} |")
 
 
 EDGES = (0.0, 0.9, 1.2, math.inf)
