@@ -40,6 +40,17 @@ plant's own delay):
 - ``lqr-post``, ``lqr-post-pick``, ``lqr-margin``, ``lqr-jerk``: gains with a margin from the
   loop's own model (``Candidates._robust``; docs/learn.md, "A robust balance gain (session 13,
   robustgain)");
+- ``lqr-true`` (a diagnostic): the loop's gain on the plant's noise-free alpha and theta in its
+  histories (the plant knows them, the loop never does); ``lqr-ekf`` (``lqr-ekfv``, ``lqr-ekfp``):
+  the loop's gain on an extended Kalman filter of the learned model's nonlinear mean
+  (``HistoryEKF``), ``oracle-ekf`` the oracle's gain on its pendulum estimate (the arm from
+  oracle-lqg's filter);
+  ``lqr-waitA`` (``lqr-waitArR``): the swing-up plan until |theta - pi| < A rad (and the measured
+  rate < R rad/s), then the loop's LQR
+  (``Candidates._wait``; docs/learn.md, "A state estimate at the switch (session 14, nlfilter)").
+  Each record's ``sq_meas`` / ``sq_est``: the squared errors of the measured-difference state and
+  of the candidate's estimate against the true theta, its rate and alpha's rate over the first
+  EST_STEPS steps (``summary``'s estimate table);
 - ``A+B@N`` (e.g. ``lqr+oracle@105``; ``oracle-firstN`` = oracle+lqr@N, ``lqr-firstN`` =
   lqr+oracle@N): candidate A's set-points for the first N steps, then B's (which phase of a
   catch a controller loses).
@@ -98,6 +109,8 @@ ROBUST = ("lqr-post", "lqr-jerk", "lqr-post-pick", "lqr-margin")   # session 13'
 POST_SAMPLES = 8          # posterior models of lqr-post, lqr-post-pick
 JERK_R = 1e-8             # lqr-jerk's weight on ((u_k - 3 u_{k-1} + 3 u_{k-2} - u_{k-3}) / dt^3)^2
 EKF_START = 100          # samples before the switch that lqr-ekf's filter starts (0.71 s)
+WAIT_ERR = 0.2           # rad: lqr-wait's default |wrap(theta - pi)| bound (where lqr held 6 of 13 in run d, 0-29)
+WAIT_MAX = 70            # steps (0.5 s) lqr-wait waits at most
 EST_STEPS = 25           # steps after the switch of the estimate-error table
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
@@ -202,11 +215,13 @@ class HistoryEKF:
     the measured history (the same start for every candidate: one filter to the switch, cached,
     ``Candidates._ekf_at``).  Its estimate s^ feeds the loop's gain (u = -K (s^ - s*),
     ``lqr-ekf``; ``lqr-ekfv``: the process noise on theta with the GP's latent variance at the
-    window, not its noise alone; ``lqr-ekfp``: the filter on ``balance_dyn``) or, as a diagnostic, the oracle's on the physical state read from s^ (the
-    filtered angles, their rates by ``estimate.rate``, the wrist for the arm: ``oracle-ekf``)."""
+    window, not its noise alone; ``lqr-ekfp``: the filter on ``balance_dyn``) or, as a
+    diagnostic, the oracle's gain on the physical state with the pendulum (theta, its rate by
+    ``estimate.rate``) read from s^ and the wrist and the arm behind the compliance from
+    oracle-lqg's linear filter (``oracle-ekf``: the learned model has no arm)."""
 
-    def __init__(self, filt, ctrl, dt, oracle=None):
-        self.filt, self.ctrl, self.dt, self.oracle = filt, ctrl, dt, oracle
+    def __init__(self, filt, ctrl, dt, oracle=None, arm=None):
+        self.filt, self.ctrl, self.dt, self.oracle, self.arm = filt, ctrl, dt, oracle, arm
         self.first, self.est, self.ms = True, [], []
 
     def state(self, th, al, sent) -> np.ndarray:
@@ -228,12 +243,10 @@ class HistoryEKF:
         if self.oracle is None:
             return self.ctrl._bal.u(x, M.nearest_upright(th[-1]))
         t = self.oracle
-        theta, th_dot, al_dot = self.est[-1]
-        a0 = x[self.ctrl.balance_dyn.slices["alpha"]][0]
-        z = np.array([a0, a0, theta, al_dot, al_dot, th_dot,
-                      sent[-1] if sent else 0.0, sent[-2] if len(sent) > 1 else 0.0])
-        dz = z - t["zs"]
-        dz[2] = M.wrap_angle(theta - math.pi)
+        theta, th_dot, _ = self.est[-1]
+        self.arm(th, al, sent, plant)     # the linear filter (OracleKF) for the wrist and the arm
+        dz = self.arm.d.copy()
+        dz[2], dz[5] = M.wrap_angle(theta - math.pi), th_dot - t["zs"][5]
         return float(-(t["K"] @ dz)[0])
 
 
@@ -362,11 +375,15 @@ class Candidates:
                 return bal.u(dyn.state_from_history(tt, ta, sent), M.nearest_upright(th[-1]))
             return pi
         if name in ("lqr-ekf", "lqr-ekfv", "lqr-ekfp", "oracle-ekf"):
-            ora = None
+            ora = arm = None
             if name == "oracle-ekf":
                 ora = self._oracle.setdefault(False, oracle_terms(self.p, ctrl.s))
+                arm = OracleKF(ora, self.p)
             return HistoryEKF(self._ekf_at(ctrl, k, physics=name == "lqr-ekfp", variance=name == "lqr-ekfv"),
-                              ctrl, self.p.dt, ora)
+                              ctrl, self.p.dt, ora, arm)
+        if name.startswith("lqr-wait"):   # lqr-waitA[rR]: the swing-up plan until |theta - pi| < A (and rate < R)
+            a, _, r = name[len("lqr-wait"):].partition("r")
+            return self._wait(ctrl, float(a or WAIT_ERR), float(r or math.inf))
         if name.startswith("oracle"):
             agile = name.endswith("-agile")
             if agile not in self._oracle:
@@ -431,6 +448,31 @@ class Candidates:
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
         raise SystemExit(f"unknown candidate {name!r}")
+
+    def _wait(self, ctrl, max_err: float, max_rate: float):
+        """lqr-waitA (lqr-waitArR): a switch that waits.  The swing-up's running plan
+        (``ctrl._planned``: its set-points with its iLQG feedback on the measured state; not
+        replanned in the branch) until the measured |wrap(theta_k - pi)| is below ``max_err`` (and
+        the rate |theta_k - theta_{k-1}| / dt below ``max_rate``) and the loop's basin check
+        (``Balance.catches``) holds, at most WAIT_MAX steps; then the loop's LQR.  ``waited``:
+        the steps it waited."""
+        bal, dyn, dt = ctrl._bal, ctrl.dyn, ctrl.lim.dt
+        state = {"lqr": False, "n": 0}
+
+        def pi(th, al, sent, plant):
+            x = dyn.state_from_history(th, al, sent)
+            tgt = M.nearest_upright(th[-1])
+            if not state["lqr"]:
+                near = abs(M.wrap_angle(th[-1] - math.pi)) < max_err and abs(th[-1] - th[-2]) / dt < max_rate
+                if state["n"] >= WAIT_MAX or (near and bal.catches(x, sent[-1], tgt)):
+                    state["lqr"] = True
+                    pi.waited = state["n"]
+                else:
+                    state["n"] += 1
+                    return ctrl._planned(len(sent), x)
+            return bal.u(x, tgt)
+        pi.waited = None
+        return pi
 
     def _ekf_at(self, ctrl, k, physics: bool = False, variance: bool = False):
         """A copy of the EKF (``HistoryEKF``) run from EKF_START samples before step k through
@@ -558,6 +600,8 @@ def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
         out["sq_est"] = _sq_errors(policy.est[:len(truth)], truth)
     if getattr(policy, "ms", None):
         out["ms"] = policy.ms
+    if hasattr(policy, "waited"):
+        out["waited"] = policy.waited
     return out
 
 
