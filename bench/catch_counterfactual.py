@@ -44,7 +44,7 @@ plant's own delay):
   histories (the plant knows them, the loop never does); ``lqr-ekf`` (``lqr-ekfv``, ``lqr-ekfp``):
   the loop's gain on an extended Kalman filter of the learned model's nonlinear mean
   (``HistoryEKF``), ``oracle-ekf`` the oracle's gain on its pendulum estimate (the arm from
-  oracle-lqg's filter);
+  oracle-lqg's filter), ``oracle-lqg-tp`` the same on the true pendulum (a diagnostic);
   ``lqr-waitA`` (``lqr-waitArR``): the swing-up plan until |theta - pi| < A rad (and the measured
   rate < R rad/s), then the loop's LQR
   (``Candidates._wait``; docs/learn.md, "A state estimate at the switch (session 14, nlfilter)").
@@ -263,6 +263,7 @@ class Candidates:
         self._views = {}                  # (id(ctrl), name) -> the augmented state's view (``true_closed_loop``)
         self._ekfs = {}                   # (id(ctrl), k, physics, variance) -> the EKF at the switch (``_ekf_at``)
         self.truth = []                   # the plant's [alpha, theta] at each sample of the episode (lqr-true)
+        self.innovations = {}             # (id(ctrl), k) -> the variance of the EKF's normalised innovations to the switch
 
     def gains(self, ctrl, names) -> dict:
         """name -> the history-state gain K each candidate of ``names`` applies (lqr, the learned
@@ -393,6 +394,15 @@ class Candidates:
         if name in ("oracle", "oracle-agile"):
             K, zs = t["K"], t["zs"]
             return lambda th, al, sent, plant: float(-(K @ oracle_deviation(zs, plant, sent))[0])
+        if name == "oracle-lqg-tp":       # diagnostic: oracle-lqg's wrist and arm, the true pendulum
+            kf, zs, K = OracleKF(t, self.p), t["zs"], t["K"]
+
+            def pi(th, al, sent, plant):
+                kf(th, al, sent, plant)
+                d, z = kf.d.copy(), plant.true_state()
+                d[2], d[5] = M.wrap_angle(z[2] - math.pi), z[5] - zs[5]
+                return float(-(K @ d)[0])
+            return pi
         if name.startswith("oracle-lqg"):   # oracle-lqgS: the filter started S samples before the switch (20)
             return OracleKF(t, self.p, start=int(name[len("oracle-lqg"):] or 20))
         if name == "oracle-measured":
@@ -494,10 +504,12 @@ class Candidates:
             f = E.history_ekf(dyn, ctrl.dyn.state_from_history(th[:j0 + 1], al[:j0 + 1], sent[:j0]),
                               E.encoder_variance(self.p), q_alpha, variance=variance)
             f.q_alpha = q_alpha
+            zs = []
             for j in range(j0 + 1, len(th)):
                 f.predict(sent[j - 1])
-                f.update([th[j], al[j]])
+                zs.append(f.update([th[j], al[j]]))
             self._ekfs[key] = f
+            self.innovations[(id(ctrl), k)] = np.var(np.asarray(zs), axis=0).tolist() if zs else None
         f = copy.copy(self._ekfs[key])
         f.x, f.P = f.x.copy(), f.P.copy()
         return f
@@ -687,6 +699,8 @@ class Brancher:
             if name.startswith("mpc-physics"):
                 rec["cands"][name]["ms"] = self.cands.mpc_ms[n_ms:]
         hists = {n: c.pop("_hist") for n, c in rec["cands"].items()}
+        if (id(ctrl), k) in self.cands.innovations:   # [theta, alpha]: 1 where the filter's noise is right
+            rec["ekf_innovation_var"] = self.cands.innovations[(id(ctrl), k)]
         for name in self.names:           # the learned linearisations' fit (rows, tau, sigma, stable)
             v = self.cands._learned.get((id(ctrl), name))
             if v is not None:
@@ -872,6 +886,12 @@ def summary(args) -> None:
                           f"{sum(lo)} / {len(lo)} | {sum(hi)} / {len(hi)} |")
         print(f"| oracle (the plant's sample map) | | | | {_med(eo)} |")
     _estimate_table(main, names)
+    iv = np.asarray([r["ekf_innovation_var"] for r in main if r.get("ekf_innovation_var")])
+    if iv.size:
+        print(f"EKF normalised innovations over the {EKF_START} samples before the switch: variance theta median "
+              f"{np.median(iv[:, 0]):.2f} (IQR {np.percentile(iv[:, 0], 25):.2f}-{np.percentile(iv[:, 0], 75):.2f}), "
+              f"alpha {np.median(iv[:, 1]):.2f} ({np.percentile(iv[:, 1], 25):.2f}-{np.percentile(iv[:, 1], 75):.2f}); "
+              f"{len(iv)} catches (1 where the filter's noise is right)")
     for n in names:
         ms = [v for r in main for v in r["cands"][n].get("ms", [])]
         if ms:

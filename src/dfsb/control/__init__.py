@@ -5,7 +5,8 @@ One package, one room per concept (docs/architecture.md):
 * ``ilqg.py``: box-constrained iLQG (Tassa 2014), its batched rollout and dynamics Jacobians;
 * ``boxqp.py``: the projected-Newton box QP of its backward pass;
 * ``costs.py``: quadratic, penalty (hinge) and terminal costs with exact derivatives;
-* ``dynamics.py``: a learned forward model plus its ARX model as planning dynamics on histories.
+* ``dynamics.py``: a learned forward model plus its ARX model as planning dynamics on histories;
+* ``estimate.py``: an extended Kalman filter, on the history state of those dynamics.
 
 Tasks (the swing-up, ...) are settings and cost terms on top, in ``dfsb.tasks``.
 """
