@@ -473,8 +473,9 @@ class Candidates:
             x = dyn.state_from_history(th, al, sent)
             tgt = M.nearest_upright(th[-1])
             if not state["lqr"]:
-                near = abs(M.wrap_angle(th[-1] - math.pi)) < max_err and abs(th[-1] - th[-2]) / dt < max_rate
-                if state["n"] >= WAIT_MAX or (near and bal.catches(x, sent[-1], tgt)):
+                rate = abs(th[-1] - th[-2]) / dt if len(th) > 1 else 0.0
+                near = abs(M.wrap_angle(th[-1] - math.pi)) < max_err and rate < max_rate
+                if state["n"] >= WAIT_MAX or (near and bal.catches(x, sent[-1] if sent else 0.0, tgt)):
                     state["lqr"] = True
                     pi.waited = state["n"]
                 else:
@@ -595,7 +596,8 @@ def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
         if j < EST_STEPS:                 # the true (theta, its rate, alpha's rate) and the measured-difference one
             z = plant.true_state()
             truth.append((z[2], z[5], z[3]))
-            meas.append((th[-1], (th[-1] - th[-2]) / dt, (al[-1] - al[-2]) / dt))
+            j1 = -2 if len(th) > 1 else -1
+            meas.append((th[-1], (th[-1] - th[j1]) / dt, (al[-1] - al[j1]) / dt))
         u = lim.clamp(policy(th, al, sent, plant), prev)
         obs = plant.step(u)
         sent.append(u)

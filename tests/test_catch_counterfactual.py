@@ -27,7 +27,7 @@ _spec.loader.exec_module(CF)
 P = FurutaParams()
 
 
-def _episode(dyn, hook: bool, steps: int = 60):
+def _episode(dyn, hook: bool, steps: int = 60, names=("lqr", "oracle")):
     """The tiny controller on the plant from upright + 0.05 rad (the basin check switches at once);
     with ``hook``, every switch branches the plant into the lqr and oracle candidates."""
     plant = FurutaPlant(P, seed=3)
@@ -36,7 +36,7 @@ def _episode(dyn, hook: bool, steps: int = 60):
     br = None
     restored = []
     if hook:
-        br = CF.Brancher(plant, CF.Candidates(LearnSettings(swing=TINY_SWING), P, 1), ["lqr", "oracle"], 40)
+        br = CF.Brancher(plant, CF.Candidates(LearnSettings(swing=TINY_SWING), P, 1), list(names), 40)
 
         def on_switch(k, x, prev):
             before = (plant.true_state(), plant.last_u, plant.rng.bit_generator.state)
@@ -63,6 +63,25 @@ def test_the_branch_leaves_the_factual_run_unchanged_and_restores_the_plant(tiny
     # the lqr candidate replayed from the snapshot is the factual run, step for step
     assert all(r["replay_diff"] == 0.0 for r in recs)
     assert all(r["cands"]["lqr"]["held"] == r["factual"]["held"] for r in recs if r["factual"]["decided"])
+
+
+def test_the_estimator_candidates_leave_the_run_unchanged_and_read_the_true_state(tiny):  # noqa: F811
+    """lqr-true, lqr-ekf and lqr-wait branch without touching the factual run; the
+    plant's positions recorded for lqr-true are the true states the episode went through, and
+    the EKF's theta over the first steps is within a few encoder counts of the true one."""
+    names = ("lqr", "lqr-true", "lqr-ekf", "lqr-wait0.2")
+    plain, c0, _, _ = _episode(tiny, hook=False)
+    hooked, c1, br, restored = _episode(tiny, hook=True, names=names)
+    np.testing.assert_array_equal(hooked, plain)
+    assert restored and all(restored)
+    truth = np.asarray(br.truth)          # [alpha, theta] after each step (the reset came before the Brancher)
+    np.testing.assert_array_equal(truth, plain[:, [3, 5]])
+    recs = br.finish(LIM, 40, n_hold=420, tol=0.2)
+    assert recs
+    for r in recs:
+        n, e_theta = r["cands"]["lqr-ekf"]["sq_est"][:2]
+        assert n > 0 and math.sqrt(e_theta / n) < 5 * P.encoder_step
+        assert r["cands"]["lqr-wait0.2"]["waited"] is not None or r["cands"]["lqr-wait0.2"]["fall"]
 
 
 def _one_step_errors(A, B, zs, params, scale: float, steps: int = 40):
