@@ -114,7 +114,7 @@ def test_history_ekf_on_a_learned_model_is_consistent_on_its_own_data(tiny):  # 
     ekf = history_ekf(dyn, x0, v, q_alpha=1e-7, variance=False)
     rng = np.random.default_rng(4)
     x = x0.copy()
-    zs, err_f, err_d, prev_y = [], [], [], None
+    zs, err_f, err_d, prev_y, u_prev = [], [], [], None, 0.0
     for k in range(600):
         u = 0.8 * math.sin(0.03 * k)
         y = np.array([x[dyn.i_theta], x[dyn.i_alpha]]) + rng.normal(0.0, math.sqrt(v), 2)
