@@ -135,6 +135,49 @@ def gpytorch_sgpr(X, y, Z, gp: SparseGP):
     return model, likelihood, gpytorch
 
 
+def bound_calls(gp: SparseGP, model, lik, X):
+    """(GPyTorch's mll, ours(), theirs()): one bound + gradient of each engine at the current
+    point, each returning its -F/n (dfsb's SparseGP on its data; GPyTorch's model on inputs X)."""
+    import gpytorch
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
+
+    def ours():
+        gp.zero_grad(set_to_none=True)
+        return float(gp.nll_and_grad())
+
+    def theirs():
+        model.zero_grad(set_to_none=True)
+        model.train(), lik.train()
+        loss = -mll(model(X), gp.y)
+        loss.backward()
+        return float(loss)
+    return mll, ours, theirs
+
+
+def train_gpytorch(model, mll, X, y, optimizer="lbfgs", max_iter=100, adam_steps=100) -> int:
+    """GPyTorch's training of `model` on (X, y) by maximising `mll`: torch L-BFGS with strong
+    Wolfe line search, `max_iter` iterations (the optimiser dfsb uses, as many iterations), or
+    Adam (lr 0.1, `adam_steps`, GPyTorch's tutorial). Returns the bound evaluations made."""
+    calls = [0]
+
+    def loss_and_grad():
+        calls[0] += 1
+        opt.zero_grad()
+        loss = -mll(model(X), y)
+        loss.backward()
+        return loss
+    if optimizer == "adam":
+        opt = torch.optim.Adam(model.parameters(), lr=0.1)
+        for _ in range(adam_steps):
+            loss_and_grad()
+            opt.step()
+    else:
+        opt = torch.optim.LBFGS(model.parameters(), max_iter=max_iter,
+                                line_search_fn="strong_wolfe")
+        opt.step(loss_and_grad)
+    return calls[0]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=20000)
@@ -191,18 +234,7 @@ def main(argv=None):
     with torch.no_grad():
         gp.log_noise.fill_(math.log(0.01))
     model, lik, gpytorch = gpytorch_sgpr(gp.X, gp.y, gp.Z, gp)
-    mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
-
-    def ours():
-        gp.zero_grad(set_to_none=True)
-        return float(gp.nll_and_grad())
-
-    def theirs():
-        model.zero_grad(set_to_none=True)
-        model.train(), lik.train()
-        loss = -mll(model(gp.X), gp.y)
-        loss.backward()
-        return float(loss)
+    mll, ours, theirs = bound_calls(gp, model, lik, gp.X)
 
     def ours_z():                      # with dF/dZ too (the inducing windows trained)
         joint = _WithInducing(gp)
@@ -245,25 +277,9 @@ def main(argv=None):
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
     t0 = time.perf_counter()
     model.train(), lik.train()
-    if args.skip_gpytorch_train:
-        pass
-    elif args.gpytorch_optimizer == "adam":
-        opt = torch.optim.Adam(model.parameters(), lr=0.1)
-        for _ in range(args.adam_steps):
-            opt.zero_grad()
-            loss = -mll(model(gp.X), gp.y)
-            loss.backward()
-            opt.step()
-    else:                     # the same optimiser as dfsb: L-BFGS, as many iterations
-        opt = torch.optim.LBFGS(model.parameters(), max_iter=args.max_iter,
-                                line_search_fn="strong_wolfe")
-
-        def closure():
-            opt.zero_grad()
-            loss = -mll(model(gp.X), gp.y)
-            loss.backward()
-            return loss
-        opt.step(closure)
+    if not args.skip_gpytorch_train:
+        train_gpytorch(model, mll, gp.X, gp.y, args.gpytorch_optimizer, args.max_iter,
+                       args.adam_steps)
     gpy_fit_s = time.perf_counter() - t0
     with torch.no_grad():
         gpy_nll = float(-mll(model(gp.X), gp.y))
