@@ -6,18 +6,23 @@ evaluate --json`` does, with the calibration scale c and with c = 1 (the same fi
     python bench/recal_inregion.py --seeds 0-4 --prior-mean reference --kstep > ref.jsonl
     python bench/recal_inregion.py --seeds 0-4 --input-noise off > nigp.jsonl   # session 12's
     python bench/recal_inregion.py --seeds 0-4 > lowspeed.jsonl                 # session 13's
+    python bench/recal_inregion.py --seeds 0-4 --kinds pi,sp [--floor 2] > floor.jsonl  # session 14's
 
 One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
 the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
 "latent"; the same fit, ``Calibration.with_method``) and each source of the input-noise term
 (by_input: "heldout", "resolution"; the same fit, ``DynamicsModel.measure_input_noise``) and
 each variant of the low-speed noise factor on top of the default (by_low_speed; the same fit,
-``DynamicsModel.measure_low_speed``), c, the
+``DynamicsModel.measure_low_speed``) and, for pi and sp, the variance-only floor switched the
+other way from the default (by_variance_floor: "on" / "off"; the same fit calibrated again,
+``DynamicsModel.measure_variance_floor``), c, the
 latent correction and its folds. The study's settings (quick: 800 windows, 80
 iterations, M = 10). --prior-mean: every kind's ``dfsb.model.PRIOR_MEAN`` (as ``dfsb fit
 --prior-mean``); --kstep: also "kstep_rmse", RMSE^k (k = 1..100) of the mean open-loop rollouts
 with alpha from the ARX model, at the study's starts (``experiments.reproduce``'s: spread by
-the SP model's history, kept where every kind's history fits).
+the SP model's history, kept where every kind's history fits). --floor M: every fit with
+session 5's one-sided floor on the physics scales (``ExactGP.hyperprior_floor``, as ``dfsb fit
+--physics-floor``).
 """
 
 from __future__ import annotations
@@ -33,6 +38,9 @@ from dfsb import calibration as cal
 from dfsb import experiments as ex
 from dfsb.arx import ARXModel
 from dfsb.evaluation import one_step_scores
+from dfsb.gp import ExactGP
+from dfsb.model import VARIANCE_FLOOR_MARGIN
+from dfsb.physics import PHYSICS_KINDS
 from dfsb.metrics import kstep_rmse
 from dfsb.plant import standard_datasets
 from dfsb.rollout import default_starts, history_needed, rollout
@@ -75,8 +83,12 @@ def main(argv=None) -> int:
     ap.add_argument("--input-noise", default=None, metavar="SOURCE",
                     help="every kind's dfsb.model.INPUT_NOISE (heldout, resolution, additive or "
                          "off; session 12's runs: off, the default then)")
+    ap.add_argument("--floor", type=float, default=None, metavar="M",
+                    help="ExactGP.hyperprior_floor of every fit (session 5's fit-time floor)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.floor is not None:
+        ExactGP.hyperprior_floor = args.floor
     if args.input_noise is not None:
         import dfsb.model
         kinds = args.kinds.split(",")
@@ -96,6 +108,8 @@ def main(argv=None) -> int:
             origin = model.windows([train], max_points=settings.max_points).origin
             measured = model.measure_input_noise(origin)
             low = model.measure_low_speed(origin, c)
+            floored = (model.measure_variance_floor(origin, None if c.variance_floor else VARIANCE_FLOOR_MARGIN)
+                       if kind in PHYSICS_KINDS else None)
             for name in ("D_sin", "D_trw"):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -118,11 +132,18 @@ def main(argv=None) -> int:
                         by_low[variant] = {"nlpd": sl["nlpd"], "coverage_2sigma": sl["coverage_2sigma"],
                                            "scale": entry["scale"], "a": entry["a"], "s": entry["s"],
                                            "norm": entry["norm"]}
+                    by_floor = {}
+                    if floored is not None:
+                        sf = one_step_scores_with(model, data[name], floored)
+                        by_floor["on" if floored.variance_floor else "off"] = {
+                            "nlpd": sf["nlpd"], "coverage_2sigma": sf["coverage_2sigma"],
+                            "scale": floored.scale, "terms": (floored.variance_floor or {}).get("terms", 0)}
                 extra = {"kstep_rmse": study_kstep(model, data[name], arx, settings)} if arx else {}
                 print(json.dumps({**extra, "prior_mean": model.config.prior_mean, "seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                                   "nlpd_c1": r["nlpd"], "coverage_c1": r["coverage_2sigma"],
-                                  "by_method": by_method, "by_input": by_input, "by_low_speed": by_low, "method": c.method, "latent": c.latent,
+                                  "by_method": by_method, "by_input": by_input, "by_low_speed": by_low, "by_variance_floor": by_floor,
+                                  "floor": args.floor, "method": c.method, "latent": c.latent,
                                   "c": c.scale, "c_raw": c.raw, "folds": c.folds}), flush=True)
     return 0
 

@@ -127,6 +127,10 @@ class Calibration:
     # the low-speed noise factor (module doc) where on: {variant, source, form, positions, span,
     # a, s, norm, scale (c_ls), raw, by_fold, by_speed}; None: off
     low_speed: dict | None = None
+    # the variance-only floor (``ExactGP.variance_floor``) where on: {margin, raised (parameter
+    # name: its raised log scales, ``gp.raised_scales``), terms (how many were raised)}: every
+    # held-out z above was measured on that floored variance; None: off
+    variance_floor: dict | None = None
 
     def with_method(self, method: str) -> "Calibration":
         """The same measurement, applied by ``method`` ("scale" or "latent")."""
@@ -194,7 +198,7 @@ class Calibration:
     def to_json(self) -> dict:
         d = asdict(self)
         d.update(n=self.n, folds=self.folds)
-        for key in ("input_noise", "low_speed"):   # off: the file is what a dfsb without it wrote
+        for key in ("input_noise", "low_speed", "variance_floor"):   # off: as a dfsb without it wrote
             if d[key] is None:
                 del d[key]
         return d
@@ -208,7 +212,8 @@ class Calibration:
                    by_fold=dict(d.get("by_fold", {})), method=d.get("method", "scale"),
                    latent=dict(d["latent"]) if d.get("latent") else None,
                    input_noise=dict(d["input_noise"]) if d.get("input_noise") else None,
-                   low_speed=dict(d["low_speed"]) if d.get("low_speed") else None)
+                   low_speed=dict(d["low_speed"]) if d.get("low_speed") else None,
+                   variance_floor=dict(d["variance_floor"]) if d.get("variance_floor") else None)
 
 
 def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -282,13 +287,14 @@ def edge_folds(X: np.ndarray, origin: np.ndarray, columns, span: int, share: flo
 
 def held_out_predictions(gp, folds, groups=None):
     """Per fold: (y, mean, latent) of its held-out windows in the targets' units, the GP
-    conditioned on the fold's other windows with its fitted hyperparameters (no refit); with
-    ``groups``, also the windows' ``input_term`` under that conditioned GP."""
+    conditioned on the fold's other windows with its fitted hyperparameters (no refit; the
+    latent variance the variance-only floor's where ``gp.variance_floor`` is set, ``ExactGP.floored``);
+    with ``groups``, also the windows' ``input_term`` under that conditioned GP."""
     out = []
     for held, cond in folds:
         sub = gp.conditioned_on(cond)
         idx = torch.as_tensor(held, dtype=torch.long, device=gp.X.device)
-        mean, latent = sub.predict(gp.X[idx])
+        mean, latent = sub.predict(gp.X[idx], floored=True)
         row = (gp.targets()[idx], mean, latent)
         out.append(row if groups is None else row + (input_term(sub, gp.X[idx], groups),))
     return out

@@ -48,16 +48,23 @@ def _names(text: str) -> tuple[str, ...]:
     return names
 
 
-def _rate(text: str):
-    if text == "auto":
-        return text
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a rate in Hz or 'auto', got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive rate in Hz, got {text!r}")
-    return v
+def _positive_or(word: str, what: str):
+    """An argparse type: ``word`` itself, or a finite number > 0 (``what`` names it)."""
+    def parse(text: str):
+        if text == word:
+            return text
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {what} or '{word}', got {text!r}") from None
+        if not v > 0 or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"expected a positive {what}, got {text!r}")
+        return v
+    return parse
+
+
+_rate = _positive_or("auto", "rate in Hz")            # --resample
+_floor_arg = _positive_or("off", "margin (log units)")   # --variance-floor
 
 
 def _positive_int(text: str) -> int:
@@ -170,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hyperprior", type=float, default=None, metavar="W",
                    help="exact fits: MAP-II, a log-normal prior of std W (log units) on every kernel "
                         "scale around its data-based start (default off: ML-II)")
+    p.add_argument("--variance-floor", type=_floor_arg, default=None, metavar="M|off",
+                   help="pi/sp: the one-step predictive variance as if every physics scale ML-II "
+                        "pruned (below its data-based start - M log units) were raised to start - M, "
+                        "the mean unchanged, the calibration measured on that variance; 'off': none; "
+                        "default: dfsb.model.VARIANCE_FLOOR (docs/decisions.md, ## A variance-only "
+                        "floor (session 14, floor))")
     p.add_argument("--no-calibration", action="store_true",
                    help="keep the model's own predictive std (default: scaled by c >= 1 measured "
                         "on held-out training windows, dfsb.calibration)")
@@ -423,7 +436,8 @@ def cmd_fit(args) -> int:
                            calibrate=False if args.no_calibration else None,
                            calibration_method=args.calibration,
                            range_guard=args.range_guard, inducing_rule=args.inducing_rule,
-                           input_noise=args.input_noise, low_speed=args.low_speed_noise)
+                           input_noise=args.input_noise, low_speed=args.low_speed_noise,
+                           variance_floor=args.variance_floor)
     finally:
         progress.close()
     model.save(args.out)

@@ -51,6 +51,7 @@ HYPERPRIOR_FLOOR: float | None = None   # ExactGP.hyperprior_floor (scale_floor)
 # 2.0 fixed the arm's coverage like the width-2 prior but cost EMPS SP as much (docs/decisions.md,
 # "Coverage by default (session 5, calib2)")
 FLOOR_WIDTH = 1.0                  # std (log units) of scale_floor's one-sided log-normal wall
+FLOOR_SCALES = ("log_sigma", "log_c")   # the physics scales scale_floor and raised_scales cover
 
 
 @contextmanager
@@ -241,9 +242,34 @@ def scale_floor(module: nn.Module, centre: np.ndarray, margin: float | None, n: 
     are matched to ``centre`` in ``module.parameters()`` order. ``margin`` None: no floor (0)."""
     if margin is None:
         return 0.0
-    covered = {id(p) for t in physics_terms(module.kernel) for name, p in t.named_parameters()
-               if name.rsplit(".", 1)[-1] in ("log_sigma", "log_c")}
+    covered = _floor_covered(module.kernel)
     return _log_normal_penalty(module, centre, lambda name, p: id(p) in covered, width, n, margin)
+
+
+def _floor_covered(kernel: Kernel) -> set[int]:
+    """ids of the physics terms' log scales (``FLOOR_SCALES``) that the floors cover."""
+    return {id(p) for t in physics_terms(kernel) for name, p in t.named_parameters()
+            if name.rsplit(".", 1)[-1] in FLOOR_SCALES}
+
+
+@torch.no_grad()
+def raised_scales(gp: "ExactGP", margin: float) -> dict[str, list[float]]:
+    """The variance-only floor's scales: {parameter name: max(theta, c - margin)} of every physics
+    log scale (``scale_floor``'s set) of which some element lies below c - margin, c the
+    data-based start at the training windows (``init_from_data`` on a copy of the kernel): the
+    terms ML-II pruned, each raised to the floor's edge ("A variance-only floor (session 14,
+    floor)" in docs/decisions.md)."""
+    start = copy.deepcopy(gp.kernel)
+    start.init_from_data(gp.X)
+    starts = dict(start.named_parameters())
+    covered = _floor_covered(gp.kernel)
+    out = {}
+    for name, p in gp.kernel.named_parameters():
+        if id(p) in covered:
+            edge = starts[name].detach() - margin
+            if bool((p.detach() < edge).any()):
+                out[f"kernel.{name}"] = torch.maximum(p.detach(), edge).reshape(-1).tolist()
+    return out
 
 
 class ExactGP(nn.Module):
@@ -267,6 +293,13 @@ class ExactGP(nn.Module):
     hyperprior_floor: float | None = HYPERPRIOR_FLOOR
     """Margin (log units) of the one-sided floor below the start on the physics terms' scales
     (``scale_floor``); None: no floor."""
+    variance_floor: float | None = None
+    """The variance-only floor's margin m (log units; None: off): ``predict(floored=True)``
+    keeps this GP's mean and takes the latent variance from a copy whose pruned physics scales
+    are raised to start - m (``raised_scales``, ``floored``). Set by ``DynamicsModel.calibrate``;
+    the training objective never reads it."""
+    floor_raised: dict | None = None
+    """``raised_scales`` of the full fit (None: not measured yet); conditioned copies keep it."""
     lengthscale_cap: float | None = None
     """Each RBF lengthscale bounded above in the fit by this x the training range of its input,
     l_d <= cap (max_i x_d(X_i) - min_i x_d(X_i)) (an L-BFGS-B box, ``_bounds``, set at the start's
@@ -566,9 +599,48 @@ class ExactGP(nn.Module):
     def conditioned_on(self, idx) -> "ExactGP":
         """A copy with the same hyperparameters and standardisation, conditioned on the training
         windows ``idx`` only (no refit: held-out calibration, dfsb.calibration)."""
-        sub = copy.deepcopy(self)
+        if self.variance_floor is not None and self.floor_raised is None:
+            self.floor_raised = raised_scales(self, self.variance_floor)   # the full fit's starts
+        sub = self._copy()
         sub._restrict(torch.as_tensor(np.asarray(idx), dtype=torch.long, device=self.X.device))
         return sub
+
+    def _copy(self) -> "ExactGP":
+        """A deep copy without the cached variance-floor twin (``floored``)."""
+        twin = self.__dict__.pop("_floor_twin", None)
+        try:
+            return copy.deepcopy(self)
+        finally:
+            if twin is not None:
+                self._floor_twin = twin
+
+    @torch.no_grad()
+    def floored(self) -> "ExactGP":
+        """The variance-only floor's twin: this GP (same data, noise, standardisation) with the
+        pruned physics scales raised to start - ``variance_floor`` (``raised_scales``); its
+        latent variance is k'(x, x) - k'(x, X) (K' + s^2 I)^-1 k'(X, x) at the raised kernel k'
+        (weight space in the sparse engine: those features' prior variances raised). This GP
+        itself where the floor is off or raises nothing. Cached for the hyperparameters and data."""
+        if self.variance_floor is None:
+            return self
+        if self.floor_raised is None:
+            self.floor_raised = raised_scales(self, self.variance_floor)
+        if not self.floor_raised:
+            return self
+        key = (id(self.X), tuple(self.X.shape), float(self.X.sum()), float(self.physics_log_noise),
+               self._vector().tobytes())
+        cached = self.__dict__.get("_floor_twin")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        twin = self._copy()
+        twin.variance_floor, twin._cache = None, None
+        params = dict(twin.named_parameters())
+        for name, values in self.floor_raised.items():
+            p = params[name]
+            p.copy_(torch.as_tensor(values, dtype=p.dtype, device=p.device).reshape(p.shape))
+        twin.__dict__.pop("_residual_cache", None)
+        self._floor_twin = (key, twin)
+        return twin
 
     def _restrict(self, idx: torch.Tensor) -> None:
         self.X, self.y = self.X[idx], self.y[idx]
@@ -627,9 +699,16 @@ class ExactGP(nn.Module):
             self._cache = [(self.kernel.physics, L1, a1), (self.kernel.nonparametric, L2, a2)]
         return self._cache
 
-    def predict(self, Xs, *, with_var: bool = True):
+    def predict(self, Xs, *, with_var: bool = True, floored: bool = False):
         """Posterior mean and latent variance of f at Xs, in target units (eqs. 2.25-2.26 of R&W;
-        a two-stage SP sums its stages', `parts`)."""
+        a two-stage SP sums its stages', `parts`). ``floored``: the variance of the variance-only
+        floor's twin (``floored()``; where ``variance_floor`` is set), the mean this GP's."""
+        twin = self.floored() if floored and with_var else self
+        if twin is not self:
+            return self._predict(Xs, with_var=False)[0], twin._predict(Xs)[1]
+        return self._predict(Xs, with_var=with_var)
+
+    def _predict(self, Xs, *, with_var: bool = True):
         Xs = torch.as_tensor(Xs, dtype=torch.float64)
         means, variances = [], []
         with torch.no_grad():

@@ -24,7 +24,7 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import ExactGP, TrainReport
+from .gp import ExactGP, TrainReport, raised_scales
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -85,6 +85,13 @@ INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 # 0.338 -> 0.296, no cell worse by more than 0.001 nats; in region none pushed out); pi (15 -> 15),
 # der and np did not with any variant
 LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
+# The variance-only floor (``ExactGP.variance_floor``, ``gp.raised_scales``): kind -> the margin m
+# (log units) below the data-based start under which a physics scale counts as pruned; the
+# one-step predictive variance (and the held-out calibration measured on it) is then the
+# posterior's with those scales raised to start - m, the mean unchanged; a kind not named has
+# none (docs/decisions.md, "A variance-only floor (session 14, floor)")
+VARIANCE_FLOOR: dict[str, float] = {}
+VARIANCE_FLOOR_MARGIN = 2.0   # m: session 5's floor margin (chosen on quick seed 0, not retuned)
 
 
 @dataclass
@@ -237,7 +244,8 @@ class DynamicsModel:
             device: str = "cpu", optimise_inducing: bool = False,
             calibrate: bool | None = None, calibration_method: str | None = None,
             range_guard: bool | None = None, inducing_rule: str | None = None,
-            input_noise: str | None = None, low_speed: str | None = None) -> TrainReport:
+            input_noise: str | None = None, low_speed: str | None = None,
+            variance_floor: float | str | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
@@ -250,7 +258,9 @@ class DynamicsModel:
         ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows.
         `input_noise` (None: ``INPUT_NOISE`` of the kind; "off": none): the calibration adds the
         input-noise term of that source (``calibrate``); `low_speed` (None: ``LOW_SPEED`` of the
-        kind; "off": none): and the low-speed noise factor of that variant. A model made with
+        kind; "off": none): and the low-speed noise factor of that variant; `variance_floor`
+        (None: ``VARIANCE_FLOOR`` of the kind; "off": none): the variance-only floor's margin,
+        the calibration measured on its variance. A model made with
         prior_mean "heldout" fits both prior means this way and keeps one (``choose_prior_mean``)."""
         w = self.windows(trajs, max_points=max_points)
         guard = RANGE_GUARD if range_guard is None else range_guard
@@ -274,9 +284,11 @@ class DynamicsModel:
         if cal.CALIBRATE if calibrate is None else calibrate:
             source = INPUT_NOISE.get(self.config.kind) if input_noise is None else input_noise
             slow = LOW_SPEED.get(self.config.kind) if low_speed is None else low_speed
+            floor = VARIANCE_FLOOR.get(self.config.kind) if variance_floor is None else variance_floor
             self.calibrate(w.origin, method=calibration_method,
                            input_noise=None if source == "off" else source,
-                           low_speed=None if slow == "off" else slow)
+                           low_speed=None if slow == "off" else slow,
+                           variance_floor=None if floor == "off" else floor)
         return report
 
     def _fit_guarded(self, w: Windows, guard: bool, options: dict) -> TrainReport:
@@ -400,17 +412,27 @@ class DynamicsModel:
 
     def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
                   method: str | None = None, input_noise: str | None = None,
-                  low_speed: str | None = None) -> cal.Calibration:
+                  low_speed: str | None = None, variance_floor: float | None = None) -> cal.Calibration:
         """Measure and store the held-out scale of the predictive std (``dfsb.calibration``)
         for the fitted GP, whose training windows came from (file, step) ``origin``;
         ``input_noise`` (one of ``calibration.INPUT_SOURCES``, None: off): with that source's
         input-noise term (``measure_input_noise``); ``low_speed`` (one of
         ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
-        (``measure_low_speed``)."""
+        (``measure_low_speed``); ``variance_floor`` (a margin m > 0, None: off): everything
+        measured on the variance-only floor's latent variance (``ExactGP.floored``), recorded as
+        the calibration's ``variance_floor``."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
+        if variance_floor is not None and not float(variance_floor) > 0:
+            raise ModelError(f"variance_floor must be > 0 (log units), got {variance_floor}")
+        floor = None
+        if variance_floor is not None and self.physics is not None:
+            raised = raised_scales(self.gp, float(variance_floor))
+            floor = {"margin": float(variance_floor), "raised": raised, "terms": len(raised)}
+        self._use_floor(floor)
         result = cal.calibrate(self.gp, origin, *self._fold_span_columns(), rule, method=method)
+        result = replace(result, variance_floor=floor)
         if input_noise is not None:
             if input_noise not in cal.INPUT_SOURCES:
                 raise ModelError(f"input_noise must be one of {', '.join(cal.INPUT_SOURCES)} or "
@@ -424,6 +446,20 @@ class DynamicsModel:
                 self.measure_low_speed(origin, result, rule, (low_speed,)).get(low_speed))
         self.config.extra["calibration"] = result.to_json()
         return result
+
+    def measure_variance_floor(self, origin: np.ndarray, margin: float | None) -> cal.Calibration:
+        """The stored calibration's settings (rule, method, input-noise source, low-speed
+        variant) measured again on the same fit with the variance-only floor at ``margin``
+        (None: off); nothing stored (score it with ``predictive(calibration=...)``)."""
+        stored, c = self.config.extra.get("calibration"), self.calibration
+        try:
+            return self.calibrate(origin, c.rule, method=c.method,
+                                  input_noise=c.input_noise["source"] if c.input_noise else None,
+                                  low_speed=c.low_speed["variant"] if c.low_speed else None,
+                                  variance_floor=margin)
+        finally:
+            self.config.extra["calibration"] = stored
+            self._use_floor(c.variance_floor)
 
     def measure_input_noise(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE) -> dict:
         """{source: input-noise term} of every ``calibration.INPUT_SOURCES`` for the fitted GP
@@ -458,6 +494,15 @@ class DynamicsModel:
         """The stored calibration (scale 1 for a model fitted without, or an older file)."""
         return cal.Calibration.from_json(self.config.extra.get("calibration"))
 
+    def _use_floor(self, record: dict | None) -> None:
+        """The GP's variance-only floor as a calibration's ``variance_floor`` record says
+        (None: off; ``ExactGP.variance_floor``, ``floor_raised``)."""
+        margin = None if record is None else float(record["margin"])
+        raised = None if record is None else record["raised"]
+        if self.gp.variance_floor != margin or self.gp.floor_raised != raised:
+            self.gp.variance_floor, self.gp.floor_raised = margin, raised
+            self.gp.__dict__.pop("_floor_twin", None)
+
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,
                     device: str = "cpu", optimise_inducing: bool = False,
@@ -470,6 +515,7 @@ class DynamicsModel:
         self.config.extra["target_mean"] = float(np.mean(y))   # the inverse models' reference
         self.config.extra["training_range"] = window_ranges(X.numpy(), self.spec, self.config.dt)
         self.config.extra.pop("calibration", None)   # measured for a fit (``fit``), not kept over one
+        self._use_floor(None)
         torch.manual_seed(seed)
         options = {"device": device} if device != "cpu" else {}
         if options and not self.config.sparse:
@@ -521,10 +567,12 @@ class DynamicsModel:
             return None
         return float(self.gp.y_mean + self.gp.y_scale * y.mean())
 
-    def predict(self, X, *, with_var: bool = True):
+    def predict(self, X, *, with_var: bool = True, floored: bool = False):
         """Mean and latent variance of y at windows X (numpy in, torch out); uncalibrated (what
-        rollouts and control read; one-step predictive distributions: ``predictive``)."""
-        return self.gp.predict(self.prepare(X), with_var=with_var)
+        rollouts and control read; one-step predictive distributions: ``predictive``);
+        ``floored``: the variance-only floor's latent variance where the calibration has it on
+        (``ExactGP.floored``; the mean is the same)."""
+        return self.gp.predict(self.prepare(X), with_var=with_var, floored=floored)
 
     def predictive(self, X, *, calibrated: bool = True, calibration: cal.Calibration | None = None):
         """Mean and variance of an observed y at windows X (numpy in, numpy out): latent plus
@@ -532,14 +580,20 @@ class DynamicsModel:
         "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False;
         with the input-noise term on, c_in^2 (latent + noise + g(x)^T Sigma_x g(x))
         (``Calibration.variance``, ``input_term``); with the low-speed noise on, its noise part
-        times f(x) / m at the windows' speeds (``window_speeds``). ``calibration``: that one
-        instead of the stored one (the same fit scored another way)."""
-        mean, latent = self.predict(X)
+        times f(x) / m at the windows' speeds (``window_speeds``); with the variance-only floor
+        on (the calibration's ``variance_floor``), latent is its variance (``ExactGP.floored``).
+        ``calibration``: that one instead of the stored one (the same fit scored another way)."""
+        c = self.calibration if calibration is None else calibration
+        self._use_floor(c.variance_floor)
+        try:
+            mean, latent = self.predict(X, floored=True)
+        finally:
+            if calibration is not None:
+                self._use_floor(self.calibration.variance_floor)
         latent = latent.numpy()
         noise = self.gp.target_noise_var
         var = latent + noise
         if calibrated:
-            c = self.calibration if calibration is None else calibration
             speed = self.window_speeds(X, c.low_speed["span"]) if c.low_speed else None
             var = c.variance(latent, noise, self.input_term(X) if c.input_noise else None, speed)
         return mean.numpy(), var
@@ -611,6 +665,7 @@ class DynamicsModel:
                              f"kernel that this dfsb builds from its description ({written}: "
                              f"{_brief(exc)}); refit the model") from None
         model.report = report
+        model._use_floor(model.calibration.variance_floor)
         return model
 
 

@@ -938,7 +938,7 @@ class SparseGP(ExactGP):
         _, _, _, w_pi, w_z = self._factor()
         return self.Z, w_z, self.primal.full_weights(w_pi)
 
-    def predict(self, Xs, *, with_var: bool = True):
+    def _predict(self, Xs, *, with_var: bool = True):
         """Posterior mean and latent variance of f at Xs in target units (module doc)."""
         Xs = torch.as_tensor(Xs, dtype=torch.float64, device=self.X.device)
         means, variances = [], []

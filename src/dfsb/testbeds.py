@@ -38,7 +38,7 @@ from .data import Trajectory, WindowSpec, any_outside, load_trajectory, outside_
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
 from .metrics import coverage, nlpd, nrmse, rmse
-from .model import DynamicsModel
+from .model import VARIANCE_FLOOR_MARGIN, DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
 
 __all__ = [
@@ -232,14 +232,18 @@ class Scores:
 
 def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
               max_iter: int = 200, seed: int = 0, floor: float | None = None,
-              progress: Callable[[str], None] | None = None, low_speed: bool = True) -> Scores:
+              progress: Callable[[str], None] | None = None, low_speed: bool = True,
+              variance_floor: float | None = VARIANCE_FLOOR_MARGIN) -> Scores:
     """Fit every kind on ``bed.train`` and score it on the test file as ``dfsb evaluate --json``
     does (``evaluation.one_step_scores``: the same windows for every kind, the reference, NLPD
     and 2-sigma coverage with the noise and the held-out calibration scale c, dfsb.calibration),
     plus z_rms, the same scores with c = 1 (``uncalibrated``: the same fit, so the same means)
     and the predictions for the reliability plot. ``floor``: ``ExactGP.hyperprior_floor`` of the
     physics kinds (None: the default, none). ``low_speed`` False: no ``by_low_speed`` (each
-    variant's measurement, about 2 s a kind).
+    variant's measurement, about 2 s a kind). ``variance_floor``: the physics kinds are also
+    scored with the variance-only floor at that margin switched the other way from the
+    default (``by_variance_floor``: "on" or "off", the same fit calibrated again,
+    ``DynamicsModel.measure_variance_floor``); None: not.
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
@@ -262,7 +266,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 scores = one_step_scores(model, bed.test)
             w = model.windows([bed.test], max_points=None)
             keep = w.origin[:, 1] >= scoring_first_step(model)
-            mean, latent = (a.numpy() for a in model.predict(w.X[keep]))
+            mean, latent = (a.numpy() for a in model.predict(w.X[keep], floored=True))
             noise = model.gp.noise_var * float(model.gp.y_scale) ** 2
             var, y = latent + noise, w.y[keep]
             std = np.sqrt(var)
@@ -298,6 +302,14 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                                             "by_speed")}}
             v_default = calib.variance(latent, noise, term,
                                        speed if calib.low_speed else None)   # what one_step_scores scored
+            by_floor, std_floor = {}, {}
+            if variance_floor is not None and kind in PHYSICS_KINDS:   # the same fit, the floor switched
+                other = model.measure_variance_floor(origin, None if calib.variance_floor else variance_floor)
+                _, v_fl = model.predictive(w.X[keep], calibration=other)
+                name = "on" if other.variance_floor else "off"
+                std_floor[name] = np.sqrt(v_fl)
+                by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
+                                  "terms": (other.variance_floor or {}).get("terms", 0)}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
@@ -317,6 +329,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                        "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
                       "low_speed": calib.low_speed["variant"] if calib.low_speed else "none",
                       "by_method": by_method, "by_input": by_input, "by_low_speed": by_low,
+                      "by_variance_floor": by_floor,
+                      "variance_floor": (calib.variance_floor or {}).get("terms", "off"),
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
                       "windows": int(model.gp.X.shape[0])}
         if "range_guard" in model.config.extra:    # DynamicsModel.guard_range's decision
@@ -331,6 +345,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
                              **{f"std_input_{k}": v for k, v in std_input.items()},
                              **{f"std_low_{k}": v for k, v in std_low.items()},
+                             **{f"std_floor_{k}": v for k, v in std_floor.items()},
                              "input_term": term, "speed": speed}
         say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")
     if reference is None:
