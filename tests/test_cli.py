@@ -66,7 +66,8 @@ def test_fit_and_evaluate_forward_and_inverse(tmp_path, files, capsys, kind):
     res = json.loads(out.strip().splitlines()[-1])
     assert set(res) == {"nrmse", "rmse", "n", "kstep_rmse", "nlpd", "coverage_2sigma",
                         "calibration_scale", "calibration_method", "input_noise", "low_speed",
-                        "reference", "outside_training"}
+                        "variance_floor", "reference", "outside_training"}
+    assert res["variance_floor"] == "none"          # off by default (model.VARIANCE_FLOOR)
     assert res["reference"]["kind"] == "constant_velocity"
     assert len(res["kstep_rmse"]) == 20 and res["n"] > 500
     assert res["nrmse"] < 0.5
@@ -81,8 +82,8 @@ def test_fit_and_evaluate_forward_and_inverse(tmp_path, files, capsys, kind):
     code, out, _ = run(capsys, "evaluate", "--model", inv, "--data", test, "--json")
     res = json.loads(out)
     assert set(res) == {"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale",
-                        "calibration_method", "input_noise", "low_speed", "reference",
-                        "outside_training"}
+                        "calibration_method", "input_noise", "low_speed", "variance_floor",
+                        "reference", "outside_training"}
     assert res["reference"]["kind"] == "training_mean" and res["nrmse"] < 0.5
 
 
