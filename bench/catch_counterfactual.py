@@ -92,7 +92,6 @@ from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
 from dfsb.control import estimate as E  # noqa: E402
 from dfsb.plant.sim import sample_jacobians  # noqa: E402
-from dfsb.arx import ARXModel  # noqa: E402
 
 FALL = 1.0          # rad from the switch's upright: fallen
 HOLD_TOL = 0.2      # rad over the last second: held
@@ -494,8 +493,8 @@ class Candidates:
             arx = ctrl.dyn.arx
             res = []
             for tr in self.trajs:
-                A, b = ARXModel._regressors(tr.column(arx.output), tr.column(arx.input), arx.na, arx.nb)
-                res.append(b - A @ arx.coef)
+                pred, b = arx.one_step(tr)
+                res.append(b - pred)
             # the residual of an ARX row on noisy readings carries V (1 + sum a_i^2) of them
             v = E.encoder_variance(self.p)
             share = v * (1.0 + float(np.sum(np.asarray(arx.coef[:arx.na]) ** 2)))

@@ -31,6 +31,11 @@ def test_arx_recovers_the_coefficients_and_simulates_exactly():
     buf = {"alpha": torch.as_tensor(tr.column("alpha")[None, :101]),
            "u": torch.as_tensor(tr.column("u")[None, :101])}
     assert float(arx(buf)) == pytest.approx(tr.column("alpha")[101], abs=1e-9)
+    # one_step: every one-step prediction of the file is the recursion's next value
+    pred, target = arx.one_step(tr)
+    assert len(target) == len(tr) - 1 - arx.lags
+    np.testing.assert_allclose(target, tr.column("alpha")[arx.lags + 1:], atol=0)
+    np.testing.assert_allclose(pred, target, atol=1e-9)
 
 
 def test_rollout_first_step_equals_one_step_prediction_and_known_come_from_file():

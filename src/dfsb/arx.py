@@ -96,6 +96,13 @@ class ARXModel:
         past_u = u[:, -self.nb:].flip(1)
         return past_q @ c[: self.na] + past_u @ c[self.na: self.na + self.nb] + c[-1]
 
+    def one_step(self, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+        """(prediction, target) of every one-step-ahead output of `traj`: the regression
+        q_{k+1} = sum_i a_i q_{k-i} + sum_j b_j u_{k-j} + c at the fitted coefficients, on the
+        file's own outputs and inputs."""
+        A, b = self._regressors(traj.column(self.output), traj.column(self.input), self.na, self.nb)
+        return A @ self.coef, b
+
     def simulate(self, traj: Trajectory, start: int, steps: int) -> np.ndarray:
         """Open-loop prediction of the output for `steps` steps after `start` (inputs from file)."""
         q = traj.column(self.output)[: start + 1].astype(float).copy()

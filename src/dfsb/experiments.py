@@ -139,9 +139,8 @@ def select_np(train: Trajectory, dt: float, settings: StudySettings, seed: int, 
 def arx_report(arx: ARXModel, tests: dict[str, Trajectory], horizon: int) -> dict:
     out = {"na": arx.na, "nb": arx.nb, "coef": [float(c) for c in arx.coef]}
     for name, tr in tests.items():
-        q = tr.column("alpha")
-        A, b = ARXModel._regressors(q, tr.column("u"), arx.na, arx.nb)
-        one = rmse(A @ arx.coef, b)
+        q = tr.column(arx.output)
+        one = rmse(*arx.one_step(tr))
         starts = np.linspace(arx.lags, len(tr) - horizon - 2, 30).astype(int)
         errs = [arx.simulate(tr, s, horizon)[-1] - q[s + horizon] for s in starts]
         out[name] = {"one_step_rmse": one, f"rmse_{horizon}": float(np.sqrt(np.mean(np.square(errs))))}
