@@ -599,8 +599,8 @@ class ExactGP(nn.Module):
     def conditioned_on(self, idx) -> "ExactGP":
         """A copy with the same hyperparameters and standardisation, conditioned on the training
         windows ``idx`` only (no refit: held-out calibration, dfsb.calibration)."""
-        if self.variance_floor is not None and self.floor_raised is None:
-            self.floor_raised = raised_scales(self, self.variance_floor)   # the full fit's starts
+        if self.variance_floor is not None:
+            self._floor_raised()          # measured at the full fit's starts, kept by the copy
         sub = self._copy()
         sub._restrict(torch.as_tensor(np.asarray(idx), dtype=torch.long, device=self.X.device))
         return sub
@@ -614,6 +614,12 @@ class ExactGP(nn.Module):
             if twin is not None:
                 self._floor_twin = twin
 
+    def _floor_raised(self) -> dict:
+        """``floor_raised``, measured (``raised_scales`` at ``variance_floor``) on first use."""
+        if self.floor_raised is None:
+            self.floor_raised = raised_scales(self, self.variance_floor)
+        return self.floor_raised
+
     @torch.no_grad()
     def floored(self) -> "ExactGP":
         """The variance-only floor's twin: this GP (same data, noise, standardisation) with the
@@ -621,11 +627,7 @@ class ExactGP(nn.Module):
         latent variance is k'(x, x) - k'(x, X) (K' + s^2 I)^-1 k'(X, x) at the raised kernel k'
         (weight space in the sparse engine: those features' prior variances raised). This GP
         itself where the floor is off or raises nothing. Cached for the hyperparameters and data."""
-        if self.variance_floor is None:
-            return self
-        if self.floor_raised is None:
-            self.floor_raised = raised_scales(self, self.variance_floor)
-        if not self.floor_raised:
+        if self.variance_floor is None or not self._floor_raised():
             return self
         key = (id(self.X), tuple(self.X.shape), float(self.X.sum()), float(self.physics_log_noise),
                self._vector().tobytes())
