@@ -772,3 +772,83 @@ def test_the_default_inducing_rule_fits_as_before():
     greedy = SparseGP(RBF(Block("x", {"x": slice(0, 3)})), m=12)
     rep_g = greedy.fit(X, y, max_iter=40, seed=1, inducing_rule="greedy-variance")
     assert greedy.greedy_picks == 12 and rep_g.nll != rep.nll
+
+
+# ------------------------------------------------ a Gram route that stays chosen (session 15)
+def test_the_route_sticks_after_k_fallbacks_and_retries_every_n():
+    """`_Route`: the Psi route first until `stick` fallbacks in a row, then the Gram route
+    directly, the Psi route tried again every `retry` direct evaluations; a retry that stands
+    returns the fit to the Psi route; stick 0 never goes direct."""
+    from dfsb.sparse import _Route
+    assert not any(_Route(0, 0).direct() for _ in range(5))
+    r = _Route(2, 3)
+    r.record(True)
+    assert not r.direct()               # one fallback of two
+    r.record(False)
+    r.record(True)
+    assert not r.direct()               # the row was broken
+    r.record(True)                      # two in a row: stuck
+    assert [r.direct() for _ in range(4)] == [True, True, True, False]    # the 4th retries Psi
+    r.record(True)                      # the retry fell back: still stuck
+    assert r.direct()
+    r.direct(), r.direct()
+    assert not r.direct()
+    r.record(False)                     # the retry stood: back to the Psi route
+    assert not r.direct()
+
+
+@pytest.mark.parametrize("kind", ["sp", "np"])
+def test_the_direct_gram_route_equals_the_psi_route_where_both_stand(kind):
+    """With the route stuck (`_Route`: no K_uf K_fu, K_uf phi0, K_uf y formed) the bound and its
+    gradient equal the Psi route's where that stands (rel 1e-10, 1e-7), dF/dZ too."""
+    from dfsb import sparse
+    from dfsb.sparse import _Route, _WithInducing
+    _, sp = pair(kind, m=12)
+    joint = _WithInducing(sp)
+    try:
+        v0, g0 = grads(joint, sp.nll_and_grad)
+        route = _Route(1, 0)
+        route.record(True)
+        sp._route = route
+        before = sparse.GRAM_FALLBACKS["direct"]
+        v1, g1 = grads(joint, sp.nll_and_grad)
+        assert sparse.GRAM_FALLBACKS["direct"] == before + 1
+    finally:
+        sp._route = None
+        joint.release()
+    assert v1 == pytest.approx(v0, rel=1e-10)
+    assert torch.allclose(g1, g0, rtol=1e-7, atol=1e-10)
+
+
+def test_a_stuck_route_fits_to_the_same_bound_with_one_fallback(monkeypatch):
+    """Where every Psi route fails, the fit with GRAM_STICK = 1 falls back once and then goes
+    straight to the Gram route (with GRAM_RETRY = 10 it tries the Psi route again every 10),
+    ending at the bound and hyperparameters of today's fit (GRAM_STICK = 0), which falls back
+    at every evaluation; where none fails the route never sticks (the same fit)."""
+    from dfsb import sparse
+    X, y = data(n=80)
+
+    def fit(stick, retry=0):
+        monkeypatch.setattr(sparse, "GRAM_STICK", stick)
+        monkeypatch.setattr(sparse, "GRAM_RETRY", retry)
+        gp = SparseGP(kernel("np", X=X), m=10, center=True)
+        report = gp.fit(X, y, max_iter=15)
+        assert gp._route is None                                  # held for the fit only
+        return report, gp._vector()
+    clean0, v_clean0 = fit(0)
+    before = dict(sparse.GRAM_FALLBACKS)
+    clean1, v_clean1 = fit(1, 10)
+    assert sparse.GRAM_FALLBACKS == before                      # no fallback: nothing direct
+    assert clean1.nll == clean0.nll and np.array_equal(v_clean1, v_clean0)
+    counts = _psi_route_fails(monkeypatch)
+    today, v_today = fit(0)
+    fell = counts()
+    assert fell["bound"] > 10 and fell["direct"] == 0
+    for retry in (0, 10):
+        done = counts()
+        stuck, v_stuck = fit(1, retry)
+        now = {k: v - done[k] for k, v in counts().items()}
+        calls = now["bound"] + now["direct"]
+        assert now["bound"] <= 1 + (calls // retry if retry else 0) and now["direct"] > 10
+        assert stuck.nll == pytest.approx(today.nll, rel=1e-12)
+        assert np.allclose(v_stuck, v_today, rtol=1e-9, atol=1e-12)

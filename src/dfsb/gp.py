@@ -132,12 +132,15 @@ class TrainReport:
 
 def lbfgs_restarts(module, nll_and_grad: Callable[[], torch.Tensor], start: np.ndarray, bounds, *,
                    max_iter: int, restarts: int, seed: int, progress=None, evaluations: int = 0,
-                   what: str = "marginal likelihood") -> tuple[float, int, list[float], str]:
+                   what: str = "marginal likelihood",
+                   ftol: float | None = None) -> tuple[float, int, list[float], str]:
     """L-BFGS-B on `module`'s flat hyperparameter vector (`_vector`/`_assign`) from `start` and
     `restarts` starts perturbed by N(0, 1), inside `bounds`. `nll_and_grad()` returns the loss
     with the gradients left in the parameters' .grad; an evaluation that fails or is not finite
     scores 1e10. The best finite evaluation is kept (else `start`, with a warning) and assigned.
-    Returns (best loss, evaluations counted from `evaluations`, final loss per start, message)."""
+    `ftol`: L-BFGS-B's stop on the relative reduction of the loss per iteration (None: scipy's
+    default, 2.2e-9). Returns (best loss, evaluations counted from `evaluations`, final loss per
+    start, message)."""
     rng = np.random.default_rng(seed)
     best = {"f": math.inf, "v": start.copy()}
     count = [evaluations]
@@ -166,7 +169,8 @@ def lbfgs_restarts(module, nll_and_grad: Callable[[], torch.Tensor], start: np.n
         v0 = np.clip(v0, [b[0] if b[0] is not None else -np.inf for b in bounds],
                      [b[1] if b[1] is not None else np.inf for b in bounds])
         res = minimize(objective, v0, jac=True, method="L-BFGS-B", bounds=bounds,
-                       options={"maxiter": max_iter, "maxfun": int(max_iter * 1.5)})
+                       options={"maxiter": max_iter, "maxfun": int(max_iter * 1.5),
+                                **({} if ftol is None else {"ftol": ftol})})
         finals.append(float(res.fun))
         message = str(res.message)
     if not math.isfinite(best["f"]):

@@ -83,7 +83,19 @@ RBF_OFF = 1e-12         # ``rbf_off``: the RBF's output variance, relative to th
 OUTPUTSCALE_CAP = None
 # evaluations that fell back to the Gram route (`_small_bound`): "bound" (L-BFGS, the noise
 # re-fit) and "posterior" (`_factor`); a count for the benches, never read by the library
-GRAM_FALLBACKS = {"bound": 0, "posterior": 0}
+GRAM_FALLBACKS = {"bound": 0, "posterior": 0, "direct": 0}
+# a Gram route that stays chosen within one fit (`_Route`; docs/decisions.md, session 15,
+# gramstick): after GRAM_STICK fallbacks in a row the fit's bound evaluations go straight to the
+# Gram route (K_uf K_fu, K_uf phi0, K_uf y not formed; counted in GRAM_FALLBACKS["direct"]), the
+# Psi route tried again every GRAM_RETRY direct evaluations (0: never). GRAM_STICK 0: today's
+# route (the Psi route first at every evaluation).
+GRAM_STICK = 1
+GRAM_RETRY = 10
+# the sparse fit's L-BFGS-B stop on the relative reduction of -F/n per iteration (None: scipy's
+# 2.2e-9) and whether the re-selection's run is kept only where its bound beats the first run's
+# (False: kept wherever it evaluated): options measured in session 15 (gramstick), off
+FTOL = None
+KEEP_BETTER_RUN = False
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 # how `fit` re-chooses the inducing windows at the trained hyperparameters: "kmeans++"
 # (`select_inducing`) or "greedy-variance" (`greedy_variance`; docs/decisions.md, session 11,
@@ -377,6 +389,8 @@ def _check_rule(rule: str) -> None:
 class SparseGP(ExactGP):
     """Sparse SP GP (see the module doc): `fit`, `predict`, `nll`, `nll_and_grad`."""
 
+    _route = None       # the bound's route during `fit` (`_Route`), None outside a fit
+
     def __init__(self, kernel: Kernel, m: int = DEFAULT_INDUCING, noise_var: float = 0.01,
                  center: bool = True, method: str = "titsias"):
         super().__init__(kernel, noise_var=noise_var, center=center)
@@ -455,17 +469,30 @@ class SparseGP(ExactGP):
             if jitter > 1e-2:
                 raise np.linalg.LinAlgError("K_uu is not positive definite even with jitter")
 
-    def _small_bound(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False, gram=None):
+    def _small_bound(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False, gram=None,
+                     route=None, direct=False):
         """-F (not per point) from the sums; every argument may carry autograd. Where B's
         Cholesky fails or a term comes out negative (T = L_uu^-1 Psi L_uu^-T indefinite by
         rounding) and `gram` (a `_GramSums`) is given, once more by the Gram route (counted in
-        GRAM_FALLBACKS)."""
+        GRAM_FALLBACKS). `direct` (with `gram`): the Gram route only (Psi, Xi, b are then
+        only the leaves of the gradient, their values unused); `route` (`_Route`) is told
+        whether a Psi-first evaluation fell back."""
+        if direct and gram is not None:
+            GRAM_FALLBACKS["direct"] += 1
+            return self._small_bound_at(n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors,
+                                        gram=gram)
         try:
-            return self._small_bound_at(n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors)
+            value = self._small_bound_at(n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors)
         except (RuntimeError, np.linalg.LinAlgError):
             if gram is None:
                 raise
+        else:
+            if route is not None:
+                route.record(False)
+            return value
         GRAM_FALLBACKS["posterior" if with_factors else "bound"] += 1
+        if route is not None:
+            route.record(True)
         return self._small_bound_at(n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors, gram=gram)
 
     def _small_bound_at(self, n, yy, PtP, Pty, Psi, Xi, b, tr_kff, with_factors=False, gram=None):
@@ -516,14 +543,18 @@ class SparseGP(ExactGP):
         _check_bound_terms(half_logdet, quad, 0.5 * yy / s2, trace, 0.5 * tr_kff / s2)
         return value
 
-    def _sums(self, fx, fz, log_s2f, Phi, y):
-        """K_uf (m, n) and the sums K_uf K_fu, K_uf phi0, K_uf y, column block by block."""
+    def _sums(self, fx, fz, log_s2f, Phi, y, sums: bool = True):
+        """K_uf (m, n) and the sums K_uf K_fu, K_uf phi0, K_uf y, column block by block (with
+        `sums` off, zeros of their shapes: the Gram route's leaves, `_Route`)."""
         n = fx.shape[0]
         c0 = fx.mean(0)
         a, bx = fz - c0, fx - c0
         Kuf = torch.empty(fz.shape[0], n, dtype=torch.float64, device=fx.device)
         for j0 in range(0, n, CHUNK):
             Kuf[:, j0:j0 + CHUNK] = _rbf_cross(a, bx[j0:j0 + CHUNK], log_s2f)
+        if not sums:
+            m = Kuf.shape[0]
+            return Kuf, Kuf.new_zeros(m, m), Kuf.new_zeros(m, Phi.shape[1]), Kuf.new_zeros(m), a, bx
         Psi = Kuf @ Kuf.T
         Xi = Kuf @ Phi
         b = Kuf @ y
@@ -544,14 +575,17 @@ class SparseGP(ExactGP):
         with torch.enable_grad() if trainable_x else torch.no_grad():
             fx_graph = r.inputs(self.X)
         fx = fx_graph.detach() / ell
+        route = self._route
+        direct = route is not None and route.direct()
         with torch.no_grad():
             fz = r.inputs(self.Z) / ell
-            Kuf, Psi, Xi, b, a, bx = self._sums(fx, fz, log_s2f, Phi, y)
+            Kuf, Psi, Xi, b, a, bx = self._sums(fx, fz, log_s2f, Phi, y, sums=not direct)
         leaves = [t.clone().requires_grad_(True) for t in (Psi, Xi, b)]
         tr_kff = n * (2 * r.log_outputscale).exp()
         with torch.enable_grad():
             value = self._small_bound(n, st["yy"], st["PtP"], st["Pty"], *leaves, tr_kff,
-                                      gram=_GramSums(Kuf, Phi, y)) / n
+                                      gram=_GramSums(Kuf, Phi, y), route=route,
+                                      direct=direct) / n
             value.backward()
         Gpsi, Gxi, gb = (t.grad for t in leaves)
         with torch.no_grad():
@@ -648,6 +682,16 @@ class SparseGP(ExactGP):
             finally:
                 self.to("cpu")
                 self._stats = self._cache = None
+        self._route = _Route(GRAM_STICK, GRAM_RETRY)
+        try:
+            return self._fit_here(X, y, max_iter, restarts, seed, init, progress, reselect,
+                                  hyper_points, optimise_inducing, inducing_first, inducing_rule)
+        finally:
+            self._route = None
+
+    def _fit_here(self, X, y, max_iter, restarts, seed, init, progress, reselect, hyper_points,
+                  optimise_inducing, inducing_first, inducing_rule) -> TrainReport:
+        """`fit` on this device, the bound's route held for the fit (`_Route`)."""
         X = torch.as_tensor(X, dtype=torch.float64)
         y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
         subset = hyper_points is not None and X.shape[0] > int(hyper_points)
@@ -686,8 +730,8 @@ class SparseGP(ExactGP):
                 second = self._minimise(max_iter, 0, seed, progress, with_z=True)
             else:
                 second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
-            if not math.isfinite(second.nll):    # no evaluation at the re-chosen windows stood
-                self._restore(kept)
+            if not math.isfinite(second.nll) or (KEEP_BETTER_RUN and second.nll > report.nll):
+                self._restore(kept)     # no evaluation at the re-chosen windows stood (or worse)
                 second.nll = report.nll
             report = TrainReport(nll=second.nll, evaluations=report.evaluations + second.evaluations,
                                  seconds=0.0, restarts=report.restarts, message=second.message)
@@ -798,11 +842,14 @@ class SparseGP(ExactGP):
         gram = _GramSums(Kuf, st["Phi"], self.y)
         tr = st["n"] * math.exp(log_s2f)
 
+        route = self._route
+
         def bound(v):
             self.log_noise.fill_(float(v))
             try:
                 return float(self._small_bound(st["n"], st["yy"], st["PtP"], st["Pty"], Psi, Xi,
-                                               b, tr, gram=gram)) / st["n"]
+                                               b, tr, gram=gram, route=route,
+                                               direct=route is not None and route.direct())) / st["n"]
             except (RuntimeError, np.linalg.LinAlgError):
                 return math.inf
         start = float(self.log_noise)
@@ -873,13 +920,13 @@ class SparseGP(ExactGP):
             try:
                 nll, evaluations, finals, message = lbfgs_restarts(
                     joint, self.nll_and_grad, joint._vector(), joint._bounds(), max_iter=max_iter,
-                    restarts=restarts, seed=seed, progress=progress, what="bound")
+                    restarts=restarts, seed=seed, progress=progress, what="bound", ftol=FTOL)
             finally:
                 joint.release()
         else:
             nll, evaluations, finals, message = lbfgs_restarts(
                 self, self.nll_and_grad, self._vector(), self._bounds(), max_iter=max_iter,
-                restarts=restarts, seed=seed, progress=progress, what="bound")
+                restarts=restarts, seed=seed, progress=progress, what="bound", ftol=FTOL)
         return TrainReport(nll=nll, evaluations=evaluations, seconds=0.0, restarts=finals,
                            message=message)
 
@@ -1076,6 +1123,33 @@ class _GramSums:
             bv.addmv_(V, self.y[j0:j0 + CHUNK])
         self._at = (Luu.clone(), (M1, T, W, bv))
         return self._at[1]
+
+
+class _Route:
+    """Which route one fit's bound evaluations take (a fit-level state: `SparseGP.fit` holds one
+    through its L-BFGS runs, the start ranking and the noise re-fits): the Psi route first until
+    `stick` evaluations in a row fell back to the Gram route, then the Gram route directly, with
+    the Psi route tried again every `retry` direct evaluations (0: never); a retry that stands
+    returns the fit to the Psi route. `stick` 0: the Psi route first always (today's)."""
+
+    def __init__(self, stick: int, retry: int):
+        self.stick, self.retry = int(stick), int(retry)
+        self.row = 0            # consecutive fallbacks
+        self.direct_calls = 0   # direct evaluations since the route stuck
+
+    def direct(self) -> bool:
+        """Whether the next evaluation goes straight to the Gram route (call once per evaluation)."""
+        if not self.stick or self.row < self.stick:
+            return False
+        if self.retry and self.direct_calls >= self.retry:
+            self.direct_calls = 0
+            return False
+        self.direct_calls += 1
+        return True
+
+    def record(self, fell_back: bool) -> None:
+        """The outcome of an evaluation that tried the Psi route first."""
+        self.row = self.row + 1 if fell_back else 0
 
 
 class _Solved(torch.autograd.Function):
