@@ -8,7 +8,8 @@ thread. Rows:
              defaults), then `evaluate_file` on the test file: nRMSE, the reference's nRMSE
              (training mean for an inverse model, constant velocity for a forward one), NLPD and
              2-sigma coverage of the calibrated predictive. Fit seconds: the model's report
-             (training, as `dfsb fit` prints it) and the wall time of the whole command; the
+             (training, as `dfsb fit` prints it), the wall time of the whole command and its
+             CPU time (process_time: what the load of a shared machine leaves alone); the
              evaluations that took the bound's Gram route (sparse.GRAM_FALLBACKS, all fits of
              the command: physics stage, guards).
   gpytorch   GPyTorch SGPR (bench/sparse_speed.py: `gpytorch_sgpr`, `train_gpytorch`) with the
@@ -78,9 +79,9 @@ def dfsb_row(row: dict) -> dict:
     from dfsb.model import DynamicsModel
 
     before = dict(sparse.GRAM_FALLBACKS)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     code = cli.main(["fit", *row["fit"], "--out", row["model"], "--threads", "1", "--quiet"])
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if code:
         return {"error": f"dfsb fit exited {code}"}
     peak_fit = _peak_mb()
@@ -89,7 +90,7 @@ def dfsb_row(row: dict) -> dict:
     guard = model.config.extra.get("rbf_guard")
     out = evaluate_file(model, row["test"])
     return {"n": int(model.gp.X.shape[0]), "m": int(model.config.sparse) or None,
-            "fit_s": model.report.seconds, "wall_s": wall,
+            "fit_s": model.report.seconds, "wall_s": wall, "cpu_s": cpu,
             "evaluations": model.report.evaluations, "nll": model.report.nll,
             "peak_fit_mb": peak_fit, "peak_mb": _peak_mb(),
             "nrmse": out["nrmse"], "nlpd": out["nlpd"], "coverage_2sigma": out["coverage_2sigma"],

@@ -757,9 +757,13 @@ def test_greedy_variance_stops_where_the_residual_vanishes_and_kmeans_fills():
         gp.choose_inducing(0, "farthest")
 
 
-def test_the_default_inducing_rule_fits_as_before():
+def test_the_default_inducing_rule_fits_as_before(monkeypatch):
     """The default (k-means++ re-selection) fit gives the figures of commit 3b96a42 (before the
-    greedy rule existed) to rounding; the greedy rule fits to a different model."""
+    greedy rule existed) to rounding, with the re-selection's run kept as it then was
+    (KEEP_BETTER_RUN off); the greedy rule fits to a different model. With KEEP_BETTER_RUN (the
+    default since session 15) the first run's better end comes back here."""
+    from dfsb import sparse
+    monkeypatch.setattr(sparse, "KEEP_BETTER_RUN", False)
     rng = np.random.default_rng(5)
     X = torch.tensor(rng.uniform(-2, 2, size=(300, 3)))
     y = torch.sin(2 * X[:, 0]) * X[:, 1] + 0.05 * torch.tensor(rng.normal(size=300))
@@ -772,6 +776,10 @@ def test_the_default_inducing_rule_fits_as_before():
     greedy = SparseGP(RBF(Block("x", {"x": slice(0, 3)})), m=12)
     rep_g = greedy.fit(X, y, max_iter=40, seed=1, inducing_rule="greedy-variance")
     assert greedy.greedy_picks == 12 and rep_g.nll != rep.nll
+    monkeypatch.setattr(sparse, "KEEP_BETTER_RUN", True)
+    best = SparseGP(RBF(Block("x", {"x": slice(0, 3)})), m=12)
+    rep_b = best.fit(X, y, max_iter=40, seed=1)
+    assert rep_b.nll == pytest.approx(-0.5323135185236952, rel=1e-8) and rep_b.nll < rep.nll
 
 
 # ------------------------------------------------ a Gram route that stays chosen (session 15)
@@ -852,3 +860,58 @@ def test_a_stuck_route_fits_to_the_same_bound_with_one_fallback(monkeypatch):
         assert now["bound"] <= 1 + (calls // retry if retry else 0) and now["direct"] > 10
         assert stuck.nll == pytest.approx(today.nll, rel=1e-12)
         assert np.allclose(v_stuck, v_today, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("keep_better", [True, False])
+def test_a_reselection_that_ends_worse_is_dropped_with_keep_better_run(monkeypatch, keep_better):
+    """`KEEP_BETTER_RUN`: where the re-selection's run ends at a worse bound than the first run,
+    the first run's hyperparameters and windows come back and the reported -F/n is the bound
+    there (re-evaluated); off, the second run's end is kept (today's)."""
+    from dfsb import sparse
+    from dfsb.gp import TrainReport
+    monkeypatch.setattr(sparse, "KEEP_BETTER_RUN", keep_better)
+    X, y = data(120)
+    calls, first = [], {}
+    original = SparseGP._minimise
+
+    def minimise(self, *args, **kwargs):
+        if self is not gp:
+            return original(self, *args, **kwargs)
+        calls.append(1)
+        report = original(self, *args, **kwargs)
+        if len(calls) == 1:
+            first.update(v=self._vector(), Z=self.Z.clone(), nll=report.nll)
+            return report
+        with torch.no_grad():                            # a worse end than the first run's
+            self.rbf.log_outputscale.add_(1.0)
+        return TrainReport(nll=float(self.nll_and_grad()), evaluations=report.evaluations,
+                           seconds=0.0)
+    monkeypatch.setattr(SparseGP, "_minimise", minimise)
+    gp = SparseGP(kernel("np", X=X), m=10, center=True)
+    report = gp.fit(X, y, max_iter=20)
+    assert len(calls) == 2
+    restored = np.array_equal(gp._vector(), first["v"]) and torch.equal(gp.Z, first["Z"])
+    assert restored == keep_better
+    assert (report.nll == first["nll"]) == keep_better
+    assert report.nll == pytest.approx(float(gp.nll_and_grad()), rel=1e-12)
+
+
+def test_the_reselection_run_has_its_share_of_the_iterations(monkeypatch):
+    """The re-selection's warm-started run gets max(10, max_iter // RESELECT_SHARE) L-BFGS
+    iterations, the first run max_iter."""
+    from dfsb import sparse
+    X, y = data(120)
+    seen = []
+    original = SparseGP._minimise
+
+    def minimise(self, max_iter, *args, **kwargs):
+        if self is gp:
+            seen.append(max_iter)
+        return original(self, max_iter, *args, **kwargs)
+    monkeypatch.setattr(SparseGP, "_minimise", minimise)
+    for share, expected in ((4, 10), (2, 20), (1, 40)):
+        monkeypatch.setattr(sparse, "RESELECT_SHARE", share)
+        seen.clear()
+        gp = SparseGP(kernel("np", X=X), m=10, center=True)
+        gp.fit(X, y, max_iter=40)
+        assert seen[-2:] == [40, expected]

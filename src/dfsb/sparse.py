@@ -84,18 +84,22 @@ OUTPUTSCALE_CAP = None
 # evaluations that fell back to the Gram route (`_small_bound`): "bound" (L-BFGS, the noise
 # re-fit) and "posterior" (`_factor`); a count for the benches, never read by the library
 GRAM_FALLBACKS = {"bound": 0, "posterior": 0, "direct": 0}
-# a Gram route that stays chosen within one fit (`_Route`; docs/decisions.md, session 15,
-# gramstick): after GRAM_STICK fallbacks in a row the fit's bound evaluations go straight to the
-# Gram route (K_uf K_fu, K_uf phi0, K_uf y not formed; counted in GRAM_FALLBACKS["direct"]), the
-# Psi route tried again every GRAM_RETRY direct evaluations (0: never). GRAM_STICK 0: today's
-# route (the Psi route first at every evaluation).
-GRAM_STICK = 1
+# a Gram route that stays chosen within one fit (`_Route`; docs/decisions.md, "A Gram route that
+# stays chosen, and the fit's evaluations (session 15, gramstick)"): after GRAM_STICK fallbacks in
+# a row the fit's bound evaluations go straight to the Gram route (K_uf K_fu, K_uf phi0, K_uf y
+# not formed; counted in GRAM_FALLBACKS["direct"]), the Psi route tried again every GRAM_RETRY
+# direct evaluations (0: never). GRAM_STICK 0 (the default: measured, off): the Psi route first
+# at every evaluation.
+GRAM_STICK = 0
 GRAM_RETRY = 10
 # the sparse fit's L-BFGS-B stop on the relative reduction of -F/n per iteration (None: scipy's
-# 2.2e-9) and whether the re-selection's run is kept only where its bound beats the first run's
-# (False: kept wherever it evaluated): options measured in session 15 (gramstick), off
+# 2.2e-9; a looser one measured, off: it can stop at the trivial optimum's flat start)
 FTOL = None
-KEEP_BETTER_RUN = False
+# the re-selection's run is kept only where its bound -F/n beats the first run's (else the first
+# run's hyperparameters and windows come back), and it gets max(10, max_iter // RESELECT_SHARE)
+# L-BFGS iterations (session 15: 20 of 200; 4, i.e. 50, before)
+KEEP_BETTER_RUN = True
+RESELECT_SHARE = 10
 JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; raised tenfold on a failed Cholesky)
 # how `fit` re-chooses the inducing windows at the trained hyperparameters: "kmeans++"
 # (`select_inducing`) or "greedy-variance" (`greedy_variance`; docs/decisions.md, session 11,
@@ -655,7 +659,8 @@ class SparseGP(ExactGP):
         start (`_warm_start`) or the data-based start, whichever the bound prefers with the
         inducing windows chosen there and the noise re-fitted (`_start_by_bound`,
         `_refit_noise`), L-BFGS (the RBF output scale capped: `_cap_outputscale`); with `reselect` the windows are chosen once more
-        at the trained hyperparameters and a short warm-started second run follows, which with
+        at the trained hyperparameters and a short warm-started second run follows (kept where
+        its bound is the better: ``KEEP_BETTER_RUN``, ``RESELECT_SHARE``), which with
         `optimise_inducing` also moves Z by the bound's gradient (a full-length run; off by
         default: docs/decisions.md). `device`: train there (e.g. "cuda"), then return to the CPU.
         `hyper_points`: above this many windows the hyperparameters and inducing windows are
@@ -729,7 +734,7 @@ class SparseGP(ExactGP):
             if optimise_inducing:
                 second = self._minimise(max_iter, 0, seed, progress, with_z=True)
             else:
-                second = self._minimise(max(10, max_iter // 4), 0, seed, progress)
+                second = self._minimise(max(10, max_iter // RESELECT_SHARE), 0, seed, progress)
             if not math.isfinite(second.nll) or (KEEP_BETTER_RUN and second.nll > report.nll):
                 self._restore(kept)     # no evaluation at the re-chosen windows stood (or worse)
                 second.nll = report.nll
