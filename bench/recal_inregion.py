@@ -14,7 +14,8 @@ the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_
 (by_input: "heldout", "resolution"; the same fit, ``DynamicsModel.measure_input_noise``) and
 each variant of the low-speed noise factor on top of the default (by_low_speed; the same fit,
 ``DynamicsModel.measure_low_speed``) and, for pi and sp, the variance-only floor switched the
-other way from the default (by_variance_floor: "on" / "off"; the same fit calibrated again,
+other way from the default (by_variance_floor: "on" / "off", and "profile": the
+profile-likelihood floor, its NLL rise and seconds; the same fit calibrated again,
 ``DynamicsModel.measure_variance_floor``), c, the
 latent correction and its folds. The study's settings (quick: 800 windows, 80
 iterations, M = 10). --prior-mean: every kind's ``dfsb.model.PRIOR_MEAN`` (as ``dfsb fit
@@ -108,8 +109,12 @@ def main(argv=None) -> int:
             origin = model.windows([train], max_points=settings.max_points).origin
             measured = model.measure_input_noise(origin)
             low = model.measure_low_speed(origin, c)
-            floored = (model.measure_variance_floor(origin, None if c.variance_floor else VARIANCE_FLOOR_MARGIN)
-                       if kind in PHYSICS_KINDS else None)
+            floors = {}     # the same fit, the floor switched: "on"/"off" (the margin's), "profile"
+            if kind in PHYSICS_KINDS:
+                b = model.measure_variance_floor(origin, None if c.variance_floor else VARIANCE_FLOOR_MARGIN)
+                floors["on" if b.variance_floor else "off"] = b
+                if (c.variance_floor or {}).get("margin") != "profile":
+                    floors["profile"] = model.measure_variance_floor(origin, "profile")
             for name in ("D_sin", "D_trw"):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -133,11 +138,13 @@ def main(argv=None) -> int:
                                            "scale": entry["scale"], "a": entry["a"], "s": entry["s"],
                                            "norm": entry["norm"]}
                     by_floor = {}
-                    if floored is not None:
+                    for key, floored in floors.items():
                         sf = one_step_scores_with(model, data[name], floored)
-                        by_floor["on" if floored.variance_floor else "off"] = {
+                        record = floored.variance_floor or {}
+                        by_floor[key] = {
                             "nlpd": sf["nlpd"], "coverage_2sigma": sf["coverage_2sigma"],
-                            "scale": floored.scale, "terms": (floored.variance_floor or {}).get("terms", 0)}
+                            "scale": floored.scale, "terms": record.get("terms", 0),
+                            **{k: record[k] for k in ("rise", "seconds") if k in record}}
                 extra = {"kstep_rmse": study_kstep(model, data[name], arx, settings)} if arx else {}
                 print(json.dumps({**extra, "prior_mean": model.config.prior_mean, "seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],

@@ -12,6 +12,10 @@ floor (session 14, floor)").
         The per-cell table (nRMSE, NLPD . coverage; today / A / B) of examples/testbeds.py runs
         (DIR/testbeds.json, matched by set, bed and kind; B read from today's run's
         by_variance_floor) and the adoption rule's verdict.
+    python bench/variance_floor.py profile --today DIR... [--inregion F]
+        today / B / P (the profile-likelihood floor, ``gp.profile_scales``) on the same fits
+        (by_variance_floor "on" and "profile"), both verdicts, P's cost beside the fit's
+        (docs/testbeds.md, "A floor the data bound (session 15, profloor)").
 """
 
 from __future__ import annotations
@@ -46,9 +50,12 @@ def emps(args) -> int:
     origin = model.windows(bed.train, max_points=args.max_points).origin
     c = model.calibration
     other = model.measure_variance_floor(origin, None if c.variance_floor else VARIANCE_FLOOR_MARGIN)
+    candidates = [("default", c), ("on" if other.variance_floor else "off", other)]
+    if (c.variance_floor or {}).get("margin") != "profile":     # P: the profile-likelihood floor
+        candidates.append(("profile", model.measure_variance_floor(origin, "profile")))
     out = {"windows": int(model.gp.X.shape[0]), "sparse": sparse, "floor": args.floor,
            "fit_s": round(fit_s, 1), "default_floor": (c.variance_floor or {}).get("terms", "off")}
-    for name, calib in (("default", c), ("on" if other.variance_floor else "off", other)):
+    for name, calib in candidates:
         stored = model.config.extra["calibration"]
         model.config.extra["calibration"] = calib.to_json()
         try:
@@ -57,8 +64,10 @@ def emps(args) -> int:
                 s = one_step_scores(model, bed.test)
         finally:
             model.config.extra["calibration"] = stored
+        record = calib.variance_floor or {}
         out[name] = {"nrmse": s["nrmse"], "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
-                     "scale": calib.scale, "terms": (calib.variance_floor or {}).get("terms", "off")}
+                     "scale": calib.scale, "terms": record.get("terms", "off"),
+                     **{k: record[k] for k in ("rise", "seconds") if k in record}}
     print(json.dumps(out), flush=True)
     return 0
 
@@ -75,11 +84,20 @@ def cells(dirs) -> dict:
             for kind, r in bed["kinds"].items():
                 if kind not in ("pi", "sp") or "nrmse" not in r:
                     continue
-                b = r.get("by_variance_floor", {}).get("on")
                 out[(name, bed["bed"], kind)] = {
                     "nrmse": r["nrmse"], "nlpd": r["nlpd"], "coverage": r["coverage_2sigma"],
-                    "B": None if b is None else {"nlpd": b["nlpd"], "coverage": b["coverage_2sigma"],
-                                                 "terms": b["terms"]}}
+                    **switched(r), "fit_s": r.get("fit_s")}
+    return out
+
+
+def switched(r: dict) -> dict:
+    """{"B": the margin's floor, "P": the profile floor} of a row's by_variance_floor (None: absent)."""
+    out = {}
+    for name, key in (("B", "on"), ("P", "profile")):
+        b = r.get("by_variance_floor", {}).get(key)
+        out[name] = None if b is None else {"nlpd": b["nlpd"], "coverage": b["coverage_2sigma"],
+                                            "terms": b["terms"], "rise": b.get("rise"),
+                                            "seconds": b.get("seconds")}
     return out
 
 
@@ -113,12 +131,51 @@ def inregion(path) -> dict:
     out = {}
     for line in Path(path).read_text().splitlines():
         r = json.loads(line)
-        b = r.get("by_variance_floor", {}).get("on")
         out[(r["seed"], r["kind"], r["test"])] = {
-            "nrmse": r["nrmse"], "nlpd": r["nlpd"], "coverage": r["coverage_2sigma"],
-            "B": None if b is None else {"nlpd": b["nlpd"], "coverage": b["coverage_2sigma"],
-                                         "terms": b["terms"]}}
+            "nrmse": r["nrmse"], "nlpd": r["nlpd"], "coverage": r["coverage_2sigma"], **switched(r)}
     return out
+
+
+def profile_table(args) -> int:
+    """today / B / P on the same fits (by_variance_floor "on" and "profile"), the verdicts, the
+    in-region lines and P's cost beside the fit's."""
+    today = cells(args.today)
+    cand = {c: {k: {"nrmse": v["nrmse"], **v[c]} for k, v in today.items() if v[c] is not None}
+            for c in ("B", "P")}
+    print("| set | bed | kind | nRMSE | today | B (raised) | P (raised; joint rise, nats) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for k in sorted(today, key=lambda k: (k[0].startswith("full"), k[0], k[1], k[2])):
+        t, b, p = today[k], cand["B"].get(k), cand["P"].get(k)
+        cb = f"{cell_text(b['nlpd'], b['coverage'])} ({b['terms']})" if b else "-"
+        cp = (f"{cell_text(p['nlpd'], p['coverage'])} ({p['terms']}; {p['rise']:.2f})"
+              if p and p.get("rise") is not None else
+              f"{cell_text(p['nlpd'], p['coverage'])} ({p['terms']})" if p else "-")
+        print(f"| {k[0]} | {k[1]} | {k[2]} | {t['nrmse']:.3f} | {cell_text(t['nlpd'], t['coverage'])} "
+              f"| {cb} | {cp} |")
+    print()
+    for name in ("B", "P"):
+        print(json.dumps(verdict(today, cand[name], name)))
+    cost = [(v["P"]["seconds"], v["fit_s"]) for v in today.values()
+            if v["P"] and v["P"].get("seconds") is not None and v.get("fit_s")]
+    if cost:
+        ratio = [a / b for a, b in cost]
+        print(json.dumps({"profile_seconds": [min(a for a, _ in cost), max(a for a, _ in cost)],
+                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
+                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+    if args.inregion:
+        base = inregion(args.inregion)
+        print("\nin region:")
+        print("| seed | test | kind | nRMSE | today | B | P |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for k in sorted(base):
+            v = base[k]
+            cells_ = [cell_text(v[c]["nlpd"], v[c]["coverage"]) if v[c] else "-" for c in ("B", "P")]
+            print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} "
+                  f"| {cells_[0]} | {cells_[1]} |")
+        for c in ("B", "P"):
+            sub = {k: {"nrmse": v["nrmse"], **v[c]} for k, v in base.items() if v[c]}
+            print(json.dumps({"in_region": c, **verdict(base, sub, c)}))
+    return 0
 
 
 def table(args) -> int:
@@ -169,9 +226,12 @@ def main(argv=None) -> int:
     t.add_argument("--a", nargs="*", type=Path, default=[])
     t.add_argument("--inregion", type=Path, default=None)
     t.add_argument("--inregion-a", type=Path, default=None)
+    pt = sub.add_parser("profile")
+    pt.add_argument("--today", nargs="+", type=Path, required=True)
+    pt.add_argument("--inregion", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    return emps(args) if args.cmd == "emps" else table(args)
+    return {"emps": emps, "table": table, "profile": profile_table}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -64,7 +64,12 @@ def _positive_or(word: str, what: str):
 
 
 _rate = _positive_or("auto", "rate in Hz")            # --resample
-_floor_arg = _positive_or("off", "margin (log units)")   # --variance-floor
+_floor_margin = _positive_or("off", "margin (log units)")
+
+
+def _floor_arg(text: str):
+    """--variance-floor: a margin, 'off' or 'profile' (``gp.profile_scales``)."""
+    return text if text == "profile" else _floor_margin(text)
 
 
 def _positive_int(text: str) -> int:
@@ -177,10 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hyperprior", type=float, default=None, metavar="W",
                    help="exact fits: MAP-II, a log-normal prior of std W (log units) on every kernel "
                         "scale around its data-based start (default off: ML-II)")
-    p.add_argument("--variance-floor", type=_floor_arg, default=None, metavar="M|off",
+    p.add_argument("--variance-floor", type=_floor_arg, default=None, metavar="M|profile|off",
                    help="pi/sp: the one-step predictive variance as if every physics scale ML-II "
                         "pruned (below its data-based start - M log units) were raised to start - M, "
-                        "the mean unchanged, the calibration measured on that variance; 'off': none; "
+                        "the mean unchanged, the calibration measured on that variance; 'profile': "
+                        "each pruned scale raised to the largest value the training data cannot "
+                        "reject (profile likelihood, 1.92 nats); 'off': none; "
                         "default: dfsb.model.VARIANCE_FLOOR (docs/decisions.md, ## A variance-only "
                         "floor (session 14, floor))")
     p.add_argument("--no-calibration", action="store_true",

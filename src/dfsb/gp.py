@@ -272,6 +272,126 @@ def raised_scales(gp: "ExactGP", margin: float) -> dict[str, list[float]]:
     return out
 
 
+PROFILE = "profile"          # ExactGP.variance_floor: the profile-likelihood floor (profile_scales)
+PROFILE_DELTA = 1.92        # nats: half the chi-square(1) 0.95 quantile (3.841 / 2), fixed by the statistics
+PROFILE_PRUNED = 2.0        # a physics scale counts as pruned below start - this (raised_scales' test)
+
+
+def _physics_objective(gp: "ExactGP"):
+    """(features phi0, whitened sums) of the objective the fit minimised over the physics
+    scales, as a Bayesian linear regression y = phi0(X) w + e, w ~ N(0, diag(g)), e ~ N(0, S):
+    S = s^2 I with the physics stage's noise (PI; a two-stage SP's physics stage; the sparse
+    engine's PI stage) or S = K_NP(X, X) + s^2 I (a joint SP, the RBF part held). Returns
+    (PrimalFeatures of a copy of the kernel, the copy, M = phi0^T S^-1 phi0, c = phi0^T S^-1 y)."""
+    from .sparse import PrimalFeatures, SparseGP
+    kernel = copy.deepcopy(gp.kernel)
+    features = PrimalFeatures(physics_terms(kernel))
+    Phi, y = features.features(gp.X), gp.y
+    if isinstance(gp, SparseGP):
+        pi = getattr(gp, "pi_log_noise", math.nan)
+        s2 = math.exp(pi) if math.isfinite(pi) else gp.noise_var
+    elif gp.two_stage:
+        s2 = float(gp.physics_log_noise.exp())
+    elif isinstance(gp.kernel, Semiparametric):    # joint SP: S = K_NP + s^2 I
+        S = gp.kernel.nonparametric(gp.X, gp.X) + gp.noise_var * torch.eye(gp.X.shape[0], dtype=torch.float64)
+        L, _ = robust_cholesky(S)
+        A = torch.linalg.solve_triangular(L, Phi, upper=False)
+        b = torch.linalg.solve_triangular(L, y[:, None], upper=False)[:, 0]
+        return features, kernel, A.T @ A, A.T @ b
+    else:
+        s2 = gp.noise_var
+    return features, kernel, Phi.T @ Phi / s2, Phi.T @ y / s2
+
+
+def _prior_penalty(gp: "ExactGP", values: torch.Tensor, centre: torch.Tensor) -> float:
+    """The fit's hyperprior and scale floor on one physics log-scale vector, in nats (x n of
+    ``hyperprior`` + ``scale_floor`` per point; 0 where both are off, the default)."""
+    from .sparse import SparseGP
+    out = 0.0
+    if isinstance(gp, SparseGP):     # the sparse bound adds no prior
+        return out
+    if gp.hyperprior_width is not None:
+        out += float(((values - centre) ** 2).sum()) / (2 * gp.hyperprior_width ** 2)
+    if gp.hyperprior_floor is not None:
+        d = (values - (centre - gp.hyperprior_floor)).clamp(max=0.0)
+        out += float((d * d).sum()) / (2 * FLOOR_WIDTH ** 2)
+    return out
+
+
+@torch.no_grad()
+def profile_scales(gp: "ExactGP", delta: float = PROFILE_DELTA,
+                   pruned: float = PROFILE_PRUNED) -> tuple[dict[str, list[float]], dict]:
+    """The profile-likelihood floor: for each pruned physics log-scale vector theta_j (an
+    element below its data-based start c_j - ``pruned``, ``raised_scales``' test), every other
+    hyperparameter at its ML-II value, the path t_j(s) = max(theta_j, c_j - s) (s from "no
+    raise" down to 0: every element at its start) and the smallest s_j >= 0 at which the fit's
+    objective (``_physics_objective``, plus its hyperprior where on) rises by at most ``delta``
+    nats (1.92: the one-parameter 95 % likelihood-ratio bound):
+
+        rise(D) = 1/2 log det(I + D^1/2 W D^1/2) - 1/2 |(I + D^1/2 W D^1/2)^-1/2 D^1/2 u|^2,
+
+    D = diag(g(t) - g(theta)) on the term's features, W = phi0^T K^-1 phi0 and u = phi0^T K^-1 y
+    at the ML-II fit (matrix determinant lemma and Woodbury, O(p^3) once, each evaluation
+    O(|term|^3)); Brent's method on [0, s_max]. Each bound is found with the others at ML-II;
+    all are then raised together for the variance. Returns ({parameter name: raised values},
+    {"delta", "margins" (s_j per raised name), "rise" (the joint raise's NLL rise on the
+    training data, nats), "seconds"})."""
+    from scipy.optimize import brentq
+    t0 = time.perf_counter()
+    candidates = raised_scales(gp, pruned)
+    info = {"delta": float(delta), "margins": {}, "rise": 0.0}
+    if not candidates:
+        info["seconds"] = time.perf_counter() - t0
+        return {}, info
+    features, kernel, M, c = _physics_objective(gp)
+    start = copy.deepcopy(gp.kernel)
+    start.init_from_data(gp.X)
+    starts = {f"kernel.{n}": p.detach().clone().reshape(-1) for n, p in start.named_parameters()}
+    params = {f"kernel.{n}": p for n, p in kernel.named_parameters()}
+    fitted = {n: params[n].detach().clone().reshape(-1) for n in candidates}
+    g0 = features.log_g().exp()
+    h = g0.sqrt()
+    L0, _ = robust_cholesky(torch.eye(len(g0), dtype=torch.float64) + h[:, None] * M * h[None, :])
+    Z = torch.linalg.solve_triangular(L0, h[:, None] * M, upper=False)
+    W = M - Z.T @ Z                                        # phi0^T K^-1 phi0 at the ML-II fit
+    u = c - Z.T @ torch.linalg.solve_triangular(L0, (h * c)[:, None], upper=False)[:, 0]
+
+    def g_at(values: dict) -> torch.Tensor:
+        for n, v in values.items():
+            params[n].copy_(v.reshape(params[n].shape))
+        g = features.log_g().exp()
+        for n in values:
+            params[n].copy_(fitted[n].reshape(params[n].shape))
+        return g
+
+    def rise(values: dict) -> float:
+        d = (g_at(values) - g0).clamp(min=0.0)
+        S = torch.nonzero(d > 0).reshape(-1)
+        penalty = sum(_prior_penalty(gp, v, starts[n]) - _prior_penalty(gp, fitted[n], starts[n])
+                      for n, v in values.items())
+        if len(S) == 0:
+            return penalty
+        r = d[S].sqrt()
+        C, _ = robust_cholesky(torch.eye(len(S), dtype=torch.float64) + r[:, None] * W[S][:, S] * r[None, :])
+        v = torch.linalg.solve_triangular(C, (r * u[S])[:, None], upper=False)[:, 0]
+        return float(C.diagonal().log().sum() - 0.5 * (v @ v)) + penalty
+
+    raised = {}
+    for n in candidates:
+        theta, centre = fitted[n], starts[n]
+        top = float((centre - theta).max())                # s >= top: nothing raised
+
+        def excess(s, theta=theta, centre=centre, n=n):
+            return rise({n: torch.maximum(theta, centre - s)}) - delta
+        s = 0.0 if excess(0.0) <= 0 else brentq(excess, 0.0, top, xtol=1e-10, rtol=1e-12)
+        if s < top:
+            raised[n] = torch.maximum(theta, centre - s).tolist()
+            info["margins"][n] = float(s)
+    info["rise"] = rise({n: torch.as_tensor(v, dtype=torch.float64) for n, v in raised.items()})
+    info["seconds"] = time.perf_counter() - t0
+    return raised, info
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -293,10 +413,11 @@ class ExactGP(nn.Module):
     hyperprior_floor: float | None = HYPERPRIOR_FLOOR
     """Margin (log units) of the one-sided floor below the start on the physics terms' scales
     (``scale_floor``); None: no floor."""
-    variance_floor: float | None = None
+    variance_floor: float | str | None = None
     """The variance-only floor's margin m (log units; None: off): ``predict(floored=True)``
     keeps this GP's mean and takes the latent variance from a copy whose pruned physics scales
-    are raised to start - m (``raised_scales``, ``floored``). Set by ``DynamicsModel.calibrate``;
+    are raised to start - m (``raised_scales``, ``floored``); ``PROFILE``: each to its own
+    profile-likelihood bound (``profile_scales``). Set by ``DynamicsModel.calibrate``;
     the training objective never reads it."""
     floor_raised: dict | None = None
     """``raised_scales`` of the full fit (None: not measured yet); conditioned copies keep it."""
@@ -615,9 +736,11 @@ class ExactGP(nn.Module):
                 self._floor_twin = twin
 
     def _floor_raised(self) -> dict:
-        """``floor_raised``, measured (``raised_scales`` at ``variance_floor``) on first use."""
+        """``floor_raised``, measured (``raised_scales`` at ``variance_floor``, or
+        ``profile_scales`` where it is ``PROFILE``) on first use."""
         if self.floor_raised is None:
-            self.floor_raised = raised_scales(self, self.variance_floor)
+            self.floor_raised = (profile_scales(self)[0] if self.variance_floor == PROFILE
+                                 else raised_scales(self, self.variance_floor))
         return self.floor_raised
 
     @torch.no_grad()

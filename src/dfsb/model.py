@@ -24,7 +24,7 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import ExactGP, TrainReport, raised_scales
+from .gp import PROFILE, ExactGP, TrainReport, profile_scales, raised_scales
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -418,16 +418,20 @@ class DynamicsModel:
         ``input_noise`` (one of ``calibration.INPUT_SOURCES``, None: off): with that source's
         input-noise term (``measure_input_noise``); ``low_speed`` (one of
         ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
-        (``measure_low_speed``); ``variance_floor`` (a margin m > 0, None: off): everything
+        (``measure_low_speed``); ``variance_floor`` (a margin m > 0, "profile": each pruned
+        scale to its profile-likelihood bound, ``gp.profile_scales``; None: off): everything
         measured on the variance-only floor's latent variance (``ExactGP.floored``), recorded as
         the calibration's ``variance_floor``."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
-        if variance_floor is not None and not float(variance_floor) > 0:
-            raise ModelError(f"variance_floor must be > 0 (log units), got {variance_floor}")
+        if variance_floor is not None and variance_floor != PROFILE and not float(variance_floor) > 0:
+            raise ModelError(f"variance_floor must be > 0 (log units) or {PROFILE!r}, got {variance_floor}")
         floor = None
-        if variance_floor is not None and self.physics is not None:
+        if variance_floor == PROFILE and self.physics is not None:
+            raised, info = profile_scales(self.gp)
+            floor = {"margin": PROFILE, "raised": raised, "terms": len(raised), **info}
+        elif variance_floor is not None and self.physics is not None:
             raised = raised_scales(self.gp, float(variance_floor))
             floor = {"margin": float(variance_floor), "raised": raised, "terms": len(raised)}
         self._use_floor(floor)
@@ -497,7 +501,8 @@ class DynamicsModel:
     def _use_floor(self, record: dict | None) -> None:
         """The GP's variance-only floor as a calibration's ``variance_floor`` record says
         (None: off; ``ExactGP.variance_floor``, ``floor_raised``)."""
-        margin = None if record is None else float(record["margin"])
+        margin = None if record is None else (PROFILE if record["margin"] == PROFILE
+                                              else float(record["margin"]))
         raised = None if record is None else record["raised"]
         if self.gp.variance_floor != margin or self.gp.floor_raised != raised:
             self.gp.variance_floor, self.gp.floor_raised = margin, raised

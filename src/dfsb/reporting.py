@@ -236,8 +236,10 @@ def format_info(info: dict) -> str:
                          f"noise x (1 + sum a exp(-(v / s)^2)) / {slow['norm']:.3g}; {parts}")
         floor = c.get("variance_floor")
         if floor:
+            to = ("their profile-likelihood bounds" if floor["margin"] == "profile"
+                  else f"start - {floor['margin']:g}")
             lines.append(f"            variance floor: {floor['terms']} pruned physics scales raised to "
-                         f"start - {floor['margin']:g} for the variance (the mean unchanged)")
+                         f"{to} for the variance (the mean unchanged)")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():

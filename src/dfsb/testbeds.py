@@ -37,6 +37,7 @@ from . import calibration as cal
 from .data import Trajectory, WindowSpec, any_outside, load_trajectory, outside_windows
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
+from .gp import PROFILE
 from .metrics import coverage, nlpd, nrmse, rmse
 from .model import VARIANCE_FLOOR_MARGIN, DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
@@ -304,12 +305,20 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                        speed if calib.low_speed else None)   # what one_step_scores scored
             by_floor, std_floor = {}, {}
             if variance_floor is not None and kind in PHYSICS_KINDS:   # the same fit, the floor switched
-                other = model.measure_variance_floor(origin, None if calib.variance_floor else variance_floor)
-                _, v_fl = model.predictive(w.X[keep], calibration=other)
-                name = "on" if other.variance_floor else "off"
-                std_floor[name] = np.sqrt(v_fl)
-                by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
-                                  "terms": (other.variance_floor or {}).get("terms", 0)}
+                # "on": the margin's floor (or "off" where the default has one); "profile": the
+                # profile-likelihood floor (gp.profile_scales), its cost beside the fit's
+                switched = [None if calib.variance_floor else variance_floor]
+                if (calib.variance_floor or {}).get("margin") != PROFILE:
+                    switched.append(PROFILE)
+                for margin in switched:
+                    other = model.measure_variance_floor(origin, margin)
+                    _, v_fl = model.predictive(w.X[keep], calibration=other)
+                    name = (PROFILE if margin == PROFILE else "on") if other.variance_floor else "off"
+                    std_floor[name] = np.sqrt(v_fl)
+                    record = other.variance_floor or {}
+                    by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
+                                      "terms": record.get("terms", 0),
+                                      **{k: record[k] for k in ("rise", "seconds") if k in record}}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
