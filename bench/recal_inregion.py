@@ -144,7 +144,7 @@ def main(argv=None) -> int:
                         by_floor[key] = {
                             "nlpd": sf["nlpd"], "coverage_2sigma": sf["coverage_2sigma"],
                             "scale": floored.scale, "terms": record.get("terms", 0),
-                            **{k: record[k] for k in ("rise", "seconds") if k in record}}
+                            **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
                 extra = {"kstep_rmse": study_kstep(model, data[name], arx, settings)} if arx else {}
                 print(json.dumps({**extra, "prior_mean": model.config.prior_mean, "seed": seed, "kind": kind, "test": name, "nrmse": s["nrmse"],
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],

@@ -67,7 +67,7 @@ def emps(args) -> int:
         record = calib.variance_floor or {}
         out[name] = {"nrmse": s["nrmse"], "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                      "scale": calib.scale, "terms": record.get("terms", "off"),
-                     **{k: record[k] for k in ("rise", "seconds") if k in record}}
+                     **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
     print(json.dumps(out), flush=True)
     return 0
 

@@ -8,21 +8,19 @@ posterior covariance is PSD and never below today's, and the joint raise's rise 
 engine's own NLL difference; the file and the CLI."""
 
 import copy
-import json
 import math
 
 import numpy as np
 import torch
 from scipy.optimize import brentq
 
-from dfsb.cli import main
-from dfsb.data import save_trajectory
 from dfsb.gp import PROFILE, PROFILE_DELTA, ExactGP, profile_scales
 from dfsb.kernels import Block, Poly, Sum
 from dfsb.model import DynamicsModel
 from dfsb.sparse import SparseGP
 from test_input_noise import fit_physics_toy
 from test_recalibration import toy
+from test_variance_floor import assert_posterior_psd, cli_floor_json
 
 D = 4
 
@@ -115,12 +113,16 @@ def test_nothing_pruned_gives_todays_variance_and_the_mean_is_kept():
 
 
 def test_on_a_fitted_physics_model_psd_never_below_and_the_rise_is_the_engines():
-    for kind in ("pi", "sp"):
-        model = fit_physics_toy(kind, variance_floor="off")
+    for kind in ("pi", "sp-joint", "sp-two-stage"):
+        model = fit_physics_toy(kind[:2], variance_floor="off")
         g = model.gp
         with torch.no_grad():    # prune the Coulomb term as ML-II does where the data hold none
-            phys = g.kernel.physics if kind == "sp" else g.kernel
+            phys = g.kernel.physics if kind != "pi" else g.kernel
             phys.parts[3].log_sigma.sub_(15.0)
+            # the same hyperparameters as one joint GP (K_NP + s^2 I held) or as a two-stage SP
+            # (the physics stage with its own noise, here twice the joint one's)
+            g.physics_log_noise.fill_(math.nan if kind == "sp-joint" else float(g.log_noise) + math.log(2))
+        assert g.two_stage == (kind == "sp-two-stage")
         g._cache = None
         g.__dict__.pop("_residual_cache", None)
         raised, info = profile_scales(g)
@@ -139,7 +141,7 @@ def test_on_a_fitted_physics_model_psd_never_below_and_the_rise_is_the_engines()
         with torch.no_grad():
             params = dict(probe.named_parameters())
             for name, values in raised.items():
-                key = "kernel." + name[len("kernel.") + len(prefix):] if prefix else name
+                key = "kernel." + name[len(prefix):] if prefix else name
                 params[key].copy_(torch.as_tensor(values).reshape(params[key].shape))
         after = float(probe.nll().detach()) * g.X.shape[0]
         assert abs((after - before) - info["rise"]) < 1e-5 * max(1.0, abs(info["rise"])), (kind, after - before, info)
@@ -147,10 +149,7 @@ def test_on_a_fitted_physics_model_psd_never_below_and_the_rise_is_the_engines()
         twin = g.floored()
         W = model.prepare(model.windows([toy(seed=3)], max_points=None).X[:80])
         if not g.two_stage:
-            K = twin.kernel(g.X, g.X) + twin.noise_var * torch.eye(g.X.shape[0], dtype=torch.float64)
-            Ks = twin.kernel(W, g.X)
-            cov = twin.kernel(W, W) - Ks @ torch.linalg.solve(K, Ks.T)
-            assert torch.linalg.eigvalsh(0.5 * (cov + cov.T)).min() > -1e-8 * cov.diagonal().max()
+            assert_posterior_psd(twin, W)
         m0, v0 = g.predict(W)
         m1, v1 = g.predict(W, floored=True)
         np.testing.assert_allclose(m1.numpy(), m0.numpy(), rtol=0, atol=1e-12)
@@ -168,19 +167,5 @@ def test_the_file_keeps_it_and_the_cli_switches_it(tmp_path, capsys):
     m2, v2 = back.predictive(X)
     np.testing.assert_array_equal(v2, var)
     np.testing.assert_array_equal(m2, mean)
-    data = tmp_path / "train.csv"
-    save_trajectory(toy(seed=0), data)
-    test = tmp_path / "test.csv"
-    save_trajectory(toy(seed=3), test)
-    physics = tmp_path / "ms.toml"
-    from test_cli import PHYSICS
-    physics.write_text(PHYSICS.replace('target = "q"', 'target = "f"'))
-    base = ["fit", "--data", str(data), "--task", "inverse", "--target", "f", "--positions", "q",
-            "--lags", "4", "--model", "pi", "--physics", str(physics), "--max-points", "150",
-            "--max-iter", "10", "--quiet"]
-    for option, expect in ((["--variance-floor", "profile"], "profile"), (["--variance-floor", "off"], "none")):
-        path = tmp_path / "c.pt"
-        assert main([*base, "--out", str(path), *option]) == 0
-        capsys.readouterr()
-        assert main(["evaluate", "--model", str(path), "--data", str(test), "--json"]) == 0
-        assert json.loads(capsys.readouterr().out)["variance_floor"] == expect
+    _, said = cli_floor_json(tmp_path, capsys, ("profile", "off"))
+    assert said == ["profile", "none"]

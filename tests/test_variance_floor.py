@@ -85,13 +85,19 @@ def test_nothing_pruned_gives_todays_variance_and_the_posterior_stays_psd():
     W = model.windows([toy(seed=3)], max_points=None).X[:80]
     Xw = model.prepare(W)
     for gpx in (g, twin):
-        K = gpx.kernel(g.X, g.X) + gpx.noise_var * torch.eye(g.X.shape[0], dtype=torch.float64)
-        Ks = gpx.kernel(Xw, g.X)
-        cov = gpx.kernel(Xw, Xw) - Ks @ torch.linalg.solve(K, Ks.T)
-        assert torch.linalg.eigvalsh(0.5 * (cov + cov.T)).min() > -1e-8 * cov.diagonal().max()
+        assert_posterior_psd(gpx, Xw)
     _, v0 = g.predict(Xw)
     _, v1 = g.predict(Xw, floored=True)
     assert (v1 >= v0 - 1e-10 * v0.max()).all()
+
+
+def assert_posterior_psd(gp, Xw) -> None:
+    """The latent posterior covariance of one GP at windows Xw, k(W, W) - k(W, X) (K + s^2 I)^-1
+    k(X, W) in dense torch, is PSD (to rounding)."""
+    K = gp.kernel(gp.X, gp.X) + gp.noise_var * torch.eye(gp.X.shape[0], dtype=torch.float64)
+    Ks = gp.kernel(Xw, gp.X)
+    cov = gp.kernel(Xw, Xw) - Ks @ torch.linalg.solve(K, Ks.T)
+    assert torch.linalg.eigvalsh(0.5 * (cov + cov.T)).min() > -1e-8 * cov.diagonal().max()
 
 
 def test_the_sparse_engines_weight_space_gives_the_exact_engines_floored_variance():
@@ -153,7 +159,9 @@ def test_on_the_model_the_calibration_reads_the_floored_variance_and_the_file_ke
     assert (latent.numpy() >= model.predict(X)[1].numpy() - 1e-12).all()
 
 
-def test_the_cli_switches_it_and_evaluate_json_says_so(tmp_path, capsys):
+def cli_floor_json(tmp_path, capsys, options) -> tuple[list, list]:
+    """(the fit command's words, ``evaluate --json``'s variance_floor per option) of a pi fit of
+    the toy through the CLI with each of ``options`` (--variance-floor's values)."""
     data = tmp_path / "train.csv"
     save_trajectory(toy(seed=0), data)
     test = tmp_path / "test.csv"
@@ -164,12 +172,19 @@ def test_the_cli_switches_it_and_evaluate_json_says_so(tmp_path, capsys):
     base = ["fit", "--data", str(data), "--task", "inverse", "--target", "f", "--positions", "q",
             "--lags", "4", "--model", "pi", "--physics", str(physics), "--max-points", "150",
             "--max-iter", "10", "--quiet"]
-    for option, expect in ((["--variance-floor", "2"], 2.0), (["--variance-floor", "off"], "none")):
+    out = []
+    for option in options:
         path = tmp_path / "m.pt"
-        assert main([*base, "--out", str(path), *option]) == 0
+        assert main([*base, "--out", str(path), "--variance-floor", option]) == 0
         capsys.readouterr()
         assert main(["evaluate", "--model", str(path), "--data", str(test), "--json"]) == 0
-        assert json.loads(capsys.readouterr().out)["variance_floor"] == expect
+        out.append(json.loads(capsys.readouterr().out)["variance_floor"])
+    return base, out
+
+
+def test_the_cli_switches_it_and_evaluate_json_says_so(tmp_path, capsys):
+    base, said = cli_floor_json(tmp_path, capsys, ("2", "off"))
+    assert said == [2.0, "none"]
     with pytest.raises(SystemExit):
         main([*base, "--out", str(tmp_path / "x.pt"), "--variance-floor", "-1"])
     assert set(VARIANCE_FLOOR) <= {"pi", "sp", "pi-der", "sp-der"}

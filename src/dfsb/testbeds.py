@@ -318,7 +318,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                     record = other.variance_floor or {}
                     by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
                                       "terms": record.get("terms", 0),
-                                      **{k: record[k] for k in ("rise", "seconds") if k in record}}
+                                      **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
