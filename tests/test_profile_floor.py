@@ -110,6 +110,14 @@ def test_nothing_pruned_gives_todays_variance_and_the_mean_is_kept():
     m3, v3 = gp2.predict(Xs, floored=True)
     np.testing.assert_allclose(m3.numpy(), m2.numpy(), rtol=0, atol=1e-12)
     assert (v3 >= v2).all() and v3.sum() > v2.sum()
+    # no weight-space form (here: more features than the limit): nothing raised, today's variance
+    from dfsb import gp as gp_module
+    limit, gp_module.PROFILE_MAX_FEATURES = gp_module.PROFILE_MAX_FEATURES, D - 1
+    try:
+        raised, info = profile_scales(gp2)
+    finally:
+        gp_module.PROFILE_MAX_FEATURES = limit
+    assert raised == {} and "features" in info["skipped"]
 
 
 def test_on_a_fitted_physics_model_psd_never_below_and_the_rise_is_the_engines():

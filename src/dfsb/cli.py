@@ -188,8 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the mean unchanged, the calibration measured on that variance; 'profile': "
                         "each pruned scale raised to the largest value the training data cannot "
                         "reject (profile likelihood, 1.92 nats); 'off': none; "
-                        "default: dfsb.model.VARIANCE_FLOOR (docs/decisions.md, ## A variance-only "
-                        "floor (session 14, floor))")
+                        "default: dfsb.model.VARIANCE_FLOOR, 'profile' for pi and sp (docs/decisions.md, "
+                        "## A floor the data bound (session 15, profloor))")
     p.add_argument("--no-calibration", action="store_true",
                    help="keep the model's own predictive std (default: scaled by c >= 1 measured "
                         "on held-out training windows, dfsb.calibration)")

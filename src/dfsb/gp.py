@@ -275,6 +275,7 @@ def raised_scales(gp: "ExactGP", margin: float) -> dict[str, list[float]]:
 PROFILE = "profile"          # ExactGP.variance_floor: the profile-likelihood floor (profile_scales)
 PROFILE_DELTA = 1.92        # nats: half the chi-square(1) 0.95 quantile (3.841 / 2), fixed by the statistics
 PROFILE_PRUNED = 2.0        # a physics scale counts as pruned below start - this (raised_scales' test)
+PROFILE_MAX_FEATURES = 8000  # more physics features than this (a p x p matrix): no profile floor
 
 
 def _physics_objective(gp: "ExactGP"):
@@ -286,6 +287,8 @@ def _physics_objective(gp: "ExactGP"):
     from .sparse import PrimalFeatures, SparseGP
     kernel = copy.deepcopy(gp.kernel)
     features = PrimalFeatures(physics_terms(kernel))
+    if features.p > PROFILE_MAX_FEATURES:
+        raise ModelError(f"{features.p} physics features (more than {PROFILE_MAX_FEATURES})")
     Phi, y = features.features(gp.X), gp.y
     if isinstance(gp, SparseGP):
         pi = getattr(gp, "pi_log_noise", math.nan)
@@ -335,7 +338,9 @@ def profile_scales(gp: "ExactGP", delta: float = PROFILE_DELTA,
     O(|term|^3)); Brent's method on [0, s_max]. Each bound is found with the others at ML-II;
     all are then raised together for the variance. Returns ({parameter name: raised values},
     {"delta", "margins" (s_j per raised name), "rise" (the joint raise's NLL rise on the
-    training data, nats), "seconds"})."""
+    training data, nats), "seconds"}). A physics part with no weight-space form (a trainable
+    input map inside a term, or more than ``PROFILE_MAX_FEATURES`` features) raises nothing
+    (today's variance) and says why in "skipped"."""
     from scipy.optimize import brentq
     t0 = time.perf_counter()
     candidates = raised_scales(gp, pruned)
@@ -343,7 +348,11 @@ def profile_scales(gp: "ExactGP", delta: float = PROFILE_DELTA,
     if not candidates:
         info["seconds"] = time.perf_counter() - t0
         return {}, info
-    features, kernel, M, c = _physics_objective(gp)
+    try:
+        features, kernel, M, c = _physics_objective(gp)
+    except ModelError as exc:     # no weight-space form (a trainable map inside a physics term)
+        info.update(skipped=str(exc), seconds=time.perf_counter() - t0)
+        return {}, info
     start = copy.deepcopy(gp.kernel)
     start.init_from_data(gp.X)
     starts = {f"kernel.{n}": p.detach().clone().reshape(-1) for n, p in start.named_parameters()}

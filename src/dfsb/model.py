@@ -85,12 +85,16 @@ INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 # 0.338 -> 0.296, no cell worse by more than 0.001 nats; in region none pushed out); pi (15 -> 15),
 # der and np did not with any variant
 LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
-# The variance-only floor (``ExactGP.variance_floor``, ``gp.raised_scales``): kind -> the margin m
-# (log units) below the data-based start under which a physics scale counts as pruned; the
-# one-step predictive variance (and the held-out calibration measured on it) is then the
-# posterior's with those scales raised to start - m, the mean unchanged; a kind not named has
-# none (docs/decisions.md, "A variance-only floor (session 14, floor)")
-VARIANCE_FLOOR: dict[str, float] = {}
+# The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
+# physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
+# to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);
+# the one-step predictive variance (and the held-out calibration measured on it) is then the
+# posterior's at the raised scales, the mean unchanged; a kind not named has none. pi and sp:
+# "profile", which met the adoption rule (off the region 29 -> 35 of 50 cells in 0.90-0.98, none
+# pushed out, NLPD lower or equal on 49; in region none pushed out; EMPS README sp unchanged;
+# docs/decisions.md, "A floor the data bound (session 15, profloor)"); m = 2 pushed full seed 1's
+# yaw joint over 0.98 ("A variance-only floor (session 14, floor)")
+VARIANCE_FLOOR: dict[str, float | str] = {"pi": "profile", "sp": "profile"}
 VARIANCE_FLOOR_MARGIN = 2.0   # m: session 5's floor margin (chosen on quick seed 0, not retuned)
 
 
