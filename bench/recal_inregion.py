@@ -115,6 +115,8 @@ def main(argv=None) -> int:
                 floors["on" if b.variance_floor else "off"] = b
                 if (c.variance_floor or {}).get("margin") != "profile":
                     floors["profile"] = model.measure_variance_floor(origin, "profile")
+                else:        # the profile floor by default: off (above) and the margin's
+                    floors["on"] = model.measure_variance_floor(origin, VARIANCE_FLOOR_MARGIN)
             for name in ("D_sin", "D_trw"):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")

@@ -180,7 +180,8 @@ def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprio
     """arm3 shoulder, quick bed, pi: ML-II leaves 17 % of the test torques outside 2 sigma (a slow,
     systematic extrapolation error: the weights of pruned terms are 'known' to be zero); MAP-II
     with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate; so does the
-    one-sided floor on the physics scales alone (gp.scale_floor, margin 2; measured 0.953)."""
+    one-sided floor on the physics scales alone (gp.scale_floor, margin 2; measured 0.953); each
+    with the variance floor off. The default profile floor covers it on the ML-II fit (0.921)."""
     from dfsb.gp import ExactGP
     from dfsb.plant.arm3 import JOINTS
     spec = WindowSpec(task="inverse", target="tau2", positions=JOINTS, lags=10)
@@ -196,7 +197,13 @@ def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprio
                                    low_speed=False).summary["kinds"]["pi"]
         finally:
             ExactGP.hyperprior_width, ExactGP.hyperprior_floor = old
-    assert rows["ml"]["coverage_2sigma"] < 0.88 and rows["ml"]["z_rms"] > 1.3
+    # each fit's own calibration with the variance floor off (by_variance_floor "off": the
+    # default, model.VARIANCE_FLOOR, is the profile floor for pi)
+    off = {name: r["by_variance_floor"]["off"] for name, r in rows.items()}
+    assert off["ml"]["coverage_2sigma"] < 0.88 and off["ml"]["z_rms"] > 1.3
     for name in ("map", "floor"):
-        assert 0.90 <= rows[name]["coverage_2sigma"] <= 0.98 and rows[name]["z_rms"] < 1.15
+        assert 0.90 <= off[name]["coverage_2sigma"] <= 0.98 and off[name]["z_rms"] < 1.15
         assert rows[name]["nrmse"] < rows["ml"]["nrmse"]
+    # the profile floor on the ML-II fit covers it too (measured 0.921, docs/testbeds.md "A floor
+    # the data bound (session 15, profloor)"), the mean unchanged
+    assert 0.90 <= rows["ml"]["coverage_2sigma"] <= 0.98

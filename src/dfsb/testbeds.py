@@ -242,9 +242,9 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
     and the predictions for the reliability plot. ``floor``: ``ExactGP.hyperprior_floor`` of the
     physics kinds (None: the default, none). ``low_speed`` False: no ``by_low_speed`` (each
     variant's measurement, about 2 s a kind). ``variance_floor``: the physics kinds are also
-    scored with the variance-only floor at that margin switched the other way from the
-    default (``by_variance_floor``: "on" or "off", the same fit calibrated again,
-    ``DynamicsModel.measure_variance_floor``); None: not.
+    scored with each variance floor the default is not, the same fit calibrated again
+    (``DynamicsModel.measure_variance_floor``; ``by_variance_floor``: "off", "on" (that margin),
+    "profile" (``gp.profile_scales``, with its joint rise, s_j and seconds)); None: not.
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
@@ -305,11 +305,13 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                        speed if calib.low_speed else None)   # what one_step_scores scored
             by_floor, std_floor = {}, {}
             if variance_floor is not None and kind in PHYSICS_KINDS:   # the same fit, the floor switched
-                # "on": the margin's floor (or "off" where the default has one); "profile": the
-                # profile-likelihood floor (gp.profile_scales), its cost beside the fit's
+                # "on": the margin's floor, "off": none, "profile": the profile-likelihood floor
+                # (gp.profile_scales, its cost beside the fit's), each the default is not
                 switched = [None if calib.variance_floor else variance_floor]
                 if (calib.variance_floor or {}).get("margin") != PROFILE:
                     switched.append(PROFILE)
+                else:                  # the profile floor by default: off and the margin's
+                    switched.append(variance_floor)
                 for margin in switched:
                     other = model.measure_variance_floor(origin, margin)
                     _, v_fl = model.predictive(w.X[keep], calibration=other)
