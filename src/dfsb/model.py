@@ -24,7 +24,7 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import ExactGP, TrainReport, raised_scales
+from .gp import PROFILE, ExactGP, TrainReport, profile_scales, raised_scales
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -85,12 +85,16 @@ INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 # 0.338 -> 0.296, no cell worse by more than 0.001 nats; in region none pushed out); pi (15 -> 15),
 # der and np did not with any variant
 LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
-# The variance-only floor (``ExactGP.variance_floor``, ``gp.raised_scales``): kind -> the margin m
-# (log units) below the data-based start under which a physics scale counts as pruned; the
-# one-step predictive variance (and the held-out calibration measured on it) is then the
-# posterior's with those scales raised to start - m, the mean unchanged; a kind not named has
-# none (docs/decisions.md, "A variance-only floor (session 14, floor)")
-VARIANCE_FLOOR: dict[str, float] = {}
+# The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
+# physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
+# to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);
+# the one-step predictive variance (and the held-out calibration measured on it) is then the
+# posterior's at the raised scales, the mean unchanged; a kind not named has none. pi and sp:
+# "profile", which met the adoption rule (off the region 29 -> 35 of 50 cells in 0.90-0.98, none
+# pushed out, NLPD lower or equal on 49; in region none pushed out; EMPS README sp unchanged;
+# docs/decisions.md, "A floor the data bound (session 15, profloor)"); m = 2 pushed full seed 1's
+# yaw joint over 0.98 ("A variance-only floor (session 14, floor)")
+VARIANCE_FLOOR: dict[str, float | str] = {"pi": "profile", "sp": "profile"}
 VARIANCE_FLOOR_MARGIN = 2.0   # m: session 5's floor margin (chosen on quick seed 0, not retuned)
 
 
@@ -418,16 +422,20 @@ class DynamicsModel:
         ``input_noise`` (one of ``calibration.INPUT_SOURCES``, None: off): with that source's
         input-noise term (``measure_input_noise``); ``low_speed`` (one of
         ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
-        (``measure_low_speed``); ``variance_floor`` (a margin m > 0, None: off): everything
+        (``measure_low_speed``); ``variance_floor`` (a margin m > 0, "profile": each pruned
+        scale to its profile-likelihood bound, ``gp.profile_scales``; None: off): everything
         measured on the variance-only floor's latent variance (``ExactGP.floored``), recorded as
         the calibration's ``variance_floor``."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
-        if variance_floor is not None and not float(variance_floor) > 0:
-            raise ModelError(f"variance_floor must be > 0 (log units), got {variance_floor}")
+        if variance_floor is not None and variance_floor != PROFILE and not float(variance_floor) > 0:
+            raise ModelError(f"variance_floor must be > 0 (log units) or {PROFILE!r}, got {variance_floor}")
         floor = None
-        if variance_floor is not None and self.physics is not None:
+        if variance_floor == PROFILE and self.physics is not None:
+            raised, info = profile_scales(self.gp)
+            floor = {"margin": PROFILE, "raised": raised, "terms": len(raised), **info}
+        elif variance_floor is not None and self.physics is not None:
             raised = raised_scales(self.gp, float(variance_floor))
             floor = {"margin": float(variance_floor), "raised": raised, "terms": len(raised)}
         self._use_floor(floor)
@@ -497,7 +505,8 @@ class DynamicsModel:
     def _use_floor(self, record: dict | None) -> None:
         """The GP's variance-only floor as a calibration's ``variance_floor`` record says
         (None: off; ``ExactGP.variance_floor``, ``floor_raised``)."""
-        margin = None if record is None else float(record["margin"])
+        margin = None if record is None else (PROFILE if record["margin"] == PROFILE
+                                              else float(record["margin"]))
         raised = None if record is None else record["raised"]
         if self.gp.variance_floor != margin or self.gp.floor_raised != raised:
             self.gp.variance_floor, self.gp.floor_raised = margin, raised

@@ -37,6 +37,7 @@ from . import calibration as cal
 from .data import Trajectory, WindowSpec, any_outside, load_trajectory, outside_windows
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
+from .gp import PROFILE
 from .metrics import coverage, nlpd, nrmse, rmse
 from .model import VARIANCE_FLOOR_MARGIN, DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
@@ -241,9 +242,9 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
     and the predictions for the reliability plot. ``floor``: ``ExactGP.hyperprior_floor`` of the
     physics kinds (None: the default, none). ``low_speed`` False: no ``by_low_speed`` (each
     variant's measurement, about 2 s a kind). ``variance_floor``: the physics kinds are also
-    scored with the variance-only floor at that margin switched the other way from the
-    default (``by_variance_floor``: "on" or "off", the same fit calibrated again,
-    ``DynamicsModel.measure_variance_floor``); None: not.
+    scored with each variance floor the default is not, the same fit calibrated again
+    (``DynamicsModel.measure_variance_floor``; ``by_variance_floor``: "off", "on" (that margin),
+    "profile" (``gp.profile_scales``, with its joint rise, s_j and seconds)); None: not.
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
@@ -304,12 +305,22 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                        speed if calib.low_speed else None)   # what one_step_scores scored
             by_floor, std_floor = {}, {}
             if variance_floor is not None and kind in PHYSICS_KINDS:   # the same fit, the floor switched
-                other = model.measure_variance_floor(origin, None if calib.variance_floor else variance_floor)
-                _, v_fl = model.predictive(w.X[keep], calibration=other)
-                name = "on" if other.variance_floor else "off"
-                std_floor[name] = np.sqrt(v_fl)
-                by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
-                                  "terms": (other.variance_floor or {}).get("terms", 0)}
+                # "on": the margin's floor, "off": none, "profile": the profile-likelihood floor
+                # (gp.profile_scales, its cost beside the fit's), each the default is not
+                switched = [None if calib.variance_floor else variance_floor]
+                if (calib.variance_floor or {}).get("margin") != PROFILE:
+                    switched.append(PROFILE)
+                else:                  # the profile floor by default: off and the margin's
+                    switched.append(variance_floor)
+                for margin in switched:
+                    other = model.measure_variance_floor(origin, margin)
+                    _, v_fl = model.predictive(w.X[keep], calibration=other)
+                    name = (PROFILE if margin == PROFILE else "on") if other.variance_floor else "off"
+                    std_floor[name] = np.sqrt(v_fl)
+                    record = other.variance_floor or {}
+                    by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
+                                      "terms": record.get("terms", 0),
+                                      **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
