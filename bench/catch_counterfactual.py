@@ -51,6 +51,14 @@ plant's own delay):
   Each record's ``sq_meas`` / ``sq_est``: the squared errors of the measured-difference state and
   of the candidate's estimate against the true theta, its rate and alpha's rate over the first
   EST_STEPS steps (``summary``'s estimate table);
+- ``lqr-grey``: the LQR (the loop's weights) on a grey-box upright model with the compliance
+  as a hidden state (``greybox``: the arm behind the wrist on a spring-damper driven by the
+  measured alpha, the Furuta pendulum driven by the arm), identified from the loop's
+  trajectories by multi-step output error, with the loop's ARX for alpha; fed an extended
+  Kalman filter of the model started GREY_START samples before the switch; ``oracle-grey``
+  (a diagnostic) the same structure with the simulator's config values (``greybox.plant_values``).
+  Each record's ``grey``: the fit and the LTI controller's spectral radius on the simulator's
+  linearised plant (docs/learn.md, "An upright model with the compliance (session 15, greybox)");
 - ``A+B@N`` (e.g. ``lqr+oracle@105``; ``oracle-firstN`` = oracle+lqr@N, ``lqr-firstN`` =
   lqr+oracle@N): candidate A's set-points for the first N steps, then B's (which phase of a
   catch a controller loses).
@@ -87,6 +95,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import learn_ceiling as LC  # noqa: E402  (_settings, _seeds)
 import upright_models as UM  # noqa: E402  (the lqr-arx, lqr-pi-upright linearisations)
+import greybox as GB  # noqa: E402  (lqr-grey: the upright model with the compliance)
 
 from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
@@ -111,6 +120,8 @@ EKF_START = 100          # samples before the switch that lqr-ekf's filter start
 WAIT_ERR = 0.2           # rad: lqr-wait's default |wrap(theta - pi)| bound (where lqr held 6 of 13 in run d, 0-29)
 WAIT_MAX = 70            # steps (0.5 s) lqr-wait waits at most
 EST_STEPS = 25           # steps after the switch of the estimate-error table
+GREY = ("lqr-grey", "oracle-grey")   # session 15's (``Candidates._grey``)
+GREY_START = 100          # samples before the switch that lqr-grey's filter starts (0.71 s)
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
 #   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
@@ -263,6 +274,7 @@ class Candidates:
         self._ekfs = {}                   # (id(ctrl), k, physics, variance) -> the EKF at the switch (``_ekf_at``)
         self.truth = []                   # the plant's [alpha, theta] at each sample of the episode (lqr-true)
         self.innovations = {}             # (id(ctrl), k) -> the variance of the EKF's normalised innovations to the switch
+        self._grey = {}                   # (id(ctrl), name) -> lqr-grey's (p, GreyModel, K, Q, info) or None
 
     def gains(self, ctrl, names) -> dict:
         """name -> the history-state gain K each candidate of ``names`` applies (lqr, the learned
@@ -448,6 +460,11 @@ class Candidates:
                     dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1])))[0])
             return lambda th, al, sent, plant: float(-(K @ (UM.augmented_state(dyn, th, al, sent) - np.r_[
                 bal.rest_state(M.nearest_upright(th[-1])), 0.0]))[0])
+        if name in GREY:
+            g = self._grey_at(ctrl, name)
+            if g is None:                 # no fit or no stabilising gain: the loop's LQR
+                return self.make("lqr", ctrl, k, x, prev)
+            return GreyPolicy(g, self.p)
         if name in ("lqr-kf", "lqr-kf-q"):   # the loop's LQR on a Kalman filter of its own model
             bal = ctrl._bal
             return UM.HistoryKF(bal.A, bal.B, bal.c, bal.K, ctrl.balance_dyn, self.p,
@@ -457,6 +474,35 @@ class Candidates:
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
         raise SystemExit(f"unknown candidate {name!r}")
+
+    def _grey_at(self, ctrl, name):
+        """lqr-grey's model for this episode (cached): the grey-box fit on the loop's trajectories
+        (``GB.fit``; oracle-grey: the simulator's values, the noise of lqr-grey's fit), the
+        sampled upright model with the loop's ARX rows (``GB.GreyModel``), its LQR gain and the
+        filter's process noise; None where the gain does not stabilise the model."""
+        key = (id(ctrl), name)
+        if key not in self._grey:
+            dt = self.p.dt
+            if name == "oracle-grey":
+                base = self._grey_at(ctrl, "lqr-grey")
+                info = dict(base[4]) if base is not None else {"one_step_rms": 1e-3}
+                p = GB.plant_values(self.p)
+            else:
+                t0 = time.process_time()
+                p, info = GB.fit(self.trajs, dt)
+                info["fit_s"] = time.process_time() - t0
+            V = E.encoder_variance(self.p)
+            Q = GB.process_noise(info["one_step_rms"], V, dt)
+            try:
+                model = GB.GreyModel(p, ctrl.dyn, dt)
+                K = model.lqr(ctrl.s, dt)
+                info["stable"] = True
+                self._grey[key] = (p, model, K, Q, info)
+            except (ValueError, np.linalg.LinAlgError):
+                info["stable"] = False
+                self._grey[key] = None
+                self._grey[(id(ctrl), name, "info")] = info
+        return self._grey[key]
 
     def _wait(self, ctrl, max_err: float, max_rate: float):
         """lqr-waitA (lqr-waitArR): a switch that waits.  The swing-up's running plan
@@ -584,6 +630,37 @@ class Candidates:
         return pi
 
 
+class GreyPolicy:
+    """lqr-grey: u = -K s^, s^ = [beta^, beta'^, theta^ - upright, theta'^ (``GB.GreyEKF``, started
+    GREY_START samples before the switch), the measured alpha lags, the set-points sent]."""
+
+    def __init__(self, g, params):
+        self.p, self.model, self.K, Q, _ = g
+        self.ekf = GB.GreyEKF(self.p, Q, E.encoder_variance(params), params.dt)
+        self.est, self.arm, self.ms = [], [], []
+
+    def __call__(self, th, al, sent, plant) -> float:
+        t0 = time.process_time()
+        f, m = self.ekf, self.model
+        if f.x is None:
+            f.start(th, al, max(2, len(th) - 1 - GREY_START))
+        f.run_to(th, al, len(th) - 1)
+        x = f.x
+        s = np.zeros(m.n)
+        s[:4] = x
+        s[2] = x[2] - M.nearest_upright(th[-1])
+        idx = np.maximum(len(al) - 1 - np.arange(m.na), 0)
+        s[m.ia:m.iu] = np.asarray(al)[idx]
+        j = len(sent) - 1 - np.arange(m.nu)
+        s[m.iu:] = [sent[i] if i >= 0 else 0.0 for i in j]
+        u = float(-(self.K @ s))
+        self.ms.append(1e3 * (time.process_time() - t0))
+        self.est.append((x[2], x[3], (al[-1] - al[-2]) / self.ekf.dt))
+        z = plant.true_state()
+        self.arm.append((float(x[0] - z[1]), float(x[1] - z[4])))   # a diagnostic: the arm's estimate error
+        return u
+
+
 def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
     """``steps`` steps of ``policy`` from the plant as it is, the controller's histories
     continued; stops at the fall."""
@@ -613,6 +690,9 @@ def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
         out["sq_est"] = _sq_errors(policy.est[:len(truth)], truth)
     if getattr(policy, "ms", None):
         out["ms"] = policy.ms
+    if getattr(policy, "arm", None):      # lqr-grey: RMS of the arm (beta, beta') estimate over EST_STEPS
+        a = np.asarray(policy.arm[:EST_STEPS])
+        out["arm_rms"] = np.sqrt((a ** 2).mean(0)).tolist()
     if hasattr(policy, "waited"):
         out["waited"] = policy.waited
     return out
@@ -719,6 +799,24 @@ class Brancher:
             rec["robust"] = {n: self.cands._gains[(id(ctrl), n)][2] for n in self.names if n in ROBUST}
             rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
                                                th, al, sent, i0, n, PRED_HORIZON)
+        g_names = [n for n in self.names if n in GREY]
+        if g_names:                       # the grey box's fit and its controller's radius on the plant
+            t = self.cands._oracle.setdefault(False, oracle_terms(self.cands.p, ctrl.s))
+            V = E.encoder_variance(self.cands.p)
+            rec["grey"] = {}
+            for n in g_names:
+                g = self.cands._grey.get((id(ctrl), n))
+                if g is None:
+                    rec["grey"][n] = {"stable": False, **{k: v for k, v in self.cands._grey.get(
+                        (id(ctrl), n, "info"), {}).items() if k in ("p", "cost", "one_step_rms")}}
+                    continue
+                p, model, K, Q, info = g
+                try:
+                    rho = GB.closed_loop_radius(model, K, GB.steady_gain(model, Q, V), t["A"], t["B"])
+                except (ValueError, np.linalg.LinAlgError):
+                    rho = None
+                rec["grey"][n] = {"p": list(map(float, p)), "rho": rho,
+                                  **{k: info[k] for k in ("cost", "one_step_rms", "fit_s", "starts") if k in info}}
         plant.restore(snap)
         plant.rng.bit_generator.state = rs
         self.branching = False

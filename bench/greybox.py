@@ -1,0 +1,415 @@
+"""A grey-box upright model with the compliance as a hidden state (docs/learn.md, "An upright
+model with the compliance (session 15, greybox)"); the bench's ``lqr-grey`` candidate.
+
+The model, from the measured wrist angle alpha (the servo's output) to the pendulum angle theta
+(0 hanging), with the base arm's angle beta behind the compliant wrist unmeasured:
+
+    spring = -w^2 (beta - a) - 2 z w (beta' - a'),   a(t) = alpha(t - d dt)   (delay d samples)
+    pend   = -g0 sin(theta) - c theta' - fc tanh(theta' / 0.1) + eta beta'^2 sin(theta) cos(theta)
+    beta''  + rho   cos(theta) theta'' = spring      (the arm on its spring, the pendulum's reaction)
+    theta'' + kappa cos(theta) beta''  = pend        (the Furuta pendulum driven by the arm)
+
+(Cazzolato & Prime's pendulum row with the arm's inertia and the wrist's spring; at upright,
+cos(theta) = -1.)  alpha is piecewise linear between samples (first-order hold).  Parameters
+p = (w, z, d, rho, kappa, g0, c, fc, eta), identified from the loop's measured trajectories only
+(``fit``):
+
+1. equation error (variable projection): on a grid of (w, z, d), with rho = 0, the
+   least-squares (kappa, g0, c, fc, eta) of theta''_k (second differences) on the terms above,
+   beta'' the spring's response to the measured alpha (``arm_states``);
+2. multi-step output error from the best grid point (``scipy.optimize.least_squares``): from
+   every start k, the hidden arm state (beta, beta') from ``arm_states`` (the spring driven by the
+   measured alpha and the reaction rho cos(theta_j) theta''_j of the measured pendulum), theta_k
+   measured and theta'_k its central difference; RK4 over H samples with the measured alpha;
+   residuals theta_sim - theta_meas over the H steps, weighted NEAR_W where the start is within
+   NEAR rad of upright.
+
+For the balance (``GreyModel``): the model linearised at upright and sampled (expm with the
+first-order hold), beside the loop's ARX for alpha on the set-points, on the state
+s = [beta, beta', theta - pi, theta', alpha_k .. alpha_{k-na+1}, u_{k-1} .. u_{k-nu}]; a DARE gain
+with the loop's LQR weights (``lqr``); an extended Kalman filter of [beta, beta', theta, theta']
+on theta, alpha its known input (``GreyEKF``); the LTI controller (the filter at its steady
+state) closed around the simulator's linearised plant for the spectral radius
+(``closed_loop_radius``, a diagnostic).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+import scipy.signal
+
+NAMES = ("w", "z", "d", "rho", "kappa", "g0", "c", "fc", "eta")
+LO = np.array([2 * math.pi * 1.0, 0.01, 0.0, -1.0, -3.0, 1.0, 0.0, 0.0, -3.0])
+HI = np.array([2 * math.pi * 20.0, 2.0, 2.0, 1.0, 3.0, 300.0, 5.0, 5.0, 3.0])
+HORIZON = 15       # samples of the output-error fit
+NEAR, NEAR_W = 1.0, 4.0   # rad from upright, weight of those starts (fixed before scoring)
+MAX_STARTS = 2500  # starts of the output-error fit at most (strided)
+FC_V = 0.1         # rad/s: the Coulomb term's tanh scale
+GRID_HZ = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 13.0)
+GRID_Z = (0.05, 0.15, 0.4)
+GRID_D = (0.0, 1.0, 2.0)
+
+
+@dataclass
+class Data:
+    """The loop's trajectories, concatenated: per trajectory (alpha, theta) arrays."""
+    segs: list
+    dt: float
+
+    @classmethod
+    def from_trajectories(cls, trajs, dt: float) -> "Data":
+        segs = [(np.asarray(t.columns["alpha"], np.float64), np.asarray(t.columns["theta"], np.float64))
+                for t in trajs if len(t.columns["theta"]) > HORIZON + 4]
+        return cls(segs, dt)
+
+
+def delayed(a: np.ndarray, d: float) -> np.ndarray:
+    """a(k - d) by linear interpolation, a(j < 0) = a(0)."""
+    n = np.arange(len(a), dtype=np.float64)
+    return np.interp(n - d, n, a)
+
+
+def second_diff(x: np.ndarray, dt: float) -> np.ndarray:
+    """x''_k = (x_{k+1} - 2 x_k + x_{k-1}) / dt^2 (0 at the ends)."""
+    out = np.zeros_like(x)
+    out[1:-1] = (x[2:] - 2 * x[1:-1] + x[:-2]) / dt ** 2
+    return out
+
+
+def arm_states(w, z, d, rho, alpha, theta, dt):
+    """(beta, beta', beta'') of the spring driven by a = alpha(t - d) (first-order hold) and the
+    measured reaction r = rho cos(theta) theta'' (held over each sample: the mean of its ends),
+    from rest at the first sample: beta'' = -w^2 (beta - a) - 2 z w (beta' - a') - r."""
+    a = delayed(alpha, d) - alpha[0]
+    v = np.r_[np.diff(a), 0.0] / dt
+    r = rho * np.cos(theta) * second_diff(theta, dt)
+    r = 0.5 * (r + np.r_[r[1:], r[-1]])
+    Mc = np.zeros((5, 5))
+    Mc[0, 1] = 1.0
+    Mc[1] = [-w * w, -2 * z * w, w * w, 2 * z * w, -1.0]
+    Mc[2, 3] = 1.0
+    E = scipy.linalg.expm(Mc * dt)
+    Phi, G = E[:2, :2], E[:2, 2:]
+    U = np.stack([a, v, r])
+    xs = np.zeros((2, len(a)))
+    num, den = scipy.signal.ss2tf(Phi, G[:, :1], np.eye(2), np.zeros((2, 1)))
+    for j in range(3):
+        num, den = scipy.signal.ss2tf(Phi, G[:, j:j + 1], np.eye(2), np.zeros((2, 1)))
+        for o in range(2):
+            xs[o] += scipy.signal.lfilter(num[o], den, U[j])
+    beta, bd = xs[0] + alpha[0], xs[1]
+    bdd = -w * w * (xs[0] - a) - 2 * z * w * (bd - v) - r
+    return beta, bd, bdd
+
+
+def accel(p, x, a, v):
+    """(beta'', theta'') of the module docstring's model at x = [beta, beta', theta, theta'] (..., 4)."""
+    w, z, _, rho, kappa, g0, c, fc, eta = p
+    b, bd, th, thd = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    spring = -w * w * (b - a) - 2 * z * w * (bd - v)
+    s, cs = np.sin(th), np.cos(th)
+    pend = -g0 * s - c * thd - fc * np.tanh(thd / FC_V) + eta * bd * bd * s * cs
+    det = 1.0 - rho * kappa * cs * cs
+    return (spring - rho * cs * pend) / det, (pend - kappa * cs * spring) / det
+
+
+def rk4(p, x, a0, a1, dt):
+    """One sample of the model by RK4, a(t) linear from a0 to a1 (first-order hold)."""
+    v = (a1 - a0) / dt
+
+    def f(x, a):
+        bdd, tdd = accel(p, x, a, v)
+        return np.stack([x[..., 1], bdd, x[..., 3], tdd], axis=-1)
+    am = 0.5 * (a0 + a1)
+    k1 = f(x, a0)
+    k2 = f(x + 0.5 * dt * k1, am)
+    k3 = f(x + 0.5 * dt * k2, am)
+    k4 = f(x + dt * k3, a1)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _starts(data: Data, horizon: int):
+    out = []
+    for i, (al, th) in enumerate(data.segs):
+        for k in range(2, len(th) - horizon - 1):
+            out.append((i, k))
+    stride = max(1, int(math.ceil(len(out) / MAX_STARTS)))
+    return out[::stride]
+
+
+def residuals(p, data: Data, starts, horizon: int) -> np.ndarray:
+    """The weighted multi-step output errors theta_sim - theta_meas (starts x horizon, flat)."""
+    dt = data.dt
+    X, A, T, W = [], [], [], []
+    by = {}
+    for i, k in starts:
+        by.setdefault(i, []).append(k)
+    for i, ks in by.items():
+        al, th = data.segs[i]
+        beta, bd, _ = arm_states(p[0], p[1], p[2], p[3], al, th, dt)
+        ad = delayed(al, p[2])
+        ks = np.asarray(ks)
+        thd = (th[ks + 1] - th[ks - 1]) / (2 * dt)
+        X.append(np.stack([beta[ks], bd[ks], th[ks], thd], axis=1))
+        idx = ks[:, None] + np.arange(horizon + 1)[None]
+        A.append(ad[idx])
+        T.append(th[idx[:, 1:]])
+        near = np.abs(np.angle(np.exp(1j * (th[ks] - math.pi)))) < NEAR
+        W.append(np.where(near, NEAR_W, 1.0))
+    x, A, T, W = np.concatenate(X), np.concatenate(A), np.concatenate(T), np.concatenate(W)
+    out = np.empty_like(T)
+    for j in range(horizon):
+        x = rk4(p, x, A[:, j], A[:, j + 1], dt)
+        out[:, j] = x[:, 2]
+    return ((out - T) * np.sqrt(W)[:, None]).ravel()
+
+
+def equation_error(data: Data, w, z, d):
+    """Least squares (kappa, g0, c, fc, eta) of theta'' on the pendulum row with rho = 0 at
+    (w, z, d), and its residual sum of squares."""
+    rows, ys = [], []
+    dt = data.dt
+    for al, th in data.segs:
+        _, bd, bdd = arm_states(w, z, d, 0.0, al, th, dt)
+        thd = np.zeros_like(th)
+        thd[1:-1] = (th[2:] - th[:-2]) / (2 * dt)
+        s, cs = np.sin(th), np.cos(th)
+        F = np.stack([-cs * bdd, -s, -thd, -np.tanh(thd / FC_V), bd * bd * s * cs], axis=1)
+        rows.append(F[2:-2])
+        ys.append(second_diff(th, dt)[2:-2])
+    F, y = np.concatenate(rows), np.concatenate(ys)
+    coef, *_ = np.linalg.lstsq(F, y, rcond=None)
+    return coef, float(np.sum((y - F @ coef) ** 2))
+
+
+def fit(trajs, dt: float, horizon: int = HORIZON, p0=None) -> tuple[np.ndarray, dict]:
+    """p (NAMES) from the loop's trajectories (module docstring: the equation-error grid, then
+    the multi-step output error); info: the grid's best, the cost before / after, the one-step
+    RMS residual."""
+    data = Data.from_trajectories(trajs, dt)
+    if p0 is None:
+        best = None
+        for hz in GRID_HZ:
+            for z in GRID_Z:
+                for d in GRID_D:
+                    coef, sse = equation_error(data, 2 * math.pi * hz, z, d)
+                    if best is None or sse < best[0]:
+                        best = (sse, hz, z, d, coef)
+        _, hz, z, d, (kappa, g0, c, fc, eta) = best
+        p0 = np.array([2 * math.pi * hz, z, d, 0.0, kappa, g0, c, fc, eta])
+    p0 = np.clip(np.asarray(p0, np.float64), LO + 1e-9, HI - 1e-9)
+    starts = _starts(data, horizon)
+    r0 = residuals(p0, data, starts, horizon)
+    sol = scipy.optimize.least_squares(residuals, p0, bounds=(LO, HI), args=(data, starts, horizon),
+                                       x_scale=np.array([10.0, 0.1, 0.5, 0.1, 0.3, 10.0, 0.1, 0.1, 0.3]),
+                                       max_nfev=60 * len(p0), xtol=1e-6, ftol=1e-8)
+    one = residuals(sol.x, data, starts, 1)
+    info = {"p0": p0.tolist(), "p": sol.x.tolist(), "cost0": float(r0 @ r0), "cost": float(sol.fun @ sol.fun),
+            "starts": len(starts), "samples": int(sum(len(s[1]) for s in data.segs)), "nfev": int(sol.nfev),
+            "one_step_rms": float(np.sqrt(np.mean(one ** 2)))}
+    return sol.x, info
+
+
+def plant_values(params) -> np.ndarray:
+    """The structure's parameters from the simulator's config (a diagnostic only; never fitted
+    to): w^2 = k_c / J0_hat, z = d_c / (2 J0_hat w), rho = m2 L1 l2 / J0_hat (the arm's share
+    of the reaction), kappa = m2 L1 l2 / J2_hat, g0 = m2 g l2 / J2_hat, c = b2 / J2_hat,
+    fc = friction2 / J2_hat, eta = 1, d = 0 (the plant's transport delay lies before the servo,
+    so before the measured alpha, not between alpha and the arm)."""
+    p = params
+    w = math.sqrt(p.k_c / p.J0_hat)
+    m = p.m2 * p.L1 * p.l2
+    return np.array([w, p.d_c / (2 * p.J0_hat * w), 0.0, m / p.J0_hat, m / p.J2_hat,
+                     p.m2 * p.gravity * p.l2 / p.J2_hat, p.b2 / p.J2_hat, p.friction2 / p.J2_hat, 1.0])
+
+
+# --------------------------------------------------------------------------- the balance
+
+
+class GreyModel:
+    """s_{k+1} = A s_k + B u_k + c on s = [beta, beta', theta - pi, theta', alpha lags (na),
+    u lags (nu)]: the model linearised at upright (Coulomb term left out), sampled with the
+    first-order hold of a(t) = alpha(t - d dt); the alpha and set-point rows the loop's
+    (``dyn``: a ``PlanningDynamics``, its ARX row and shifts)."""
+
+    def __init__(self, p, dyn, dt: float):
+        self.p, self.dt = np.asarray(p, np.float64), dt
+        w, z, d, rho, kappa, g0, c, _, _ = self.p
+        sa, su = dyn.slices["alpha"], dyn.slices["u_past"]
+        na, nu = sa.stop - sa.start, su.stop - su.start
+        self.na, self.nu = na, nu
+        self.ia, self.iu = 4, 4 + na
+        n = 4 + na + nu
+        self.n = n
+        det = 1.0 - rho * kappa
+        # continuous [beta, beta', phi, phi', a, a'] (cos(theta) = -1, sin(theta) = -phi)
+        Mc = np.zeros((6, 6))
+        spring = np.array([-w * w, -2 * z * w, 0.0, 0.0, w * w, 2 * z * w])
+        pend = np.array([0.0, 0.0, g0, -c, 0.0, 0.0])
+        Mc[0, 1] = Mc[2, 3] = Mc[4, 5] = 1.0
+        Mc[1] = (spring + rho * pend) / det
+        Mc[3] = (pend + kappa * spring) / det
+        Mc[5] = 0.0
+        E = scipy.linalg.expm(Mc * dt)
+        Phi, Ga, Gv = E[:4, :4], E[:4, 4], E[:4, 5]
+        G0, G1 = Ga - Gv / dt, Gv / dt
+        i, f = int(math.floor(d)), d - math.floor(d)
+        if i + 1 >= na:
+            i, f = na - 2, 1.0
+        e0 = np.zeros(n)
+        e0[self.ia + i], e0[self.ia + i + 1] = 1.0 - f, f       # a_k on the alpha lags
+        # the loop's alpha and u rows, mapped onto this state
+        idx = np.r_[np.arange(sa.start, sa.stop), np.arange(su.start, su.stop)]
+        A = np.zeros((n, n))
+        B = np.zeros(n)
+        cc = np.zeros(n)
+        A[4:, 4:] = dyn.A[np.ix_(idx, idx)]
+        B[4:] = dyn.B[idx, 0]
+        cc[4:] = dyn.offset[idx]
+        # a_{k+1} = (1 - f) alpha_{k+1-i} + f alpha_{k-i}: lags i, i + 1 of the NEXT state
+        # (its lag 0 the ARX row, the others shifts of this state's)
+        e1 = np.zeros(n)
+        e1[self.ia + i], e1[self.ia + i + 1] = 1.0 - f, f
+        nxt_A, nxt_B, nxt_c = e1 @ A, e1 @ B, e1 @ cc
+        A[:4, :4] = Phi
+        A[:4] += np.outer(G0, e0) + np.outer(G1, nxt_A)
+        B[:4] = G1 * nxt_B
+        cc[:4] = G1 * nxt_c
+        self.A, self.B, self.c = A, B, cc
+        self.Phi, self.G0, self.G1 = Phi, G0, G1
+
+    def lqr(self, s, dt: float) -> np.ndarray:
+        """K (n,) of the DARE with the loop's weights (``lqr_terms``'): q_theta (theta - pi)^2
+        + q_speed theta'^2 + q_alpha alpha_k^2 + r_rate ((u_k - u_{k-1}) / dt)^2
+        + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u_k^2 (+ 1e-6 |s|^2)."""
+        n = self.n
+        e = np.eye(n + 1)
+        th, thd, al, u1, u2, uk = e[2], e[3], e[self.ia], e[self.iu], e[self.iu + 1], e[n]
+        terms = [(s.lqr_q_theta, th), (s.lqr_q_speed, thd), (s.lqr_q_alpha, al),
+                 (s.lqr_r_rate / dt ** 2, uk - u1), (s.lqr_r_acc / dt ** 4, uk - 2 * u1 + u2), (1e-3, uk)]
+        Qz = sum(wt * np.outer(v, v) for wt, v in terms) + 1e-6 * np.diag(np.r_[np.ones(n), 0.0])
+        Q, R, N = Qz[:n, :n], Qz[n:, n:], Qz[:n, n:]
+        Bm = self.B[:, None]
+        P = scipy.linalg.solve_discrete_are(self.A, Bm, Q, R, s=N)
+        K = np.linalg.solve(R + Bm.T @ P @ Bm, Bm.T @ P @ self.A + N.T)[0]
+        if not np.isfinite(K).all() or np.abs(np.linalg.eigvals(self.A - np.outer(self.B, K))).max() >= 1.0:
+            raise ValueError("no stabilising gain on the grey-box model")
+        return K
+
+
+def process_noise(one_step_rms: float, V: float, dt: float) -> np.ndarray:
+    """Q (4, 4) of [beta, beta', theta, theta']: a white acceleration on each rate whose one-step
+    theta error is the fit's one-step residual less the readings' share, max(r^2 - 2V, V):
+    q = 4 max(r^2 - 2V, V) / dt^4, Q_i = q [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] (the same q on the arm)."""
+    q = 4.0 * max(one_step_rms ** 2 - 2 * V, V) / dt ** 4
+    g = np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]]) * q
+    Q = np.zeros((4, 4))
+    Q[:2, :2] = g
+    Q[2:, 2:] = g
+    return Q
+
+
+class GreyEKF:
+    """The extended Kalman filter of x = [beta, beta', theta, theta'] on the nonlinear model
+    (``rk4``; F by central differences), alpha its known input (measured), y = theta + v,
+    v ~ N(0, V); started ``start`` samples before the switch from the arm state of
+    ``arm_states`` (variances 1e-4 rad^2, 1e-2 (rad/s)^2) and theta, its backward difference
+    (V, 1e-2) at that sample, run through the measured history to the switch."""
+
+    def __init__(self, p, Q, V: float, dt: float):
+        self.p, self.Q, self.V, self.dt = np.asarray(p, np.float64), Q, V, dt
+        self.x = self.P = None
+
+    def _a(self, al, j):
+        """a(j) = alpha(j - d) on the measured alpha history (linear interpolation, a(<0) = alpha_0)."""
+        t = j - self.p[2]
+        i0 = int(math.floor(t))
+        f = t - i0
+        lo, hi = max(i0, 0), max(min(i0 + 1, len(al) - 1), 0)
+        return (1 - f) * al[lo] + f * al[hi] if i0 >= 0 else al[0]
+
+    def start(self, th, al, j0: int):
+        th, al = np.asarray(th[:j0 + 1], np.float64), np.asarray(al[:j0 + 1], np.float64)
+        beta, bd, _ = arm_states(*self.p[:4], al, th, self.dt)
+        thd = (th[-1] - th[-2]) / self.dt if len(th) > 1 else 0.0
+        self.x = np.array([beta[-1], bd[-1], th[-1], thd])
+        self.P = np.diag([1e-4, 1e-2, self.V, 1e-2])
+        self.j = j0
+
+    def step(self, th, al):
+        """Predict from sample j to j + 1 (alpha measured to j + 1), update on theta_{j+1}."""
+        j, dt = self.j, self.dt
+        a0, a1 = self._a(al, j), self._a(al, j + 1)
+        xp = rk4(self.p, self.x, a0, a1, dt)
+        F = np.empty((4, 4))
+        for i, h in enumerate((1e-6, 1e-5, 1e-6, 1e-5)):
+            e = np.zeros(4)
+            e[i] = h
+            F[:, i] = (rk4(self.p, self.x + e, a0, a1, dt) - rk4(self.p, self.x - e, a0, a1, dt)) / (2 * h)
+        P = F @ self.P @ F.T + self.Q
+        S = P[2, 2] + self.V
+        g = P[:, 2] / S
+        self.x = xp + g * (th[j + 1] - xp[2])
+        IKC = np.eye(4) - np.outer(g, np.eye(4)[2])
+        self.P = IKC @ P @ IKC.T + self.V * np.outer(g, g)   # Joseph form
+        self.j = j + 1
+
+    def run_to(self, th, al, j: int):
+        while self.j < j:
+            self.step(th, al)
+
+
+def steady_gain(model: GreyModel, Q, V: float) -> np.ndarray:
+    """L (4,) of the linear filter of the model's [beta, beta', phi, phi'] on phi at its steady
+    state (the DARE of the dual), alpha known."""
+    C = np.array([[0.0, 0.0, 1.0, 0.0]])
+    P = scipy.linalg.solve_discrete_are(model.Phi.T, C.T, Q, np.array([[V]]))
+    return (P @ C.T / (C @ P @ C.T + V))[:, 0]
+
+
+def closed_loop_radius(model: GreyModel, K, L, Ao, Bo) -> float:
+    """The spectral radius of the LTI controller (u = -K m, m = [x^, alpha lags, u lags], x^ the
+    linear filter with gain L at its steady state, predicting with the model's sampled upright
+    dynamics and the measured alpha) closed around the simulator's linearised sample map
+    z+ = Ao z + Bo u (z = [alpha, beta, theta, rates, u lags], deviations from upright rest),
+    noise-free and unclamped (a diagnostic: below 1 the controller stabilises the plant)."""
+    nz, n, na = len(Ao), model.n, model.na
+    Bo = np.asarray(Bo).reshape(-1)
+    ia, iu = model.ia, model.iu
+    # the controller memory's next value as a linear map of [z; m] and u
+    Mz, Mm, Mu = np.zeros((n, nz)), np.zeros((n, n)), np.zeros(n)
+    # alpha lags: alpha_{k+1} = Ao[0] z + Bo[0] u, shifted
+    Mz[ia] = Ao[0]
+    Mu[ia] = Bo[0]
+    for r in range(1, na):
+        Mm[ia + r, ia + r - 1] = 1.0
+    Mu[iu] = 1.0
+    for r in range(1, model.nu):
+        Mm[iu + r, iu + r - 1] = 1.0
+    # x^+ = (I - L C)(Phi x^ + G0 a_k + G1 a_{k+1}) + L phi_{k+1}; a_k, a_{k+1} from the lags
+    d = model.p[2]
+    i, f = int(math.floor(d)), d - math.floor(d)
+    if i + 1 >= na:
+        i, f = na - 2, 1.0
+    e0 = np.zeros(n)
+    e0[ia + i], e0[ia + i + 1] = 1 - f, f
+    e1 = np.zeros(n)                      # on the NEXT memory
+    e1[ia + i], e1[ia + i + 1] = 1 - f, f
+    C = np.array([0.0, 0.0, 1.0, 0.0])
+    IKC = np.eye(4) - np.outer(L, C)
+    # a_{k+1} = e1 . m_{k+1} (the alpha rows of m_{k+1} filled above)
+    pre_m = np.zeros((4, n))
+    pre_m[:, :4] = model.Phi
+    pre_m += np.outer(model.G0, e0)
+    Xz = IKC @ np.outer(model.G1, e1 @ Mz) + np.outer(L, Ao[2])
+    Xm = IKC @ (pre_m + np.outer(model.G1, e1 @ Mm))
+    Xu = IKC @ model.G1 * (e1 @ Mu) + L * Bo[2]
+    Mz[:4], Mm[:4], Mu[:4] = Xz, Xm, Xu
+    Acl = np.block([[Ao, np.zeros((nz, n))], [Mz, Mm]])
+    b = np.r_[Bo, Mu]
+    Acl = Acl - np.outer(b, np.r_[np.zeros(nz), np.asarray(K)])
+    return float(np.abs(np.linalg.eigvals(Acl)).max())
