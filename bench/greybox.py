@@ -6,18 +6,21 @@ The model, from the measured wrist angle alpha (the servo's output) to the pendu
 
     spring = -w^2 (beta - a) - 2 z w (beta' - a'),   a(t) = alpha(t - d dt)   (delay d samples)
     pend   = -g0 sin(theta) - c theta' - fc tanh(theta' / 0.1) + eta beta'^2 sin(theta) cos(theta)
-    beta''  + rho   cos(theta) theta'' = spring      (the arm on its spring, the pendulum's reaction)
-    theta'' + kappa cos(theta) beta''  = pend        (the Furuta pendulum driven by the arm)
+    (1 + sigma sin^2) beta'' + rho cos(theta) theta'' = spring + rho sin(theta) theta'^2
+                                            - 2 sigma sin(theta) cos(theta) beta' theta'   (the arm)
+    theta'' + kappa cos(theta) beta'' = pend                (the Furuta pendulum driven by the arm)
+
+with sigma = rho / kappa (J2_hat / J0_hat in the Lagrangian: the arm's inertia change with theta)
 
 (Cazzolato & Prime's pendulum row with the arm's inertia and the wrist's spring; at upright,
 cos(theta) = -1.)  alpha is piecewise linear between samples (first-order hold).  Parameters
 p = (w, z, d, rho, kappa, g0, c, fc, eta), identified from the loop's measured trajectories only
 (``fit``):
 
-1. equation error (variable projection): on a grid of (w, z, d), with rho = 0, the
-   least-squares (kappa, g0, c, fc, eta) of theta''_k (second differences) on the terms above,
-   beta'' the spring's response to the measured alpha (``arm_states``);
-2. multi-step output error from the best grid point (``scipy.optimize.least_squares``): from
+1. equation error (variable projection): on a grid of (w, z, d, rho), the least-squares
+   (kappa, g0, c, fc, eta) of theta''_k (second differences) on the terms above, beta'' the
+   spring's response to the measured alpha (``arm_states``);
+2. multi-step output error from the N_STARTS best grid points (the best kept) (``scipy.optimize.least_squares``): from
    every start k, the hidden arm state (beta, beta') from ``arm_states`` (the spring driven by the
    measured alpha and the reaction rho cos(theta_j) theta''_j of the measured pendulum), theta_k
    measured and theta'_k its central difference; RK4 over H samples with the measured alpha;
@@ -52,6 +55,8 @@ FC_V = 0.1         # rad/s: the Coulomb term's tanh scale
 GRID_HZ = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 13.0)
 GRID_Z = (0.05, 0.15, 0.4)
 GRID_D = (0.0, 1.0, 2.0)
+GRID_RHO = (0.0, 0.2, 0.4)
+N_STARTS = 2       # output-error fits from the best equation-error grid points
 
 
 @dataclass
@@ -82,11 +87,15 @@ def second_diff(x: np.ndarray, dt: float) -> np.ndarray:
 
 def arm_states(w, z, d, rho, alpha, theta, dt):
     """(beta, beta', beta'') of the spring driven by a = alpha(t - d) (first-order hold) and the
-    measured reaction r = rho cos(theta) theta'' (held over each sample: the mean of its ends),
-    from rest at the first sample: beta'' = -w^2 (beta - a) - 2 z w (beta' - a') - r."""
+    measured reaction r = rho (cos(theta) theta'' - sin(theta) theta'^2) (central differences,
+    held over each sample: the mean of its ends), from rest at the first sample:
+    beta'' = -w^2 (beta - a) - 2 z w (beta' - a') - r (the arm's inertia change sigma sin^2 and
+    its Coriolis term left out here: a linear time-invariant filter)."""
     a = delayed(alpha, d) - alpha[0]
     v = np.r_[np.diff(a), 0.0] / dt
-    r = rho * np.cos(theta) * second_diff(theta, dt)
+    thd = np.zeros_like(theta)
+    thd[1:-1] = (theta[2:] - theta[:-2]) / (2 * dt)
+    r = rho * (np.cos(theta) * second_diff(theta, dt) - np.sin(theta) * thd * thd)
     r = 0.5 * (r + np.r_[r[1:], r[-1]])
     Mc = np.zeros((5, 5))
     Mc[0, 1] = 1.0
@@ -110,11 +119,13 @@ def accel(p, x, a, v):
     """(beta'', theta'') of the module docstring's model at x = [beta, beta', theta, theta'] (..., 4)."""
     w, z, _, rho, kappa, g0, c, fc, eta = p
     b, bd, th, thd = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
-    spring = -w * w * (b - a) - 2 * z * w * (bd - v)
     s, cs = np.sin(th), np.cos(th)
+    sig = rho / kappa if kappa != 0 else 0.0
+    spring = -w * w * (b - a) - 2 * z * w * (bd - v) + rho * s * thd * thd - 2 * sig * s * cs * bd * thd
     pend = -g0 * s - c * thd - fc * np.tanh(thd / FC_V) + eta * bd * bd * s * cs
-    det = 1.0 - rho * kappa * cs * cs
-    return (spring - rho * cs * pend) / det, (pend - kappa * cs * spring) / det
+    m11 = 1.0 + sig * s * s
+    det = m11 - rho * kappa * cs * cs
+    return (spring - rho * cs * pend) / det, (m11 * pend - kappa * cs * spring) / det
 
 
 def rk4(p, x, a0, a1, dt):
@@ -168,13 +179,13 @@ def residuals(p, data: Data, starts, horizon: int) -> np.ndarray:
     return ((out - T) * np.sqrt(W)[:, None]).ravel()
 
 
-def equation_error(data: Data, w, z, d):
-    """Least squares (kappa, g0, c, fc, eta) of theta'' on the pendulum row with rho = 0 at
-    (w, z, d), and its residual sum of squares."""
+def equation_error(data: Data, w, z, d, rho=0.0):
+    """Least squares (kappa, g0, c, fc, eta) of theta'' on the pendulum row at (w, z, d, rho),
+    the arm from ``arm_states``, and its residual sum of squares."""
     rows, ys = [], []
     dt = data.dt
     for al, th in data.segs:
-        _, bd, bdd = arm_states(w, z, d, 0.0, al, th, dt)
+        _, bd, bdd = arm_states(w, z, d, rho, al, th, dt)
         thd = np.zeros_like(th)
         thd[1:-1] = (th[2:] - th[:-2]) / (2 * dt)
         s, cs = np.sin(th), np.cos(th)
@@ -191,24 +202,31 @@ def fit(trajs, dt: float, horizon: int = HORIZON, p0=None) -> tuple[np.ndarray, 
     the multi-step output error); info: the grid's best, the cost before / after, the one-step
     RMS residual."""
     data = Data.from_trajectories(trajs, dt)
+    starts = _starts(data, horizon)
     if p0 is None:
-        best = None
+        grid = []
         for hz in GRID_HZ:
             for z in GRID_Z:
                 for d in GRID_D:
-                    coef, sse = equation_error(data, 2 * math.pi * hz, z, d)
-                    if best is None or sse < best[0]:
-                        best = (sse, hz, z, d, coef)
-        _, hz, z, d, (kappa, g0, c, fc, eta) = best
-        p0 = np.array([2 * math.pi * hz, z, d, 0.0, kappa, g0, c, fc, eta])
-    p0 = np.clip(np.asarray(p0, np.float64), LO + 1e-9, HI - 1e-9)
-    starts = _starts(data, horizon)
-    r0 = residuals(p0, data, starts, horizon)
-    sol = scipy.optimize.least_squares(residuals, p0, bounds=(LO, HI), args=(data, starts, horizon),
-                                       x_scale=np.array([10.0, 0.1, 0.5, 0.1, 0.3, 10.0, 0.1, 0.1, 0.3]),
-                                       max_nfev=60 * len(p0), xtol=1e-6, ftol=1e-8)
+                    for rho in GRID_RHO:
+                        coef, sse = equation_error(data, 2 * math.pi * hz, z, d, rho)
+                        grid.append((sse, [2 * math.pi * hz, z, d, rho, *coef]))
+        grid.sort(key=lambda g: g[0])
+        inits = [np.array(g[1]) for g in grid[:N_STARTS]]
+    else:
+        inits = [np.asarray(p0, np.float64)]
+    best = None
+    for q in inits:
+        q = np.clip(q, LO + 1e-9, HI - 1e-9)
+        r0 = residuals(q, data, starts, horizon)
+        sol = scipy.optimize.least_squares(residuals, q, bounds=(LO, HI), args=(data, starts, horizon),
+                                           x_scale=np.array([10.0, 0.1, 0.5, 0.1, 0.3, 10.0, 0.1, 0.1, 0.3]),
+                                           max_nfev=60 * len(q), xtol=1e-6, ftol=1e-8)
+        if best is None or sol.cost < best[1].cost:
+            best = (q, sol, float(r0 @ r0))
+    p0, sol, c0 = best
     one = residuals(sol.x, data, starts, 1)
-    info = {"p0": p0.tolist(), "p": sol.x.tolist(), "cost0": float(r0 @ r0), "cost": float(sol.fun @ sol.fun),
+    info = {"p0": p0.tolist(), "p": sol.x.tolist(), "cost0": c0, "cost": float(sol.fun @ sol.fun),
             "starts": len(starts), "samples": int(sum(len(s[1]) for s in data.segs)), "nfev": int(sol.nfev),
             "one_step_rms": float(np.sqrt(np.mean(one ** 2)))}
     return sol.x, info
@@ -344,12 +362,10 @@ class GreyEKF:
         """Predict from sample j to j + 1 (alpha measured to j + 1), update on theta_{j+1}."""
         j, dt = self.j, self.dt
         a0, a1 = self._a(al, j), self._a(al, j + 1)
-        xp = rk4(self.p, self.x, a0, a1, dt)
-        F = np.empty((4, 4))
-        for i, h in enumerate((1e-6, 1e-5, 1e-6, 1e-5)):
-            e = np.zeros(4)
-            e[i] = h
-            F[:, i] = (rk4(self.p, self.x + e, a0, a1, dt) - rk4(self.p, self.x - e, a0, a1, dt)) / (2 * h)
+        h = np.array([1e-6, 1e-5, 1e-6, 1e-5])
+        X = np.vstack([self.x, self.x + np.diag(h), self.x - np.diag(h)])   # one batched RK4
+        Y = rk4(self.p, X, a0, a1, dt)
+        xp, F = Y[0], ((Y[1:5] - Y[5:9]) / (2 * h)[:, None]).T
         P = F @ self.P @ F.T + self.Q
         S = P[2, 2] + self.V
         g = P[:, 2] / S

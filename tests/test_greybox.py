@@ -1,0 +1,123 @@
+"""bench/greybox.py: the grey-box upright model with the compliance as a hidden state.
+
+Outside facts: MuJoCo's plant (``run_excitation``'s measured and true trajectories, the base
+arm's true angle beta behind the compliance) and the simulator's linearised sample map
+(``sample_jacobians``).
+"""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dfsb.control.estimate import encoder_variance
+from dfsb.control.mpc import MPCSettings
+from dfsb.plant.excitation import run_excitation
+from dfsb.plant.params import FurutaParams
+from dfsb.plant.sim import sample_jacobians
+
+from test_learn import tiny  # noqa: F401  (the fixture: a PlanningDynamics with the loop's ARX rows)
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import greybox as GB  # noqa: E402
+
+P = FurutaParams()
+
+
+@pytest.fixture(scope="module")
+def sin_data():
+    tr, truth = run_excitation("sin", 6.0, 3)
+    return tr, truth
+
+
+def test_fit_on_the_plant_recovers_the_compliance(sin_data):
+    """From MuJoCo's measured alpha and theta only: the spring's frequency within 20 % of
+    sqrt(k_c / J0_hat), the pendulum's gravity and coupling terms within 10 % of the config's."""
+    tr, truth = sin_data
+    p, info = GB.fit([tr], P.dt)
+    ref = GB.plant_values(P)
+    assert info["cost"] < info["cost0"]
+    assert abs(p[0] / ref[0] - 1) < 0.2                  # w
+    assert abs(p[4] / ref[4] - 1) < 0.1                  # kappa
+    assert abs(p[5] / ref[5] - 1) < 0.1                  # g0
+    # the arm estimate behind the compliance beats taking it as the wrist (beta = alpha)
+    al, th = tr.columns["alpha"], tr.columns["theta"]
+    beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt)
+    tb, ta = np.asarray(truth["beta"]), np.asarray(truth["alpha"])
+    assert np.sqrt(np.mean((beta - tb) ** 2)) < 0.5 * np.sqrt(np.mean((ta - tb) ** 2))
+
+
+def test_structure_with_the_config_values_predicts_the_plant(sin_data):
+    """The model with the simulator's config values (``plant_values``), driven by the measured
+    alpha, predicts MuJoCo's theta 15 samples ahead within 0.05 rad (RMS over starts), and the arm
+    from ``arm_states`` follows the true beta (the twist beta - alpha to a third)."""
+    tr, truth = sin_data
+    data = GB.Data.from_trajectories([tr], P.dt)
+    p = GB.plant_values(P)
+    starts = GB._starts(data, 15)
+    r = GB.residuals(p, data, starts, 15).reshape(len(starts), 15)
+    w = np.where(np.abs(np.angle(np.exp(1j * (np.asarray(tr.columns["theta"])[[k for _, k in starts]] - math.pi))))
+                 < GB.NEAR, GB.NEAR_W, 1.0)
+    assert np.sqrt(np.mean((r[:, -1] / np.sqrt(w)) ** 2)) < 0.05
+    al, th = tr.columns["alpha"], tr.columns["theta"]
+    beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt)
+    tw = np.asarray(truth["beta"]) - np.asarray(truth["alpha"])
+    assert np.sqrt(np.mean((beta - np.asarray(truth["beta"])) ** 2)) < np.sqrt(np.mean(tw ** 2)) / 3
+
+
+def test_sampled_upright_model_is_the_nonlinear_step(tiny):  # noqa: F811
+    """GreyModel's rows [beta, beta', phi, phi'] equal one RK4 sample of the nonlinear model
+    (Coulomb term 0) from a small deviation at upright, alpha lags held (to 1e-3 of the step's change)."""
+    p = GB.plant_values(P)
+    p[7] = 0.0
+    for d in (0.0, 0.6, 1.5):
+        p[2] = d
+        m = GB.GreyModel(p, tiny, P.dt)
+        s = np.zeros(m.n)
+        s[:4] = [0.01, -0.05, 0.02, 0.1]
+        s[m.ia:m.iu] = 0.004                  # alpha constant at 0.004 rad
+        s[m.iu:] = 0.004
+        nxt = m.A @ s + m.B * 0.004 + m.c
+        a_next = (1 - (d % 1)) * nxt[m.ia + int(d)] + (d % 1) * nxt[m.ia + int(d) + 1]
+        x = np.array([s[0], s[1], math.pi + s[2], s[3]])
+        ref = GB.rk4(p, x, 0.004, a_next, P.dt)
+        ref[2] -= math.pi
+        step = np.abs(ref - s[:4]).max()
+        assert np.abs(nxt[:4] - ref).max() < 1e-3 * step + 1e-9, (d, nxt[:4], ref)
+
+
+def test_grey_lqg_with_the_config_values_stabilises_the_plant(tiny):  # noqa: F811
+    """The LQR on the sampled model with the config values, behind its steady-state filter, closes
+    the simulator's linearised plant with a spectral radius below 1 (as the oracle's own 0.976)."""
+    p = GB.plant_values(P)
+    m = GB.GreyModel(p, tiny, P.dt)
+    K = m.lqr(MPCSettings(), P.dt)
+    V = encoder_variance(P)
+    L = GB.steady_gain(m, GB.process_noise(1e-3, V, P.dt), V)
+    A, B, _ = sample_jacobians(P)
+    assert GB.closed_loop_radius(m, K, L, A, B) < 1.0
+
+
+def test_ekf_tracks_the_arm_and_the_pendulum_rate(sin_data):
+    """The EKF with the config values, started 100 samples in and run 200 samples on MuJoCo's
+    measured data: its arm angle within a third of the twist's RMS, its theta rate better than
+    the one-step difference."""
+    tr, truth = sin_data
+    al, th = np.asarray(tr.columns["alpha"]), np.asarray(tr.columns["theta"])
+    p = GB.plant_values(P)
+    V = encoder_variance(P)
+    f = GB.GreyEKF(p, GB.process_noise(2e-3, V, P.dt), V, P.dt)
+    f.start(th, al, 100)
+    eb, et, ed = [], [], []
+    for j in range(101, 300):
+        f.step(th, al)
+        eb.append(f.x[0] - truth["beta"][j])
+        et.append(f.x[3] - truth["theta_dot"][j])
+        ed.append((th[j] - th[j - 1]) / P.dt - truth["theta_dot"][j])
+    tw = np.asarray(truth["beta"][101:300]) - np.asarray(truth["alpha"][101:300])
+    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
+    assert rms(eb) < rms(tw) / 3
+    assert rms(et) < rms(ed)
