@@ -985,6 +985,7 @@ def summary(args) -> None:
                           f"{sum(lo)} / {len(lo)} | {sum(hi)} / {len(hi)} |")
         print(f"| oracle (the plant's sample map) | | | | {_med(eo)} |")
     _estimate_table(main, names)
+    _grey_table(main, names)
     iv = np.asarray([r["ekf_innovation_var"] for r in main if r.get("ekf_innovation_var")])
     if iv.size:
         print(f"EKF normalised innovations over the {EKF_START} samples before the switch: variance theta median "
@@ -996,6 +997,57 @@ def summary(args) -> None:
         if ms:
             print(f"{n} CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
                   f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+
+
+def _grey_table(main, names) -> None:
+    """lqr-grey / oracle-grey: their LTI controller's spectral radius on the simulator's
+    linearised plant (held split by it), the fitted parameters against the config's
+    (``GB.plant_values``, a diagnostic), the arm's estimate error, and the alpha -> theta
+    response at upright against the plant's (``GB.alpha_to_theta``)."""
+    g = [n for n in names if n in GREY]
+    rg = [r for r in main if r.get("grey")]
+    if not g or not rg:
+        return
+    from dfsb.plant.params import FurutaParams
+
+    P = FurutaParams()
+    print(f"\n| grey-box controller on the simulator's linearised plant ({len(rg)} catches) | median spectral radius | "
+          f"share below 1 | held when below 1 | held when 1 or above | no stabilising gain (played lqr) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for n in g:
+        v = [(r["grey"][n].get("rho"), r["cands"][n]["held"]) for r in rg if n in r["grey"]]
+        ok = [(x, h) for x, h in v if x is not None]
+        lo, hi = [h for x, h in ok if x < 1], [h for x, h in ok if x >= 1]
+        print(f"| {n} | {np.median([x for x, _ in ok]):.4f} | {len(lo)} / {len(ok)} | {sum(lo)} / {len(lo)} | "
+              f"{sum(hi)} / {len(hi)} | {len(v) - len(ok)} |")
+    pp = np.asarray([r["grey"]["lqr-grey"]["p"] for r in rg if r["grey"].get("lqr-grey", {}).get("p")])
+    if pp.size:
+        ref = GB.plant_values(P)
+        print(f"\n| lqr-grey's fitted parameter ({len(pp)} catches) | median | 25-75 % | the simulator's config (diagnostic) |")
+        print("| --- | --- | --- | --- |")
+        for i, nm in enumerate(GB.NAMES):
+            print(f"| {nm} | {np.median(pp[:, i]):.3g} | {np.percentile(pp[:, i], 25):.3g}-{np.percentile(pp[:, i], 75):.3g} | {ref[i]:.3g} |")
+        f = np.array([2.0, 4.0, 5.0, 6.0, 8.0, 12.0, 15.0, 20.0])
+        A, B, _ = sample_jacobians(P)
+        hp = GB.plant_alpha_to_theta(A, B, f, P.dt)
+        hg = np.asarray([GB.alpha_to_theta(q, f, P.dt) for q in pp])
+        hr = GB.alpha_to_theta(ref, f, P.dt)
+        print(f"\n| alpha -> theta at upright | " + " | ".join(f"{x:g} Hz" for x in f) + " |")
+        print("| --- |" + " --- |" * len(f))
+        print("| plant: gain dB / phase deg | " + " | ".join(f"{20 * np.log10(abs(h)):.1f} / {np.degrees(np.angle(h)):.0f}" for h in hp) + " |")
+        print("| config values in the structure | " + " | ".join(f"{20 * np.log10(abs(h)):.1f} / {np.degrees(np.angle(h)):.0f}" for h in hr) + " |")
+        med = np.median(20 * np.log10(np.abs(hg)), 0)
+        dph = np.degrees(np.angle(hg / hp[None]))
+        print("| lqr-grey fits: median gain dB / median phase minus the plant's deg | " + " | ".join(
+            f"{m:.1f} / {np.median(d):+.0f}" for m, d in zip(med, dph.T)) + " |")
+    for n in g:
+        a = np.asarray([r["cands"][n]["arm_rms"] for r in main if r["cands"][n].get("arm_rms")])
+        if a.size:
+            print(f"{n}: arm estimate error over the first {EST_STEPS} steps, median over catches: beta "
+                  f"{1e3 * np.median(a[:, 0]):.1f} mrad, beta rate {np.median(a[:, 1]):.3f} rad/s ({len(a)} catches)")
+    fs = [r["grey"]["lqr-grey"].get("fit_s") for r in rg if r["grey"].get("lqr-grey", {}).get("fit_s")]
+    if fs:
+        print(f"lqr-grey fit: median {np.median(fs):.2f} s CPU per episode (max {max(fs):.2f})")
 
 
 def _estimate_table(main, names) -> None:

@@ -429,3 +429,35 @@ def closed_loop_radius(model: GreyModel, K, L, Ao, Bo) -> float:
     b = np.r_[Bo, Mu]
     Acl = Acl - np.outer(b, np.r_[np.zeros(nz), np.asarray(K)])
     return float(np.abs(np.linalg.eigvals(Acl)).max())
+
+
+def alpha_to_theta(p, freqs_hz, dt: float) -> np.ndarray:
+    """The model's upright frequency response from the wrist angle alpha to theta (complex, at
+    ``freqs_hz``): C (s I - A)^-1 (B_a + s B_v) e^{-s d dt} of the linearised continuous model."""
+    w, z, d, rho, kappa, g0, c, _, _ = np.asarray(p, np.float64)
+    det = 1.0 - rho * kappa
+    spring = np.array([-w * w, -2 * z * w, 0.0, 0.0, w * w, 2 * z * w])
+    pend = np.array([0.0, 0.0, g0, -c, 0.0, 0.0])
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    rb, rt = (spring + rho * pend) / det, (pend + kappa * spring) / det
+    A[1], A[3] = rb[:4], rt[:4]
+    Ba, Bv = np.array([0.0, rb[4], 0.0, rt[4]]), np.array([0.0, rb[5], 0.0, rt[5]])
+    out = []
+    for f in np.atleast_1d(freqs_hz):
+        s_ = 2j * math.pi * f
+        x = np.linalg.solve(s_ * np.eye(4) - A, Ba + s_ * Bv)
+        out.append(x[2] * np.exp(-s_ * d * dt))
+    return np.asarray(out)
+
+
+def plant_alpha_to_theta(Ao, Bo, freqs_hz, dt: float) -> np.ndarray:
+    """The simulator's alpha -> theta response at upright: the ratio of its sampled u -> theta and
+    u -> alpha responses (``sample_jacobians``' z = [alpha, beta, theta, ...]) at z = e^{j w dt}."""
+    Bo = np.asarray(Bo).reshape(-1)
+    out = []
+    for f in np.atleast_1d(freqs_hz):
+        zz = np.exp(2j * math.pi * f * dt)
+        x = np.linalg.solve(zz * np.eye(len(Ao)) - Ao, Bo)
+        out.append(x[2] / x[0])
+    return np.asarray(out)
