@@ -95,11 +95,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import learn_ceiling as LC  # noqa: E402  (_settings, _seeds)
 import upright_models as UM  # noqa: E402  (the lqr-arx, lqr-pi-upright linearisations)
-import greybox as GB  # noqa: E402  (lqr-grey: the upright model with the compliance)
 
 from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
 from dfsb.control import estimate as E  # noqa: E402
+from dfsb.control import greybox as GB  # noqa: E402  (lqr-grey: the upright model with the compliance)
 from dfsb.plant.sim import sample_jacobians  # noqa: E402
 
 FALL = 1.0          # rad from the switch's upright: fallen
@@ -631,31 +631,20 @@ class Candidates:
 
 
 class GreyPolicy:
-    """lqr-grey: u = -K s^, s^ = [beta^, beta'^, theta^ - upright, theta'^ (``GB.GreyEKF``, started
-    GREY_START samples before the switch), the measured alpha lags, the set-points sent]."""
+    """lqr-grey: ``GB.GreyBalance``'s set-point, its filter started GREY_START samples before the
+    switch; records the estimate (theta, its rate) and, a diagnostic, the arm's error."""
 
     def __init__(self, g, params):
-        self.p, self.model, self.K, Q, _ = g
-        self.ekf = GB.GreyEKF(self.p, Q, E.encoder_variance(params), params.dt)
-        self.est, self.arm, self.ms = [], [], []
+        p, model, K, Q, _ = g
+        self.bal = GB.GreyBalance(p, model, K, Q, E.encoder_variance(params), params.dt)
+        self.est, self.arm = [], []
+        self.ms = self.bal.ms
 
     def __call__(self, th, al, sent, plant) -> float:
-        t0 = time.process_time()
-        f, m = self.ekf, self.model
-        if f.x is None:
-            f.start(th, al, max(2, len(th) - 1 - GREY_START))
-        f.run_to(th, al, len(th) - 1)
-        x = f.x
-        s = np.zeros(m.n)
-        s[:4] = x
-        s[2] = x[2] - M.nearest_upright(th[-1])
-        idx = np.maximum(len(al) - 1 - np.arange(m.na), 0)
-        s[m.ia:m.iu] = np.asarray(al)[idx]
-        j = len(sent) - 1 - np.arange(m.nu)
-        s[m.iu:] = [sent[i] if i >= 0 else 0.0 for i in j]
-        u = float(-(self.K @ s))
-        self.ms.append(1e3 * (time.process_time() - t0))
-        self.est.append((x[2], x[3], (al[-1] - al[-2]) / self.ekf.dt))
+        self.bal.observe(th, al, start=len(th) - 1 - GREY_START)
+        u = self.bal.u(th, al, sent, M.nearest_upright(th[-1]))
+        x = self.bal.ekf.x
+        self.est.append((x[2], x[3], (al[-1] - al[-2]) / self.bal.dt))
         z = plant.true_state()
         self.arm.append((float(x[0] - z[1]), float(x[1] - z[4])))   # a diagnostic: the arm's estimate error
         return u

@@ -1,4 +1,4 @@
-"""bench/greybox.py: the grey-box upright model with the compliance as a hidden state.
+"""dfsb.control.greybox: the grey-box upright model with the compliance as a hidden state.
 
 Outside facts: MuJoCo's plant (``run_excitation``'s measured and true trajectories, the base
 arm's true angle beta behind the compliance) and the simulator's linearised sample map
@@ -6,12 +6,11 @@ arm's true angle beta behind the compliance) and the simulator's linearised samp
 """
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from dfsb.control import greybox as GB
 from dfsb.control.estimate import encoder_variance
 from dfsb.control.mpc import MPCSettings
 from dfsb.plant.excitation import run_excitation
@@ -20,9 +19,6 @@ from dfsb.plant.sim import sample_jacobians
 
 from test_learn import tiny  # noqa: F401  (the fixture: a PlanningDynamics with the loop's ARX rows)
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-import greybox as GB  # noqa: E402
 
 P = FurutaParams()
 

@@ -110,6 +110,57 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_l
     assert ctrl.violations == 0
 
 
+def _grey(dyn):
+    """A grey-box balance (``MPCSettings.grey_balance``) on ``dyn``'s alpha rows with the plant
+    config's values (``greybox.plant_values``: no fit, fast)."""
+    from dfsb.control import greybox
+    from dfsb.control.estimate import encoder_variance
+
+    p = greybox.plant_values(P)
+    m = greybox.GreyModel(p, dyn, P.dt)
+    V = encoder_variance(P)
+    return greybox.GreyBalance(p, m, m.lqr(MPCSettings(), P.dt), greybox.process_noise(1e-3, V, P.dt), V, P.dt)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
+       stale=st.lists(st.integers(0, 4), min_size=1, max_size=25), switch=st.sampled_from(["basin", "angle"]))
+def test_grey_balance_setpoints_never_leave_the_limits(tiny, meas, stale, switch):
+    """grey_balance: whatever the measurements (garbage, NaN, stale repeats), every set-point is
+    in the box and within one rate step of the last."""
+    ctrl = _controller(tiny, budget_ms=None, switch=switch, grey_balance=True)
+    ctrl.grey = _grey(tiny)
+    ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
+    prev, last = 0.0, (0.0, 0.0)
+    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
+        for _ in range(rep + 1):
+            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
+            assert abs(u) <= P.u_max
+            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+            prev = u
+        last = (th, al)
+    assert ctrl.violations == 0
+
+
+def test_grey_balance_takes_over_at_upright_and_holds_the_plant(tiny):
+    """grey_balance on MuJoCo's plant from upright + 0.05 rad: the basin check switches at once,
+    the set-points are the grey box's (clamped), and the pendulum stays within 0.1 rad for 2 s."""
+    from dfsb.plant.sim import FurutaPlant
+
+    plant = FurutaPlant(P, seed=3)
+    obs = plant.reset(initial_theta=math.pi + 0.05)
+    ctrl = _controller(tiny, budget_ms=None, grey_balance=True)
+    ctrl.grey = _grey(tiny)
+    ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
+    worst = 0.0
+    for k in range(280):
+        u = ctrl.act(float(obs[1]), float(obs[0]))
+        obs = plant.step(u)
+        worst = max(worst, abs(plant.true_state()[2] - math.pi))
+    assert set(ctrl.phases) == {"lqr"} and ctrl.grey.ms
+    assert worst < 0.1
+
+
 def test_lqr_takes_over_at_upright_rest_and_stays_in_the_limits(tiny):
     """Measured at upright rest from the start: the basin check switches to the LQR at once."""
     ctrl = _controller(tiny, budget_ms=None)

@@ -294,6 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="to the LQR: once the model's LQR basin holds the state (default) or within 0.35 rad")
     p.add_argument("--balance-model", choices=("auto", "model", "physics"), default=None,
                    help="the LQR's linearisation (default auto: the SP model's physics part, else the model)")
+    p.add_argument("--grey-balance", action="store_true", default=None,
+                   help="balance with the LQR on a grey-box upright model with the wrist's compliance as a "
+                        "hidden state, fitted each episode, and its Kalman filter (default off)")
     p.add_argument("--basin-model", choices=("linear", "nonlinear", "mean"), default=None,
                    help="the basin check's simulation: the LQR's linearisation (default), the model "
                         "it was linearised from in full (the SP's physics part), or the planner's mean")
@@ -570,7 +573,8 @@ def cmd_learn(args) -> int:
                              ("rescue_iter", args.rescue_iter),
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),
-                             ("precision", args.precision), ("alternate", args.alternate)) if v is not None}
+                             ("precision", args.precision), ("alternate", args.alternate),
+                             ("grey_balance", args.grey_balance)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),

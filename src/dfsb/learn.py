@@ -331,13 +331,16 @@ def _plan_episode(dyn, bal_name, bal_dyn, p, s: LearnSettings, prev_plan):
     return pdyn, plan, U, X, time.perf_counter() - t0
 
 
-def _play_episode(env, pdyn, bal_dyn, target, U, X, p, lim, s: LearnSettings, seed: int, kicks: bool):
+def _play_episode(env, pdyn, bal_dyn, target, U, X, p, lim, s: LearnSettings, seed: int, kicks: bool,
+                  grey=None):
     """One MPC episode from the env's reset(seed): the controller on ``pdyn`` (balance LQR on
-    ``bal_dyn``) started with the swing-up plan (U, X) towards ``target``; returns the
-    controller, the log, the set-points the plant applied and ``_run_episode``'s summary."""
+    ``bal_dyn``, or ``grey``: a ``greybox.GreyBalance`` for grey_balance) started with the
+    swing-up plan (U, X) towards ``target``; returns the controller, the log, the set-points the
+    plant applied and ``_run_episode``'s summary."""
     ms = replace(s.mpc, max_retries=0) if s.give_up == "first" else s.mpc
     ctrl = MPCController(pdyn, lim, _task_costs(pdyn, s.swing, p), ms,
                          guesses=_retry_guesses(s.swing, p), balance_dyn=bal_dyn)
+    ctrl.grey = grey
     ctrl.start(U, X, target, len(U),
                last_step=int(round(s.episode_s * p.sample_rate)) if s.give_up == "late" else None)
     log, applied, summ = _run_episode(env, ctrl, lim, s, seed, kicks=kicks)
@@ -431,8 +434,17 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             bal_name, bal_dyn, bal_err = _balance_dynamics(dyn, wins, s)
             pdyn, plan, U, X, plan_s = _plan_episode(dyn, bal_name, bal_dyn, p, s, prev_plan)
             prev_plan = U[None]
+            grey = None
+            if s.mpc.grey_balance:        # the grey-box balance, fitted on the same data
+                from .control import greybox
+                from .control.estimate import encoder_variance
+
+                tg = time.perf_counter()
+                grey = greybox.GreyBalance.fit(trajs, pdyn, s.mpc, encoder_variance(p), p.dt)
+                if grey is not None:
+                    grey.info["fit_s"] = time.perf_counter() - tg
             ctrl, log, applied, summ = _play_episode(env, pdyn, bal_dyn, plan.target, U, X, p, lim,
-                                                     s, ep_seed[e], kicks=True)
+                                                     s, ep_seed[e], kicks=True, grey=grey)
             violations += _violations(log.sent, applied, lim) + ctrl.violations
             counted = summ["counted_steps"] / hz
             ok = summ["success_step"] is not None
@@ -467,6 +479,11 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "plan_theta_end": float(plan.X[-1, 0]), "target": plan.target,
                 "kicks_tried": summ["kicks_tried"], "kicks_recovered": summ["kicks_recovered"],
                 "kicks": summ["kicks"],
+                "grey": (None if grey is None else {
+                    "p": dict(zip(greybox.NAMES, map(float, grey.p))), "fit_cost": grey.info.get("cost"),
+                    "fit_s": grey.info.get("fit_s"),
+                    "ms_median": _pct(grey.ms, 50), "ms_p99": _pct(grey.ms, 99),
+                    "ms_max": float(max(grey.ms)) if grey.ms else None}),
             })
             log.plan_theta = X[:, 0].copy()
             log.phases = list(ctrl.phases)

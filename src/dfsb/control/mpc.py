@@ -161,6 +161,11 @@ class MPCSettings:
     #                               (|theta - upright| < basin_stay), w scaled as terminal_lqr's
     #                               (this x the task's terminal angle term for an angle offset): the
     #                               state the LQR takes over is priced, not the arrival at k_up; 0: off
+    grey_balance: bool = False    # the balance's set-points from the LQR (the weights above) on a
+    #                               grey-box upright model with the compliance as a hidden state
+    #                               (dfsb.control.greybox, fitted on the loop's data each episode),
+    #                               fed its extended Kalman filter run at every step; the switch
+    #                               (basin check) stays the history model's; False: off
 
     def __post_init__(self):
         if self.switch not in ("basin", "angle"):
@@ -617,6 +622,7 @@ class MPCController:
         self.balance_dyn = balance_dyn if balance_dyn is not None else dyn
         self.penalty, self.terminal = None, None
         self._bal = None
+        self.grey = None                # grey_balance: a ``greybox.GreyBalance`` (set by the loop)
         self.clock = time.thread_time   # the compute clock of the deadline count (a test may fake it)
 
     # ---------------------------------------------------------------- episode
@@ -645,6 +651,8 @@ class MPCController:
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.balance_qp_ms = []         # balance_qp_horizon > 0: per constrained balance step, CPU ms
         self.jump_refusals = 0          # switch_jump > 0: catches deferred for their jump
+        if self.grey is not None:       # grey_balance: its filter from this episode's first sample
+            self.grey.reset()
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate, the
         #                                 LQR's first set-point - the last sent, in rate steps)
         if self.s.balance == "lqr" and self._bal is None:   # once per controller (same model)
@@ -740,6 +748,8 @@ class MPCController:
         k = len(self.sent)
         self._measure(theta, alpha)
         prev = self.sent[-1] if self.sent else 0.0
+        if self.grey is not None and self.mode != "lqr":   # grey_balance: its filter at every sample
+            self.grey.observe(self.theta, self.alpha)
         x = self.dyn.state_from_history(self.theta, self.alpha, self.sent)
         if self.pending is not None and k >= self.busy_until:
             self.plan_k, self.U, self.X, self.Kfb = self.pending
@@ -776,6 +786,9 @@ class MPCController:
             else:
                 self._bg = None
                 self.phases.append("lqr")
+                if self.grey is not None:
+                    return self._send(self.grey.u(self.theta, self.alpha, self.sent,
+                                                  nearest_upright(self.theta[-1])), prev)
                 if self._bal.qp is None:
                     return self._send(self._bal.u(x, nearest_upright(self.theta[-1])), prev)
                 return self._send(self._balance_qp(x, prev), prev)

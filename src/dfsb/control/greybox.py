@@ -1,5 +1,6 @@
 """A grey-box upright model with the compliance as a hidden state (docs/learn.md, "An upright
-model with the compliance (session 15, greybox)"); the bench's ``lqr-grey`` candidate.
+model with the compliance (session 15, greybox)"): the balance of ``MPCSettings.grey_balance``
+(``GreyBalance``) and bench/catch_counterfactual.py's ``lqr-grey`` candidate.
 
 The model, from the measured wrist angle alpha (the servo's output) to the pendulum angle theta
 (0 hanging), with the base arm's angle beta behind the compliant wrist unmeasured:
@@ -38,6 +39,7 @@ state) closed around the simulator's linearised plant for the spectral radius
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -359,9 +361,13 @@ class GreyEKF:
         self.j = j0
 
     def step(self, th, al):
-        """Predict from sample j to j + 1 (alpha measured to j + 1), update on theta_{j+1}."""
+        """Predict from sample j to j + 1 (alpha measured to j + 1), update on theta_{j+1}; a
+        non-finite reading leaves the estimate as it is."""
         j, dt = self.j, self.dt
         a0, a1 = self._a(al, j), self._a(al, j + 1)
+        if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(th[j + 1])):
+            self.j = j + 1                # a bad reading: the estimate held, the sample skipped
+            return
         h = np.array([1e-6, 1e-5, 1e-6, 1e-5])
         X = np.vstack([self.x, self.x + np.diag(h), self.x - np.diag(h)])   # one batched RK4
         Y = rk4(self.p, X, a0, a1, dt)
@@ -377,6 +383,63 @@ class GreyEKF:
     def run_to(self, th, al, j: int):
         while self.j < j:
             self.step(th, al)
+
+
+class GreyBalance:
+    """The balance on the grey box for one controller: u = -K s^ (``GreyModel.lqr``), s^ =
+    [the filter's beta, beta', theta - the nearest upright, theta' (``GreyEKF``), the measured
+    alpha lags, the set-points sent].  ``observe`` advances the filter to the newest sample
+    (started at sample ``start`` of the histories, or at the first call); ``u`` observes, then
+    returns the set-point (unclamped: the controller clamps).  CPU ms per sample observed (the
+    filter, plus the gain at a ``u``) in ``ms``."""
+
+    def __init__(self, p, model: GreyModel, K, Q, V: float, dt: float, info=None):
+        self.p, self.model, self.K, self.Q, self.V, self.dt = p, model, K, Q, V, dt
+        self.info = info or {}
+        self.reset()
+
+    @classmethod
+    def fit(cls, trajs, dyn, settings, V: float, dt: float):
+        """Fitted on ``trajs`` (``fit``), the alpha rows of ``dyn``, the LQR weights of
+        ``settings``; None where the gain does not stabilise the model or the fit fails."""
+        try:
+            p, info = fit(trajs, dt)
+            model = GreyModel(p, dyn, dt)
+            K = model.lqr(settings, dt)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        return cls(p, model, K, process_noise(info["one_step_rms"], V, dt), V, dt, info)
+
+    def reset(self) -> None:
+        self.ekf = GreyEKF(self.p, self.Q, self.V, self.dt)
+        self.ms = []
+
+    def observe(self, theta, alpha, start: int | None = None) -> None:
+        t0 = time.process_time()
+        f = self.ekf
+        if f.x is None:
+            if len(theta) < 3:
+                return
+            f.start(theta, alpha, max(2, len(theta) - 1 if start is None else start))
+        f.run_to(theta, alpha, len(theta) - 1)
+        self.ms.append(1e3 * (time.process_time() - t0))
+
+    def u(self, theta, alpha, sent, target: float) -> float:
+        self.observe(theta, alpha)
+        t0 = time.process_time()
+        m, x = self.model, self.ekf.x
+        if x is None:                     # fewer than 3 samples: nothing to balance on yet
+            return 0.0
+        s = np.zeros(m.n)
+        s[:4] = x
+        s[2] = x[2] - target
+        idx = np.maximum(len(alpha) - 1 - np.arange(m.na), 0)
+        s[m.ia:m.iu] = np.asarray(alpha, dtype=np.float64)[idx]
+        j = len(sent) - 1 - np.arange(m.nu)
+        s[m.iu:] = [sent[i] if i >= 0 else 0.0 for i in j]
+        u = float(-(self.K @ s))
+        self.ms[-1] += 1e3 * (time.process_time() - t0)
+        return u
 
 
 def steady_gain(model: GreyModel, Q, V: float) -> np.ndarray:
