@@ -82,6 +82,20 @@ measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64)
                         st.floats(-50, 50), st.just(math.pi))
 
 
+def _play_measurements(ctrl, meas, stale):
+    """``ctrl.act`` on the readings ``meas``, each repeated ``stale`` times more (a dropout: the
+    same reading again); every set-point in the box and within one rate step of the last."""
+    prev, last = 0.0, (0.0, 0.0)
+    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
+        for _ in range(rep + 1):        # a dropout: the same reading again
+            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
+            assert abs(u) <= P.u_max
+            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+            prev = u
+        last = (th, al)
+    assert ctrl.violations == 0
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
        stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
@@ -99,15 +113,7 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_l
     kw["switch_jump"] = switch_jump
     ctrl = _controller(tiny, budget_ms=None, **kw)
     assert (ctrl._bal is None) == (balance == "mpc")
-    prev, last = 0.0, (0.0, 0.0)
-    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
-        for _ in range(rep + 1):        # a dropout: the same reading again
-            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
-            assert abs(u) <= P.u_max
-            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
-            prev = u
-        last = (th, al)
-    assert ctrl.violations == 0
+    _play_measurements(ctrl, meas, stale)
 
 
 def _grey(dyn):
@@ -131,15 +137,7 @@ def test_grey_balance_setpoints_never_leave_the_limits(tiny, meas, stale, switch
     ctrl = _controller(tiny, budget_ms=None, switch=switch, grey_balance=True)
     ctrl.grey = _grey(tiny)
     ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
-    prev, last = 0.0, (0.0, 0.0)
-    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
-        for _ in range(rep + 1):
-            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
-            assert abs(u) <= P.u_max
-            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
-            prev = u
-        last = (th, al)
-    assert ctrl.violations == 0
+    _play_measurements(ctrl, meas, stale)
 
 
 def test_grey_balance_takes_over_at_upright_and_holds_the_plant(tiny):
