@@ -1,7 +1,8 @@
 """Paired, counterfactual catches (docs/learn.md, "Counterfactual catches (session 12, catchcf)").
 
-The loop (`dfsb.learn.learn`, sp, 5 learning episodes) runs unchanged; at every switch to the LQR
-(`MPCController.on_switch`) the plant is branched: snapshot (`FurutaPlant.snapshot`) and the
+The loop (`dfsb.learn.learn`, sp, 5 learning episodes; ``grey_balance`` off unless ``--mpc
+grey_balance=True``: the history model's LQR balances, as before session 15) runs unchanged; at
+every switch to the LQR (`MPCController.on_switch`) the plant is branched: snapshot (`FurutaPlant.snapshot`) and the
 encoder-noise generator's state, then each candidate balance controller plays ``--steps`` steps
 from that state on the restored plant, starting from the measured histories the controller had
 and seeing the same noise draws (common random numbers); then the plant and the generator are
@@ -844,7 +845,9 @@ def run(args) -> None:
 
     names = [c for c in args.candidates.split(",") if c]
     restore_threads = bound_threads(1)
-    s = LC._settings(args, base=L.LearnSettings(gif=False))
+    # the loop as sessions 12-15 branched it: the history model's LQR balances (grey_balance off,
+    # so that ``lqr`` replays the factual catch; ``--mpc grey_balance=True`` for today's default)
+    s = LC._settings(args, base=L.LearnSettings(gif=False, mpc=replace(M.MPCSettings(), grey_balance=False)))
     s = replace(s, max_episodes=args.episodes)
     play_episode = L._play_episode
     try:

@@ -673,11 +673,11 @@ EPISODE_KEYS = {"seconds", "success", "balance_s", "replan_ms_median", "replan_m
                 "deadline_misses"}
 
 
-@pytest.mark.parametrize("risk", [0.0, 0.01])
-def test_learn_end_to_end_tiny(tmp_path, risk):
+@pytest.mark.parametrize("risk,grey", [(0.0, False), (0.01, False), (0.0, True)])
+def test_learn_end_to_end_tiny(tmp_path, risk, grey):
     s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=2, lags=4, max_points=150,
                       fit_iter=8, refit_iter=4, swing=TINY_SWING, risk_plan_iter=2,
-                      mpc=MPCSettings(horizon=6, alphas=(1.0,), risk=risk), kicks=0, gif=False)
+                      mpc=MPCSettings(horizon=6, alphas=(1.0,), risk=risk, grey_balance=grey), kicks=0, gif=False)
     env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
     learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
     on_disk = json.loads((tmp_path / "learn.json").read_text())
@@ -699,6 +699,12 @@ def test_learn_end_to_end_tiny(tmp_path, risk):
                 or (e["gave_up"] and 0 < played < 0.6)), eps
     assert (tmp_path / "fig_learning.png").stat().st_size > 0
     assert (tmp_path / "report.md").read_text().startswith("# dfsb learn")
+    assert on_disk["settings"]["mpc"]["grey_balance"] is grey
+    if grey:                              # its fit per episode, recorded
+        assert all(set(e["grey"]["p"]) == {"w", "z", "d", "rho", "kappa", "g0", "c", "fc", "eta"}
+                   for e in eps[1:] if e["grey"] is not None)
+    else:
+        assert all(e["grey"] is None for e in eps[1:])
 
 
 def test_learn_end_to_end_with_a_model_without_a_compiled_form(tmp_path):

@@ -294,9 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="to the LQR: once the model's LQR basin holds the state (default) or within 0.35 rad")
     p.add_argument("--balance-model", choices=("auto", "model", "physics"), default=None,
                    help="the LQR's linearisation (default auto: the SP model's physics part, else the model)")
-    p.add_argument("--grey-balance", action="store_true", default=None,
+    p.add_argument("--grey-balance", action=argparse.BooleanOptionalAction, default=None,
                    help="balance with the LQR on a grey-box upright model with the wrist's compliance as a "
-                        "hidden state, fitted each episode, and its Kalman filter (default off)")
+                        "hidden state, fitted each episode, and its Kalman filter (default on; "
+                        "--no-grey-balance: the LQR on the learned history model)")
     p.add_argument("--basin-model", choices=("linear", "nonlinear", "mean"), default=None,
                    help="the basin check's simulation: the LQR's linearisation (default), the model "
                         "it was linearised from in full (the SP's physics part), or the planner's mean")
