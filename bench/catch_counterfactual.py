@@ -1,7 +1,8 @@
 """Paired, counterfactual catches (docs/learn.md, "Counterfactual catches (session 12, catchcf)").
 
-The loop (`dfsb.learn.learn`, sp, 5 learning episodes) runs unchanged; at every switch to the LQR
-(`MPCController.on_switch`) the plant is branched: snapshot (`FurutaPlant.snapshot`) and the
+The loop (`dfsb.learn.learn`, sp, 5 learning episodes; ``grey_balance`` off unless ``--mpc
+grey_balance=True``: the history model's LQR balances, as before session 15) runs unchanged; at
+every switch to the LQR (`MPCController.on_switch`) the plant is branched: snapshot (`FurutaPlant.snapshot`) and the
 encoder-noise generator's state, then each candidate balance controller plays ``--steps`` steps
 from that state on the restored plant, starting from the measured histories the controller had
 and seeing the same noise draws (common random numbers); then the plant and the generator are
@@ -51,6 +52,14 @@ plant's own delay):
   Each record's ``sq_meas`` / ``sq_est``: the squared errors of the measured-difference state and
   of the candidate's estimate against the true theta, its rate and alpha's rate over the first
   EST_STEPS steps (``summary``'s estimate table);
+- ``lqr-grey``: the LQR (the loop's weights) on a grey-box upright model with the compliance
+  as a hidden state (``greybox``: the arm behind the wrist on a spring-damper driven by the
+  measured alpha, the Furuta pendulum driven by the arm), identified from the loop's
+  trajectories by multi-step output error, with the loop's ARX for alpha; fed an extended
+  Kalman filter of the model started GREY_START samples before the switch; ``oracle-grey``
+  (a diagnostic) the same structure with the simulator's config values (``greybox.plant_values``).
+  Each record's ``grey``: the fit and the LTI controller's spectral radius on the simulator's
+  linearised plant (docs/learn.md, "An upright model with the compliance (session 15, greybox)");
 - ``A+B@N`` (e.g. ``lqr+oracle@105``; ``oracle-firstN`` = oracle+lqr@N, ``lqr-firstN`` =
   lqr+oracle@N): candidate A's set-points for the first N steps, then B's (which phase of a
   catch a controller loses).
@@ -91,6 +100,7 @@ import upright_models as UM  # noqa: E402  (the lqr-arx, lqr-pi-upright linearis
 from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
 from dfsb.control import estimate as E  # noqa: E402
+from dfsb.control import greybox as GB  # noqa: E402  (lqr-grey: the upright model with the compliance)
 from dfsb.plant.sim import sample_jacobians  # noqa: E402
 
 FALL = 1.0          # rad from the switch's upright: fallen
@@ -111,6 +121,8 @@ EKF_START = 100          # samples before the switch that lqr-ekf's filter start
 WAIT_ERR = 0.2           # rad: lqr-wait's default |wrap(theta - pi)| bound (where lqr held 6 of 13 in run d, 0-29)
 WAIT_MAX = 70            # steps (0.5 s) lqr-wait waits at most
 EST_STEPS = 25           # steps after the switch of the estimate-error table
+GREY = ("lqr-grey", "oracle-grey")   # session 15's (``Candidates._grey``)
+GREY_START = 100          # samples before the switch that lqr-grey's filter starts (0.71 s)
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
 #   before session 4's no-chatter change, no acceleration weight (no encoder noise to chatter on)
@@ -263,6 +275,7 @@ class Candidates:
         self._ekfs = {}                   # (id(ctrl), k, physics, variance) -> the EKF at the switch (``_ekf_at``)
         self.truth = []                   # the plant's [alpha, theta] at each sample of the episode (lqr-true)
         self.innovations = {}             # (id(ctrl), k) -> the variance of the EKF's normalised innovations to the switch
+        self._grey = {}                   # (id(ctrl), name) -> lqr-grey's (p, GreyModel, K, Q, info) or None
 
     def gains(self, ctrl, names) -> dict:
         """name -> the history-state gain K each candidate of ``names`` applies (lqr, the learned
@@ -448,6 +461,11 @@ class Candidates:
                     dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1])))[0])
             return lambda th, al, sent, plant: float(-(K @ (UM.augmented_state(dyn, th, al, sent) - np.r_[
                 bal.rest_state(M.nearest_upright(th[-1])), 0.0]))[0])
+        if name in GREY:
+            g = self._grey_at(ctrl, name)
+            if g is None:                 # no fit or no stabilising gain: the loop's LQR
+                return self.make("lqr", ctrl, k, x, prev)
+            return GreyPolicy(g, self.p)
         if name in ("lqr-kf", "lqr-kf-q"):   # the loop's LQR on a Kalman filter of its own model
             bal = ctrl._bal
             return UM.HistoryKF(bal.A, bal.B, bal.c, bal.K, ctrl.balance_dyn, self.p,
@@ -457,6 +475,35 @@ class Candidates:
             return lambda th, al, sent, plant: bal.u(ctrl.dyn.state_from_history(th, al, sent),
                                                     M.nearest_upright(th[-1]))
         raise SystemExit(f"unknown candidate {name!r}")
+
+    def _grey_at(self, ctrl, name):
+        """lqr-grey's model for this episode (cached): the grey-box fit on the loop's trajectories
+        (``GB.fit``; oracle-grey: the simulator's values, the noise of lqr-grey's fit), the
+        sampled upright model with the loop's ARX rows (``GB.GreyModel``), its LQR gain and the
+        filter's process noise; None where the gain does not stabilise the model."""
+        key = (id(ctrl), name)
+        if key not in self._grey:
+            dt = self.p.dt
+            if name == "oracle-grey":
+                base = self._grey_at(ctrl, "lqr-grey")
+                info = dict(base[4]) if base is not None else {"one_step_rms": 1e-3}
+                p = GB.plant_values(self.p)
+            else:
+                t0 = time.process_time()
+                p, info = GB.fit(self.trajs, dt)
+                info["fit_s"] = time.process_time() - t0
+            V = E.encoder_variance(self.p)
+            Q = GB.process_noise(info["one_step_rms"], V, dt)
+            try:
+                model = GB.GreyModel(p, ctrl.dyn, dt)
+                K = model.lqr(ctrl.s, dt)
+                info["stable"] = True
+                self._grey[key] = (p, model, K, Q, info)
+            except (ValueError, np.linalg.LinAlgError):
+                info["stable"] = False
+                self._grey[key] = None
+                self._grey[(id(ctrl), name, "info")] = info
+        return self._grey[key]
 
     def _wait(self, ctrl, max_err: float, max_rate: float):
         """lqr-waitA (lqr-waitArR): a switch that waits.  The swing-up's running plan
@@ -584,6 +631,26 @@ class Candidates:
         return pi
 
 
+class GreyPolicy:
+    """lqr-grey: ``GB.GreyBalance``'s set-point, its filter started GREY_START samples before the
+    switch; records the estimate (theta, its rate) and, a diagnostic, the arm's error."""
+
+    def __init__(self, g, params):
+        p, model, K, Q, _ = g
+        self.bal = GB.GreyBalance(p, model, K, Q, E.encoder_variance(params), params.dt)
+        self.est, self.arm = [], []
+        self.ms = self.bal.ms
+
+    def __call__(self, th, al, sent, plant) -> float:
+        self.bal.observe(th, al, start=len(th) - 1 - GREY_START)
+        u = self.bal.u(th, al, sent, M.nearest_upright(th[-1]))
+        x = self.bal.ekf.x
+        self.est.append((x[2], x[3], (al[-1] - al[-2]) / self.bal.dt))
+        z = plant.true_state()
+        self.arm.append((float(x[0] - z[1]), float(x[1] - z[4])))   # a diagnostic: the arm's estimate error
+        return u
+
+
 def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
     """``steps`` steps of ``policy`` from the plant as it is, the controller's histories
     continued; stops at the fall."""
@@ -613,6 +680,9 @@ def play(policy, plant, ctrl, tgt: float, steps: int) -> dict:
         out["sq_est"] = _sq_errors(policy.est[:len(truth)], truth)
     if getattr(policy, "ms", None):
         out["ms"] = policy.ms
+    if getattr(policy, "arm", None):      # lqr-grey: RMS of the arm (beta, beta') estimate over EST_STEPS
+        a = np.asarray(policy.arm[:EST_STEPS])
+        out["arm_rms"] = np.sqrt((a ** 2).mean(0)).tolist()
     if hasattr(policy, "waited"):
         out["waited"] = policy.waited
     return out
@@ -719,6 +789,24 @@ class Brancher:
             rec["robust"] = {n: self.cands._gains[(id(ctrl), n)][2] for n in self.names if n in ROBUST}
             rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
                                                th, al, sent, i0, n, PRED_HORIZON)
+        g_names = [n for n in self.names if n in GREY]
+        if g_names:                       # the grey box's fit and its controller's radius on the plant
+            t = self.cands._oracle.setdefault(False, oracle_terms(self.cands.p, ctrl.s))
+            V = E.encoder_variance(self.cands.p)
+            rec["grey"] = {}
+            for n in g_names:
+                g = self.cands._grey.get((id(ctrl), n))
+                if g is None:
+                    rec["grey"][n] = {"stable": False, **{k: v for k, v in self.cands._grey.get(
+                        (id(ctrl), n, "info"), {}).items() if k in ("p", "cost", "one_step_rms")}}
+                    continue
+                p, model, K, Q, info = g
+                try:
+                    rho = GB.closed_loop_radius(model, K, GB.steady_gain(model, Q, V), t["A"], t["B"])
+                except (ValueError, np.linalg.LinAlgError):
+                    rho = None
+                rec["grey"][n] = {"p": list(map(float, p)), "rho": rho,
+                                  **{k: info[k] for k in ("cost", "one_step_rms", "fit_s", "starts") if k in info}}
         plant.restore(snap)
         plant.rng.bit_generator.state = rs
         self.branching = False
@@ -757,7 +845,9 @@ def run(args) -> None:
 
     names = [c for c in args.candidates.split(",") if c]
     restore_threads = bound_threads(1)
-    s = LC._settings(args, base=L.LearnSettings(gif=False))
+    # the loop as sessions 12-15 branched it: the history model's LQR balances (grey_balance off,
+    # so that ``lqr`` replays the factual catch; ``--mpc grey_balance=True`` for today's default)
+    s = LC._settings(args, base=L.LearnSettings(gif=False, mpc=replace(M.MPCSettings(), grey_balance=False)))
     s = replace(s, max_episodes=args.episodes)
     play_episode = L._play_episode
     try:
@@ -887,6 +977,7 @@ def summary(args) -> None:
                           f"{sum(lo)} / {len(lo)} | {sum(hi)} / {len(hi)} |")
         print(f"| oracle (the plant's sample map) | | | | {_med(eo)} |")
     _estimate_table(main, names)
+    _grey_table(main, names)
     iv = np.asarray([r["ekf_innovation_var"] for r in main if r.get("ekf_innovation_var")])
     if iv.size:
         print(f"EKF normalised innovations over the {EKF_START} samples before the switch: variance theta median "
@@ -898,6 +989,57 @@ def summary(args) -> None:
         if ms:
             print(f"{n} CPU per step: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
                   f"max {max(ms):.2f} ms over {len(ms)} steps; {np.mean(np.asarray(ms) > 1e3 / 140):.1%} over 7.14 ms")
+
+
+def _grey_table(main, names) -> None:
+    """lqr-grey / oracle-grey: their LTI controller's spectral radius on the simulator's
+    linearised plant (held split by it), the fitted parameters against the config's
+    (``GB.plant_values``, a diagnostic), the arm's estimate error, and the alpha -> theta
+    response at upright against the plant's (``GB.alpha_to_theta``)."""
+    g = [n for n in names if n in GREY]
+    rg = [r for r in main if r.get("grey")]
+    if not g or not rg:
+        return
+    from dfsb.plant.params import FurutaParams
+
+    P = FurutaParams()
+    print(f"\n| grey-box controller on the simulator's linearised plant ({len(rg)} catches) | median spectral radius | "
+          f"share below 1 | held when below 1 | held when 1 or above | no stabilising gain (played lqr) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for n in g:
+        v = [(r["grey"][n].get("rho"), r["cands"][n]["held"]) for r in rg if n in r["grey"]]
+        ok = [(x, h) for x, h in v if x is not None]
+        lo, hi = [h for x, h in ok if x < 1], [h for x, h in ok if x >= 1]
+        print(f"| {n} | {np.median([x for x, _ in ok]):.4f} | {len(lo)} / {len(ok)} | {sum(lo)} / {len(lo)} | "
+              f"{sum(hi)} / {len(hi)} | {len(v) - len(ok)} |")
+    pp = np.asarray([r["grey"]["lqr-grey"]["p"] for r in rg if r["grey"].get("lqr-grey", {}).get("p")])
+    if pp.size:
+        ref = GB.plant_values(P)
+        print(f"\n| lqr-grey's fitted parameter ({len(pp)} catches) | median | 25-75 % | the simulator's config (diagnostic) |")
+        print("| --- | --- | --- | --- |")
+        for i, nm in enumerate(GB.NAMES):
+            print(f"| {nm} | {np.median(pp[:, i]):.3g} | {np.percentile(pp[:, i], 25):.3g}-{np.percentile(pp[:, i], 75):.3g} | {ref[i]:.3g} |")
+        f = np.array([2.0, 4.0, 5.0, 6.0, 8.0, 12.0, 15.0, 20.0])
+        A, B, _ = sample_jacobians(P)
+        hp = GB.plant_alpha_to_theta(A, B, f, P.dt)
+        hg = np.asarray([GB.alpha_to_theta(q, f, P.dt) for q in pp])
+        hr = GB.alpha_to_theta(ref, f, P.dt)
+        print(f"\n| alpha -> theta at upright | " + " | ".join(f"{x:g} Hz" for x in f) + " |")
+        print("| --- |" + " --- |" * len(f))
+        print("| plant: gain dB / phase deg | " + " | ".join(f"{20 * np.log10(abs(h)):.1f} / {np.degrees(np.angle(h)):.0f}" for h in hp) + " |")
+        print("| config values in the structure | " + " | ".join(f"{20 * np.log10(abs(h)):.1f} / {np.degrees(np.angle(h)):.0f}" for h in hr) + " |")
+        med = np.median(20 * np.log10(np.abs(hg)), 0)
+        dph = np.degrees(np.angle(hg / hp[None]))
+        print("| lqr-grey fits: median gain dB / median phase minus the plant's deg | " + " | ".join(
+            f"{m:.1f} / {np.median(d):+.0f}" for m, d in zip(med, dph.T)) + " |")
+    for n in g:
+        a = np.asarray([r["cands"][n]["arm_rms"] for r in main if r["cands"][n].get("arm_rms")])
+        if a.size:
+            print(f"{n}: arm estimate error over the first {EST_STEPS} steps, median over catches: beta "
+                  f"{1e3 * np.median(a[:, 0]):.1f} mrad, beta rate {np.median(a[:, 1]):.3f} rad/s ({len(a)} catches)")
+    fs = [r["grey"]["lqr-grey"].get("fit_s") for r in rg if r["grey"].get("lqr-grey", {}).get("fit_s")]
+    if fs:
+        print(f"lqr-grey fit: median {np.median(fs):.2f} s CPU per episode (max {max(fs):.2f})")
 
 
 def _estimate_table(main, names) -> None:

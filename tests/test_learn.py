@@ -82,6 +82,20 @@ measurement = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64)
                         st.floats(-50, 50), st.just(math.pi))
 
 
+def _play_measurements(ctrl, meas, stale):
+    """``ctrl.act`` on the readings ``meas``, each repeated ``stale`` times more (a dropout: the
+    same reading again); every set-point in the box and within one rate step of the last."""
+    prev, last = 0.0, (0.0, 0.0)
+    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
+        for _ in range(rep + 1):        # a dropout: the same reading again
+            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
+            assert abs(u) <= P.u_max
+            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
+            prev = u
+        last = (th, al)
+    assert ctrl.violations == 0
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
        stale=st.lists(st.integers(0, 4), min_size=1, max_size=25),
@@ -99,15 +113,50 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_l
     kw["switch_jump"] = switch_jump
     ctrl = _controller(tiny, budget_ms=None, **kw)
     assert (ctrl._bal is None) == (balance == "mpc")
-    prev, last = 0.0, (0.0, 0.0)
-    for (th, al), rep in zip(meas, stale * (len(meas) // len(stale) + 1)):
-        for _ in range(rep + 1):        # a dropout: the same reading again
-            u = ctrl.act(th if rep == 0 else last[0], al if rep == 0 else last[1])
-            assert abs(u) <= P.u_max
-            assert abs(u - prev) <= P.rate_max * P.dt * (1 + 1e-12)
-            prev = u
-        last = (th, al)
-    assert ctrl.violations == 0
+    _play_measurements(ctrl, meas, stale)
+
+
+def _grey(dyn):
+    """A grey-box balance (``MPCSettings.grey_balance``) on ``dyn``'s alpha rows with the plant
+    config's values (``greybox.plant_values``: no fit, fast)."""
+    from dfsb.control import greybox
+    from dfsb.control.estimate import encoder_variance
+
+    p = greybox.plant_values(P)
+    m = greybox.GreyModel(p, dyn, P.dt)
+    V = encoder_variance(P)
+    return greybox.GreyBalance(p, m, m.lqr(MPCSettings(), P.dt), greybox.process_noise(1e-3, V, P.dt), V, P.dt)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
+       stale=st.lists(st.integers(0, 4), min_size=1, max_size=25), switch=st.sampled_from(["basin", "angle"]))
+def test_grey_balance_setpoints_never_leave_the_limits(tiny, meas, stale, switch):
+    """grey_balance: whatever the measurements (garbage, NaN, stale repeats), every set-point is
+    in the box and within one rate step of the last."""
+    ctrl = _controller(tiny, budget_ms=None, switch=switch, grey_balance=True)
+    ctrl.grey = _grey(tiny)
+    ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
+    _play_measurements(ctrl, meas, stale)
+
+
+def test_grey_balance_takes_over_at_upright_and_holds_the_plant(tiny):
+    """grey_balance on MuJoCo's plant from upright + 0.05 rad: the basin check switches at once,
+    the set-points are the grey box's (clamped), and the pendulum stays within 0.1 rad for 2 s."""
+    from dfsb.plant.sim import FurutaPlant
+
+    plant = FurutaPlant(P, seed=3)
+    obs = plant.reset(initial_theta=math.pi + 0.05)
+    ctrl = _controller(tiny, budget_ms=None, grey_balance=True)
+    ctrl.grey = _grey(tiny)
+    ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
+    worst = 0.0
+    for k in range(280):
+        u = ctrl.act(float(obs[1]), float(obs[0]))
+        obs = plant.step(u)
+        worst = max(worst, abs(plant.true_state()[2] - math.pi))
+    assert set(ctrl.phases) == {"lqr"} and ctrl.grey.ms
+    assert worst < 0.1
 
 
 def test_lqr_takes_over_at_upright_rest_and_stays_in_the_limits(tiny):
@@ -624,11 +673,11 @@ EPISODE_KEYS = {"seconds", "success", "balance_s", "replan_ms_median", "replan_m
                 "deadline_misses"}
 
 
-@pytest.mark.parametrize("risk", [0.0, 0.01])
-def test_learn_end_to_end_tiny(tmp_path, risk):
+@pytest.mark.parametrize("risk,grey", [(0.0, False), (0.01, False), (0.0, True)])
+def test_learn_end_to_end_tiny(tmp_path, risk, grey):
     s = LearnSettings(excitation_s=2.0, episode_s=0.6, max_episodes=2, lags=4, max_points=150,
                       fit_iter=8, refit_iter=4, swing=TINY_SWING, risk_plan_iter=2,
-                      mpc=MPCSettings(horizon=6, alphas=(1.0,), risk=risk), kicks=0, gif=False)
+                      mpc=MPCSettings(horizon=6, alphas=(1.0,), risk=risk, grey_balance=grey), kicks=0, gif=False)
     env = gym.make("dfsb/FurutaWrist-v0", max_steps=10 ** 6)
     learn(env, "sp", tmp_path, settings=s, seed=1, quiet=True)
     on_disk = json.loads((tmp_path / "learn.json").read_text())
@@ -650,6 +699,12 @@ def test_learn_end_to_end_tiny(tmp_path, risk):
                 or (e["gave_up"] and 0 < played < 0.6)), eps
     assert (tmp_path / "fig_learning.png").stat().st_size > 0
     assert (tmp_path / "report.md").read_text().startswith("# dfsb learn")
+    assert on_disk["settings"]["mpc"]["grey_balance"] is grey
+    if grey:                              # its fit per episode, recorded
+        assert all(set(e["grey"]["p"]) == {"w", "z", "d", "rho", "kappa", "g0", "c", "fc", "eta"}
+                   for e in eps[1:] if e["grey"] is not None)
+    else:
+        assert all(e["grey"] is None for e in eps[1:])
 
 
 def test_learn_end_to_end_with_a_model_without_a_compiled_form(tmp_path):
