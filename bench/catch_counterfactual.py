@@ -100,7 +100,7 @@ import upright_models as UM  # noqa: E402  (the lqr-arx, lqr-pi-upright linearis
 from dfsb import learn as L  # noqa: E402
 from dfsb.control import mpc as M  # noqa: E402
 from dfsb.control import estimate as E  # noqa: E402
-from dfsb.control import greybox as GB  # noqa: E402  (lqr-grey: the upright model with the compliance)
+from dfsb.tasks import furuta_greybox as GB  # noqa: E402  (lqr-grey: the upright model with the compliance)
 from dfsb.plant.sim import sample_jacobians  # noqa: E402
 
 FALL = 1.0          # rad from the switch's upright: fallen

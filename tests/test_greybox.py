@@ -1,4 +1,4 @@
-"""dfsb.control.greybox: the grey-box upright model with the compliance as a hidden state.
+"""dfsb.tasks.furuta_greybox: the grey-box upright model with the compliance as a hidden state.
 
 Outside facts: MuJoCo's plant (``run_excitation``'s measured and true trajectories, the base
 arm's true angle beta behind the compliance) and the simulator's linearised sample map
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from dfsb.control import greybox as GB
+from dfsb.tasks import furuta_greybox as GB
 from dfsb.control.estimate import encoder_variance
 from dfsb.control.mpc import MPCSettings
 from dfsb.plant.excitation import run_excitation

@@ -119,7 +119,7 @@ def test_setpoints_never_leave_the_limits(tiny, meas, stale, balance, terminal_l
 def _grey(dyn):
     """A grey-box balance (``MPCSettings.grey_balance``) on ``dyn``'s alpha rows with the plant
     config's values (``greybox.plant_values``: no fit, fast)."""
-    from dfsb.control import greybox
+    from dfsb.tasks import furuta_greybox as greybox
     from dfsb.control.estimate import encoder_variance
 
     p = greybox.plant_values(P)

@@ -436,7 +436,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             prev_plan = U[None]
             grey = None
             if s.mpc.grey_balance:        # the grey-box balance, fitted on the same data
-                from .control import greybox
+                from .tasks import furuta_greybox as greybox
                 from .control.estimate import encoder_variance
 
                 tg = time.perf_counter()

@@ -163,7 +163,7 @@ class MPCSettings:
     #                               state the LQR takes over is priced, not the arrival at k_up; 0: off
     grey_balance: bool = True     # the balance's set-points from the LQR (the weights above) on a
     #                               grey-box upright model with the compliance as a hidden state
-    #                               (dfsb.control.greybox, fitted on the loop's data each episode),
+    #                               (dfsb.tasks.furuta_greybox, fitted on the loop's data each episode),
     #                               fed its extended Kalman filter run at every step; the switch
     #                               (basin check) stays the history model's; False: the LQR on the
     #                               history model (before session 15)
