@@ -1024,7 +1024,7 @@ def _grey_table(main, names) -> None:
         hp = GB.plant_alpha_to_theta(A, B, f, P.dt)
         hg = np.asarray([GB.alpha_to_theta(q, f, P.dt) for q in pp])
         hr = GB.alpha_to_theta(ref, f, P.dt)
-        print(f"\n| alpha -> theta at upright | " + " | ".join(f"{x:g} Hz" for x in f) + " |")
+        print("\n| alpha -> theta at upright | " + " | ".join(f"{x:g} Hz" for x in f) + " |")
         print("| --- |" + " --- |" * len(f))
         print("| plant: gain dB / phase deg | " + " | ".join(f"{20 * np.log10(abs(h)):.1f} / {np.degrees(np.angle(h)):.0f}" for h in hp) + " |")
         print("| config values in the structure | " + " | ".join(f"{20 * np.log10(abs(h)):.1f} / {np.degrees(np.angle(h)):.0f}" for h in hr) + " |")
