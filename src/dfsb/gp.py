@@ -257,20 +257,28 @@ def _floor_covered(kernel: Kernel) -> set[int]:
 
 
 @torch.no_grad()
-def raised_scales(gp: "ExactGP", margin: float) -> dict[str, list[float]]:
-    """The variance-only floor's scales: {parameter name: max(theta, c - margin)} of every physics
-    log scale (``scale_floor``'s set) of which some element lies below c - margin, c the
-    data-based start at the training windows (``init_from_data`` on a copy of the kernel): the
-    terms ML-II pruned, each raised to the floor's edge ("A variance-only floor (session 14,
-    floor)" in docs/decisions.md)."""
+def _data_starts(gp: "ExactGP") -> dict[str, torch.Tensor]:
+    """{"kernel.<name>": the data-based start c at the training windows} of every kernel
+    parameter (``init_from_data`` on a copy of the kernel)."""
     start = copy.deepcopy(gp.kernel)
     start.init_from_data(gp.X)
-    starts = dict(start.named_parameters())
+    return {f"kernel.{n}": p.detach().clone() for n, p in start.named_parameters()}
+
+
+@torch.no_grad()
+def raised_scales(gp: "ExactGP", margin: float,
+                  starts: dict[str, torch.Tensor] | None = None) -> dict[str, list[float]]:
+    """The variance-only floor's scales: {parameter name: max(theta, c - margin)} of every physics
+    log scale (``scale_floor``'s set) of which some element lies below c - margin, c the
+    data-based start at the training windows (``_data_starts``, or ``starts`` where given): the
+    terms ML-II pruned, each raised to the floor's edge ("A variance-only floor (session 14,
+    floor)" in docs/decisions.md)."""
+    starts = _data_starts(gp) if starts is None else starts
     covered = _floor_covered(gp.kernel)
     out = {}
     for name, p in gp.kernel.named_parameters():
         if id(p) in covered:
-            edge = starts[name].detach() - margin
+            edge = starts[f"kernel.{name}"].reshape(p.shape) - margin
             if bool((p.detach() < edge).any()):
                 out[f"kernel.{name}"] = torch.maximum(p.detach(), edge).reshape(-1).tolist()
     return out
@@ -347,7 +355,8 @@ def profile_scales(gp: "ExactGP", delta: float = PROFILE_DELTA,
     (today's variance) and says why in "skipped"."""
     from scipy.optimize import brentq
     t0 = time.perf_counter()
-    candidates = raised_scales(gp, pruned)
+    starts = {n: v.reshape(-1) for n, v in _data_starts(gp).items()}
+    candidates = raised_scales(gp, pruned, starts)
     info = {"delta": float(delta), "margins": {}, "rise": 0.0}
     if not candidates:
         info["seconds"] = time.perf_counter() - t0
@@ -357,9 +366,6 @@ def profile_scales(gp: "ExactGP", delta: float = PROFILE_DELTA,
     except ModelError as exc:     # no weight-space form (a trainable map inside a physics term)
         info.update(skipped=str(exc), seconds=time.perf_counter() - t0)
         return {}, info
-    start = copy.deepcopy(gp.kernel)
-    start.init_from_data(gp.X)
-    starts = {f"kernel.{n}": p.detach().clone().reshape(-1) for n, p in start.named_parameters()}
     params = {f"kernel.{n}": p for n, p in kernel.named_parameters()}
     fitted = {n: params[n].detach().clone().reshape(-1) for n in candidates}
     g0 = features.log_g().exp()
