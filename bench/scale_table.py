@@ -22,7 +22,11 @@ thread. Rows:
              GPyTorch's default). Per evaluation: one bound + gradient of each engine at that start
              (median of 3, interleaved; both bounds -F/n there, to check that the two engines
              hold the same model). Scores as above; GPyTorch's predictive as shipped (its
-             sgpr_diagonal_correction on), the Titsias mean's nRMSE beside it.
+             sgpr_diagonal_correction on), the Titsias mean's nRMSE beside it. Fit seconds:
+             the start and the inducing draw (``start_s``: the same work dfsb's fit timer
+             counts for its data-based start; outside the timer before session 16) plus the
+             L-BFGS training (``train_s``); ``cpu_s``: their CPU seconds (process_time);
+             ``"iter": 0`` in the row: the start's seconds alone.
 
 Beds: EMPS (train DATA_EMPS.mat, test DATA_EMPS_PULSES.mat, examples/emps/emps.toml, the
 README's `dfsb fit` settings) at n = 2000 and 8400 evenly spread windows and every window: exact
@@ -128,10 +132,15 @@ def gpytorch_row(row: dict) -> dict:
     w = model.windows(trajs, max_points=row["max_points"])
     gp = model.gp
     gp.set_data(model.prepare(w.X), w.y)
+    t0, c0 = time.perf_counter(), time.process_time()   # the start and the inducing draw too
     gp.kernel.init_from_data(gp.X)                       # SparseGP.fit's data-based start
     with torch.no_grad():
         gp.log_noise.fill_(math.log(0.01))
     gp.choose_inducing(row.get("seed", 0))
+    start_s, start_cpu = time.perf_counter() - t0, time.process_time() - c0
+    if row.get("iter") == 0:            # the start's seconds alone (docs/decisions.md, fitcost)
+        return {"n": int(gp.X.shape[0]), "m": int(gp.Z.shape[0]), "start_s": start_s,
+                "start_cpu_s": start_cpu}
     X, Z = gp.rbf.inputs(gp.X).detach(), gp.rbf.inputs(gp.Z).detach()
     sgpr, lik, gpytorch = gpytorch_sgpr(X, gp.y, Z, gp)
     mll, ours, theirs = bound_calls(gp, sgpr, lik, X)
@@ -143,9 +152,10 @@ def gpytorch_row(row: dict) -> dict:
             fn()
             acc.append(time.perf_counter() - t0)
     sgpr.zero_grad(set_to_none=True)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     evaluations = train_gpytorch(sgpr, mll, X, gp.y, "lbfgs", row["iter"])
-    fit_s = time.perf_counter() - t0
+    train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    fit_s = start_s + train_s
     with torch.no_grad():
         nll = float(-mll(sgpr(X), gp.y))
     peak_fit = _peak_mb()
@@ -172,7 +182,8 @@ def gpytorch_row(row: dict) -> dict:
     _, ref = reference_prediction(fitted, test, steps)
     from dfsb.metrics import nrmse
     med = statistics.median
-    return {"n": int(X.shape[0]), "m": int(Z.shape[0]), "fit_s": fit_s, "evaluations": evaluations,
+    return {"n": int(X.shape[0]), "m": int(Z.shape[0]), "fit_s": fit_s, "start_s": start_s,
+            "train_s": train_s, "cpu_s": start_cpu + train_cpu, "evaluations": evaluations,
             "nll": nll, "peak_fit_mb": peak_fit, "peak_mb": _peak_mb(),
             **_scores(mean, var, yt, ref), "nrmse_titsias": nrmse(titsias, yt),
             "eval_s_gpytorch": med(t_theirs), "eval_s_dfsb": med(t_ours),

@@ -615,11 +615,15 @@ def _psi_route_fails(monkeypatch):
     return lambda: {k: v - before[k] for k, v in sparse.GRAM_FALLBACKS.items()}
 
 
+@pytest.mark.parametrize("by_t", [False, True])
 @pytest.mark.parametrize("kind", ["sp", "np"])
-def test_the_gram_fallback_gives_the_bound_its_gradient_and_the_posterior(monkeypatch, kind):
+def test_the_gram_fallback_gives_the_bound_its_gradient_and_the_posterior(monkeypatch, kind, by_t):
     """Where the Psi route fails, the bound -F/n, its closed-form gradient (through K_uu and
     K_uf) and the posterior come from V = L_uu^-1 K_uf and equal the Psi route's where both
-    stand, the gradient also central differences of the autograd reference `nll`."""
+    stand, the gradient also central differences of the autograd reference `nll`; also with
+    L_uu^-1 Psi as T L_uu^T (``GRAM_M1_BY_T``)."""
+    from dfsb import sparse
+    monkeypatch.setattr(sparse, "GRAM_M1_BY_T", by_t)
     _, sp = pair(kind, m=12)
     v0, g0 = grads(sp, sp.nll_and_grad)
     mean0, var0 = sp.predict(sp.X[:7])
@@ -707,6 +711,25 @@ def _nystrom_residual(k, X, idx):
         Kfu, Kuu = k(X, X[idx]), k(X[idx], X[idx])
         q = (Kfu * torch.linalg.solve(Kuu, Kfu.T).T).sum(1)
         return (k.diag(X) - q) / (2 * k.log_outputscale).exp()
+
+
+def test_lloyd_steps_never_raise_the_kmeans_cost_and_snap_to_distinct_windows():
+    """Lloyd's iteration (assign to the nearest centre, move each centre to its windows' mean)
+    cannot raise the k-means cost sum_i min_j |a_i - c_j|^2 in the RBF's scaled features (a
+    linear input map: the mean of the windows is the mean of their features); `on_windows` keeps
+    m distinct training windows."""
+    from dfsb.sparse import lloyd_steps, select_inducing
+    k, X = _rbf_problem(n=400, d=3, seed=2)
+    idx = select_inducing(k, X, 16, 0)
+
+    def cost(Z):
+        with torch.no_grad():
+            return float(torch.cdist(k._scaled(X), k._scaled(Z)).min(1).values.pow(2).sum())
+    costs = [cost(X[idx])] + [cost(lloyd_steps(k, X, idx, s)) for s in (1, 2, 5)]
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(costs, costs[1:])) and costs[-1] < costs[0]
+    Z = lloyd_steps(k, X, idx, 3, on_windows=True)
+    rows = {tuple(r) for r in X.tolist()}
+    assert len({tuple(z) for z in Z.tolist()}) == 16 and all(tuple(z) in rows for z in Z.tolist())
 
 
 def test_greedy_variance_residual_is_the_nystrom_trace_and_falls_with_m():

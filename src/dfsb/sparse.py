@@ -92,6 +92,10 @@ GRAM_FALLBACKS = {"bound": 0, "posterior": 0, "direct": 0}
 # at every evaluation.
 GRAM_STICK = 0
 GRAM_RETRY = 10
+# `_GramSums`: L_uu^-1 Psi as T L_uu^T (O(m^3)) instead of V K_uf^T (O(n m^2)); the bound's value
+# is unchanged, its gradient by the Gram route changes at rounding (docs/decisions.md, "Where a
+# sparse fit's seconds go (session 16, fitcost)")
+GRAM_M1_BY_T = False
 # the sparse fit's L-BFGS-B stop on the relative reduction of -F/n per iteration (None: scipy's
 # 2.2e-9; a looser one measured, off: it can stop at the trivial optimum's flat start)
 FTOL = None
@@ -106,6 +110,10 @@ JITTER = 1e-6           # K_uu jitter, relative to s_f^2 (GPflow's default; rais
 # greedyz). The start's windows are k-means++ under either.
 INDUCING_RULES = ("kmeans++", "greedy-variance")
 INDUCING_RULE = "kmeans++"
+# Lloyd steps of k-means after each of `fit`'s inducing choices (`lloyd_steps`; 0: the k-means++
+# windows themselves; docs/decisions.md, "Where a sparse fit's seconds go (session 16, fitcost)")
+LLOYD = 0
+LLOYD_ON_WINDOWS = False    # `lloyd_steps(on_windows=)`: each centre the training window nearest its mean
 GREEDY_TOL = JITTER     # `greedy_variance` stops where no window's residual exceeds this x s_f^2
 
 
@@ -350,6 +358,47 @@ def select_inducing(kernel: RBF, X: torch.Tensor, m: int, seed: int = 0,
     return torch.tensor(chosen, dtype=torch.long)
 
 
+def lloyd_steps(kernel: RBF, X: torch.Tensor, idx: torch.Tensor, steps: int,
+                on_windows: bool = False) -> torch.Tensor:
+    """Inducing windows from the windows X[idx] by `steps` Lloyd iterations of k-means (Lloyd
+    1982): each window goes to its nearest centre in the RBF's scaled features x / l, each centre
+    becomes the mean of its windows in window space (the scaled feature's mean where the input map
+    is linear; a centre with no windows stays); `on_windows`: then the training window nearest
+    to that mean (a window another centre holds: the centre stays). O(steps n m d)."""
+    with torch.no_grad():
+        a = kernel._scaled(X)
+        mu = a.mean(0)
+        a = a - mu
+        aa = (a * a).sum(1)
+        Z = X[idx].clone()
+        n = X.shape[0]
+
+        def nearest(c, rows):       # for each of `rows` (scaled, centred), its nearest centre
+            cc = (c * c).sum(1)
+            out = torch.empty(rows.shape[0], dtype=torch.long)
+            for j0 in range(0, rows.shape[0], CHUNK):
+                out[j0:j0 + CHUNK] = (cc[None, :] - 2.0 * rows[j0:j0 + CHUNK] @ c.T).argmin(1)
+            return out
+        held = idx.clone()
+        for _ in range(int(steps)):
+            near = nearest(kernel._scaled(Z) - mu, a)
+            count = torch.bincount(near, minlength=Z.shape[0]).to(X.dtype)
+            total = X.new_zeros(Z.shape).index_add_(0, near, X)
+            keep = count > 0
+            mean = Z.clone()
+            mean[keep] = total[keep] / count[keep, None]
+            if not on_windows:
+                Z = mean
+                continue
+            snap = (aa[None, :] - 2.0 * (kernel._scaled(mean) - mu) @ a.T).argmin(1)
+            for j in range(Z.shape[0]):
+                i = int(snap[j])
+                if i != int(held[j]) and not bool((held == i).any()):
+                    held[j] = i
+            Z = X[held].clone()
+    return Z
+
+
 def greedy_variance(kernel: RBF, X: torch.Tensor, m: int,
                     tol: float = GREEDY_TOL) -> tuple[torch.Tensor, torch.Tensor]:
     """(indices, residual) of up to m windows by greedy conditional variance (Burt, Rasmussen &
@@ -434,10 +483,11 @@ class SparseGP(ExactGP):
         self._assign(point[0])
         self.set_inducing(point[1])
 
-    def choose_inducing(self, seed: int = 0, rule: str = "kmeans++") -> None:
+    def choose_inducing(self, seed: int = 0, rule: str = "kmeans++", lloyd: int = 0) -> None:
         """m training windows as the inducing windows, by `rule` (``INDUCING_RULES``):
         "kmeans++" (`select_inducing`) or "greedy-variance" (`greedy_variance`, filled up to m by
-        k-means++ where its residual vanishes; ``greedy_picks``: how many it chose)."""
+        k-means++ where its residual vanishes; ``greedy_picks``: how many it chose); then
+        `lloyd` Lloyd steps of k-means from them (`lloyd_steps`)."""
         _check_rule(rule)
         if self.rbf is None:
             self.Z = self.X[:0]
@@ -448,7 +498,8 @@ class SparseGP(ExactGP):
             idx = select_inducing(self.rbf, self.X, self.m, seed, start=idx.tolist())   # fills up to m
         else:
             idx = select_inducing(self.rbf, self.X, self.m, seed)
-        self.set_inducing(self.X[idx])
+        self.set_inducing(lloyd_steps(self.rbf, self.X, idx, lloyd, LLOYD_ON_WINDOWS) if lloyd
+                          else self.X[idx])
 
     def fixed_stats(self) -> dict:
         """phi0 (n, p), phi0^T phi0, phi0^T y, y^T y: computed once per data set."""
@@ -730,7 +781,7 @@ class SparseGP(ExactGP):
             report.evaluations += joint.evaluations
         elif reselect and partial:
             kept = self._point()
-            self.choose_inducing(seed, inducing_rule)
+            self.choose_inducing(seed, inducing_rule, lloyd=LLOYD)
             if optimise_inducing:
                 second = self._minimise(max_iter, 0, seed, progress, with_z=True)
             else:
@@ -796,13 +847,13 @@ class SparseGP(ExactGP):
         start points says nothing), ``TRIVIAL_PROBE`` iterations rank them instead."""
         start = self._vector()
         self._warm_start(max_iter, seed)
-        self.choose_inducing(seed)
+        self.choose_inducing(seed, lloyd=LLOYD)
         warm = self._refit_noise()
         if not WARM_BY_BOUND or warm is None:
             return
         warm_at = self._point()
         self._assign(start)
-        self.choose_inducing(seed)
+        self.choose_inducing(seed, lloyd=LLOYD)
         data = self._refit_noise()
         if data is None:
             self._restore(warm_at)
@@ -1105,7 +1156,9 @@ class _GramSums:
     """The Gram route's values from K_uf (m, n): with V = L_uu^-1 K_uf, column block by block
     (memory O(m CHUNK) beside K_uf), V K_uf^T = L_uu^-1 Psi, V V^T = L_uu^-1 Psi L_uu^-T (PSD by
     construction, where the Psi route's sandwich rounds indefinite at large cond(K_uu)),
-    V phi0 = L_uu^-1 Xi and V y = L_uu^-1 b; cached for the last L_uu (the noise re-fit)."""
+    V phi0 = L_uu^-1 Xi and V y = L_uu^-1 b; cached for the last L_uu (the noise re-fit).
+    With ``GRAM_M1_BY_T``, L_uu^-1 Psi (read only by the gradient, `_Solved`) is T L_uu^T
+    (Psi = L_uu T L_uu^T): O(m^3) instead of the O(n m^2) product V K_uf^T."""
 
     def __init__(self, Kuf, Phi, y):
         self.Kuf, self.Phi, self.y, self._at = Kuf, Phi, y, None
@@ -1115,17 +1168,21 @@ class _GramSums:
         if self._at is not None and torch.equal(self._at[0], Luu):
             return self._at[1]
         Kuf, m = self.Kuf, Luu.shape[0]
-        M1 = Kuf.new_zeros(m, m)
+        by_t = GRAM_M1_BY_T
+        M1 = None if by_t else Kuf.new_zeros(m, m)
         T = Kuf.new_zeros(m, m)
         W = Kuf.new_zeros(m, self.Phi.shape[1])
         bv = Kuf.new_zeros(m)
         for j0 in range(0, Kuf.shape[1], CHUNK):
             K = Kuf[:, j0:j0 + CHUNK]
             V = torch.linalg.solve_triangular(Luu, K, upper=False)
-            M1.addmm_(V, K.T)
+            if not by_t:
+                M1.addmm_(V, K.T)
             T.addmm_(V, V.T)
             W.addmm_(V, self.Phi[j0:j0 + CHUNK])
             bv.addmv_(V, self.y[j0:j0 + CHUNK])
+        if by_t:                # L_uu^-1 Psi = L_uu^-1 L_uu V V^T L_uu^T = T L_uu^T: O(m^3)
+            M1 = T @ Luu.T
         self._at = (Luu.clone(), (M1, T, W, bv))
         return self._at[1]
 
