@@ -39,6 +39,11 @@ def test_np_and_gpytorch_rows_give_every_column(plant):
         assert r["m"] == 8 and r["n"] == ours["n"] > 300
     assert theirs["reference_nrmse"] == pytest.approx(ours["reference_nrmse"], rel=1e-12)
     assert theirs["evaluations"] > 1 and theirs["eval_ratio"] > 0
+    # GPyTorch's fit time counts its start and inducing draw, as dfsb's does (session 16)
+    assert theirs["fit_s"] == pytest.approx(theirs["start_s"] + theirs["train_s"], rel=1e-12)
+    assert theirs["start_s"] > 0 and theirs["cpu_s"] > 0
+    start_only = st.run_row({**gpy_row, "iter": 0})
+    assert start_only["start_s"] > 0 and "train_s" not in start_only
     # one model in two engines: their bounds at the common start differ only by K_uu's jitter
     # (dfsb 1e-6 s_f^2, GPyTorch none; docs/decisions.md, session 10, sgprseed: 0.03-0.08 per
     # window)
