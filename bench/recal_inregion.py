@@ -117,6 +117,8 @@ def main(argv=None) -> int:
                     floors["profile"] = model.measure_variance_floor(origin, "profile")
                 else:        # the profile floor by default: off (above) and the margin's
                     floors["on"] = model.measure_variance_floor(origin, VARIANCE_FLOOR_MARGIN)
+                if (c.variance_floor or {}).get("margin") != "sandwich":   # P + the HAC sandwich
+                    floors["sandwich"] = model.measure_variance_floor(origin, "sandwich")
             for name in ("D_sin", "D_trw"):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")

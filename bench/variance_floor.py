@@ -53,6 +53,8 @@ def emps(args) -> int:
     candidates = [("default", c), ("on" if other.variance_floor else "off", other)]
     if (c.variance_floor or {}).get("margin") != "profile":     # P: the profile-likelihood floor
         candidates.append(("profile", model.measure_variance_floor(origin, "profile")))
+    if (c.variance_floor or {}).get("margin") != "sandwich":    # S: P + the HAC sandwich's excess
+        candidates.append(("sandwich", model.measure_variance_floor(origin, "sandwich")))
     out = {"windows": int(model.gp.X.shape[0]), "sparse": sparse, "floor": args.floor,
            "fit_s": round(fit_s, 1), "default_floor": (c.variance_floor or {}).get("terms", "off")}
     for name, calib in candidates:
@@ -67,7 +69,7 @@ def emps(args) -> int:
         record = calib.variance_floor or {}
         out[name] = {"nrmse": s["nrmse"], "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                      "scale": calib.scale, "terms": record.get("terms", "off"),
-                     **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
+                     **{k: record[k] for k in ("rise", "seconds", "margins", "sandwich") if k in record}}
     print(json.dumps(out), flush=True)
     return 0
 

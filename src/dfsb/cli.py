@@ -68,8 +68,9 @@ _floor_margin = _positive_or("off", "margin (log units)")
 
 
 def _floor_arg(text: str):
-    """--variance-floor: a margin, 'off' or 'profile' (``gp.profile_scales``)."""
-    return text if text == "profile" else _floor_margin(text)
+    """--variance-floor: a margin, 'off', 'profile' (``gp.profile_scales``) or 'sandwich'
+    (``gp.sandwich_excess`` on top of 'profile')."""
+    return text if text in ("profile", "sandwich") else _floor_margin(text)
 
 
 def _positive_int(text: str) -> int:
@@ -182,12 +183,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hyperprior", type=float, default=None, metavar="W",
                    help="exact fits: MAP-II, a log-normal prior of std W (log units) on every kernel "
                         "scale around its data-based start (default off: ML-II)")
-    p.add_argument("--variance-floor", type=_floor_arg, default=None, metavar="M|profile|off",
+    p.add_argument("--variance-floor", type=_floor_arg, default=None, metavar="M|profile|sandwich|off",
                    help="pi/sp: the one-step predictive variance as if every physics scale ML-II "
                         "pruned (below its data-based start - M log units) were raised to start - M, "
                         "the mean unchanged, the calibration measured on that variance; 'profile': "
                         "each pruned scale raised to the largest value the training data cannot "
-                        "reject (profile likelihood, 1.92 nats); 'off': none; "
+                        "reject (profile likelihood, 1.92 nats); 'sandwich': 'profile' plus the excess of the "
+                        "physics weights' HAC sandwich covariance over the posterior's; 'off': none; "
                         "default: dfsb.model.VARIANCE_FLOOR, 'profile' for pi and sp (docs/decisions.md, "
                         "## A floor the data bound (session 15, profloor))")
     p.add_argument("--no-calibration", action="store_true",

@@ -296,6 +296,14 @@ def _physics_objective(gp: "ExactGP"):
     S = s^2 I with the physics stage's noise (PI; a two-stage SP's physics stage; the sparse
     engine's PI stage) or S = K_NP(X, X) + s^2 I (a joint SP, the RBF part held). Returns
     (PrimalFeatures of a copy of the kernel, the copy, M = phi0^T S^-1 phi0, c = phi0^T S^-1 y)."""
+    features, kernel, A, b = _whitened_regression(gp)
+    return features, kernel, A.T @ A, A.T @ b
+
+
+def _whitened_regression(gp: "ExactGP"):
+    """``_physics_objective``'s regression whitened, b = A w + e, e ~ N(0, I): A = S^-1/2 phi0(X),
+    b = S^-1/2 y (S^-1/2 = 1 / s or the Cholesky factor's inverse of K_NP + s^2 I, lower
+    triangular: row i of A and b reads windows <= i only). Returns (features, kernel copy, A, b)."""
     from .sparse import PrimalFeatures, SparseGP
     kernel = copy.deepcopy(gp.kernel)
     features = PrimalFeatures(physics_terms(kernel))
@@ -312,10 +320,10 @@ def _physics_objective(gp: "ExactGP"):
         L, _ = robust_cholesky(S)
         A = torch.linalg.solve_triangular(L, Phi, upper=False)
         b = torch.linalg.solve_triangular(L, y[:, None], upper=False)[:, 0]
-        return features, kernel, A.T @ A, A.T @ b
+        return features, kernel, A, b
     else:
         s2 = gp.noise_var
-    return features, kernel, Phi.T @ Phi / s2, Phi.T @ y / s2
+    return features, kernel, Phi / math.sqrt(s2), y / math.sqrt(s2)
 
 
 def _prior_penalty(gp: "ExactGP", values: torch.Tensor, centre: torch.Tensor) -> float:
@@ -411,6 +419,90 @@ def profile_scales(gp: "ExactGP", delta: float = PROFILE_DELTA,
     return raised, info
 
 
+SANDWICH = "sandwich"   # ExactGP.variance_floor: the profile floor plus the sandwich's excess (sandwich_excess)
+
+
+def bartlett_bandwidth(U: np.ndarray) -> float:
+    """Andrews' (1991, Econometrica 59, eq. 6.4) plug-in bandwidth of the Bartlett kernel from an
+    AR(1) fitted to each column u_a of the scores U (n, p), equal weights:
+
+        L = 1.1447 (alpha n)^1/3,  alpha = sum_a 4 rho_a^2 s_a^4 / ((1 - rho_a)^6 (1 + rho_a)^2)
+                                          / sum_a s_a^4 / (1 - rho_a)^4,
+
+    rho_a the least-squares lag-1 coefficient, s_a^2 the innovations' variance; at most n - 1.
+    Columns that are zero everywhere are left out; none left: 0 (no lags, White's HC0)."""
+    n = U.shape[0]
+    a, b = U[1:], U[:-1]
+    den = (b * b).sum(0)
+    keep = den > 0
+    if n < 3 or not keep.any():
+        return 0.0
+    rho = np.clip((a * b).sum(0)[keep] / den[keep], -1 + 1e-9, 1 - 1e-9)
+    s2 = ((a[:, keep] - rho * b[:, keep]) ** 2).mean(0)
+    num = (4 * rho ** 2 * s2 ** 2 / ((1 - rho) ** 6 * (1 + rho) ** 2)).sum()
+    alpha = num / (s2 ** 2 / (1 - rho) ** 4).sum()
+    return float(min(1.1447 * (alpha * n) ** (1 / 3), n - 1))
+
+
+def hac_meat(U: np.ndarray, bandwidth: float) -> np.ndarray:
+    """Newey-West (1987) long-run covariance of the scores U (n, p): sum_{|l| <= L} (1 - |l| /
+    (L + 1)) sum_t u_t u_{t+l}^T = U^T T U, T_ij = max(0, 1 - |i - j| / (L + 1)) (Bartlett; PSD,
+    a Fejer kernel), T U by FFT convolution along time (O(n log n p + n p^2)). L = 0: U^T U."""
+    from scipy.signal import fftconvolve
+    L = int(math.floor(bandwidth))
+    if L < 1:
+        return U.T @ U
+    w = 1 - np.abs(np.arange(-L, L + 1)) / (L + 1)
+    TU = fftconvolve(U, w[:, None], mode="same", axes=0)
+    B = U.T @ TU
+    return (B + B.T) / 2
+
+
+@torch.no_grad()
+def sandwich_excess(gp: "ExactGP") -> tuple[torch.Tensor | None, dict]:
+    """The physics weights' misspecification-robust covariance (Huber-White sandwich, HAC) in
+    excess of the model-based posterior's, as a factor F (p, k) with extra(x) = |phi0(x) F|^2.
+
+    The regression the fit's physics stage solved (``_whitened_regression``: b = A w + e, w ~
+    N(0, G = diag(g)) at the ML-II scales) has posterior covariance V = (G^-1 + A^T A)^-1 =
+    H C^-1 H (H = G^1/2, C = I + H A^T A H) and posterior mean w = V A^T b, which solves the
+    estimating equation sum_t a_t (b_t - a_t^T w) - G^-1 w = 0. Its sandwich covariance is
+    V B V, B = the long-run covariance of the scores u_t = a_t r_t, r = b - A w (``hac_meat``,
+    Bartlett at Andrews' bandwidth, ``bartlett_bandwidth``: the windows of a time series are
+    autocorrelated). Where the residuals are white with the assumed variance, E B ~ A^T A and
+    V B V ~ V - V G^-1 V <= V. The excess kept is the PSD part of V B V - V = H Q H, Q = C^-1
+    H B H C^-1 - C^-1 (eigenvalues clipped at 0), so the variance never falls below the
+    model-based one. Returns (F = H Q+^1/2 or None where there is nothing to add, {"bandwidth",
+    "rank", "ratio": tr(phi V B V phi) / tr(phi V phi) on the training windows, "seconds"}); a
+    physics part with no weight-space form gives (None, {"skipped": why})."""
+    t0 = time.perf_counter()
+    try:
+        features, _, A, b = _whitened_regression(gp)
+    except ModelError as exc:
+        return None, {"skipped": str(exc), "seconds": time.perf_counter() - t0}
+    if features.p == 0:
+        return None, {"skipped": "no physics features", "seconds": time.perf_counter() - t0}
+    h = features.log_g().exp().sqrt()
+    HM = h[:, None] * (A.T @ A) * h[None, :]
+    C = torch.eye(len(h), dtype=torch.float64) + HM
+    Ci = torch.cholesky_inverse(robust_cholesky(C)[0])
+    w = h * (Ci @ (h * (A.T @ b)))
+    r = b - A @ w
+    U = (A * r[:, None]).numpy()
+    bw = bartlett_bandwidth(U)
+    B = torch.as_tensor(hac_meat(U, bw))
+    Q = Ci @ (h[:, None] * B * h[None, :]) @ Ci - Ci
+    lam, vec = torch.linalg.eigh((Q + Q.T) / 2)
+    pos = lam > lam.abs().max() * 1e-12 if len(lam) else lam > 0
+    F = h[:, None] * vec[:, pos] * lam[pos].sqrt()[None, :]
+    Phi = features.features(gp.X)
+    model_tr = float(((Phi * h) @ Ci * (Phi * h)).sum())
+    info = {"bandwidth": bw, "rank": int(pos.sum()),
+            "ratio": (model_tr + float(((Phi @ F) ** 2).sum())) / model_tr if model_tr > 0 else 1.0,
+            "seconds": time.perf_counter() - t0}
+    return (F if int(pos.sum()) else None), info
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -436,7 +528,8 @@ class ExactGP(nn.Module):
     """The variance-only floor's margin m (log units; None: off): ``predict(floored=True)``
     keeps this GP's mean and takes the latent variance from a copy whose pruned physics scales
     are raised to start - m (``raised_scales``, ``floored``); ``PROFILE``: each to its own
-    profile-likelihood bound (``profile_scales``). Set by ``DynamicsModel.calibrate``;
+    profile-likelihood bound (``profile_scales``); ``SANDWICH``: ``PROFILE``'s plus the physics
+    weights' HAC sandwich excess (``sandwich_excess``). Set by ``DynamicsModel.calibrate``;
     the training objective never reads it."""
     floor_raised: dict | None = None
     """``raised_scales`` of the full fit (None: not measured yet); conditioned copies keep it."""
@@ -741,6 +834,7 @@ class ExactGP(nn.Module):
         windows ``idx`` only (no refit: held-out calibration, dfsb.calibration)."""
         if self.variance_floor is not None:
             self._floor_raised()          # measured at the full fit's starts, kept by the copy
+            self._sandwich_factor()       # the same: the full fit's residuals
         sub = self._copy()
         sub._restrict(torch.as_tensor(np.asarray(idx), dtype=torch.long, device=self.X.device))
         return sub
@@ -758,9 +852,19 @@ class ExactGP(nn.Module):
         """``floor_raised``, measured (``raised_scales`` at ``variance_floor``, or
         ``profile_scales`` where it is ``PROFILE``) on first use."""
         if self.floor_raised is None:
-            self.floor_raised = (profile_scales(self)[0] if self.variance_floor == PROFILE
+            self.floor_raised = (profile_scales(self)[0] if self.variance_floor in (PROFILE, SANDWICH)
                                  else raised_scales(self, self.variance_floor))
         return self.floor_raised
+
+    def _sandwich_factor(self) -> torch.Tensor | None:
+        """``sandwich_excess``' factor F of the full fit where ``variance_floor`` is ``SANDWICH``
+        (None otherwise or where it adds nothing), measured on first use; conditioned copies
+        keep the full fit's (``conditioned_on``)."""
+        if self.variance_floor != SANDWICH:
+            return None
+        if "_sandwich" not in self.__dict__:
+            self._sandwich = sandwich_excess(self)[0]
+        return self._sandwich
 
     @torch.no_grad()
     def floored(self) -> "ExactGP":
@@ -849,8 +953,18 @@ class ExactGP(nn.Module):
         floor's twin (``floored()``; where ``variance_floor`` is set), the mean this GP's."""
         twin = self.floored() if floored and with_var else self
         if twin is not self:
-            return self._predict(Xs, with_var=False)[0], twin._predict(Xs)[1]
-        return self._predict(Xs, with_var=with_var)
+            mean, var = self._predict(Xs, with_var=False)[0], twin._predict(Xs)[1]
+        else:
+            mean, var = self._predict(Xs, with_var=with_var)
+        F = self._sandwich_factor() if floored and with_var else None
+        if F is not None:             # ``SANDWICH``: + |phi0(x) F|^2, the weights' HAC excess
+            from .sparse import PrimalFeatures
+            features = PrimalFeatures(physics_terms(self.kernel))
+            Xs = torch.as_tensor(Xs, dtype=torch.float64)
+            extra = torch.cat([(features.features(c) @ F).pow(2).sum(1)
+                               for c in torch.split(Xs, PREDICT_CHUNK)]) if len(Xs) else var[:0]
+            var = var + extra * self.y_scale ** 2
+        return mean, var
 
     def _predict(self, Xs, *, with_var: bool = True):
         Xs = torch.as_tensor(Xs, dtype=torch.float64)

@@ -24,7 +24,7 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import PROFILE, ExactGP, TrainReport, profile_scales, raised_scales
+from .gp import PROFILE, SANDWICH, ExactGP, TrainReport, profile_scales, raised_scales, sandwich_excess
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -429,12 +429,19 @@ class DynamicsModel:
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
-        if variance_floor is not None and variance_floor != PROFILE and not float(variance_floor) > 0:
-            raise ModelError(f"variance_floor must be > 0 (log units) or {PROFILE!r}, got {variance_floor}")
+        if (variance_floor is not None and variance_floor not in (PROFILE, SANDWICH)
+                and not float(variance_floor) > 0):
+            raise ModelError(f"variance_floor must be > 0 (log units), {PROFILE!r} or {SANDWICH!r}, "
+                             f"got {variance_floor}")
         floor = None
-        if variance_floor == PROFILE and self.physics is not None:
+        if variance_floor in (PROFILE, SANDWICH) and self.physics is not None:
             raised, info = profile_scales(self.gp)
-            floor = {"margin": PROFILE, "raised": raised, "terms": len(raised), **info}
+            floor = {"margin": variance_floor, "raised": raised, "terms": len(raised), **info}
+            if variance_floor == SANDWICH:
+                self._use_floor(floor)
+                F, extra = sandwich_excess(self.gp)
+                self.gp._sandwich = F
+                floor["sandwich"] = extra
         elif variance_floor is not None and self.physics is not None:
             raised = raised_scales(self.gp, float(variance_floor))
             floor = {"margin": float(variance_floor), "raised": raised, "terms": len(raised)}
@@ -505,12 +512,13 @@ class DynamicsModel:
     def _use_floor(self, record: dict | None) -> None:
         """The GP's variance-only floor as a calibration's ``variance_floor`` record says
         (None: off; ``ExactGP.variance_floor``, ``floor_raised``)."""
-        margin = None if record is None else (PROFILE if record["margin"] == PROFILE
+        margin = None if record is None else (record["margin"] if record["margin"] in (PROFILE, SANDWICH)
                                               else float(record["margin"]))
         raised = None if record is None else record["raised"]
         if self.gp.variance_floor != margin or self.gp.floor_raised != raised:
             self.gp.variance_floor, self.gp.floor_raised = margin, raised
             self.gp.__dict__.pop("_floor_twin", None)
+            self.gp.__dict__.pop("_sandwich", None)
 
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,

@@ -37,7 +37,7 @@ from . import calibration as cal
 from .data import Trajectory, WindowSpec, any_outside, load_trajectory, outside_windows
 from .errors import DfsbError
 from .evaluation import one_step_scores, scoring_first_step
-from .gp import PROFILE
+from .gp import PROFILE, SANDWICH
 from .metrics import coverage, nlpd, nrmse, rmse
 from .model import VARIANCE_FLOOR_MARGIN, DynamicsModel
 from .physics import MODEL_KINDS, PHYSICS_KINDS, PhysicalModel
@@ -312,15 +312,19 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                     switched.append(PROFILE)
                 else:                  # the profile floor by default: off and the margin's
                     switched.append(variance_floor)
+                if (calib.variance_floor or {}).get("margin") != SANDWICH:
+                    switched.append(SANDWICH)   # gp.sandwich_excess on top of the profile floor
                 for margin in switched:
                     other = model.measure_variance_floor(origin, margin)
                     _, v_fl = model.predictive(w.X[keep], calibration=other)
-                    name = (PROFILE if margin == PROFILE else "on") if other.variance_floor else "off"
+                    name = ((margin if margin in (PROFILE, SANDWICH) else "on") if other.variance_floor
+                            else "off")
                     std_floor[name] = np.sqrt(v_fl)
                     record = other.variance_floor or {}
                     by_floor[name] = {**variance_scores(mean, v_fl, y), "scale": other.scale,
                                       "terms": record.get("terms", 0),
-                                      **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
+                                      **{k: record[k] for k in ("rise", "seconds", "margins", "sandwich")
+                                         if k in record}}
         except Exception as exc:  # reported per kind: the table shows what failed and why
             rows[kind] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300]}
             say(f"{bed.name} {kind}: {rows[kind]['error']}")
