@@ -16,6 +16,10 @@ floor (session 14, floor)").
         today / B / P (the profile-likelihood floor, ``gp.profile_scales``) on the same fits
         (by_variance_floor "on" and "profile"), both verdicts, P's cost beside the fit's
         (docs/testbeds.md, "A floor the data bound (session 15, profloor)").
+    python bench/variance_floor.py sandwich --today DIR... [--inregion F]
+        today (P) / S (P plus the physics weights' HAC sandwich excess, ``gp.sandwich_excess``)
+        on the same fits (by_variance_floor "sandwich"), the verdict, S's cost beside the fit's
+        (docs/testbeds.md, "The weights' sandwich (session 16, covgap)").
 """
 
 from __future__ import annotations
@@ -95,11 +99,11 @@ def cells(dirs) -> dict:
 def switched(r: dict) -> dict:
     """{"B": the margin's floor, "P": the profile floor} of a row's by_variance_floor (None: absent)."""
     out = {}
-    for name, key in (("B", "on"), ("P", "profile")):
+    for name, key in (("B", "on"), ("P", "profile"), ("S", "sandwich")):
         b = r.get("by_variance_floor", {}).get(key)
         out[name] = None if b is None else {"nlpd": b["nlpd"], "coverage": b["coverage_2sigma"],
                                             "terms": b["terms"], "rise": b.get("rise"),
-                                            "seconds": b.get("seconds")}
+                                            "seconds": b.get("seconds"), "sandwich": b.get("sandwich")}
     return out
 
 
@@ -180,6 +184,44 @@ def profile_table(args) -> int:
     return 0
 
 
+def sandwich_table(args) -> int:
+    """today (the profile floor, the default) / S (``gp.sandwich_excess`` on top) on the same
+    fits (by_variance_floor "sandwich"), the verdicts, the in-region lines and S's cost (the
+    profile floor's and the sandwich's seconds) beside the fit's."""
+    today = cells(args.today)
+    cand = {k: {"nrmse": v["nrmse"], **v["S"]} for k, v in today.items() if v["S"] is not None}
+    print("| set | bed | kind | nRMSE | today (P) | S (bandwidth; training ratio) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for k in sorted(today, key=lambda k: (k[0].startswith("full"), k[0], k[1], k[2])):
+        t, c = today[k], cand.get(k)
+        extra = (c or {}).get("sandwich") or {}
+        cs = (f"{cell_text(c['nlpd'], c['coverage'])}"
+              + (f" ({extra['bandwidth']:.1f}; {extra['ratio']:.2f})" if "bandwidth" in extra else "")
+              if c else "-")
+        print(f"| {k[0]} | {k[1]} | {k[2]} | {t['nrmse']:.3f} | {cell_text(t['nlpd'], t['coverage'])} | {cs} |")
+    print()
+    print(json.dumps(verdict(today, cand, "S")))
+    cost = [(v["S"]["seconds"] + (v["S"]["sandwich"] or {}).get("seconds", 0.0), v["fit_s"])
+            for v in today.values() if v["S"] and v["S"].get("seconds") is not None and v.get("fit_s")]
+    if cost:
+        ratio = [a / b for a, b in cost]
+        print(json.dumps({"S_seconds": [min(a for a, _ in cost), max(a for a, _ in cost)],
+                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
+                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+    if args.inregion:
+        base = inregion(args.inregion)
+        print("\nin region:")
+        print("| seed | test | kind | nRMSE | today (P) | S |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for k in sorted(base):
+            v = base[k]
+            cs = cell_text(v["S"]["nlpd"], v["S"]["coverage"]) if v["S"] else "-"
+            print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} | {cs} |")
+        sub = {k: {"nrmse": v["nrmse"], **v["S"]} for k, v in base.items() if v["S"]}
+        print(json.dumps({"in_region": "S", **verdict(base, sub, "S")}))
+    return 0
+
+
 def table(args) -> int:
     today = cells(args.today)
     a = cells(args.a) if args.a else {}
@@ -231,9 +273,13 @@ def main(argv=None) -> int:
     pt = sub.add_parser("profile")
     pt.add_argument("--today", nargs="+", type=Path, required=True)
     pt.add_argument("--inregion", type=Path, default=None)
+    st = sub.add_parser("sandwich")
+    st.add_argument("--today", nargs="+", type=Path, required=True)
+    st.add_argument("--inregion", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    return {"emps": emps, "table": table, "profile": profile_table}[args.cmd](args)
+    return {"emps": emps, "table": table, "profile": profile_table,
+            "sandwich": sandwich_table}[args.cmd](args)
 
 
 if __name__ == "__main__":

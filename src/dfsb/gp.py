@@ -459,6 +459,23 @@ def hac_meat(U: np.ndarray, bandwidth: float) -> np.ndarray:
 
 
 @torch.no_grad()
+def weight_sandwich(A: torch.Tensor, b: torch.Tensor, h: torch.Tensor,
+                    bandwidth: float | None = None) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The pieces of the sandwich of b = A w + e, e ~ N(0, I), w ~ N(0, H^2), H = diag(h), in
+    H-scaled form (no division by a pruned scale): (C^-1, H B H, L) with C = I + H A^T A H, so the
+    posterior covariance is V = H C^-1 H and the sandwich V B V = H C^-1 (H B H) C^-1 H; B =
+    ``hac_meat`` of the scores a_t r_t, r = b - A w the posterior mean's residuals, at bandwidth
+    L (None: ``bartlett_bandwidth``)."""
+    C = torch.eye(len(h), dtype=torch.float64) + h[:, None] * (A.T @ A) * h[None, :]
+    Ci = torch.cholesky_inverse(robust_cholesky(C)[0])
+    w = h * (Ci @ (h * (A.T @ b)))
+    U = (A * (b - A @ w)[:, None]).numpy()
+    bw = bartlett_bandwidth(U) if bandwidth is None else float(bandwidth)
+    B = torch.as_tensor(hac_meat(U, bw))
+    return Ci, h[:, None] * B * h[None, :], bw
+
+
+@torch.no_grad()
 def sandwich_excess(gp: "ExactGP") -> tuple[torch.Tensor | None, dict]:
     """The physics weights' misspecification-robust covariance (Huber-White sandwich, HAC) in
     excess of the model-based posterior's, as a factor F (p, k) with extra(x) = |phi0(x) F|^2.
@@ -483,15 +500,8 @@ def sandwich_excess(gp: "ExactGP") -> tuple[torch.Tensor | None, dict]:
     if features.p == 0:
         return None, {"skipped": "no physics features", "seconds": time.perf_counter() - t0}
     h = features.log_g().exp().sqrt()
-    HM = h[:, None] * (A.T @ A) * h[None, :]
-    C = torch.eye(len(h), dtype=torch.float64) + HM
-    Ci = torch.cholesky_inverse(robust_cholesky(C)[0])
-    w = h * (Ci @ (h * (A.T @ b)))
-    r = b - A @ w
-    U = (A * r[:, None]).numpy()
-    bw = bartlett_bandwidth(U)
-    B = torch.as_tensor(hac_meat(U, bw))
-    Q = Ci @ (h[:, None] * B * h[None, :]) @ Ci - Ci
+    Ci, HBH, bw = weight_sandwich(A, b, h)
+    Q = Ci @ HBH @ Ci - Ci
     lam, vec = torch.linalg.eigh((Q + Q.T) / 2)
     pos = lam > lam.abs().max() * 1e-12 if len(lam) else lam > 0
     F = h[:, None] * vec[:, pos] * lam[pos].sqrt()[None, :]

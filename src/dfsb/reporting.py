@@ -236,10 +236,14 @@ def format_info(info: dict) -> str:
                          f"noise x (1 + sum a exp(-(v / s)^2)) / {slow['norm']:.3g}; {parts}")
         floor = c.get("variance_floor")
         if floor:
-            to = ("their profile-likelihood bounds" if floor["margin"] == "profile"
+            to = ("their profile-likelihood bounds" if floor["margin"] in ("profile", "sandwich")
                   else f"start - {floor['margin']:g}")
             lines.append(f"            variance floor: {floor['terms']} pruned physics scales raised to "
                          f"{to} for the variance (the mean unchanged)")
+            hac = floor.get("sandwich") or {}
+            if "bandwidth" in hac:
+                lines.append(f"            + the physics weights' HAC sandwich excess (Bartlett bandwidth "
+                             f"{hac['bandwidth']:.3g}, rank {hac['rank']}, training variance x {hac['ratio']:.3g})")
     else:
         lines.append(f"calibration none (std x 1: {c.get('folds', 'not measured')})")
     for name, v in info["hyperparameters"].items():
