@@ -67,8 +67,9 @@ def test_fit_and_evaluate_forward_and_inverse(tmp_path, files, capsys, kind):
     assert set(res) == {"nrmse", "rmse", "n", "kstep_rmse", "nlpd", "coverage_2sigma",
                         "calibration_scale", "calibration_method", "input_noise", "low_speed",
                         "variance_floor", "reference", "outside_training"}
-    # model.VARIANCE_FLOOR: the profile floor for pi and sp, none for der and np
-    assert res["variance_floor"] == ("profile" if kind == "sp" else "none")
+    # model.VARIANCE_FLOOR: the profile floor with the weights' sandwich for pi and sp, none
+    # for der and np
+    assert res["variance_floor"] == ("sandwich" if kind == "sp" else "none")
     assert res["reference"]["kind"] == "constant_velocity"
     assert len(res["kstep_rmse"]) == 20 and res["n"] > 500
     assert res["nrmse"] < 0.5

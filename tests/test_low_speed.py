@@ -101,7 +101,7 @@ def test_off_by_default_is_todays_predictive_to_the_bit_and_an_old_file_predicts
     inp = c.input_noise                       # pi: the input-noise term on (session 12)
     X = model.windows([toy(seed=3)], max_points=None).X
     mean, var = model.predictive(X)
-    m2, latent = model.predict(X, floored=True)   # the variance floor's latent where on (pi: profile)
+    m2, latent = model.predict(X, floored=True)   # the variance floor's latent where on (pi: sandwich)
     noise = model.gp.target_noise_var
     before = (latent.numpy() + float(inp["beta"]) * noise + model.input_term(X) @ np.asarray(inp["var"])
               ) * float(inp["scale"]) ** 2      # Calibration.variance as session 12 wrote it

@@ -181,7 +181,8 @@ def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprio
     systematic extrapolation error: the weights of pruned terms are 'known' to be zero); MAP-II
     with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate; so does the
     one-sided floor on the physics scales alone (gp.scale_floor, margin 2; measured 0.953); each
-    with the variance floor off. The default profile floor covers it on the ML-II fit (0.921)."""
+    with the variance floor off. The default floor (profile + the weights' sandwich) covers it on
+    the ML-II fit (0.931; the profile floor alone 0.921)."""
     from dfsb.gp import ExactGP
     from dfsb.plant.arm3 import JOINTS
     spec = WindowSpec(task="inverse", target="tau2", positions=JOINTS, lags=10)
@@ -198,12 +199,12 @@ def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprio
         finally:
             ExactGP.hyperprior_width, ExactGP.hyperprior_floor = old
     # each fit's own calibration with the variance floor off (by_variance_floor "off": the
-    # default, model.VARIANCE_FLOOR, is the profile floor for pi)
+    # default, model.VARIANCE_FLOOR, is the profile floor with the weights' sandwich for pi)
     off = {name: r["by_variance_floor"]["off"] for name, r in rows.items()}
     assert off["ml"]["coverage_2sigma"] < 0.88 and off["ml"]["z_rms"] > 1.3
     for name in ("map", "floor"):
         assert 0.90 <= off[name]["coverage_2sigma"] <= 0.98 and off[name]["z_rms"] < 1.15
         assert rows[name]["nrmse"] < rows["ml"]["nrmse"]
-    # the profile floor on the ML-II fit covers it too (measured 0.921, docs/testbeds.md "A floor
-    # the data bound (session 15, profloor)"), the mean unchanged
+    # the default floor on the ML-II fit covers it too (measured 0.931, docs/testbeds.md "The
+    # weights' sandwich (session 16, covgap)"; the profile floor alone 0.921), the mean unchanged
     assert 0.90 <= rows["ml"]["coverage_2sigma"] <= 0.98

@@ -190,8 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "each pruned scale raised to the largest value the training data cannot "
                         "reject (profile likelihood, 1.92 nats); 'sandwich': 'profile' plus the excess of the "
                         "physics weights' HAC sandwich covariance over the posterior's; 'off': none; "
-                        "default: dfsb.model.VARIANCE_FLOOR, 'profile' for pi and sp (docs/decisions.md, "
-                        "## A floor the data bound (session 15, profloor))")
+                        "default: dfsb.model.VARIANCE_FLOOR, 'sandwich' for pi and sp (docs/decisions.md, "
+                        "## The weights' sandwich (session 16, covgap))")
     p.add_argument("--no-calibration", action="store_true",
                    help="keep the model's own predictive std (default: scaled by c >= 1 measured "
                         "on held-out training windows, dfsb.calibration)")

@@ -93,8 +93,12 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # "profile", which met the adoption rule (off the region 29 -> 35 of 50 cells in 0.90-0.98, none
 # pushed out, NLPD lower or equal on 49; in region none pushed out; EMPS README sp unchanged;
 # docs/decisions.md, "A floor the data bound (session 15, profloor)"); m = 2 pushed full seed 1's
-# yaw joint over 0.98 ("A variance-only floor (session 14, floor)")
-VARIANCE_FLOOR: dict[str, float | str] = {"pi": "profile", "sp": "profile"}
+# yaw joint over 0.98 ("A variance-only floor (session 14, floor)"). "sandwich": "profile" plus
+# the physics weights' HAC sandwich excess (``gp.sandwich_excess``), the default for pi and sp
+# since it met the same rule (35 -> 36 of 50, none pushed out, NLPD lower or equal on 42; in
+# region none pushed out; EMPS README sp 0.914 -> 0.915; docs/decisions.md, "The weights'
+# sandwich (session 16, covgap)"); "profile" is one --variance-floor away
+VARIANCE_FLOOR: dict[str, float | str] = {"pi": "sandwich", "sp": "sandwich"}
 VARIANCE_FLOOR_MARGIN = 2.0   # m: session 5's floor margin (chosen on quick seed 0, not retuned)
 
 
