@@ -142,6 +142,32 @@ def inregion(path) -> dict:
     return out
 
 
+def print_cost(name: str, cost: list[tuple[float, float]]) -> None:
+    """One JSON line: the range of a candidate's seconds and of the fits', and their ratio."""
+    if cost:
+        ratio = [a / b for a, b in cost]
+        print(json.dumps({name: [min(a for a, _ in cost), max(a for a, _ in cost)],
+                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
+                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+
+
+def print_inregion(path, names: tuple[str, ...], today_label: str) -> None:
+    """The in-region lines of a bench/recal_inregion.py run (today and each candidate of
+    ``names``: "B", "P", "S") and each candidate's verdict."""
+    base = inregion(path)
+    print("\nin region:")
+    print(f"| seed | test | kind | nRMSE | {today_label} | " + " | ".join(names) + " |")
+    print("| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in names) + " |")
+    for k in sorted(base):
+        v = base[k]
+        cells_ = [cell_text(v[c]["nlpd"], v[c]["coverage"]) if v[c] else "-" for c in names]
+        print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} | "
+              + " | ".join(cells_) + " |")
+    for c in names:
+        sub = {k: {"nrmse": v["nrmse"], **v[c]} for k, v in base.items() if v[c]}
+        print(json.dumps({"in_region": c, **verdict(base, sub, c)}))
+
+
 def profile_table(args) -> int:
     """today / B / P on the same fits (by_variance_floor "on" and "profile"), the verdicts, the
     in-region lines and P's cost beside the fit's."""
@@ -161,26 +187,10 @@ def profile_table(args) -> int:
     print()
     for name in ("B", "P"):
         print(json.dumps(verdict(today, cand[name], name)))
-    cost = [(v["P"]["seconds"], v["fit_s"]) for v in today.values()
-            if v["P"] and v["P"].get("seconds") is not None and v.get("fit_s")]
-    if cost:
-        ratio = [a / b for a, b in cost]
-        print(json.dumps({"profile_seconds": [min(a for a, _ in cost), max(a for a, _ in cost)],
-                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
-                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+    print_cost("profile_seconds", [(v["P"]["seconds"], v["fit_s"]) for v in today.values()
+                                   if v["P"] and v["P"].get("seconds") is not None and v.get("fit_s")])
     if args.inregion:
-        base = inregion(args.inregion)
-        print("\nin region:")
-        print("| seed | test | kind | nRMSE | today | B | P |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
-        for k in sorted(base):
-            v = base[k]
-            cells_ = [cell_text(v[c]["nlpd"], v[c]["coverage"]) if v[c] else "-" for c in ("B", "P")]
-            print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} "
-                  f"| {cells_[0]} | {cells_[1]} |")
-        for c in ("B", "P"):
-            sub = {k: {"nrmse": v["nrmse"], **v[c]} for k, v in base.items() if v[c]}
-            print(json.dumps({"in_region": c, **verdict(base, sub, c)}))
+        print_inregion(args.inregion, ("B", "P"), "today")
     return 0
 
 
@@ -201,24 +211,12 @@ def sandwich_table(args) -> int:
         print(f"| {k[0]} | {k[1]} | {k[2]} | {t['nrmse']:.3f} | {cell_text(t['nlpd'], t['coverage'])} | {cs} |")
     print()
     print(json.dumps(verdict(today, cand, "S")))
-    cost = [(v["S"]["seconds"] + (v["S"]["sandwich"] or {}).get("seconds", 0.0), v["fit_s"])
-            for v in today.values() if v["S"] and v["S"].get("seconds") is not None and v.get("fit_s")]
-    if cost:
-        ratio = [a / b for a, b in cost]
-        print(json.dumps({"S_seconds": [min(a for a, _ in cost), max(a for a, _ in cost)],
-                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
-                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+    rows = [v for v in today.values() if v["S"] and v["S"].get("seconds") is not None and v.get("fit_s")]
+    print_cost("S_seconds", [(v["S"]["seconds"] + (v["S"]["sandwich"] or {}).get("seconds", 0.0), v["fit_s"])
+                             for v in rows])
+    print_cost("sandwich_seconds", [((v["S"]["sandwich"] or {}).get("seconds", 0.0), v["fit_s"]) for v in rows])
     if args.inregion:
-        base = inregion(args.inregion)
-        print("\nin region:")
-        print("| seed | test | kind | nRMSE | today (P) | S |")
-        print("| --- | --- | --- | --- | --- | --- |")
-        for k in sorted(base):
-            v = base[k]
-            cs = cell_text(v["S"]["nlpd"], v["S"]["coverage"]) if v["S"] else "-"
-            print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} | {cs} |")
-        sub = {k: {"nrmse": v["nrmse"], **v["S"]} for k, v in base.items() if v["S"]}
-        print(json.dumps({"in_region": "S", **verdict(base, sub, "S")}))
+        print_inregion(args.inregion, ("S",), "today (P)")
     return 0
 
 
