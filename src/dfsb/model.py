@@ -427,7 +427,8 @@ class DynamicsModel:
         input-noise term (``measure_input_noise``); ``low_speed`` (one of
         ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
         (``measure_low_speed``); ``variance_floor`` (a margin m > 0, "profile": each pruned
-        scale to its profile-likelihood bound, ``gp.profile_scales``; None: off): everything
+        scale to its profile-likelihood bound, ``gp.profile_scales``; "sandwich": "profile" plus
+        the physics weights' HAC sandwich excess, ``gp.sandwich_excess``; None: off): everything
         measured on the variance-only floor's latent variance (``ExactGP.floored``), recorded as
         the calibration's ``variance_floor``."""
         if len(origin) != self.gp.X.shape[0]:

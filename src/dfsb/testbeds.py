@@ -244,7 +244,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
     variant's measurement, about 2 s a kind). ``variance_floor``: the physics kinds are also
     scored with each variance floor the default is not, the same fit calibrated again
     (``DynamicsModel.measure_variance_floor``; ``by_variance_floor``: "off", "on" (that margin),
-    "profile" (``gp.profile_scales``, with its joint rise, s_j and seconds)); None: not.
+    "profile" (``gp.profile_scales``, with its joint rise, s_j and seconds), "sandwich" (P plus
+    ``gp.sandwich_excess``, with its bandwidth, rank, training ratio and seconds)); None: not.
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
