@@ -16,6 +16,10 @@ floor (session 14, floor)").
         today / B / P (the profile-likelihood floor, ``gp.profile_scales``) on the same fits
         (by_variance_floor "on" and "profile"), both verdicts, P's cost beside the fit's
         (docs/testbeds.md, "A floor the data bound (session 15, profloor)").
+    python bench/variance_floor.py sandwich --today DIR... [--inregion F]
+        today (P) / S (P plus the physics weights' HAC sandwich excess, ``gp.sandwich_excess``)
+        on the same fits (by_variance_floor "sandwich"), the verdict, S's cost beside the fit's
+        (docs/testbeds.md, "The weights' sandwich (session 16, covgap)").
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ def emps(args) -> int:
     candidates = [("default", c), ("on" if other.variance_floor else "off", other)]
     if (c.variance_floor or {}).get("margin") != "profile":     # P: the profile-likelihood floor
         candidates.append(("profile", model.measure_variance_floor(origin, "profile")))
+    if (c.variance_floor or {}).get("margin") != "sandwich":    # S: P + the HAC sandwich's excess
+        candidates.append(("sandwich", model.measure_variance_floor(origin, "sandwich")))
     out = {"windows": int(model.gp.X.shape[0]), "sparse": sparse, "floor": args.floor,
            "fit_s": round(fit_s, 1), "default_floor": (c.variance_floor or {}).get("terms", "off")}
     for name, calib in candidates:
@@ -67,7 +73,7 @@ def emps(args) -> int:
         record = calib.variance_floor or {}
         out[name] = {"nrmse": s["nrmse"], "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                      "scale": calib.scale, "terms": record.get("terms", "off"),
-                     **{k: record[k] for k in ("rise", "seconds", "margins") if k in record}}
+                     **{k: record[k] for k in ("rise", "seconds", "margins", "sandwich") if k in record}}
     print(json.dumps(out), flush=True)
     return 0
 
@@ -93,11 +99,11 @@ def cells(dirs) -> dict:
 def switched(r: dict) -> dict:
     """{"B": the margin's floor, "P": the profile floor} of a row's by_variance_floor (None: absent)."""
     out = {}
-    for name, key in (("B", "on"), ("P", "profile")):
+    for name, key in (("B", "on"), ("P", "profile"), ("S", "sandwich")):
         b = r.get("by_variance_floor", {}).get(key)
         out[name] = None if b is None else {"nlpd": b["nlpd"], "coverage": b["coverage_2sigma"],
                                             "terms": b["terms"], "rise": b.get("rise"),
-                                            "seconds": b.get("seconds")}
+                                            "seconds": b.get("seconds"), "sandwich": b.get("sandwich")}
     return out
 
 
@@ -136,6 +142,32 @@ def inregion(path) -> dict:
     return out
 
 
+def print_cost(name: str, cost: list[tuple[float, float]]) -> None:
+    """One JSON line: the range of a candidate's seconds and of the fits', and their ratio."""
+    if cost:
+        ratio = [a / b for a, b in cost]
+        print(json.dumps({name: [min(a for a, _ in cost), max(a for a, _ in cost)],
+                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
+                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+
+
+def print_inregion(path, names: tuple[str, ...], today_label: str) -> None:
+    """The in-region lines of a bench/recal_inregion.py run (today and each candidate of
+    ``names``: "B", "P", "S") and each candidate's verdict."""
+    base = inregion(path)
+    print("\nin region:")
+    print(f"| seed | test | kind | nRMSE | {today_label} | " + " | ".join(names) + " |")
+    print("| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in names) + " |")
+    for k in sorted(base):
+        v = base[k]
+        cells_ = [cell_text(v[c]["nlpd"], v[c]["coverage"]) if v[c] else "-" for c in names]
+        print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} | "
+              + " | ".join(cells_) + " |")
+    for c in names:
+        sub = {k: {"nrmse": v["nrmse"], **v[c]} for k, v in base.items() if v[c]}
+        print(json.dumps({"in_region": c, **verdict(base, sub, c)}))
+
+
 def profile_table(args) -> int:
     """today / B / P on the same fits (by_variance_floor "on" and "profile"), the verdicts, the
     in-region lines and P's cost beside the fit's."""
@@ -155,26 +187,36 @@ def profile_table(args) -> int:
     print()
     for name in ("B", "P"):
         print(json.dumps(verdict(today, cand[name], name)))
-    cost = [(v["P"]["seconds"], v["fit_s"]) for v in today.values()
-            if v["P"] and v["P"].get("seconds") is not None and v.get("fit_s")]
-    if cost:
-        ratio = [a / b for a, b in cost]
-        print(json.dumps({"profile_seconds": [min(a for a, _ in cost), max(a for a, _ in cost)],
-                          "fit_seconds": [min(b for _, b in cost), max(b for _, b in cost)],
-                          "ratio_median": float(np.median(ratio)), "ratio_max": max(ratio)}))
+    print_cost("profile_seconds", [(v["P"]["seconds"], v["fit_s"]) for v in today.values()
+                                   if v["P"] and v["P"].get("seconds") is not None and v.get("fit_s")])
     if args.inregion:
-        base = inregion(args.inregion)
-        print("\nin region:")
-        print("| seed | test | kind | nRMSE | today | B | P |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
-        for k in sorted(base):
-            v = base[k]
-            cells_ = [cell_text(v[c]["nlpd"], v[c]["coverage"]) if v[c] else "-" for c in ("B", "P")]
-            print(f"| {k[0]} | {k[2]} | {k[1]} | {v['nrmse']:.3f} | {cell_text(v['nlpd'], v['coverage'])} "
-                  f"| {cells_[0]} | {cells_[1]} |")
-        for c in ("B", "P"):
-            sub = {k: {"nrmse": v["nrmse"], **v[c]} for k, v in base.items() if v[c]}
-            print(json.dumps({"in_region": c, **verdict(base, sub, c)}))
+        print_inregion(args.inregion, ("B", "P"), "today")
+    return 0
+
+
+def sandwich_table(args) -> int:
+    """today (the profile floor, the default) / S (``gp.sandwich_excess`` on top) on the same
+    fits (by_variance_floor "sandwich"), the verdicts, the in-region lines and S's cost (the
+    profile floor's and the sandwich's seconds) beside the fit's."""
+    today = cells(args.today)
+    cand = {k: {"nrmse": v["nrmse"], **v["S"]} for k, v in today.items() if v["S"] is not None}
+    print("| set | bed | kind | nRMSE | today (P) | S (bandwidth; training ratio) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for k in sorted(today, key=lambda k: (k[0].startswith("full"), k[0], k[1], k[2])):
+        t, c = today[k], cand.get(k)
+        extra = (c or {}).get("sandwich") or {}
+        cs = (f"{cell_text(c['nlpd'], c['coverage'])}"
+              + (f" ({extra['bandwidth']:.1f}; {extra['ratio']:.2f})" if "bandwidth" in extra else "")
+              if c else "-")
+        print(f"| {k[0]} | {k[1]} | {k[2]} | {t['nrmse']:.3f} | {cell_text(t['nlpd'], t['coverage'])} | {cs} |")
+    print()
+    print(json.dumps(verdict(today, cand, "S")))
+    rows = [v for v in today.values() if v["S"] and v["S"].get("seconds") is not None and v.get("fit_s")]
+    print_cost("S_seconds", [(v["S"]["seconds"] + (v["S"]["sandwich"] or {}).get("seconds", 0.0), v["fit_s"])
+                             for v in rows])
+    print_cost("sandwich_seconds", [((v["S"]["sandwich"] or {}).get("seconds", 0.0), v["fit_s"]) for v in rows])
+    if args.inregion:
+        print_inregion(args.inregion, ("S",), "today (P)")
     return 0
 
 
@@ -229,9 +271,13 @@ def main(argv=None) -> int:
     pt = sub.add_parser("profile")
     pt.add_argument("--today", nargs="+", type=Path, required=True)
     pt.add_argument("--inregion", type=Path, default=None)
+    st = sub.add_parser("sandwich")
+    st.add_argument("--today", nargs="+", type=Path, required=True)
+    st.add_argument("--inregion", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    return {"emps": emps, "table": table, "profile": profile_table}[args.cmd](args)
+    return {"emps": emps, "table": table, "profile": profile_table,
+            "sandwich": sandwich_table}[args.cmd](args)
 
 
 if __name__ == "__main__":

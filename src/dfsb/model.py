@@ -24,7 +24,7 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import PROFILE, ExactGP, TrainReport, profile_scales, raised_scales
+from .gp import PROFILE, SANDWICH, ExactGP, TrainReport, profile_scales, raised_scales, sandwich_excess
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -93,8 +93,12 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # "profile", which met the adoption rule (off the region 29 -> 35 of 50 cells in 0.90-0.98, none
 # pushed out, NLPD lower or equal on 49; in region none pushed out; EMPS README sp unchanged;
 # docs/decisions.md, "A floor the data bound (session 15, profloor)"); m = 2 pushed full seed 1's
-# yaw joint over 0.98 ("A variance-only floor (session 14, floor)")
-VARIANCE_FLOOR: dict[str, float | str] = {"pi": "profile", "sp": "profile"}
+# yaw joint over 0.98 ("A variance-only floor (session 14, floor)"). "sandwich": "profile" plus
+# the physics weights' HAC sandwich excess (``gp.sandwich_excess``), the default for pi and sp
+# since it met the same rule (35 -> 36 of 50, none pushed out, NLPD lower or equal on 42; in
+# region none pushed out; EMPS README sp 0.914 -> 0.915; docs/decisions.md, "The weights'
+# sandwich (session 16, covgap)"); "profile" is one --variance-floor away
+VARIANCE_FLOOR: dict[str, float | str] = {"pi": "sandwich", "sp": "sandwich"}
 VARIANCE_FLOOR_MARGIN = 2.0   # m: session 5's floor margin (chosen on quick seed 0, not retuned)
 
 
@@ -423,18 +427,26 @@ class DynamicsModel:
         input-noise term (``measure_input_noise``); ``low_speed`` (one of
         ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
         (``measure_low_speed``); ``variance_floor`` (a margin m > 0, "profile": each pruned
-        scale to its profile-likelihood bound, ``gp.profile_scales``; None: off): everything
+        scale to its profile-likelihood bound, ``gp.profile_scales``; "sandwich": "profile" plus
+        the physics weights' HAC sandwich excess, ``gp.sandwich_excess``; None: off): everything
         measured on the variance-only floor's latent variance (``ExactGP.floored``), recorded as
         the calibration's ``variance_floor``."""
         if len(origin) != self.gp.X.shape[0]:
             raise ModelError(f"calibrate: {len(origin)} origins for {self.gp.X.shape[0]} "
                              f"training windows")
-        if variance_floor is not None and variance_floor != PROFILE and not float(variance_floor) > 0:
-            raise ModelError(f"variance_floor must be > 0 (log units) or {PROFILE!r}, got {variance_floor}")
+        if (variance_floor is not None and variance_floor not in (PROFILE, SANDWICH)
+                and not float(variance_floor) > 0):
+            raise ModelError(f"variance_floor must be > 0 (log units), {PROFILE!r} or {SANDWICH!r}, "
+                             f"got {variance_floor}")
         floor = None
-        if variance_floor == PROFILE and self.physics is not None:
+        if variance_floor in (PROFILE, SANDWICH) and self.physics is not None:
             raised, info = profile_scales(self.gp)
-            floor = {"margin": PROFILE, "raised": raised, "terms": len(raised), **info}
+            floor = {"margin": variance_floor, "raised": raised, "terms": len(raised), **info}
+            if variance_floor == SANDWICH:
+                self._use_floor(floor)
+                F, extra = sandwich_excess(self.gp)
+                self.gp._sandwich = F
+                floor["sandwich"] = extra
         elif variance_floor is not None and self.physics is not None:
             raised = raised_scales(self.gp, float(variance_floor))
             floor = {"margin": float(variance_floor), "raised": raised, "terms": len(raised)}
@@ -505,12 +517,13 @@ class DynamicsModel:
     def _use_floor(self, record: dict | None) -> None:
         """The GP's variance-only floor as a calibration's ``variance_floor`` record says
         (None: off; ``ExactGP.variance_floor``, ``floor_raised``)."""
-        margin = None if record is None else (PROFILE if record["margin"] == PROFILE
+        margin = None if record is None else (record["margin"] if record["margin"] in (PROFILE, SANDWICH)
                                               else float(record["margin"]))
         raised = None if record is None else record["raised"]
         if self.gp.variance_floor != margin or self.gp.floor_raised != raised:
             self.gp.variance_floor, self.gp.floor_raised = margin, raised
             self.gp.__dict__.pop("_floor_twin", None)
+            self.gp.__dict__.pop("_sandwich", None)
 
     def fit_windows(self, X, y, *, max_iter: int = 200, restarts: int = 0, seed: int = 0,
                     progress: Callable[[int, float], None] | None = None,
