@@ -192,8 +192,6 @@ def table(d, rows):
         tot = j["report_s"]
         parts = (g(j, "L-BFGS run (incl. evals) [main]")[0] + g(j, "L-BFGS run (incl. evals) [reselect run]")[0]
                  + g(j, "start: _start_by_bound (all)")[0] + g(j, "choose_inducing [fit]")[0])
-        sub = j["fits"] and len(j["fits"]) and 0
-        pf = g(j, "posterior _factor")[0] if "720" in j["row"] or "emps-all" in j["row"] and False else 0
         return f"{tot - parts - g(j,'posterior _factor [fit]')[0]:.2f}"
     add("rest of `report.seconds`", other)
     add("outside the timer: windows + prepare", lambda j: f"{g(j,'windows')[0]+g(j,'prepare')[0]:.2f}")

@@ -371,7 +371,6 @@ def lloyd_steps(kernel: RBF, X: torch.Tensor, idx: torch.Tensor, steps: int,
         a = a - mu
         aa = (a * a).sum(1)
         Z = X[idx].clone()
-        n = X.shape[0]
 
         def nearest(c, rows):       # for each of `rows` (scaled, centred), its nearest centre
             cc = (c * c).sum(1)
