@@ -24,7 +24,8 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import PROFILE, SANDWICH, ExactGP, TrainReport, profile_scales, raised_scales, sandwich_excess
+from .gp import (PROFILE, PROFILE_PRUNED, SANDWICH, ExactGP, TrainReport, profile_scales, raised_scales,
+                 sandwich_excess)
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -99,7 +100,9 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # region none pushed out; EMPS README sp 0.914 -> 0.915; docs/decisions.md, "The weights'
 # sandwich (session 16, covgap)"); "profile" is one --variance-floor away
 VARIANCE_FLOOR: dict[str, float | str] = {"pi": "sandwich", "sp": "sandwich"}
-VARIANCE_FLOOR_MARGIN = 2.0   # m: session 5's floor margin (chosen on quick seed 0, not retuned)
+# m: session 5's floor margin (chosen on quick seed 0, not retuned); the same value is the profile
+# floor's test of a pruned scale (``gp.PROFILE_PRUNED``: below start - m), so it is held there once
+VARIANCE_FLOOR_MARGIN = PROFILE_PRUNED
 
 
 @dataclass
