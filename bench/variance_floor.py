@@ -118,6 +118,9 @@ def cell_text(nlpd: float, cov: float) -> str:
 def verdict(today: dict, cand: dict, name: str) -> dict:
     """The adoption rule's clauses (1)-(3) over the cells both have (docs/testbeds.md)."""
     keys = [k for k in today if k in cand]
+    if not keys:        # e.g. runs where the candidate is already the default: nothing to compare
+        return {"candidate": name, "cells": 0,
+                "note": f"no cell holds both today's and {name}'s scores (is {name} the runs' default?)"}
     before = sum(inside(today[k]["coverage"]) for k in keys)
     after = sum(inside(cand[k]["coverage"]) for k in keys)
     out = [k for k in keys if inside(today[k]["coverage"]) and not inside(cand[k]["coverage"])]
