@@ -513,6 +513,25 @@ def sandwich_excess(gp: "ExactGP") -> tuple[torch.Tensor | None, dict]:
     return (F if int(pos.sum()) else None), info
 
 
+def variance_floor_record(gp: "ExactGP", setting) -> tuple[dict, torch.Tensor | None]:
+    """The variance-only floor at ``setting``, the one place that chooses its form: a margin m > 0
+    raises each pruned physics scale to start - m (``raised_scales``); ``PROFILE`` raises it to
+    its profile-likelihood bound (``profile_scales``); ``SANDWICH`` is ``PROFILE`` plus the
+    weights' HAC excess (``sandwich_excess``). Returns the calibration's record ({"margin",
+    "raised", "terms"}, with the profile's and the sandwich's details) and the sandwich's factor F
+    (None where the setting is not ``SANDWICH`` or it adds nothing)."""
+    if setting in (PROFILE, SANDWICH):
+        raised, info = profile_scales(gp)
+        record = {"margin": setting, "raised": raised, "terms": len(raised), **info}
+    else:
+        raised = raised_scales(gp, float(setting))
+        record = {"margin": float(setting), "raised": raised, "terms": len(raised)}
+    F = None
+    if setting == SANDWICH:
+        F, record["sandwich"] = sandwich_excess(gp)
+    return record, F
+
+
 class ExactGP(nn.Module):
     """Exact GP with kernel `kernel` and Gaussian noise; `fit`, `predict`, `nll`."""
 
@@ -859,11 +878,13 @@ class ExactGP(nn.Module):
                 self._floor_twin = twin
 
     def _floor_raised(self) -> dict:
-        """``floor_raised``, measured (``raised_scales`` at ``variance_floor``, or
-        ``profile_scales`` where it is ``PROFILE``) on first use."""
+        """``floor_raised``, measured on first use (``variance_floor_record`` at
+        ``variance_floor``; the sandwich's factor with it where that is ``SANDWICH``)."""
         if self.floor_raised is None:
-            self.floor_raised = (profile_scales(self)[0] if self.variance_floor in (PROFILE, SANDWICH)
-                                 else raised_scales(self, self.variance_floor))
+            record, F = variance_floor_record(self, self.variance_floor)
+            self.floor_raised = record["raised"]
+            if self.variance_floor == SANDWICH:
+                self.__dict__.setdefault("_sandwich", F)
         return self.floor_raised
 
     def _sandwich_factor(self) -> torch.Tensor | None:

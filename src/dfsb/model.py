@@ -24,8 +24,7 @@ from . import calibration as cal
 from .data import (DEFAULT_MAX_POINTS, Trajectory, WindowSpec, Windows, make_windows, outside_ranges,
                    window_quantities, window_ranges)
 from .errors import ModelError
-from .gp import (PROFILE, PROFILE_PRUNED, SANDWICH, ExactGP, TrainReport, profile_scales, raised_scales,
-                 sandwich_excess)
+from .gp import PROFILE, PROFILE_PRUNED, SANDWICH, ExactGP, TrainReport, variance_floor_record
 from .metrics import nlpd, rmse
 from .physics import DEFAULT_DER_POLE, PhysicalModel, build_kernel, centers_targets, lags_needed
 
@@ -441,19 +440,12 @@ class DynamicsModel:
                 and not float(variance_floor) > 0):
             raise ModelError(f"variance_floor must be > 0 (log units), {PROFILE!r} or {SANDWICH!r}, "
                              f"got {variance_floor}")
-        floor = None
-        if variance_floor in (PROFILE, SANDWICH) and self.physics is not None:
-            raised, info = profile_scales(self.gp)
-            floor = {"margin": variance_floor, "raised": raised, "terms": len(raised), **info}
-            if variance_floor == SANDWICH:
-                self._use_floor(floor)
-                F, extra = sandwich_excess(self.gp)
-                self.gp._sandwich = F
-                floor["sandwich"] = extra
-        elif variance_floor is not None and self.physics is not None:
-            raised = raised_scales(self.gp, float(variance_floor))
-            floor = {"margin": float(variance_floor), "raised": raised, "terms": len(raised)}
+        floor = F = None
+        if variance_floor is not None and self.physics is not None:
+            floor, F = variance_floor_record(self.gp, variance_floor)
         self._use_floor(floor)
+        if floor is not None and variance_floor == SANDWICH:
+            self.gp._sandwich = F          # measured with the record: not again on first use
         result = cal.calibrate(self.gp, origin, *self._fold_span_columns(), rule, method=method)
         result = replace(result, variance_floor=floor)
         if input_noise is not None:
