@@ -31,22 +31,24 @@ CHECKS = r"""
 import json, sys, warnings
 from sklearn.utils.estimator_checks import check_estimator
 from dfsb.sklearn import DFSBRegressor
-physics = sys.argv[1]
+physics, which = sys.argv[1], sys.argv[2]
+est = {"np": DFSBRegressor(max_iter=5), "sp": DFSBRegressor(kind="sp", physics=physics, max_iter=5),
+       "sparse": DFSBRegressor(sparse=32, r="identity", max_iter=30)}[which]
 out = []
-for est in (DFSBRegressor(max_iter=5), DFSBRegressor(kind="sp", physics=physics, max_iter=5),
-            DFSBRegressor(sparse=32, r="identity", max_iter=30)):
-    def record(estimator, check_name, exception, status, expected_to_fail, expected_to_fail_reason):
-        out.append({"estimator": repr(estimator), "check": check_name, "status": status,
-                    "error": None if exception is None else repr(exception)[:300]})
-    check_estimator(est, on_fail=None, on_skip=None, callback=record)
+def record(estimator, check_name, exception, status, expected_to_fail, expected_to_fail_reason):
+    out.append({"estimator": repr(estimator), "check": check_name, "status": status,
+                "error": None if exception is None else repr(exception)[:300]})
+check_estimator(est, on_fail=None, on_skip=None, callback=record)
 print(json.dumps(out))
 """
 
 
-def test_check_estimator_passes_every_check():
+@pytest.mark.parametrize("which", ["np", "sp", "sparse"])
+def test_check_estimator_passes_every_check(which):
+    """One estimator per interpreter (exact np, exact sp with a physics file, sparse np)."""
     env = {**os.environ, "SCIPY_ARRAY_API": "1", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-c", CHECKS, PENDULUM], env=env, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-c", CHECKS, PENDULUM, which], env=env,
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     results = json.loads(proc.stdout.strip().splitlines()[-1])
     bad = [r for r in results if r["status"] != "passed"]
@@ -56,7 +58,7 @@ def test_check_estimator_passes_every_check():
                  "check_methods_subset_invariance", "check_array_api_input",
                  "check_regressor_data_not_an_array", "check_n_features_in_after_fitting"):
         assert must in names
-    assert len({r["estimator"] for r in results}) == 3 and len(results) >= 150
+    assert len({r["estimator"] for r in results}) == 1 and len(results) >= 50
 
 
 def ar_data(n=400, seed=0):

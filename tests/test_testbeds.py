@@ -176,35 +176,51 @@ def test_example_script_writes_table_json_and_reliability_plot(tmp_path):
     assert mod.main(["--out", str(tmp_path), "--render"]) == 0
 
 
-def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprior(arm_bed):
-    """arm3 shoulder, quick bed, pi: ML-II leaves 17 % of the test torques outside 2 sigma (a slow,
-    systematic extrapolation error: the weights of pruned terms are 'known' to be zero); MAP-II
-    with the log-normal hyperprior covers 0.90-0.98 of them, and is more accurate; so does the
-    one-sided floor on the physics scales alone (gp.scale_floor, margin 2; measured 0.953); each
-    with the variance floor off. The default floor (profile + the weights' sandwich) covers it on
-    the ML-II fit (0.931; the profile floor alone 0.921)."""
+@pytest.fixture(scope="module")
+def shoulder_pi(arm_bed):
+    """arm3 shoulder, quick bed, pi: its scores under one hyperprior setting (``"ml"``: ML-II,
+    ``"map"``: the log-normal hyperprior of width 2, ``"floor"``: the one-sided scale floor of
+    margin 2), each fitted once for the module."""
     from dfsb.gp import ExactGP
-    from dfsb.plant.arm3 import JOINTS
     spec = WindowSpec(task="inverse", target="tau2", positions=JOINTS, lags=10)
     # the quick bed's runs do not depend on the target: arm3_bed(0, True, "tau2") on the same data
     bed = Bed("arm3-tau2", spec, arm_bed.train, arm_bed.test,
               PhysicalModel.from_toml(arm3_physics_text("tau2")))
+    settings = {"ml": (None, None), "map": (2.0, None), "floor": (None, 2.0)}
     rows = {}
-    for name, width, floor in (("ml", None, None), ("map", 2.0, None), ("floor", None, 2.0)):
-        old = ExactGP.hyperprior_width, ExactGP.hyperprior_floor
-        ExactGP.hyperprior_width, ExactGP.hyperprior_floor = width, floor
-        try:
-            rows[name] = score_bed(bed, ("pi",), max_points=500, max_iter=80,
-                                   low_speed=False).summary["kinds"]["pi"]
-        finally:
-            ExactGP.hyperprior_width, ExactGP.hyperprior_floor = old
-    # each fit's own calibration with the variance floor off (by_variance_floor "off": the
+
+    def score(name):
+        if name not in rows:
+            old = ExactGP.hyperprior_width, ExactGP.hyperprior_floor
+            ExactGP.hyperprior_width, ExactGP.hyperprior_floor = settings[name]
+            try:
+                rows[name] = score_bed(bed, ("pi",), max_points=500, max_iter=80,
+                                       low_speed=False).summary["kinds"]["pi"]
+            finally:
+                ExactGP.hyperprior_width, ExactGP.hyperprior_floor = old
+        return rows[name]
+    return score
+
+
+def test_shoulder_torque_off_the_training_postures_is_undercovered_by_ml_ii(shoulder_pi):
+    """arm3 shoulder, quick bed, pi: ML-II with the variance floor off leaves 17 % of the test
+    torques outside 2 sigma (a slow, systematic extrapolation error: the weights of pruned terms
+    are 'known' to be zero); the default floor (profile + the weights' sandwich) covers it on the
+    same fit (measured 0.931, docs/testbeds.md "The weights' sandwich (session 16, covgap)"; the
+    profile floor alone 0.921), the mean unchanged."""
+    ml = shoulder_pi("ml")
+    # the fit's own calibration with the variance floor off (by_variance_floor "off": the
     # default, model.VARIANCE_FLOOR, is the profile floor with the weights' sandwich for pi)
-    off = {name: r["by_variance_floor"]["off"] for name, r in rows.items()}
-    assert off["ml"]["coverage_2sigma"] < 0.88 and off["ml"]["z_rms"] > 1.3
-    for name in ("map", "floor"):
-        assert 0.90 <= off[name]["coverage_2sigma"] <= 0.98 and off[name]["z_rms"] < 1.15
-        assert rows[name]["nrmse"] < rows["ml"]["nrmse"]
-    # the default floor on the ML-II fit covers it too (measured 0.931, docs/testbeds.md "The
-    # weights' sandwich (session 16, covgap)"; the profile floor alone 0.921), the mean unchanged
-    assert 0.90 <= rows["ml"]["coverage_2sigma"] <= 0.98
+    off = ml["by_variance_floor"]["off"]
+    assert off["coverage_2sigma"] < 0.88 and off["z_rms"] > 1.3
+    assert 0.90 <= ml["coverage_2sigma"] <= 0.98
+
+
+@pytest.mark.parametrize("name", ["map", "floor"])
+def test_shoulder_torque_off_the_training_postures_is_covered_with_the_hyperprior(shoulder_pi, name):
+    """The same bed: MAP-II with the log-normal hyperprior ("map") covers 0.90-0.98 of the test
+    torques with the variance floor off, and is more accurate than ML-II; so does the one-sided
+    floor on the physics scales alone ("floor", gp.scale_floor, margin 2; measured 0.953)."""
+    off = shoulder_pi(name)["by_variance_floor"]["off"]
+    assert 0.90 <= off["coverage_2sigma"] <= 0.98 and off["z_rms"] < 1.15
+    assert shoulder_pi(name)["nrmse"] < shoulder_pi("ml")["nrmse"]
