@@ -938,3 +938,39 @@ def test_the_reselection_run_has_its_share_of_the_iterations(monkeypatch):
         gp = SparseGP(kernel("np", X=X), m=10, center=True)
         gp.fit(X, y, max_iter=40)
         assert seen[-2:] == [40, expected]
+
+
+def test_the_warm_start_runs_at_most_warm_iter_iterations(monkeypatch):
+    """``WARM_ITER`` caps the exact warm start's L-BFGS-B iterations (scipy's own count, nit);
+    None leaves it the fit's max_iter (here it then runs past the cap, so the cap binds), and a
+    cap above max_iter changes nothing: the same fit to the bit."""
+    from dfsb import gp as gpmod, sparse
+    X, y = data(120)
+    inside, nits = [False], []
+    minimize, warm_start = gpmod.minimize, SparseGP._warm_start
+
+    def counted(*args, **kwargs):
+        res = minimize(*args, **kwargs)
+        if inside[0]:
+            nits.append(int(res.nit))
+        return res
+
+    def warm(self, *args, **kwargs):
+        inside[0] = True
+        try:
+            return warm_start(self, *args, **kwargs)
+        finally:
+            inside[0] = False
+    monkeypatch.setattr(gpmod, "minimize", counted)
+    monkeypatch.setattr(SparseGP, "_warm_start", warm)
+    fits = {}
+    for cap in (None, 3, 1000):
+        monkeypatch.setattr(sparse, "WARM_ITER", cap)
+        nits.clear()
+        gp = SparseGP(kernel("np", X=X), m=10, center=True)
+        report = gp.fit(X, y, max_iter=40)
+        fits[cap] = (report.nll, report.evaluations, gp._vector().copy(), list(nits))
+    assert len(fits[3][3]) == 1 and fits[3][3][0] <= 3
+    assert fits[None][3][0] > 3
+    assert fits[1000][0] == fits[None][0] and fits[1000][1] == fits[None][1]
+    assert np.array_equal(fits[1000][2], fits[None][2]) and fits[1000][3] == fits[None][3]

@@ -62,6 +62,11 @@ DEFAULT_INDUCING = 500
 # trains on all of them; at 10^5 plant windows the L-BFGS runs on 30,000 (docs/decisions.md)
 HYPER_POINTS = 30_000
 WARM_POINTS = 500       # windows of the exact GP whose fit is the sparse fit's start
+# the exact warm start's L-BFGS iterations at most (None, the default: the fit's own max_iter; it
+# stops on its own after 34-85 on the scale table). 20 and 50 measured, off: where the warm start
+# wins the ranking a shorter one costs the bound's fit more evaluations or a worse end (docs/
+# decisions.md, "The exact warm start's iterations (session 17, warmcost)")
+WARM_ITER = None
 OPTIMISE_INDUCING = False   # `fit`'s default for optimise_inducing (measured on: docs/decisions.md)
 # `fit`'s default for inducing_first: Z trained with the hyperparameters from the start (GPyTorch
 # SGPR's schedule), then the hyperparameters alone at that Z (docs/decisions.md, session 10, sgprseed)
@@ -946,7 +951,8 @@ class SparseGP(ExactGP):
         From the data-based start the bound's trace term can dominate when m inducing windows
         cover the inputs poorly, and L-BFGS then switches the RBF part off (noise variance 1:
         sklearn's check_regressors_train, 200 points in 10-D, m = 32: R^2 0.00002 without, the
-        exact GP's 0.80 with; docs/decisions.md). The exact subset fit costs O(500^3) per step.
+        exact GP's 0.80 with; docs/decisions.md). The exact subset fit costs O(500^3) per step;
+        its L-BFGS runs at most ``WARM_ITER`` iterations (None: `max_iter`).
         """
         n = self.X.shape[0]
         if self.rbf is None or n <= self.m:
@@ -963,7 +969,8 @@ class SparseGP(ExactGP):
         buffer = torch.empty(len(idx), len(idx), dtype=torch.float64)
         try:
             lbfgs_restarts(exact, lambda: exact.nll_and_grad(buffer), exact._vector(), bounds,
-                           max_iter=max_iter, restarts=0, seed=seed)
+                           max_iter=max_iter if WARM_ITER is None else min(max_iter, WARM_ITER),
+                           restarts=0, seed=seed)
         except (np.linalg.LinAlgError, RuntimeError):
             return
         with torch.no_grad():
