@@ -7,6 +7,7 @@ evaluate --json`` does, with the calibration scale c and with c = 1 (the same fi
     python bench/recal_inregion.py --seeds 0-4 --input-noise off > nigp.jsonl   # session 12's
     python bench/recal_inregion.py --seeds 0-4 > lowspeed.jsonl                 # session 13's
     python bench/recal_inregion.py --seeds 0-4 --kinds pi,sp [--floor 2] > floor.jsonl  # session 14's
+    python bench/recal_inregion.py --seeds 0-4 --kinds pi,sp --lean > high.jsonl        # session 17's
 
 One JSON line per seed, kind and test set: nrmse, nlpd, coverage_2sigma (the default method),
 the same with c = 1 (nlpd_c1, coverage_c1) and with each calibration method (by_method: "scale",
@@ -17,7 +18,9 @@ each variant of the low-speed noise factor on top of the default (by_low_speed; 
 other way from the default (by_variance_floor: "on" / "off", and "profile": the
 profile-likelihood floor, its NLL rise and seconds; the same fit calibrated again,
 ``DynamicsModel.measure_variance_floor``), c, the
-latent correction and its folds. The study's settings (quick: 800 windows, 80
+latent correction and its folds; by_high_speed: each variant of the high-speed noise term on top
+of the default (the same fit, ``DynamicsModel.measure_high_speed``); --lean: only that (no
+by_input, by_low_speed, by_variance_floor). The study's settings (quick: 800 windows, 80
 iterations, M = 10). --prior-mean: every kind's ``dfsb.model.PRIOR_MEAN`` (as ``dfsb fit
 --prior-mean``); --kstep: also "kstep_rmse", RMSE^k (k = 1..100) of the mean open-loop rollouts
 with alpha from the ARX model, at the study's starts (``experiments.reproduce``'s: spread by
@@ -86,6 +89,8 @@ def main(argv=None) -> int:
                          "off; session 12's runs: off, the default then)")
     ap.add_argument("--floor", type=float, default=None, metavar="M",
                     help="ExactGP.hyperprior_floor of every fit (session 5's fit-time floor)")
+    ap.add_argument("--lean", action="store_true",
+                    help="only the default and by_high_speed (the same fits, less time)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     if args.floor is not None:
@@ -107,10 +112,11 @@ def main(argv=None) -> int:
             model = ex.fit_model(kind, [train], train.dt, settings, seed, lags=10)
             c = model.calibration
             origin = model.windows([train], max_points=settings.max_points).origin
-            measured = model.measure_input_noise(origin)
-            low = model.measure_low_speed(origin, c)
+            measured = {} if args.lean else model.measure_input_noise(origin)
+            low = {} if args.lean else model.measure_low_speed(origin, c)
+            high = model.measure_high_speed(origin, c)
             floors = {}     # the same fit, the floor switched: "on"/"off" (the margin's), "profile"
-            if kind in PHYSICS_KINDS:
+            if kind in PHYSICS_KINDS and not args.lean:
                 b = model.measure_variance_floor(origin, None if c.variance_floor else VARIANCE_FLOOR_MARGIN)
                 floors["on" if b.variance_floor else "off"] = b
                 if (c.variance_floor or {}).get("margin") != "profile":
@@ -141,6 +147,12 @@ def main(argv=None) -> int:
                         by_low[variant] = {"nlpd": sl["nlpd"], "coverage_2sigma": sl["coverage_2sigma"],
                                            "scale": entry["scale"], "a": entry["a"], "s": entry["s"],
                                            "norm": entry["norm"]}
+                    by_high = {}
+                    for variant, entry in high.items():
+                        sh = one_step_scores_with(model, data[name], c.with_high_speed(entry))
+                        by_high[variant] = {"nlpd": sh["nlpd"], "coverage_2sigma": sh["coverage_2sigma"],
+                                            "nrmse": sh["nrmse"], "b": entry["b"], "r": entry["r"],
+                                            "ml": entry["ml"], "bound": entry["bound"]}
                     by_floor = {}
                     for key, floored in floors.items():
                         sf = one_step_scores_with(model, data[name], floored)
@@ -154,6 +166,7 @@ def main(argv=None) -> int:
                                   "nlpd": s["nlpd"], "coverage_2sigma": s["coverage_2sigma"],
                                   "nlpd_c1": r["nlpd"], "coverage_c1": r["coverage_2sigma"],
                                   "by_method": by_method, "by_input": by_input, "by_low_speed": by_low, "by_variance_floor": by_floor,
+                                  "by_high_speed": by_high,
                                   "floor": args.floor, "method": c.method, "latent": c.latent,
                                   "c": c.scale, "c_raw": c.raw, "folds": c.folds}), flush=True)
     return 0

@@ -35,6 +35,7 @@ import torch  # noqa: E402
 
 from dfsb.data import describe_outside  # noqa: E402
 from dfsb.physics import MODEL_KINDS  # noqa: E402
+from dfsb.model import VARIANCE_FLOOR_MARGIN  # noqa: E402
 from dfsb.testbeds import BEDS, goals, make_bed, reliability, score_bed  # noqa: E402
 
 QUICK_BEDS = ("arm3-tau2", "arm3-tau3", "furuta-whirl", "emps")
@@ -168,6 +169,12 @@ def main(argv=None) -> int:
                     help="every kind's input-noise term (dfsb.model.INPUT_NOISE, as dfsb fit "
                          "--input-noise): heldout, resolution, additive or off; default: the "
                          "library's per kind")
+    ap.add_argument("--lean", action="store_true",
+                    help="score only the default and the high-speed noise variants (no low-speed "
+                         "variants, no switched variance floors: the same fit, less time)")
+    ap.add_argument("--high-speed-noise", default=None, metavar="VARIANT",
+                    help="every kind's high-speed noise term (dfsb.model.HIGH_SPEED, as dfsb fit "
+                         "--high-speed-noise): bound, ml or off; default: the library's per kind")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)
@@ -186,6 +193,9 @@ def main(argv=None) -> int:
     kinds = args.kinds.split(",")
     if args.input_noise is not None:
         dfsb.model.INPUT_NOISE = {} if args.input_noise == "off" else {k: args.input_noise for k in kinds}
+    if args.high_speed_noise is not None:
+        dfsb.model.HIGH_SPEED = ({} if args.high_speed_noise == "off"
+                                 else {k: args.high_speed_noise for k in kinds})
     max_points = args.max_points or (500 if args.quick else 1000)
     max_iter = args.max_iter or (80 if args.quick else 200)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -194,7 +204,8 @@ def main(argv=None) -> int:
     for name in beds:
         bed = make_bed(name, seed=args.seed, quick=args.quick)
         scores = score_bed(bed, kinds, max_points=max_points, max_iter=max_iter, seed=args.seed,
-                           floor=args.floor, progress=lambda m: print(f"[testbeds] {m}", file=sys.stderr, flush=True))
+                           floor=args.floor, low_speed=not args.lean,
+                           variance_floor=None if args.lean else VARIANCE_FLOOR_MARGIN, progress=lambda m: print(f"[testbeds] {m}", file=sys.stderr, flush=True))
         results.append(scores.summary)
         if scores.predictions:
             plot_reliability(name, scores.predictions, args.out / f"reliability_{name}.png")
@@ -205,7 +216,9 @@ def main(argv=None) -> int:
     meta = {"seed": args.seed, "quick": args.quick, "max_points": max_points,
             "max_iter": max_iter, "floor": args.floor, "range_guard": dfsb.model.RANGE_GUARD,
             "prior_mean": {k: dfsb.model.PRIOR_MEAN.get(k, "constant") for k in kinds},
-            "input_noise": {k: dfsb.model.INPUT_NOISE.get(k, "off") for k in kinds}, "dfsb_version": dfsb.__version__,
+            "input_noise": {k: dfsb.model.INPUT_NOISE.get(k, "off") for k in kinds},
+            "high_speed": {k: dfsb.model.HIGH_SPEED.get(k, "off") for k in kinds}, "lean": args.lean,
+            "dfsb_version": dfsb.__version__,
             "seconds": round(time.perf_counter() - t0, 1), "load": os.getloadavg()}
     return write(args.out, results, meta)
 

@@ -66,7 +66,7 @@ def test_fit_and_evaluate_forward_and_inverse(tmp_path, files, capsys, kind):
     res = json.loads(out.strip().splitlines()[-1])
     assert set(res) == {"nrmse", "rmse", "n", "kstep_rmse", "nlpd", "coverage_2sigma",
                         "calibration_scale", "calibration_method", "input_noise", "low_speed",
-                        "variance_floor", "reference", "outside_training"}
+                        "variance_floor", "high_speed", "reference", "outside_training"}
     # model.VARIANCE_FLOOR: the profile floor with the weights' sandwich for pi and sp, none
     # for der and np
     assert res["variance_floor"] == ("sandwich" if kind == "sp" else "none")
@@ -85,7 +85,7 @@ def test_fit_and_evaluate_forward_and_inverse(tmp_path, files, capsys, kind):
     res = json.loads(out)
     assert set(res) == {"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale",
                         "calibration_method", "input_noise", "low_speed", "variance_floor",
-                        "reference", "outside_training"}
+                        "high_speed", "reference", "outside_training"}
     assert res["reference"]["kind"] == "training_mean" and res["nrmse"] < 0.5
 
 

@@ -116,6 +116,10 @@ def test_score_bed_scores_every_kind_on_the_same_windows():
             if variant.endswith("keep"):                     # only widens
                 assert np.all(p[f"std_low_{variant}"] >= p["std"] * (1 - 1e-12))
         assert row["by_method"]["latent"]["coverage_2sigma"] >= row["by_method"]["scale"]["coverage_2sigma"]
+        assert row["high_speed"] == "none" and set(row["by_high_speed"]) == set(cal.HIGH_SPEED_VARIANTS)
+        for variant, entry in row["by_high_speed"].items():  # each high-speed variant: only widens
+            assert entry["coverage_2sigma"] == coverage(p["mean"], p[f"std_high_{variant}"] ** 2, p["y"])
+            assert np.all(p[f"std_high_{variant}"] >= p["std"] * (1 - 1e-12))
     # the reference of an inverse model: a constant, the training targets' mean
     y = scores.predictions["np"]["y"]
     mean = np.mean(np.concatenate([t.column("tau3") for t in train]))

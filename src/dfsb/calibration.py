@@ -61,6 +61,18 @@ widens) or f's mean over the training windows (form "mean": the ML-II noise stay
 c_ls: the quantile rule on the held-out z with the factor, floored at 1; form "keep" (m = 1):
 floored at the calibration's own scale (c_in or c) as well, so no window's variance falls.
 
+Noise that rises with speed (``high_speed_calibration``, ``Calibration.high_speed``; off by default,
+``model.HIGH_SPEED``; docs/decisions.md, "Noise that rises with speed (session 17, speednoise)"):
+the mirror of the low-speed factor for a test run faster than the training data. On top of the
+calibrated variance v_c(x) above (every part of it kept), v(x) = v_c(x) + c^2 n0 sum_p b_p
+(v_p / r_p)^2, v_p the window's speed (``window_speeds``), r_p the RMS speed of position p over
+the training windows, c^2 n0 the calibrated noise part (c the final std scale, n0 [beta] noise).
+b_p >= 0 from the held-out designs' residuals (``HIGH_SPEED_DESIGNS``: the calibration's and the
+20 % fastest windows, ``fast_folds``) under the Gaussian likelihood with variances v(x)
+(``fit_high_speed``): variant "bound": each b_p raised one at a time to the largest value whose
+NLL rise over the maximum is <= ``HIGH_SPEED_DELTA`` = 1.92 nats (the one-parameter 95 %
+profile-likelihood bound; the others at the maximum), then together; "ml": the maximum itself.
+
 Where c acts (``DynamicsModel.predictive``): one-step predictive distributions, i.e. ``dfsb
 evaluate`` (NLPD, coverage_2sigma), ``dfsb predict``'s std, the test beds. Where it does not:
 ``DynamicsModel.predict`` (latent variance) and everything built on it, rollouts' particles and
@@ -106,6 +118,13 @@ LOW_SPEED_SPAN = 2        # v_p = |x_p,k - x_p,k-2| / (2 dt)
 LOW_SPEED_GRID_N = 12     # candidate widths s_p per position (``speed_grid``)
 LOW_SPEED_A_MAX = 1e3     # a_p <= this: a stuck joint's noise variance at most ~1000x the fitted one
 LOW_SPEED_BINS = (0.0, 0.05, 0.10, 0.25, 0.5, 1.0)   # training-speed quantiles of ``speed_bins``
+# Noise that rises with speed (module doc): the variants of ``high_speed_calibration``, the fold
+# designs whose held-out residuals bound b_p, the profile-likelihood rise of the "bound" variant
+HIGH_SPEED_VARIANTS = ("bound", "ml")
+HIGH_SPEED_DESIGNS = ("recording", "edge", "fast")
+HIGH_SPEED_DELTA = 1.920729410347062    # chi-square(1) 0.95 quantile / 2
+HIGH_SPEED_B_MAX = 1e4                  # b_p <= this (the bound's bracket)
+HIGH_SPEED_BINS = (0.0, 0.5, 0.75, 0.9, 0.99, 1.0)   # training-speed quantiles of its by_speed
 
 
 @dataclass
@@ -131,6 +150,9 @@ class Calibration:
     # name: its raised log scales, ``gp.raised_scales``), terms (how many were raised)}: every
     # held-out z above was measured on that floored variance; None: off
     variance_floor: dict | None = None
+    # the high-speed noise term (module doc) where on: {variant, positions, span, r, b, unit,
+    # by_fold, by_speed, ...}; None: off
+    high_speed: dict | None = None
 
     def with_method(self, method: str) -> "Calibration":
         """The same measurement, applied by ``method`` ("scale" or "latent")."""
@@ -155,7 +177,14 @@ class Calibration:
         ``noise`` variance: c(x)^2 (latent + noise) (``scales``), or, with ``input_noise`` on,
         c_in^2 (latent + beta noise + term @ s), ``term`` the (n, positions) |g_p(x)|^2 of
         ``input_term``; with ``low_speed`` on, c_ls^2 (latent [+ term @ s] + n0 f(x) / m), n0 =
-        [beta] noise, f = ``low_speed_factor`` at the windows' ``speed`` (``window_speeds``)."""
+        [beta] noise, f = ``low_speed_factor`` at the windows' ``speed`` (``window_speeds``);
+        with ``high_speed`` on, plus unit sum_p b_p (v_p / r_p)^2 (``high_speed_term``)."""
+        if self.high_speed is not None:
+            if speed is None:
+                raise ValueError("the high-speed noise needs the windows' speeds")
+            hs = self.high_speed
+            below = replace(self, high_speed=None).variance(latent, noise, term, speed)
+            return below + float(hs["unit"]) * high_speed_term(speed, hs["b"], hs["r"])
         latent = np.asarray(latent, dtype=np.float64)
         if self.low_speed is not None:
             if speed is None:
@@ -187,6 +216,24 @@ class Calibration:
         ``low_speed_calibration``) on, or off (None)."""
         return replace(self, low_speed=dict(measured) if measured else None)
 
+    def with_high_speed(self, measured: dict | None) -> "Calibration":
+        """The same measurement with the high-speed noise ``measured`` (one variant's entry of
+        ``high_speed_calibration``) on, or off (None)."""
+        return replace(self, high_speed=dict(measured) if measured else None)
+
+    @property
+    def noise_unit(self) -> float:
+        """The calibrated noise part's factor: (the final std scale)^2 times the share of the
+        fitted noise kept as output noise (beta with the input-noise term, else 1)."""
+        if self.low_speed is not None:
+            c = float(self.low_speed["scale"])
+        elif self.input_noise is not None:
+            c = float(self.input_noise["scale"])
+        else:
+            c = float(self.scale)
+        beta = float(self.input_noise.get("beta", 1.0)) if self.input_noise else 1.0
+        return c * c * beta
+
     @property
     def n(self) -> int:
         return int(sum(f["n"] for f in self.by_fold.values()))
@@ -198,7 +245,7 @@ class Calibration:
     def to_json(self) -> dict:
         d = asdict(self)
         d.update(n=self.n, folds=self.folds)
-        for key in ("input_noise", "low_speed", "variance_floor"):   # off: as a dfsb without it wrote
+        for key in ("input_noise", "low_speed", "variance_floor", "high_speed"):   # off: as a dfsb without it wrote
             if d[key] is None:
                 del d[key]
         return d
@@ -213,7 +260,8 @@ class Calibration:
                    latent=dict(d["latent"]) if d.get("latent") else None,
                    input_noise=dict(d["input_noise"]) if d.get("input_noise") else None,
                    low_speed=dict(d["low_speed"]) if d.get("low_speed") else None,
-                   variance_floor=dict(d["variance_floor"]) if d.get("variance_floor") else None)
+                   variance_floor=dict(d["variance_floor"]) if d.get("variance_floor") else None,
+                   high_speed=dict(d["high_speed"]) if d.get("high_speed") else None)
 
 
 def holdout_folds(origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -695,4 +743,133 @@ def speed_bins(V, edges, *z) -> list:
                                                        for zz in z])
             lo = hi
         out.append(rows)
+    return out
+
+
+# ------------------------------------------------------------------ noise that rises with speed
+def high_speed_term(speed, b, r) -> np.ndarray:
+    """sum_p b_p (v_p / r_p)^2 at windows with speeds ``speed`` (n, P): the high-speed noise
+    variance in units of the calibrated noise part (0 at rest, b_p at position p's RMS speed)."""
+    speed = np.asarray(speed, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
+    return ((speed / r) ** 2) @ np.asarray(b, dtype=np.float64)
+
+
+def fast_folds(speed: np.ndarray, origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
+               min_windows: int = MIN_WINDOWS) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+    """One fold of the ``share`` of windows fastest in some position (max over positions of the
+    one-sided empirical rank of |v_p|), conditioned on the windows that share no sample with any
+    of them (``fold_with_gap``): a test run faster than the training data."""
+    speed = np.asarray(speed, dtype=np.float64)
+    n = len(speed)
+    ranks = np.argsort(np.argsort(speed, axis=0, kind="stable"), axis=0) / max(n - 1, 1)
+    n_held = int(math.ceil(share * n))
+    held, cond = fold_with_gap(np.argsort(-ranks.max(1), kind="stable")[:n_held], origin, span)
+    if n_held < min_windows or len(cond) < min_windows:
+        return [], "none (too few windows)"
+    return [(held, cond)], f"fastest {share:.0%} in some position, gap {span} steps"
+
+
+def high_speed_nll(b, e2, base, unit, phi) -> float:
+    """Gaussian NLL 1/2 sum (log w + e^2 / w) of residuals with variances w = base + unit phi b
+    (constants dropped)."""
+    w = base + unit * (phi @ np.asarray(b, dtype=np.float64))
+    return float(0.5 * np.sum(np.log(w) + e2 / w))
+
+
+def fit_high_speed(e, base, unit: float, phi, delta: float = HIGH_SPEED_DELTA) -> dict:
+    """{ml, bound, nll, rise}: b >= 0 maximising the Gaussian likelihood of residuals e with
+    variances base + unit phi b (phi (n, P): (v_p / r_p)^2; L-BFGS-B from 0), and per p the
+    largest b_p whose NLL rise over the maximum is <= ``delta`` with the others at the maximum
+    (Brent's method on a geometric bracket, capped at ``HIGH_SPEED_B_MAX``); rise: the NLL rise
+    with every b_p at its bound together."""
+    from scipy.optimize import brentq, minimize
+
+    e2 = np.asarray(e, dtype=np.float64) ** 2
+    base = np.asarray(base, dtype=np.float64)
+    phi = np.asarray(phi, dtype=np.float64)
+    P = phi.shape[1]
+
+    def f(b):
+        w = base + unit * (phi @ b)
+        return float(0.5 * np.sum(np.log(w) + e2 / w)), 0.5 * unit * (phi.T @ ((1.0 - e2 / w) / w))
+
+    r = minimize(f, np.zeros(P), jac=True, method="L-BFGS-B", bounds=[(0.0, HIGH_SPEED_B_MAX)] * P)
+    ml = np.clip(r.x, 0.0, HIGH_SPEED_B_MAX)
+    best = min(f(ml)[0], f(np.zeros(P))[0])
+    if f(np.zeros(P))[0] <= f(ml)[0]:
+        ml = np.zeros(P)
+    bound = ml.copy()
+    for p in range(P):
+        def rise(x, p=p):
+            b = ml.copy()
+            b[p] = x
+            return f(b)[0] - best - delta
+        lo, hi = ml[p], max(ml[p] * 2.0, 1e-3)
+        while rise(hi) < 0 and hi < HIGH_SPEED_B_MAX:
+            lo, hi = hi, min(hi * 4.0, HIGH_SPEED_B_MAX)
+        bound[p] = hi if rise(hi) < 0 else brentq(rise, lo, hi, xtol=1e-10, rtol=1e-8)
+    return {"ml": ml, "bound": bound, "nll": best, "rise": f(bound)[0] - best}
+
+
+def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, positions,
+                           dt: float, base: Calibration, rule: str = DEFAULT_RULE, designs=None,
+                           variants=None) -> dict:
+    """{variant: entry} for ``HIGH_SPEED_VARIANTS`` (or ``variants``; module doc): per held-out
+    design (``designs``, None: ``HIGH_SPEED_DESIGNS``) the residuals y - mean and the calibrated
+    variance ``base`` gives them (``Calibration.variance`` with the conditioned GP's latent
+    variance, input term and the windows' speeds), b by ``fit_high_speed`` on the designs pooled
+    (phi = (v_p / r_p)^2, r_p the training windows' RMS speed, unit = ``base.noise_unit`` times
+    the fitted noise). Each entry: {variant, positions, span, r, b, unit, ml, bound, rise, n,
+    train_speed_max, by_fold (z with the term), by_speed (per design and position mean z^2
+    before / after in bins of the training speeds' quantiles ``HIGH_SPEED_BINS``)}. {} without a
+    fold design."""
+    designs = HIGH_SPEED_DESIGNS if designs is None else tuple(designs)
+    noise = gp.target_noise_var
+    Xall = gp.X.cpu().numpy()
+    train_speed = window_speeds(Xall, groups, dt)
+    r = np.sqrt(np.mean(train_speed ** 2, axis=0))
+    r = np.where(r > 0, r, 1.0)
+    unit = base.noise_unit * noise
+    folds_by = design_folds(gp, origin, span, columns, [d for d in designs if d != "fast"])
+    if "fast" in designs:
+        folds_by["fast"] = fast_folds(train_speed, origin, span)
+    inp = base.input_noise
+    data = {}
+    for name, (folds, how) in folds_by.items():
+        if not folds:
+            continue
+        with torch.no_grad():
+            rows = held_out_predictions(gp, folds, groups if inp else None)
+        e, v, V = [], [], []
+        for (held, _cond), row in zip(folds, rows):
+            y, mean, latent = row[:3]
+            e.append((y - mean).cpu().numpy())
+            v.append(base.with_high_speed(None).variance(latent.cpu().numpy(), noise,
+                                                          row[3] if inp else None, train_speed[held]))
+            V.append(train_speed[held])
+        e, v, V = (np.concatenate(a) for a in (e, v, V))
+        ok = np.isfinite(e) & np.isfinite(v) & (v > 0)
+        if ok.any():
+            data[name] = (e[ok], v[ok], V[ok], how)
+    if not data:
+        return {}
+    e, v, V = (np.concatenate([d[i] for d in data.values()]) for i in range(3))
+    fit = fit_high_speed(e, v, unit, (V / r) ** 2)
+    edges = np.quantile(train_speed, HIGH_SPEED_BINS, axis=0)
+    out = {}
+    for variant in HIGH_SPEED_VARIANTS if variants is None else variants:
+        b = fit[variant]
+        by_fold, by_speed = {}, {}
+        for name, (ed, vd, Vd, how) in data.items():
+            z0 = ed / np.sqrt(vd)
+            z = ed / np.sqrt(vd + unit * high_speed_term(Vd, b, r))
+            by_fold[name] = z_summary(z, rule, how)
+            by_speed[name] = speed_bins(Vd, edges, z0, z)
+        out[variant] = {"variant": variant, "positions": list(positions), "span": LOW_SPEED_SPAN,
+                        "r": [float(x) for x in r], "b": [float(x) for x in b], "unit": float(unit),
+                        "ml": [float(x) for x in fit["ml"]], "bound": [float(x) for x in fit["bound"]],
+                        "rise": float(fit["rise"]), "n": int(len(e)),
+                        "train_speed_max": [float(x) for x in train_speed.max(0)],
+                        "by_fold": by_fold, "by_speed": by_speed}
     return out

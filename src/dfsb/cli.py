@@ -39,6 +39,8 @@ EVERY_WINDOW_KINDS = ("pi", "sp")
 # imports no torch; a test checks they agree)
 LOW_SPEED_CHOICES = ("heldout-add", "heldout-mean", "heldout-keep", "train-add", "train-mean",
                      "train-keep", "off")
+# dfsb fit --high-speed-noise: calibration.HIGH_SPEED_VARIANTS and "off"
+HIGH_SPEED_CHOICES = ("bound", "ml", "off")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -220,6 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "dfsb.model.LOW_SPEED ('heldout-keep' for sp, off for the other kinds; "
                         "docs/decisions.md, ## Noise that rises as a joint stops (session 13, "
                         "lowspeed))")
+    p.add_argument("--high-speed-noise", choices=HIGH_SPEED_CHOICES, default=None,
+                   help="add unit sum_p b_p (v_p / r_p)^2 to the calibrated one-step predictive "
+                        "variance, v_p the speed of position p at the window's newest samples, r_p "
+                        "its RMS over the training windows, b_p >= 0 from the held-out windows "
+                        "(with the fastest 20 %%): the largest the data cannot reject at 1.92 nats "
+                        "('bound') or the maximum likelihood ('ml'); default: dfsb.model.HIGH_SPEED "
+                        "(off; docs/decisions.md, ## Noise that rises with speed (session 17, "
+                        "speednoise))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "
@@ -450,7 +460,7 @@ def cmd_fit(args) -> int:
                            calibration_method=args.calibration,
                            range_guard=args.range_guard, inducing_rule=args.inducing_rule,
                            input_noise=args.input_noise, low_speed=args.low_speed_noise,
-                           variance_floor=args.variance_floor)
+                           variance_floor=args.variance_floor, high_speed=args.high_speed_noise)
     finally:
         progress.close()
     model.save(args.out)

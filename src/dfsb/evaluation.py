@@ -206,6 +206,7 @@ def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool 
     window c(x) >= c with ``calibration_method`` "latent"; 1 and "none" with ``calibrated``
     False; ``DynamicsModel.predictive``; plus g^T Sigma_x g where ``input_noise`` names its
     source; the noise part times the low-speed factor where ``low_speed`` names its variant;
+    plus the high-speed noise term where ``high_speed`` names its variant;
     latent the variance-only floor's where ``variance_floor`` gives its margin),
     and the reference's nRMSE, on the scored
     windows of `traj` (steps >= `scoring_first_step`), and which of those windows leave the
@@ -228,7 +229,9 @@ def one_step_scores(model: DynamicsModel, traj: Trajectory, *, calibrated: bool 
            "low_speed": (model.calibration.low_speed["variant"]
                          if calibrated and model.calibration.low_speed else "none"),
            "variance_floor": (model.calibration.variance_floor["margin"]
-                              if model.calibration.variance_floor else "none")}
+                              if model.calibration.variance_floor else "none"),
+           "high_speed": (model.calibration.high_speed["variant"]
+                          if calibrated and model.calibration.high_speed else "none")}
     kind, ref = reference_prediction(model, traj, steps)
     out["reference"] = {"kind": kind, "nrmse": None if ref is None else nrmse(ref, y)}
     out["outside_training"] = outside_training(model, X, traj.source)
@@ -247,7 +250,7 @@ def evaluate_file(model_path, data_path, *, kstep: int | None = None, known: Seq
                   retrain_every: int | None = None,
                   retrain_iter: int = DEFAULT_RETRAIN_ITER) -> dict:
     """{"nrmse", "rmse", "n", "nlpd", "coverage_2sigma", "calibration_scale",
-    "calibration_method", "input_noise", "low_speed", "variance_floor", "reference",
+    "calibration_method", "input_noise", "low_speed", "variance_floor", "high_speed", "reference",
     "outside_training"} of
     one-step predictions on
     the scored windows (`one_step_scores`: the same windows for every kind), plus "kstep_rmse"

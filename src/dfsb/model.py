@@ -86,6 +86,11 @@ INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 # 0.338 -> 0.296, no cell worse by more than 0.001 nats; in region none pushed out); pi (15 -> 15),
 # der and np did not with any variant
 LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
+# Noise that rises with speed (``calibration.high_speed_calibration``): kind -> the variant
+# (``calibration.HIGH_SPEED_VARIANTS``) whose term unit sum_p b_p (v_p / r_p)^2 ``fit`` adds to the
+# calibrated one-step predictive variance; a kind not named has none (docs/decisions.md, "Noise
+# that rises with speed (session 17, speednoise)")
+HIGH_SPEED: dict[str, str] = {}
 # The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
 # physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
 # to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);
@@ -256,7 +261,7 @@ class DynamicsModel:
             calibrate: bool | None = None, calibration_method: str | None = None,
             range_guard: bool | None = None, inducing_rule: str | None = None,
             input_noise: str | None = None, low_speed: str | None = None,
-            variance_floor: float | str | None = None) -> TrainReport:
+            variance_floor: float | str | None = None, high_speed: str | None = None) -> TrainReport:
         """Train on the windows of `trajs`; a sparse model may train on another torch `device`
         (the trained model comes back to the CPU) and optimise its inducing windows.
         `calibrate` (None: ``calibration.CALIBRATE``): then measure the held-out scale of the
@@ -269,7 +274,8 @@ class DynamicsModel:
         ``sparse.INDUCING_RULE``): how a sparse fit re-chooses its inducing windows.
         `input_noise` (None: ``INPUT_NOISE`` of the kind; "off": none): the calibration adds the
         input-noise term of that source (``calibrate``); `low_speed` (None: ``LOW_SPEED`` of the
-        kind; "off": none): and the low-speed noise factor of that variant; `variance_floor`
+        kind; "off": none): and the low-speed noise factor of that variant; `high_speed` (None:
+        ``HIGH_SPEED`` of the kind; "off": none): and the high-speed noise term; `variance_floor`
         (None: ``VARIANCE_FLOOR`` of the kind; "off": none): the variance-only floor's margin,
         the calibration measured on its variance. A model made with
         prior_mean "heldout" fits both prior means this way and keeps one (``choose_prior_mean``)."""
@@ -296,10 +302,12 @@ class DynamicsModel:
             source = INPUT_NOISE.get(self.config.kind) if input_noise is None else input_noise
             slow = LOW_SPEED.get(self.config.kind) if low_speed is None else low_speed
             floor = VARIANCE_FLOOR.get(self.config.kind) if variance_floor is None else variance_floor
+            fast = HIGH_SPEED.get(self.config.kind) if high_speed is None else high_speed
             self.calibrate(w.origin, method=calibration_method,
                            input_noise=None if source == "off" else source,
                            low_speed=None if slow == "off" else slow,
-                           variance_floor=None if floor == "off" else floor)
+                           variance_floor=None if floor == "off" else floor,
+                           high_speed=None if fast == "off" else fast)
         return report
 
     def _fit_guarded(self, w: Windows, guard: bool, options: dict) -> TrainReport:
@@ -423,13 +431,15 @@ class DynamicsModel:
 
     def calibrate(self, origin: np.ndarray, rule: str = cal.DEFAULT_RULE,
                   method: str | None = None, input_noise: str | None = None,
-                  low_speed: str | None = None, variance_floor: float | None = None) -> cal.Calibration:
+                  low_speed: str | None = None, variance_floor: float | None = None,
+                  high_speed: str | None = None) -> cal.Calibration:
         """Measure and store the held-out scale of the predictive std (``dfsb.calibration``)
         for the fitted GP, whose training windows came from (file, step) ``origin``;
         ``input_noise`` (one of ``calibration.INPUT_SOURCES``, None: off): with that source's
         input-noise term (``measure_input_noise``); ``low_speed`` (one of
         ``calibration.LOW_SPEED_VARIANTS``, None: off): with that low-speed noise factor on top
-        (``measure_low_speed``); ``variance_floor`` (a margin m > 0, "profile": each pruned
+        (``measure_low_speed``); ``high_speed`` (one of ``calibration.HIGH_SPEED_VARIANTS``, None:
+        off): and the high-speed noise term on top (``measure_high_speed``); ``variance_floor`` (a margin m > 0, "profile": each pruned
         scale to its profile-likelihood bound, ``gp.profile_scales``; "sandwich": "profile" plus
         the physics weights' HAC sandwich excess, ``gp.sandwich_excess``; None: off): everything
         measured on the variance-only floor's latent variance (``ExactGP.floored``), recorded as
@@ -467,6 +477,12 @@ class DynamicsModel:
                                  f"off, got {low_speed!r}")
             result = result.with_low_speed(
                 self.measure_low_speed(origin, result, rule, (low_speed,)).get(low_speed))
+        if high_speed is not None:
+            if high_speed not in cal.HIGH_SPEED_VARIANTS:
+                raise ModelError(f"high_speed must be one of {', '.join(cal.HIGH_SPEED_VARIANTS)} or "
+                                 f"off, got {high_speed!r}")
+            result = result.with_high_speed(
+                self.measure_high_speed(origin, result, rule, (high_speed,)).get(high_speed))
         self.config.extra["calibration"] = result.to_json()
         return result
 
@@ -479,7 +495,8 @@ class DynamicsModel:
             return self.calibrate(origin, c.rule, method=c.method,
                                   input_noise=c.input_noise["source"] if c.input_noise else None,
                                   low_speed=c.low_speed["variant"] if c.low_speed else None,
-                                  variance_floor=margin)
+                                  variance_floor=margin,
+                                  high_speed=c.high_speed["variant"] if c.high_speed else None)
         finally:
             self.config.extra["calibration"] = stored
             self._use_floor(c.variance_floor)
@@ -498,6 +515,15 @@ class DynamicsModel:
         return cal.low_speed_calibration(self.gp, origin, *self._fold_span_columns(),
                                          self.input_groups, self.spec.positions, self.config.dt,
                                          base, rule, variants=variants)
+
+    def measure_high_speed(self, origin: np.ndarray, base: cal.Calibration,
+                           rule: str = cal.DEFAULT_RULE, variants=None) -> dict:
+        """{variant: high-speed noise term} of every ``calibration.HIGH_SPEED_VARIANTS`` (or of
+        ``variants``) on top of the calibration ``base`` for the fitted GP
+        (``calibration.high_speed_calibration``; nothing stored: ``calibrate`` stores one)."""
+        return cal.high_speed_calibration(self.gp, origin, *self._fold_span_columns(),
+                                          self.input_groups, self.spec.positions, self.config.dt,
+                                          base.with_high_speed(None), rule, variants=variants)
 
     def window_speeds(self, X, span: int | None = None) -> np.ndarray:
         """(n, positions) |x_p,k - x_p,k-span| / (span dt) at windows X (``calibration.window_speeds``)."""
@@ -605,7 +631,8 @@ class DynamicsModel:
         "latent" c(x) >= c at each window's latent / noise ratio) unless ``calibrated`` is False;
         with the input-noise term on, c_in^2 (latent + noise + g(x)^T Sigma_x g(x))
         (``Calibration.variance``, ``input_term``); with the low-speed noise on, its noise part
-        times f(x) / m at the windows' speeds (``window_speeds``); with the variance-only floor
+        times f(x) / m at the windows' speeds (``window_speeds``); with the high-speed noise on,
+        plus its term at those speeds; with the variance-only floor
         on (the calibration's ``variance_floor``), latent is its variance (``ExactGP.floored``).
         ``calibration``: that one instead of the stored one (the same fit scored another way)."""
         c = self.calibration if calibration is None else calibration
@@ -619,7 +646,8 @@ class DynamicsModel:
         noise = self.gp.target_noise_var
         var = latent + noise
         if calibrated:
-            speed = self.window_speeds(X, c.low_speed["span"]) if c.low_speed else None
+            slow = c.low_speed or c.high_speed
+            speed = self.window_speeds(X, slow["span"]) if slow else None
             var = c.variance(latent, noise, self.input_term(X) if c.input_noise else None, speed)
         return mean.numpy(), var
 

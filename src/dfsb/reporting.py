@@ -234,6 +234,12 @@ def format_info(info: dict) -> str:
                               zip(slow["positions"], slow["a"], slow["s"]))
             lines.append(f"            low-speed noise ({slow['variant']}): std x {slow['scale']:.3g}, "
                          f"noise x (1 + sum a exp(-(v / s)^2)) / {slow['norm']:.3g}; {parts}")
+        fast = c.get("high_speed")
+        if fast:
+            parts = ", ".join(f"{p} b = {b:.3g} at r = {r:.3g} {p} units per s" for p, b, r in
+                              zip(fast["positions"], fast["b"], fast["r"]))
+            lines.append(f"            high-speed noise ({fast['variant']}): variance + {fast['unit']:.3g} "
+                         f"x sum b (v / r)^2; {parts}")
         floor = c.get("variance_floor")
         if floor:
             to = ("their profile-likelihood bounds" if floor["margin"] in ("profile", "sandwich")

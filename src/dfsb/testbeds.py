@@ -234,7 +234,7 @@ class Scores:
 def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int = 1000,
               max_iter: int = 200, seed: int = 0, floor: float | None = None,
               progress: Callable[[str], None] | None = None, low_speed: bool = True,
-              variance_floor: float | None = VARIANCE_FLOOR_MARGIN) -> Scores:
+              variance_floor: float | None = VARIANCE_FLOOR_MARGIN, high_speed: bool = True) -> Scores:
     """Fit every kind on ``bed.train`` and score it on the test file as ``dfsb evaluate --json``
     does (``evaluation.one_step_scores``: the same windows for every kind, the reference, NLPD
     and 2-sigma coverage with the noise and the held-out calibration scale c, dfsb.calibration),
@@ -246,6 +246,9 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
     (``DynamicsModel.measure_variance_floor``; ``by_variance_floor``: "off", "on" (that margin),
     "profile" (``gp.profile_scales``, with its joint rise, s_j and seconds), "sandwich" (P plus
     ``gp.sandwich_excess``, with its bandwidth, rank, training ratio and seconds)); None: not.
+    ``high_speed``: each variant of the high-speed noise term on top of the default
+    (``by_high_speed``: ``calibration.HIGH_SPEED_VARIANTS``, ``DynamicsModel.measure_high_speed``,
+    with its wall ``seconds``: one measurement gives every variant).
 
     A kind whose fit or prediction raises is reported with its ``error`` (one line). Fit time
     ``fit_s`` is wall time on this machine."""
@@ -304,6 +307,17 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                                             "by_speed")}}
             v_default = calib.variance(latent, noise, term,
                                        speed if calib.low_speed else None)   # what one_step_scores scored
+            by_high, std_high = {}, {}
+            t_hs = time.perf_counter()
+            measured_high = model.measure_high_speed(origin, calib) if high_speed else {}
+            t_hs = time.perf_counter() - t_hs        # every variant's b from one fit of the designs
+            for variant, entry in measured_high.items():
+                v_hs = calib.with_high_speed(entry).variance(latent, noise, term, speed)
+                std_high[variant] = np.sqrt(v_hs)
+                by_high[variant] = {**variance_scores(mean, v_hs, y), "seconds": round(t_hs, 3),
+                                    **{k: entry[k] for k in ("b", "r", "unit", "ml", "bound", "rise",
+                                                             "n", "train_speed_max", "by_fold",
+                                                             "by_speed")}}
             by_floor, std_floor = {}, {}
             if variance_floor is not None and kind in PHYSICS_KINDS:   # the same fit, the floor switched
                 # "on": the margin's floor, "off": none, "profile": the profile-likelihood floor
@@ -345,6 +359,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                                        "z_rms": float(np.sqrt(np.mean(((y - mean) / std) ** 2)))},
                       "low_speed": calib.low_speed["variant"] if calib.low_speed else "none",
                       "by_method": by_method, "by_input": by_input, "by_low_speed": by_low,
+                      "by_high_speed": by_high,
+                      "high_speed": calib.high_speed["variant"] if calib.high_speed else "none",
                       "by_variance_floor": by_floor,
                       "variance_floor": (calib.variance_floor or {}).get("terms", "off"),
                       "fit_s": round(fit_s, 2), "nll": float(report.nll),
@@ -361,6 +377,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              **{f"std_{m}": scale_x[m] * std for m in cal.METHODS},
                              **{f"std_input_{k}": v for k, v in std_input.items()},
                              **{f"std_low_{k}": v for k, v in std_low.items()},
+                             **{f"std_high_{k}": v for k, v in std_high.items()},
                              **{f"std_floor_{k}": v for k, v in std_floor.items()},
                              "input_term": term, "speed": speed}
         say(f"{bed.name} {kind}: fitted in {fit_s:.1f} s, nRMSE {scores['nrmse']:.3f}")

@@ -1,0 +1,194 @@
+"""Noise that rises with speed (dfsb.calibration's high-speed term): the diagnosis, every cell,
+the adoption rule's verdict and the reliability plots (docs/testbeds.md, "Noise that rises with
+speed (session 17, speednoise)").
+
+    python examples/testbeds.py [--quick] --seed S --beds arm3-tau1,arm3-tau2,arm3-tau3,furuta-whirl,emps \
+        --kinds pi,sp --lean --out DIR/quickS            # (full: without --quick) today + each variant
+    python bench/recal_inregion.py --seeds 0-4 --kinds pi,sp --lean > DIR/inregion.jsonl
+    python bench/high_speed.py diag DIR/quick0 ...       # z^2 by speed, test and held-out
+    python bench/high_speed.py verdict DIR/quick0 ... --inregion DIR/inregion.jsonl
+    python bench/high_speed.py plots DIR/quick0 ... --out PLOTDIR   # reliability, with and without
+
+The rule (fixed before the battery; per kind pi, sp): (1) more cells in [0.90, 0.98] than
+today's, none of today's pushed out; (2) mean NLPD lower, no cell worse by more than 0.10 nats;
+(3) in region none pushed out, mean NLPD not worse by more than 0.02; (4) nRMSE unchanged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+LO, HI = 0.90, 0.98
+VARIANTS = ("bound", "ml")
+
+
+def cells(dirs):
+    """[(set, bed, kind, row)] of each run directory's testbeds.json (set: the directory's name)."""
+    out = []
+    for d in dirs:
+        d = Path(d)
+        for r in json.loads((d / "testbeds.json").read_text())["beds"]:
+            for kind, row in r["kinds"].items():
+                if "error" not in row:
+                    out.append((d.name, r["bed"], kind, row))
+    return out
+
+
+def inside(c):
+    return LO <= c <= HI
+
+
+def verdict_kind(rows, inregion, kind, variant):
+    """The rule's four clauses for ``kind`` and ``variant`` over off-region ``rows`` and the
+    in-region lines."""
+    rs = [r for r in rows if r[2] == kind]
+    t_in = sum(inside(r[3]["coverage_2sigma"]) for r in rs)
+    v_in = sum(inside(r[3]["by_high_speed"][variant]["coverage_2sigma"]) for r in rs)
+    pushed = [f"{s} {b}" for s, b, _, r in rs if inside(r["coverage_2sigma"])
+              and not inside(r["by_high_speed"][variant]["coverage_2sigma"])]
+    d = [r[3]["by_high_speed"][variant]["nlpd"] - r[3]["nlpd"] for r in rs]
+    worst = max(d)
+    t_nlpd = float(np.mean([r[3]["nlpd"] for r in rs]))
+    v_nlpd = float(np.mean([r[3]["by_high_speed"][variant]["nlpd"] for r in rs]))
+    out = {"kind": kind, "variant": variant, "cells": len(rs), "in_range": [t_in, v_in],
+           "pushed_out": pushed, "mean_nlpd": [t_nlpd, v_nlpd], "worst_nlpd_rise": worst,
+           "rule_1": v_in > t_in and not pushed, "rule_2": v_nlpd < t_nlpd and worst <= 0.10,
+           "rule_4": True}
+    if inregion is not None:
+        li = [x for x in inregion if x["kind"] == kind]
+        ip = [f"{x['seed']} {x['test']}" for x in li if inside(x["coverage_2sigma"])
+              and not inside(x["by_high_speed"][variant]["coverage_2sigma"])]
+        a = float(np.mean([x["nlpd"] for x in li]))
+        b = float(np.mean([x["by_high_speed"][variant]["nlpd"] for x in li]))
+        nr = max(abs(x["by_high_speed"][variant]["nrmse"] / x["nrmse"] - 1) for x in li)
+        out.update(inregion_cells=len(li),
+                   inregion_in_range=[sum(inside(x["coverage_2sigma"]) for x in li),
+                                      sum(inside(x["by_high_speed"][variant]["coverage_2sigma"]) for x in li)],
+                   inregion_pushed_out=ip, inregion_mean_nlpd=[a, b], inregion_nrmse_change=nr,
+                   rule_3=not ip and b - a <= 0.02, rule_4=nr == 0.0)
+    out["met"] = all(out.get(f"rule_{i}", False) for i in (1, 2, 3, 4))
+    return out
+
+
+def verdict(args):
+    rows = cells(args.dirs)
+    inregion = None
+    if args.inregion:
+        inregion = [json.loads(line) for line in Path(args.inregion).read_text().splitlines() if line.strip()]
+    mark = lambda c: "" if inside(c) else " ✗"
+    print("| set | bed | kind | nRMSE | today | bound (b per position) | ml |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for s, bed, kind, r in rows:
+        hs = r["by_high_speed"]
+        bb = ", ".join(f"{x:.3g}" for x in hs["bound"]["b"])
+        print(f"| {s} | {bed} | {kind} | {r['nrmse']:.3f} | {r['nlpd']:.3f} · {r['coverage_2sigma']:.3f}"
+              f"{mark(r['coverage_2sigma'])} | {hs['bound']['nlpd']:.3f} · {hs['bound']['coverage_2sigma']:.3f}"
+              f"{mark(hs['bound']['coverage_2sigma'])} ({bb}) | {hs['ml']['nlpd']:.3f} · "
+              f"{hs['ml']['coverage_2sigma']:.3f}{mark(hs['ml']['coverage_2sigma'])} |")
+    if inregion:
+        print("\n| seed | test | kind | nRMSE | today | bound | ml |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for x in inregion:
+            hs = x["by_high_speed"]
+            print(f"| {x['seed']} | {x['test']} | {x['kind']} | {x['nrmse']:.3f} | {x['nlpd']:.3f} · "
+                  f"{x['coverage_2sigma']:.3f}{mark(x['coverage_2sigma'])} | {hs['bound']['nlpd']:.3f} · "
+                  f"{hs['bound']['coverage_2sigma']:.3f}{mark(hs['bound']['coverage_2sigma'])} | "
+                  f"{hs['ml']['nlpd']:.3f} · {hs['ml']['coverage_2sigma']:.3f}{mark(hs['ml']['coverage_2sigma'])} |")
+    print()
+    for kind in ("pi", "sp"):
+        for variant in VARIANTS:
+            print(json.dumps(verdict_kind(rows, inregion, kind, variant)))
+    return 0
+
+
+def diag(args):
+    """Per cell and position: test z^2 (today's std) by the test speed over the training
+    windows' largest, and the held-out designs' mean z^2 in the training speeds' top bins."""
+    print("| set | bed | kind | position | test speed / training max: q50, q90, max | share > 1 | "
+          "test z² by speed / training max: <0.5, 0.5-1, 1-1.5, >1.5 (windows) | "
+          "held-out 'fast' z² by training-speed quantile: <q50, q50-75, q75-90, q90-99, >q99 | b ml, bound |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for d in args.dirs:
+        d = Path(d)
+        for r in json.loads((d / "testbeds.json").read_text())["beds"]:
+            p = np.load(d / f"predictions_{r['bed']}.npz")
+            for kind, row in r["kinds"].items():
+                hs = row["by_high_speed"]["bound"]
+                y, m, s, sp = (p[f"{kind}__{a}"] for a in ("y", "mean", "std", "speed"))
+                z2 = ((y - m) / s) ** 2
+                for j, pos in enumerate(row["calibration"].get("input_noise", {}).get("positions")
+                                        or [f"p{j}" for j in range(sp.shape[1])]):
+                    rel = sp[:, j] / hs["train_speed_max"][j]
+                    q = np.quantile(rel, [0.5, 0.9, 1.0])
+                    parts = []
+                    for lo, hi in ((0, 0.5), (0.5, 1), (1, 1.5), (1.5, np.inf)):
+                        k = (rel >= lo) & (rel < hi)
+                        parts.append(f"{z2[k].mean():.2f} ({k.sum()})" if k.any() else "-")
+                    fast = hs["by_speed"].get("fast")
+                    held = ", ".join(f"{b[2]:.2f}" if b[2] is not None else "-" for b in fast[j]) if fast else "-"
+                    print(f"| {d.name} | {r['bed']} | {kind} | {pos} | {q[0]:.2f}, {q[1]:.2f}, {q[2]:.2f} | "
+                          f"{np.mean(rel > 1):.2f} | {' / '.join(parts)} | {held} | "
+                          f"{hs['ml'][j]:.3g}, {hs['bound'][j]:.3g} |")
+    return 0
+
+
+def plots(args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+    from dfsb.testbeds import reliability
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for d in args.dirs:
+        d = Path(d)
+        for f in sorted(d.glob("predictions_*.npz")):
+            bed = f.stem.split("_", 1)[1]
+            if args.beds and bed not in args.beds.split(","):
+                continue
+            p = np.load(f)
+            fig, ax = plt.subplots(figsize=(5.5, 4.5))
+            lo, hi = np.inf, 0.0
+            for kind in ("pi", "sp"):
+                if f"{kind}__y" not in p:
+                    continue
+                err = np.abs(p[f"{kind}__y"] - p[f"{kind}__mean"])
+                for key, ls in (("std", "-"), ("std_high_bound", "--"), ("std_high_ml", ":")):
+                    rel = reliability(p[f"{kind}__{key}"], err)
+                    ax.plot(rel["std"], rel["rms_error"], ls=ls, marker="o", ms=3,
+                            label=f"{kind} {key.replace('std_high_', '') if key != 'std' else 'today'}")
+                    lo, hi = min(lo, rel["std"].min(), rel["rms_error"].min()), max(hi, rel["std"].max(), rel["rms_error"].max())
+            ax.plot([lo * 0.8, hi * 1.25], [lo * 0.8, hi * 1.25], "k--", lw=1, label="ideal")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("predicted std (bin mean)")
+            ax.set_ylabel("observed RMS error in the bin")
+            ax.set_title(f"{d.name} {bed}: today / + high-speed noise")
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            fig.savefig(out / f"reliability_{d.name}_{bed}.png", dpi=100)
+            plt.close(fig)
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=("diag", "verdict", "plots"))
+    ap.add_argument("dirs", nargs="+")
+    ap.add_argument("--inregion", default=None)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--beds", default=None)
+    args = ap.parse_args(argv)
+    return {"diag": diag, "verdict": verdict, "plots": plots}[args.what](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
