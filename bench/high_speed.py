@@ -103,6 +103,15 @@ def verdict(args):
     for kind in ("pi", "sp"):
         for variant in VARIANTS:
             print(json.dumps(verdict_kind(rows, inregion, kind, variant)))
+    share = [r["by_high_speed"]["bound"]["seconds"] / r["fit_s"] for _, _, _, r in rows
+             if "seconds" in r["by_high_speed"].get("bound", {})]
+    if share:   # what switching it on adds to a fit (one measurement gives every variant)
+        print(json.dumps({"cost_share_of_fit": {"cells": len(share), "median": float(np.median(share)),
+                                                 "max": float(np.max(share))},
+                          "seconds": {"median": float(np.median([r["by_high_speed"]["bound"]["seconds"]
+                                                                 for *_, r in rows])),
+                                      "max": float(np.max([r["by_high_speed"]["bound"]["seconds"]
+                                                           for *_, r in rows]))}}))
     return 0
 
 

@@ -124,6 +124,8 @@ def test_off_by_default_is_todays_predictive_to_the_bit_and_an_old_file_predicts
     entry = model.measure_high_speed(origin, c)["bound"]
     on = c.with_high_speed(entry)
     np.testing.assert_array_equal(model.predictive(X, calibration=on.with_high_speed(None))[1], var)
+    zero = c.with_high_speed({**entry, "b": [0.0] * len(entry["b"])})   # b = 0: today's to the bit
+    np.testing.assert_array_equal(model.predictive(X, calibration=zero)[1], var)
     m_on, v_on = model.predictive(X, calibration=on)
     np.testing.assert_array_equal(m_on, mean)
     expect = var + entry["unit"] * cal.high_speed_term(model.window_speeds(X), entry["b"], entry["r"])
@@ -138,6 +140,10 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     hs = model.calibration.high_speed
     assert hs["variant"] == "ml" and hs["positions"] == ["q"] and len(hs["b"]) == 1
     assert model.calibration.low_speed is not None
+    # the unit: the calibrated noise part, c_ls^2 beta noise (the low-speed scale is the final one)
+    ls, inp = model.calibration.low_speed, model.calibration.input_noise
+    assert hs["unit"] == pytest.approx(float(ls["scale"]) ** 2 * float(inp["beta"])
+                                       * model.gp.target_noise_var, rel=1e-12)
     X = model.windows([toy(seed=3)], max_points=None).X
     _, var = model.predictive(X)
     model.save(tmp_path / "m.pt")
