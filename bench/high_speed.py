@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 LO, HI = 0.90, 0.98
-VARIANTS = ("bound", "ml")
+VARIANTS = ("bound", "ml", "beyond-bound", "beyond-ml")
 
 
 def cells(dirs):
@@ -81,27 +81,26 @@ def verdict(args):
     if args.inregion:
         inregion = [json.loads(line) for line in Path(args.inregion).read_text().splitlines() if line.strip()]
     mark = lambda c: "" if inside(c) else " ✗"
-    print("| set | bed | kind | nRMSE | today | bound (b per position) | ml |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    vs = [v for v in VARIANTS if all(v in r[3]["by_high_speed"] for r in rows)
+          and (inregion is None or all(v in x["by_high_speed"] for x in inregion))]
+    cell = lambda e: f"{e['nlpd']:.3f} · {e['coverage_2sigma']:.3f}{mark(e['coverage_2sigma'])}"
+    print("| set | bed | kind | nRMSE | today | " + " | ".join(vs) + " | b (bound; beyond-bound) |")
+    print("| --- " * (6 + len(vs)) + "|")
     for s, bed, kind, r in rows:
         hs = r["by_high_speed"]
-        bb = ", ".join(f"{x:.3g}" for x in hs["bound"]["b"])
-        print(f"| {s} | {bed} | {kind} | {r['nrmse']:.3f} | {r['nlpd']:.3f} · {r['coverage_2sigma']:.3f}"
-              f"{mark(r['coverage_2sigma'])} | {hs['bound']['nlpd']:.3f} · {hs['bound']['coverage_2sigma']:.3f}"
-              f"{mark(hs['bound']['coverage_2sigma'])} ({bb}) | {hs['ml']['nlpd']:.3f} · "
-              f"{hs['ml']['coverage_2sigma']:.3f}{mark(hs['ml']['coverage_2sigma'])} |")
+        bb = "; ".join(", ".join(f"{x:.3g}" for x in hs[v]["b"]) for v in ("bound", "beyond-bound") if v in vs)
+        print(f"| {s} | {bed} | {kind} | {r['nrmse']:.3f} | {cell(r)} | "
+              + " | ".join(cell(hs[v]) for v in vs) + f" | {bb} |")
     if inregion:
-        print("\n| seed | test | kind | nRMSE | today | bound | ml |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
+        print("\n| seed | test | kind | nRMSE | today | " + " | ".join(vs) + " |")
+        print("| --- " * (5 + len(vs)) + "|")
         for x in inregion:
             hs = x["by_high_speed"]
-            print(f"| {x['seed']} | {x['test']} | {x['kind']} | {x['nrmse']:.3f} | {x['nlpd']:.3f} · "
-                  f"{x['coverage_2sigma']:.3f}{mark(x['coverage_2sigma'])} | {hs['bound']['nlpd']:.3f} · "
-                  f"{hs['bound']['coverage_2sigma']:.3f}{mark(hs['bound']['coverage_2sigma'])} | "
-                  f"{hs['ml']['nlpd']:.3f} · {hs['ml']['coverage_2sigma']:.3f}{mark(hs['ml']['coverage_2sigma'])} |")
+            print(f"| {x['seed']} | {x['test']} | {x['kind']} | {x['nrmse']:.3f} | {cell(x)} | "
+                  + " | ".join(cell(hs[v]) for v in vs) + " |")
     print()
     for kind in ("pi", "sp"):
-        for variant in VARIANTS:
+        for variant in vs:
             print(json.dumps(verdict_kind(rows, inregion, kind, variant)))
     share = [r["by_high_speed"]["bound"]["seconds"] / r["fit_s"] for _, _, _, r in rows
              if "seconds" in r["by_high_speed"].get("bound", {})]
@@ -170,7 +169,10 @@ def plots(args):
                 if f"{kind}__y" not in p:
                     continue
                 err = np.abs(p[f"{kind}__y"] - p[f"{kind}__mean"])
-                for key, ls in (("std", "-"), ("std_high_bound", "--"), ("std_high_ml", ":")):
+                for key, ls in (("std", "-"), ("std_high_bound", "--"), ("std_high_ml", ":"),
+                                ("std_high_beyond-bound", "-."), ("std_high_beyond-ml", (0, (1, 3)))):
+                    if f"{kind}__{key}" not in p:
+                        continue
                     rel = reliability(p[f"{kind}__{key}"], err)
                     ax.plot(rel["std"], rel["rms_error"], ls=ls, marker="o", ms=3,
                             label=f"{kind} {key.replace('std_high_', '') if key != 'std' else 'today'}")

@@ -72,6 +72,10 @@ b_p >= 0 from the held-out designs' residuals (``HIGH_SPEED_DESIGNS``: the calib
 (``fit_high_speed``): variant "bound": each b_p raised one at a time to the largest value whose
 NLL rise over the maximum is <= ``HIGH_SPEED_DELTA`` = 1.92 nats (the one-parameter 95 %
 profile-likelihood bound; the others at the maximum), then together; "ml": the maximum itself.
+Form "beyond" (variants "beyond-bound", "beyond-ml"): (max(0, v_p - m_p) / r_p)^2 in place of
+(v_p / r_p)^2, m_p the largest speed of position p among the windows the GP is conditioned on
+(at prediction every training window, ``train_speed_max``; in a held-out fold its conditioning
+windows): 0 at every speed the data saw, rising only beyond.
 
 Where c acts (``DynamicsModel.predictive``): one-step predictive distributions, i.e. ``dfsb
 evaluate`` (NLPD, coverage_2sigma), ``dfsb predict``'s std, the test beds. Where it does not:
@@ -120,7 +124,7 @@ LOW_SPEED_A_MAX = 1e3     # a_p <= this: a stuck joint's noise variance at most 
 LOW_SPEED_BINS = (0.0, 0.05, 0.10, 0.25, 0.5, 1.0)   # training-speed quantiles of ``speed_bins``
 # Noise that rises with speed (module doc): the variants of ``high_speed_calibration``, the fold
 # designs whose held-out residuals bound b_p, the profile-likelihood rise of the "bound" variant
-HIGH_SPEED_VARIANTS = ("bound", "ml")
+HIGH_SPEED_VARIANTS = ("bound", "ml", "beyond-bound", "beyond-ml")
 HIGH_SPEED_DESIGNS = ("recording", "edge", "fast")
 HIGH_SPEED_DELTA = 1.920729410347062    # chi-square(1) 0.95 quantile / 2
 HIGH_SPEED_B_MAX = 1e4                  # b_p <= this (the bound's bracket)
@@ -178,13 +182,15 @@ class Calibration:
         c_in^2 (latent + beta noise + term @ s), ``term`` the (n, positions) |g_p(x)|^2 of
         ``input_term``; with ``low_speed`` on, c_ls^2 (latent [+ term @ s] + n0 f(x) / m), n0 =
         [beta] noise, f = ``low_speed_factor`` at the windows' ``speed`` (``window_speeds``);
-        with ``high_speed`` on, plus unit sum_p b_p (v_p / r_p)^2 (``high_speed_term``)."""
+        with ``high_speed`` on, plus unit sum_p b_p (v_p / r_p)^2 (``high_speed_term``; form
+        "beyond": v_p - m_p where above m_p, the training windows' largest speed, else 0)."""
         if self.high_speed is not None:
             if speed is None:
                 raise ValueError("the high-speed noise needs the windows' speeds")
             hs = self.high_speed
             below = replace(self, high_speed=None).variance(latent, noise, term, speed)
-            return below + float(hs["unit"]) * high_speed_term(speed, hs["b"], hs["r"])
+            beyond = hs["train_speed_max"] if hs.get("form") == "beyond" else None
+            return below + float(hs["unit"]) * high_speed_term(speed, hs["b"], hs["r"], beyond)
         latent = np.asarray(latent, dtype=np.float64)
         if self.low_speed is not None:
             if speed is None:
@@ -747,12 +753,19 @@ def speed_bins(V, edges, *z) -> list:
 
 
 # ------------------------------------------------------------------ noise that rises with speed
-def high_speed_term(speed, b, r) -> np.ndarray:
+def high_speed_term(speed, b, r, beyond=None) -> np.ndarray:
     """sum_p b_p (v_p / r_p)^2 at windows with speeds ``speed`` (n, P): the high-speed noise
-    variance in units of the calibrated noise part (0 at rest, b_p at position p's RMS speed)."""
+    variance in units of the calibrated noise part (0 at rest, b_p at position p's RMS speed);
+    with ``beyond`` = m (P,) or (n, P): sum_p b_p (max(0, v_p - m_p) / r_p)^2 (0 up to m_p)."""
+    return high_speed_features(speed, r, beyond) @ np.asarray(b, dtype=np.float64)
+
+
+def high_speed_features(speed, r, beyond=None) -> np.ndarray:
+    """(n, P) phi_p = (v_p / r_p)^2, or (max(0, v_p - m_p) / r_p)^2 with ``beyond`` = m."""
     speed = np.asarray(speed, dtype=np.float64)
-    r = np.asarray(r, dtype=np.float64)
-    return ((speed / r) ** 2) @ np.asarray(b, dtype=np.float64)
+    if beyond is not None:
+        speed = np.maximum(speed - np.asarray(beyond, dtype=np.float64), 0.0)
+    return (speed / np.asarray(r, dtype=np.float64)) ** 2
 
 
 def fast_folds(speed: np.ndarray, origin: np.ndarray, span: int, share: float = HOLDOUT_SHARE,
@@ -820,10 +833,11 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
     variance ``base`` gives them (``Calibration.variance`` with the conditioned GP's latent
     variance, input term and the windows' speeds), b by ``fit_high_speed`` on the designs pooled
     (phi = (v_p / r_p)^2, r_p the training windows' RMS speed, unit = ``base.noise_unit`` times
-    the fitted noise). Each entry: {variant, positions, span, r, b, unit, ml, bound, rise, n,
-    train_speed_max, by_fold (z with the term), by_speed (per design and position mean z^2
-    before / after in bins of the training speeds' quantiles ``HIGH_SPEED_BINS``)}. {} without a
-    fold design."""
+    the fitted noise; form "beyond": phi = (max(0, v_p - m_p) / r_p)^2, m_p the fold's
+    conditioning windows' largest speed). Each entry: {variant, form ("all" or "beyond"),
+    positions, span, r, b, unit, ml, bound, rise, n, train_speed_max, by_fold (z with the
+    term), by_speed (per design and position mean z^2 before / after in bins of the training
+    speeds' quantiles ``HIGH_SPEED_BINS``)}. {} without a fold design."""
     designs = HIGH_SPEED_DESIGNS if designs is None else tuple(designs)
     noise = gp.target_noise_var
     Xall = gp.X.cpu().numpy()
@@ -841,32 +855,37 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
             continue
         with torch.no_grad():
             rows = held_out_predictions(gp, folds, groups if inp else None)
-        e, v, V = [], [], []
-        for (held, _cond), row in zip(folds, rows):
+        e, v, V, M = [], [], [], []
+        for (held, cond), row in zip(folds, rows):
             y, mean, latent = row[:3]
             e.append((y - mean).cpu().numpy())
             v.append(base.with_high_speed(None).variance(latent.cpu().numpy(), noise,
                                                           row[3] if inp else None, train_speed[held]))
             V.append(train_speed[held])
-        e, v, V = (np.concatenate(a) for a in (e, v, V))
+            M.append(np.broadcast_to(train_speed[cond].max(0), train_speed[held].shape))
+        e, v, V, M = (np.concatenate(a) for a in (e, v, V, M))
         ok = np.isfinite(e) & np.isfinite(v) & (v > 0)
         if ok.any():
-            data[name] = (e[ok], v[ok], V[ok], how)
+            data[name] = (e[ok], v[ok], V[ok], M[ok], how)
     if not data:
         return {}
-    e, v, V = (np.concatenate([d[i] for d in data.values()]) for i in range(3))
-    fit = fit_high_speed(e, v, unit, (V / r) ** 2)
+    e, v, V, M = (np.concatenate([d[i] for d in data.values()]) for i in range(4))
+    variants = HIGH_SPEED_VARIANTS if variants is None else tuple(variants)
+    fits = {form: fit_high_speed(e, v, unit, high_speed_features(V, r, M if form == "beyond" else None))
+            for form in {("beyond" if x.startswith("beyond-") else "all") for x in variants}}
     edges = np.quantile(train_speed, HIGH_SPEED_BINS, axis=0)
     out = {}
-    for variant in HIGH_SPEED_VARIANTS if variants is None else variants:
-        b = fit[variant]
+    for variant in variants:
+        form = "beyond" if variant.startswith("beyond-") else "all"
+        fit = fits[form]
+        b = fit[variant.removeprefix("beyond-")]
         by_fold, by_speed = {}, {}
-        for name, (ed, vd, Vd, how) in data.items():
+        for name, (ed, vd, Vd, Md, how) in data.items():
             z0 = ed / np.sqrt(vd)
-            z = ed / np.sqrt(vd + unit * high_speed_term(Vd, b, r))
+            z = ed / np.sqrt(vd + unit * high_speed_term(Vd, b, r, Md if form == "beyond" else None))
             by_fold[name] = z_summary(z, rule, how)
             by_speed[name] = speed_bins(Vd, edges, z0, z)
-        out[variant] = {"variant": variant, "positions": list(positions), "span": LOW_SPEED_SPAN,
+        out[variant] = {"variant": variant, "form": form, "positions": list(positions), "span": LOW_SPEED_SPAN,
                         "r": [float(x) for x in r], "b": [float(x) for x in b], "unit": float(unit),
                         "ml": [float(x) for x in fit["ml"]], "bound": [float(x) for x in fit["bound"]],
                         "rise": float(fit["rise"]), "n": int(len(e)),

@@ -315,7 +315,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 v_hs = calib.with_high_speed(entry).variance(latent, noise, term, speed)
                 std_high[variant] = np.sqrt(v_hs)
                 by_high[variant] = {**variance_scores(mean, v_hs, y), "seconds": round(t_hs, 3),
-                                    **{k: entry[k] for k in ("b", "r", "unit", "ml", "bound", "rise",
+                                    **{k: entry[k] for k in ("form", "b", "r", "unit", "ml", "bound", "rise",
                                                              "n", "train_speed_max", "by_fold",
                                                              "by_speed")}}
             by_floor, std_floor = {}, {}
