@@ -12,6 +12,11 @@ speed (session 17, speednoise)").
 The rule (fixed before the battery; per kind pi, sp): (1) more cells in [0.90, 0.98] than
 today's, none of today's pushed out; (2) mean NLPD lower, no cell worse by more than 0.10 nats;
 (3) in region none pushed out, mean NLPD not worse by more than 0.02; (4) nRMSE unchanged.
+Variants: bound, ml (phi = (v / r)^2) and beyond-bound, beyond-ml (phi = (max(0, v - m) / r)^2,
+added after the first battery); the verdict scores each that every run has. Met by pi beyond-ml
+only (model.HIGH_SPEED); the runs above score every variant on top of the default with the
+library's HIGH_SPEED as it was then ({}): pass --high-speed-noise off to examples/testbeds.py to
+score them on the same default again.
 """
 
 from __future__ import annotations

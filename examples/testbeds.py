@@ -12,7 +12,8 @@ KIND__std_uncalibrated, KIND__std_scale, KIND__std_latent, KIND__std_input_heldo
 KIND__std_input_resolution, KIND__std_input_additive (the input-noise term of each source,
 dfsb.calibration), KIND__input_term (per window and position |d mean / d x_p|^2),
 KIND__std_low_VARIANT (each variant of the low-speed noise factor on top of the default,
-calibration.LOW_SPEED_VARIANTS), KIND__speed (per window and position its speed), KIND__ratio:
+calibration.LOW_SPEED_VARIANTS), KIND__std_high_VARIANT (each variant of the high-speed noise term
+on top of the default, calibration.HIGH_SPEED_VARIANTS), KIND__speed (per window and position its speed), KIND__ratio:
 the GP's latent / noise variance ratio r at each window, so another rule c(r) can be scored offline). The table shows each kind's
 calibration scale c and NLPD · coverage with c = 1, the single scale and the latent correction
 (dfsb.calibration's methods; the same fit). --quick: shorter arm3/Furuta runs and fewer training windows.
@@ -174,7 +175,8 @@ def main(argv=None) -> int:
                          "variants, no switched variance floors: the same fit, less time)")
     ap.add_argument("--high-speed-noise", default=None, metavar="VARIANT",
                     help="every kind's high-speed noise term (dfsb.model.HIGH_SPEED, as dfsb fit "
-                         "--high-speed-noise): bound, ml or off; default: the library's per kind")
+                         "--high-speed-noise): bound, ml, beyond-bound, beyond-ml or off; default: the "
+                         "library's per kind")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")
     args = ap.parse_args(argv)

@@ -13,6 +13,7 @@ import torch
 
 from dfsb import calibration as cal
 from dfsb.cli import HIGH_SPEED_CHOICES, main
+from dfsb.data import Trajectory
 from dfsb.gp import ExactGP
 from dfsb.kernels import RBF, Block
 from dfsb.model import DynamicsModel
@@ -127,12 +128,35 @@ def test_beyond_is_zero_up_to_the_training_speeds_and_covers_faster_windows():
 
 @pytest.fixture(scope="module")
 def pi_model():
-    return fit_physics_toy("pi")
+    return fit_physics_toy("pi", high_speed="off")
 
 
-def test_off_by_default_is_todays_predictive_to_the_bit_and_an_old_file_predicts_as_before(pi_model, tmp_path):
+def test_on_for_pi_by_default_and_only_above_the_training_speeds(pi_model):
+    """model.HIGH_SPEED: pi "beyond-ml", no other kind; the default pi fit is the off fit with
+    the term on top: the same calibration below it, the variance equal at every window no faster
+    than the training ones and the off fit's plus unit * the closed-form term elsewhere."""
     from dfsb import model as model_module
-    assert model_module.HIGH_SPEED == {}
+    assert model_module.HIGH_SPEED == {"pi": "beyond-ml"}
+    model = fit_physics_toy("pi")
+    hs = model.calibration.high_speed
+    assert hs["variant"] == "beyond-ml" and hs["form"] == "beyond"
+    below, off = model.calibration, pi_model.calibration     # the same measurement below it
+    assert (below.scale, below.input_noise, below.by_fold) == (off.scale, off.input_noise, off.by_fold)
+    slow_run = toy(seed=3)     # the same system driven 3x harder: 3x the speeds (it is linear)
+    fast_run = Trajectory(t=slow_run.t, columns={k: 3.0 * slow_run.column(k) for k in ("q", "f")},
+                          source="fast")
+    X = model.windows([slow_run, fast_run], max_points=None).X
+    _, var = model.predictive(X)
+    _, var_off = pi_model.predictive(X)
+    speed = model.window_speeds(X)
+    term = np.maximum(speed - np.asarray(hs["train_speed_max"]), 0) ** 2 / np.asarray(hs["r"]) ** 2
+    np.testing.assert_allclose(var, var_off + hs["unit"] * term @ np.asarray(hs["b"]), rtol=1e-12)
+    slow = np.all(speed <= np.asarray(hs["train_speed_max"]), axis=1)
+    assert slow.any() and (~slow).any()
+    np.testing.assert_array_equal(var[slow], var_off[slow])
+
+
+def test_off_is_todays_predictive_to_the_bit_and_an_old_file_predicts_as_before(pi_model, tmp_path):
     model = pi_model
     c = model.calibration
     assert c.high_speed is None and "high_speed" not in model.config.extra["calibration"]

@@ -87,10 +87,13 @@ INPUT_NOISE: dict[str, str] = {"pi": "resolution", "sp": "resolution"}
 # der and np did not with any variant
 LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # Noise that rises with speed (``calibration.high_speed_calibration``): kind -> the variant
-# (``calibration.HIGH_SPEED_VARIANTS``) whose term unit sum_p b_p (v_p / r_p)^2 ``fit`` adds to the
+# (``calibration.HIGH_SPEED_VARIANTS``) whose term unit sum_p b_p phi_p(v_p) ``fit`` adds to the
 # calibrated one-step predictive variance; a kind not named has none (docs/decisions.md, "Noise
-# that rises with speed (session 17, speednoise)")
-HIGH_SPEED: dict[str, str] = {}
+# that rises with speed (session 17, speednoise)"): pi "beyond-ml" (its form chosen after a first
+# battery; 36 -> 37 of 50 off-region cells, pi 19 -> 20, none pushed out, mean NLPD 0.31491 ->
+# 0.31485, no cell worse by more than 0.043 nats; in region 9 -> 9, none out); sp did not (17 -> 18
+# but mean NLPD -0.0023 -> -0.0021), and no kind with bound / ml / beyond-bound
+HIGH_SPEED: dict[str, str] = {"pi": "beyond-ml"}
 # The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
 # physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
 # to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);

@@ -285,14 +285,15 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                              "z_rms": float(np.sqrt(np.mean(((y - mean) / (c * std)) ** 2))),
                              "c_median": float(np.median(c)), "c_max": float(np.max(c))}
                          for m, c in scale_x.items()}
-            # the input-noise term of each source (alone: no low-speed factor), measured on the
+            # the input-noise term of each source (alone: no low- or high-speed term), measured on the
             # fit's own training windows
             origin = model.windows(bed.train, max_points=max_points).origin
             measured = model.measure_input_noise(origin)
             term = model.input_term(w.X[keep])
             by_input, std_input = {}, {}
             for source, entry in measured.items():
-                v_in = calib.with_low_speed(None).with_input_noise(entry).variance(latent, noise, term)
+                v_in = (calib.with_low_speed(None).with_high_speed(None).with_input_noise(entry)
+                        .variance(latent, noise, term))
                 std_input[source] = np.sqrt(v_in)
                 by_input[source] = {**variance_scores(mean, v_in, y),
                                     "scale": entry["scale"], "var": entry["var"], "beta": entry["beta"]}
@@ -305,8 +306,8 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 by_low[variant] = {**variance_scores(mean, v_ls, y),
                                    **{k: entry[k] for k in ("scale", "a", "s", "norm", "by_fold",
                                                             "by_speed")}}
-            v_default = calib.variance(latent, noise, term,
-                                       speed if calib.low_speed else None)   # what one_step_scores scored
+            v_default = calib.variance(latent, noise, term, speed if calib.low_speed or calib.high_speed
+                                       else None)   # what one_step_scores scored
             by_high, std_high = {}, {}
             t_hs = time.perf_counter()
             measured_high = model.measure_high_speed(origin, calib) if high_speed else {}
