@@ -171,6 +171,12 @@ def _brief(exc: Exception, limit: int = 300) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
+
+def _check_variant(what: str, value: str, choices) -> None:
+    """A calibration term's variant must be one of ``choices`` (or "off", handled by the caller)."""
+    if value not in choices:
+        raise ModelError(f"{what} must be one of {', '.join(choices)} or off, got {value!r}")
+
 class DynamicsModel:
     """A GP model of y_k (forward: target_{k+1} - target_k; inverse: target_k) on history windows."""
 
@@ -467,15 +473,11 @@ class DynamicsModel:
                                  f"off, got {input_noise!r}")
             result = result.with_input_noise(self.measure_input_noise(origin, rule).get(input_noise))
         if low_speed is not None:
-            if low_speed not in cal.LOW_SPEED_VARIANTS:
-                raise ModelError(f"low_speed must be one of {', '.join(cal.LOW_SPEED_VARIANTS)} or "
-                                 f"off, got {low_speed!r}")
+            _check_variant("low_speed", low_speed, cal.LOW_SPEED_VARIANTS)
             result = result.with_low_speed(
                 self.measure_low_speed(origin, result, rule, (low_speed,)).get(low_speed))
         if high_speed is not None:
-            if high_speed not in cal.HIGH_SPEED_VARIANTS:
-                raise ModelError(f"high_speed must be one of {', '.join(cal.HIGH_SPEED_VARIANTS)} or "
-                                 f"off, got {high_speed!r}")
+            _check_variant("high_speed", high_speed, cal.HIGH_SPEED_VARIANTS)
             result = result.with_high_speed(
                 self.measure_high_speed(origin, result, rule, (high_speed,)).get(high_speed))
         self.config.extra["calibration"] = result.to_json()
