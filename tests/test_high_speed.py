@@ -211,3 +211,6 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     assert "high-speed noise (bound)" in info
     assert main(["evaluate", "--model", str(path), "--data", str(data), "--json"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["high_speed"] == "bound"
+    (tmp_path / "beyond").mkdir()
+    _, _, info = cli_fit_info(tmp_path / "beyond", capsys, toy(seed=0), "--high-speed-noise", "beyond-ml")
+    assert "high-speed noise (beyond-ml)" in info and "max(0, v - m) / r" in info
