@@ -14,7 +14,8 @@ today's, none of today's pushed out; (2) mean NLPD lower, no cell worse by more 
 (3) in region none pushed out, mean NLPD not worse by more than 0.02; (4) nRMSE unchanged.
 Variants: bound, ml (phi = (v / r)^2) and beyond-bound, beyond-ml (phi = (max(0, v - m) / r)^2,
 added after the first battery); the verdict scores each that every run has. Met by pi beyond-ml
-only (model.HIGH_SPEED); the runs above score every variant on top of the default with the
+only, and again on fresh quick seeds 3-5, but not on fresh full 2 and quick 6-9: off
+(model.HIGH_SPEED = {}); the runs above score every variant on top of the default with the
 library's HIGH_SPEED as it was then ({}): pass --high-speed-noise off to examples/testbeds.py to
 score them on the same default again.
 """

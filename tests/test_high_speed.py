@@ -131,13 +131,13 @@ def pi_model():
     return fit_physics_toy("pi", high_speed="off")
 
 
-def test_on_for_pi_by_default_and_only_above_the_training_speeds(pi_model):
-    """model.HIGH_SPEED: pi "beyond-ml", no other kind; the default pi fit is the off fit with
+def test_off_by_default_and_beyond_ml_only_above_the_training_speeds(pi_model):
+    """model.HIGH_SPEED: off for every kind; a pi fit with "beyond-ml" is the off fit with
     the term on top: the same calibration below it, the variance equal at every window no faster
     than the training ones and the off fit's plus unit * the closed-form term elsewhere."""
     from dfsb import model as model_module
-    assert model_module.HIGH_SPEED == {"pi": "beyond-ml"}
-    model = fit_physics_toy("pi")
+    assert model_module.HIGH_SPEED == {}
+    model = fit_physics_toy("pi", high_speed="beyond-ml")
     hs = model.calibration.high_speed
     assert hs["variant"] == "beyond-ml" and hs["form"] == "beyond"
     below, off = model.calibration, pi_model.calibration     # the same measurement below it

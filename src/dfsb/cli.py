@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(with the fastest 20 %%): the largest the data cannot reject at 1.92 nats "
                         "('bound') or the maximum likelihood ('ml'); 'beyond-*': (v_p - m_p) in place "
                         "of v_p above m_p, the training windows' largest speed, else 0; default: dfsb.model.HIGH_SPEED "
-                        "(pi beyond-ml, the other kinds off; docs/decisions.md, ## Noise that rises with speed (session 17, "
+                        "(off for every kind; docs/decisions.md, ## Noise that rises with speed (session 17, "
                         "speednoise))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "

@@ -88,11 +88,11 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # Noise that rises with speed (``calibration.high_speed_calibration``): kind -> the variant
 # (``calibration.HIGH_SPEED_VARIANTS``) whose term unit sum_p b_p phi_p(v_p) ``fit`` adds to the
 # calibrated one-step predictive variance; a kind not named has none (docs/decisions.md, "Noise
-# that rises with speed (session 17, speednoise)"): pi "beyond-ml" (its form chosen after a first
-# battery; 36 -> 37 of 50 off-region cells, pi 19 -> 20, none pushed out, mean NLPD 0.31491 ->
-# 0.31485, no cell worse by more than 0.043 nats; in region 9 -> 9, none out); sp did not (17 -> 18
-# but mean NLPD -0.0023 -> -0.0021), and no kind with bound / ml / beyond-bound
-HIGH_SPEED: dict[str, str] = {"pi": "beyond-ml"}
+# that rises with speed (session 17, speednoise)"): off for every kind. pi "beyond-ml" (its form
+# chosen after a first battery) met the rule there (36 -> 37 of 50 off-region cells, mean NLPD
+# 0.31491 -> 0.31485) and on fresh quick seeds 3-5, but failed on fresh full 2 and quick 6-9 (14 ->
+# 13 of 20 cells in range, quick 8 arm3-tau2 pushed above 0.98, mean NLPD -0.0999 -> -0.0956)
+HIGH_SPEED: dict[str, str] = {}
 # The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
 # physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
 # to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);
