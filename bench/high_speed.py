@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 LO, HI = 0.90, 0.98
-VARIANTS = ("bound", "ml", "beyond-bound", "beyond-ml")
+VARIANTS = ("bound", "ml", "beyond-bound", "beyond-ml", "typical-ml")
 
 
 def cells(dirs):
@@ -176,7 +176,8 @@ def plots(args):
                     continue
                 err = np.abs(p[f"{kind}__y"] - p[f"{kind}__mean"])
                 for key, ls in (("std", "-"), ("std_high_bound", "--"), ("std_high_ml", ":"),
-                                ("std_high_beyond-bound", "-."), ("std_high_beyond-ml", (0, (1, 3)))):
+                                ("std_high_beyond-bound", "-."), ("std_high_beyond-ml", (0, (1, 3))),
+                                ("std_high_typical-ml", (0, (5, 2)))):
                     if f"{kind}__{key}" not in p:
                         continue
                     rel = reliability(p[f"{kind}__{key}"], err)

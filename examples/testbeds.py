@@ -175,7 +175,7 @@ def main(argv=None) -> int:
                          "variants, no switched variance floors: the same fit, less time)")
     ap.add_argument("--high-speed-noise", default=None, metavar="VARIANT",
                     help="every kind's high-speed noise term (dfsb.model.HIGH_SPEED, as dfsb fit "
-                         "--high-speed-noise): bound, ml, beyond-bound, beyond-ml or off; default: the "
+                         "--high-speed-noise): bound, ml, beyond-bound, beyond-ml, typical-ml or off; default: the "
                          "library's per kind")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite DIR/testbeds.md from DIR/testbeds.json (no fitting)")

@@ -99,7 +99,8 @@ def test_a_rising_noise_is_recovered_and_faster_windows_covered_homoscedastic_st
 def test_beyond_is_zero_up_to_the_training_speeds_and_covers_faster_windows():
     """Form "beyond": phi = (max(0, v - m) / r)^2 (the closed form at hand-made speeds); on
     windows whose noise rises with speed, windows no faster than the training ones keep today's
-    variance exactly and the 2x-3x faster ones are covered."""
+    variance exactly and the 2x-3x faster ones are covered; form "typical" the same with the
+    edge at the training windows' RMS speed r."""
     v = np.array([[0.0, 2.0], [1.0, 3.0], [3.0, 1.0]])
     r, m, b = np.array([2.0, 1.0]), np.array([1.5, 2.5]), np.array([0.5, 2.0])
     expect = 0.5 * (np.maximum(v[:, 0] - 1.5, 0) / 2) ** 2 + 2.0 * np.maximum(v[:, 1] - 2.5, 0) ** 2
@@ -110,16 +111,18 @@ def test_beyond_is_zero_up_to_the_training_speeds_and_covers_faster_windows():
     origin = np.stack([np.zeros(1000, int), np.arange(1000)], 1)
     base = cal.calibrate(gp, origin, span=1, columns=[0])
     found = cal.high_speed_calibration(gp, origin, 1, [0], [range(3)], ["x"], DT, base,
-                                       variants=("beyond-ml", "beyond-bound"))
+                                       variants=("beyond-ml", "beyond-bound", "typical-ml"))
     Xt, yt, vt = fast_noise_windows(3000, 1, 3.0, 4.0)
     with torch.no_grad():
         mean, latent = (a.numpy() for a in gp.predict(Xt))
     speed = cal.window_speeds(Xt, [range(3)], DT)
     today = base.variance(latent, gp.target_noise_var)
     for variant, entry in found.items():
-        assert entry["form"] == "beyond" and entry["b"][0] > 0.1, entry
+        assert entry["form"] == cal.high_speed_form(variant) and entry["b"][0] > 0.1, entry
         high = base.with_high_speed(entry).variance(latent, gp.target_noise_var, speed=speed)
-        slow = speed[:, 0] <= entry["train_speed_max"][0]
+        edge = entry["train_speed_max"][0] if entry["form"] == "beyond" else entry["r"][0]
+        slow = speed[:, 0] <= edge
+        assert slow.mean() > 0.1
         np.testing.assert_array_equal(high[slow], today[slow])      # at the data's speeds: today's
         fast = vt > 1.5
         cover = np.mean(np.abs(yt - mean)[fast] <= 2 * np.sqrt(high[fast]))

@@ -75,7 +75,9 @@ profile-likelihood bound; the others at the maximum), then together; "ml": the m
 Form "beyond" (variants "beyond-bound", "beyond-ml"): (max(0, v_p - m_p) / r_p)^2 in place of
 (v_p / r_p)^2, m_p the largest speed of position p among the windows the GP is conditioned on
 (at prediction every training window, ``train_speed_max``; in a held-out fold its conditioning
-windows): 0 at every speed the data saw, rising only beyond.
+windows): 0 at every speed the data saw, rising only beyond. Form "typical" (variant
+"typical-ml"): (max(0, v_p - s_p) / r_p)^2, s_p the RMS speed of the windows the GP is conditioned
+on (at prediction s_p = r_p): 0 up to the typical speed, an edge that no single window sets.
 
 Where c acts (``DynamicsModel.predictive``): one-step predictive distributions, i.e. ``dfsb
 evaluate`` (NLPD, coverage_2sigma), ``dfsb predict``'s std, the test beds. Where it does not:
@@ -124,7 +126,7 @@ LOW_SPEED_A_MAX = 1e3     # a_p <= this: a stuck joint's noise variance at most 
 LOW_SPEED_BINS = (0.0, 0.05, 0.10, 0.25, 0.5, 1.0)   # training-speed quantiles of ``speed_bins``
 # Noise that rises with speed (module doc): the variants of ``high_speed_calibration``, the fold
 # designs whose held-out residuals bound b_p, the profile-likelihood rise of the "bound" variant
-HIGH_SPEED_VARIANTS = ("bound", "ml", "beyond-bound", "beyond-ml")
+HIGH_SPEED_VARIANTS = ("bound", "ml", "beyond-bound", "beyond-ml", "typical-ml")
 HIGH_SPEED_DESIGNS = ("recording", "edge", "fast")
 HIGH_SPEED_DELTA = 1.920729410347062    # chi-square(1) 0.95 quantile / 2
 HIGH_SPEED_B_MAX = 1e4                  # b_p <= this (the bound's bracket)
@@ -183,13 +185,14 @@ class Calibration:
         ``input_term``; with ``low_speed`` on, c_ls^2 (latent [+ term @ s] + n0 f(x) / m), n0 =
         [beta] noise, f = ``low_speed_factor`` at the windows' ``speed`` (``window_speeds``);
         with ``high_speed`` on, plus unit sum_p b_p (v_p / r_p)^2 (``high_speed_term``; form
-        "beyond": v_p - m_p where above m_p, the training windows' largest speed, else 0)."""
+        "beyond": v_p - m_p where above m_p, the training windows' largest speed, else 0; form
+        "typical": v_p - r_p where above r_p, their RMS speed, else 0)."""
         if self.high_speed is not None:
             if speed is None:
                 raise ValueError("the high-speed noise needs the windows' speeds")
             hs = self.high_speed
             below = replace(self, high_speed=None).variance(latent, noise, term, speed)
-            beyond = hs["train_speed_max"] if hs.get("form") == "beyond" else None
+            beyond = {"beyond": hs.get("train_speed_max"), "typical": hs["r"]}.get(hs.get("form"))
             return below + float(hs["unit"]) * high_speed_term(speed, hs["b"], hs["r"], beyond)
         latent = np.asarray(latent, dtype=np.float64)
         if self.low_speed is not None:
@@ -825,6 +828,12 @@ def fit_high_speed(e, base, unit: float, phi, delta: float = HIGH_SPEED_DELTA) -
     return {"ml": ml, "bound": bound, "nll": best, "rise": f(bound)[0] - best}
 
 
+def high_speed_form(variant: str) -> str:
+    """The form of a ``HIGH_SPEED_VARIANTS`` name: "beyond", "typical" (its prefix) or "all"."""
+    head = variant.split("-")[0]
+    return head if head in ("beyond", "typical") else "all"
+
+
 def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, positions,
                            dt: float, base: Calibration, rule: str = DEFAULT_RULE, designs=None,
                            variants=None) -> dict:
@@ -834,7 +843,8 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
     variance, input term and the windows' speeds), b by ``fit_high_speed`` on the designs pooled
     (phi = (v_p / r_p)^2, r_p the training windows' RMS speed, unit = ``base.noise_unit`` times
     the fitted noise; form "beyond": phi = (max(0, v_p - m_p) / r_p)^2, m_p the fold's
-    conditioning windows' largest speed). Each entry: {variant, form ("all" or "beyond"),
+    conditioning windows' largest speed; form "typical": m_p their RMS speed). Each entry:
+    {variant, form ("all", "beyond" or "typical"),
     positions, span, r, b, unit, ml, bound, rise, n, train_speed_max, by_fold (z with the
     term), by_speed (per design and position mean z^2 before / after in bins of the training
     speeds' quantiles ``HIGH_SPEED_BINS``)}. {} without a fold design."""
@@ -855,7 +865,7 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
             continue
         with torch.no_grad():
             rows = held_out_predictions(gp, folds, groups if inp else None)
-        e, v, V, M = [], [], [], []
+        e, v, V, M, S = [], [], [], [], []
         for (held, cond), row in zip(folds, rows):
             y, mean, latent = row[:3]
             e.append((y - mean).cpu().numpy())
@@ -863,26 +873,29 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
                                                           row[3] if inp else None, train_speed[held]))
             V.append(train_speed[held])
             M.append(np.broadcast_to(train_speed[cond].max(0), train_speed[held].shape))
-        e, v, V, M = (np.concatenate(a) for a in (e, v, V, M))
+            S.append(np.broadcast_to(np.sqrt(np.mean(train_speed[cond] ** 2, axis=0)), train_speed[held].shape))
+        e, v, V, M, S = (np.concatenate(a) for a in (e, v, V, M, S))
         ok = np.isfinite(e) & np.isfinite(v) & (v > 0)
         if ok.any():
-            data[name] = (e[ok], v[ok], V[ok], M[ok], how)
+            data[name] = (e[ok], v[ok], V[ok], {"beyond": M[ok], "typical": S[ok], "all": None}, how)
     if not data:
         return {}
-    e, v, V, M = (np.concatenate([d[i] for d in data.values()]) for i in range(4))
+    e, v, V = (np.concatenate([d[i] for d in data.values()]) for i in range(3))
+    edge = {form: (None if form == "all" else np.concatenate([d[3][form] for d in data.values()]))
+            for form in ("all", "beyond", "typical")}
     variants = HIGH_SPEED_VARIANTS if variants is None else tuple(variants)
-    fits = {form: fit_high_speed(e, v, unit, high_speed_features(V, r, M if form == "beyond" else None))
-            for form in {("beyond" if x.startswith("beyond-") else "all") for x in variants}}
+    fits = {form: fit_high_speed(e, v, unit, high_speed_features(V, r, edge[form]))
+            for form in {high_speed_form(x) for x in variants}}
     edges = np.quantile(train_speed, HIGH_SPEED_BINS, axis=0)
     out = {}
     for variant in variants:
-        form = "beyond" if variant.startswith("beyond-") else "all"
+        form = high_speed_form(variant)
         fit = fits[form]
-        b = fit[variant.removeprefix("beyond-")]
+        b = fit[variant.removeprefix(f"{form}-")]
         by_fold, by_speed = {}, {}
-        for name, (ed, vd, Vd, Md, how) in data.items():
+        for name, (ed, vd, Vd, Ed, how) in data.items():
             z0 = ed / np.sqrt(vd)
-            z = ed / np.sqrt(vd + unit * high_speed_term(Vd, b, r, Md if form == "beyond" else None))
+            z = ed / np.sqrt(vd + unit * high_speed_term(Vd, b, r, Ed[form]))
             by_fold[name] = z_summary(z, rule, how)
             by_speed[name] = speed_bins(Vd, edges, z0, z)
         out[variant] = {"variant": variant, "form": form, "positions": list(positions), "span": LOW_SPEED_SPAN,

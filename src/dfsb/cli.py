@@ -40,7 +40,7 @@ EVERY_WINDOW_KINDS = ("pi", "sp")
 LOW_SPEED_CHOICES = ("heldout-add", "heldout-mean", "heldout-keep", "train-add", "train-mean",
                      "train-keep", "off")
 # dfsb fit --high-speed-noise: calibration.HIGH_SPEED_VARIANTS and "off"
-HIGH_SPEED_CHOICES = ("bound", "ml", "beyond-bound", "beyond-ml", "off")
+HIGH_SPEED_CHOICES = ("bound", "ml", "beyond-bound", "beyond-ml", "typical-ml", "off")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -228,7 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "its RMS over the training windows, b_p >= 0 from the held-out windows "
                         "(with the fastest 20 %%): the largest the data cannot reject at 1.92 nats "
                         "('bound') or the maximum likelihood ('ml'); 'beyond-*': (v_p - m_p) in place "
-                        "of v_p above m_p, the training windows' largest speed, else 0; default: dfsb.model.HIGH_SPEED "
+                        "of v_p above m_p, the training windows' largest speed, else 0; 'typical-ml': m_p their "
+                        "RMS speed; default: dfsb.model.HIGH_SPEED "
                         "(off for every kind; docs/decisions.md, ## Noise that rises with speed (session 17, "
                         "speednoise))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
