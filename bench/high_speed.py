@@ -13,9 +13,11 @@ The rule (fixed before the battery; per kind pi, sp): (1) more cells in [0.90, 0
 today's, none of today's pushed out; (2) mean NLPD lower, no cell worse by more than 0.10 nats;
 (3) in region none pushed out, mean NLPD not worse by more than 0.02; (4) nRMSE unchanged.
 Variants: bound, ml (phi = (v / r)^2) and beyond-bound, beyond-ml (phi = (max(0, v - m) / r)^2,
-added after the first battery); the verdict scores each that every run has. Met by pi beyond-ml
-only, and again on fresh quick seeds 3-5, but not on fresh full 2 and quick 6-9: off
-(model.HIGH_SPEED = {}); the runs above score every variant on top of the default with the
+added after the first battery) and typical-ml (phi = (max(0, v - s) / r)^2, s the RMS speed,
+added after the third); the verdict scores each that every run has. Met by pi beyond-ml
+only, and again on fresh quick seeds 3-5, but not on fresh full 2 and quick 6-9; sp typical-ml met
+it on quick 10-13 + full 3 and on quick 6-9 + full 2 but missed clause 1 alone on fresh quick 14-17
++ full 4 (session 18): off (model.HIGH_SPEED = {}); the runs above score every variant on top of the default with the
 library's HIGH_SPEED as it was then ({}): pass --high-speed-noise off to examples/testbeds.py to
 score them on the same default again.
 """
@@ -171,17 +173,16 @@ def plots(args):
             p = np.load(f)
             fig, ax = plt.subplots(figsize=(5.5, 4.5))
             lo, hi = np.inf, 0.0
-            for kind in ("pi", "sp"):
+            keys = ("std", *(f"std_high_{v}" for v in VARIANTS))
+            for kind, ls in (("pi", "-"), ("sp", "--")):      # a colour per variant, a line per kind
                 if f"{kind}__y" not in p:
                     continue
                 err = np.abs(p[f"{kind}__y"] - p[f"{kind}__mean"])
-                for key, ls in (("std", "-"), ("std_high_bound", "--"), ("std_high_ml", ":"),
-                                ("std_high_beyond-bound", "-."), ("std_high_beyond-ml", (0, (1, 3))),
-                                ("std_high_typical-ml", (0, (5, 2)))):
+                for i, key in enumerate(keys):
                     if f"{kind}__{key}" not in p:
                         continue
                     rel = reliability(p[f"{kind}__{key}"], err)
-                    ax.plot(rel["std"], rel["rms_error"], ls=ls, marker="o", ms=3,
+                    ax.plot(rel["std"], rel["rms_error"], ls=ls, color=f"C{i}", marker="o", ms=3,
                             label=f"{kind} {key.replace('std_high_', '') if key != 'std' else 'today'}")
                     lo, hi = min(lo, rel["std"].min(), rel["rms_error"].min()), max(hi, rel["std"].max(), rel["rms_error"].max())
             ax.plot([lo * 0.8, hi * 1.25], [lo * 0.8, hi * 1.25], "k--", lw=1, label="ideal")
