@@ -94,7 +94,8 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # 13 of 20 cells in range, quick 8 arm3-tau2 pushed above 0.98, mean NLPD -0.0999 -> -0.0956);
 # sp "typical-ml" met it on two batteries (session 17's fresh seeds; quick 6-9 and full 2) and
 # missed clause 1 alone on fresh quick 14-17 and full 4 (16 -> 16 of 21 in range, none out, mean NLPD
-# lower): off by the rule fixed before that run (docs/testbeds.md, "Form typical replicated")
+# lower), then a pooled rule on fresh quick 18-21 and full 5 in region (seed 21 D_sin 0.980 -> 0.981):
+# off by the rules fixed before those runs (docs/testbeds.md, "Form typical replicated")
 HIGH_SPEED: dict[str, str] = {}
 # The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
 # physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
