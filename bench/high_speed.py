@@ -8,6 +8,8 @@ speed (session 17, speednoise)").
     python bench/high_speed.py diag DIR/quick0 ...       # z^2 by speed, test and held-out
     python bench/high_speed.py verdict DIR/quick0 ... --inregion DIR/inregion.jsonl
     python bench/high_speed.py plots DIR/quick0 ... --out PLOTDIR   # reliability, with and without
+    python bench/high_speed.py pooled --battery A=DIR/quick14,...:DIR/inregion.jsonl --battery B=...
+                                                         # every battery pooled, a bootstrap interval
 
 The rule (fixed before the battery; per kind pi, sp): (1) more cells in [0.90, 0.98] than
 today's, none of today's pushed out; (2) mean NLPD lower, no cell worse by more than 0.10 nats;
@@ -123,6 +125,55 @@ def verdict(args):
     return 0
 
 
+def pooled(args):
+    """Every battery pooled (``--battery NAME=DIR,DIR,...[:INREGION]``): per kind and variant the
+    off-region cells in range today -> variant and those pushed out, the in-region ones likewise,
+    and the mean NLPD change (variant - today) over every off-region cell with a 95 % cluster
+    bootstrap interval (the run directories, one seed's fits each, resampled with replacement;
+    2000 draws, seed 0). An instrument for a rule fixed beforehand, not a verdict."""
+    batteries = []
+    for spec in args.battery:
+        name, _, rest = spec.partition("=")
+        dirs, _, inr = rest.partition(":")
+        rows = cells(dirs.split(","))
+        lines = ([json.loads(x) for x in Path(inr).read_text().splitlines() if x.strip()]
+                 if inr else [])
+        batteries.append((name, rows, lines))
+    rng = np.random.default_rng(0)
+    for kind in ("pi", "sp"):
+        for variant in VARIANTS:
+            rs = [(b, r) for b, rows, _ in batteries for r in rows if r[2] == kind]
+            li = [(b, x) for b, _, lines in batteries for x in lines if x["kind"] == kind]
+            if not rs or not all(variant in r[3]["by_high_speed"] for _, r in rs) \
+                    or not all(variant in x["by_high_speed"] for _, x in li):
+                continue
+            cov = lambda e: e["coverage_2sigma"]
+            var = lambda e: e["by_high_speed"][variant]
+            out = [f"{b} {r[0]} {r[1]}" for b, r in rs if inside(cov(r[3])) and not inside(cov(var(r[3])))]
+            iout = [f"{b} {x['seed']} {x['test']}" for b, x in li if inside(cov(x)) and not inside(cov(var(x)))]
+            clusters = sorted({(b, r[0]) for b, r in rs})
+            d = {c: [var(r[3])["nlpd"] - r[3]["nlpd"] for b, r in rs if (b, r[0]) == c] for c in clusters}
+            draws = []
+            for _ in range(2000):
+                pick = rng.integers(0, len(clusters), len(clusters))
+                draws.append(float(np.mean(np.concatenate([d[clusters[i]] for i in pick]))))
+            change = float(np.mean(np.concatenate(list(d.values()))))
+            print(json.dumps({
+                "kind": kind, "variant": variant, "batteries": [b for b, _, _ in batteries],
+                "cells": len(rs), "in_range": [sum(inside(cov(r[3])) for _, r in rs),
+                                               sum(inside(cov(var(r[3]))) for _, r in rs)],
+                "pushed_out": out, "mean_nlpd_change": change,
+                "mean_nlpd_change_95": [float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))],
+                "per_battery_nlpd_change": {b: float(np.mean([var(r[3])["nlpd"] - r[3]["nlpd"]
+                                                               for bb, r in rs if bb == b]))
+                                            for b, _, _ in batteries},
+                "worst_cell_rise": float(max(x for v in d.values() for x in v)),
+                "inregion_cells": len(li),
+                "inregion_in_range": [sum(inside(cov(x)) for _, x in li), sum(inside(cov(var(x))) for _, x in li)],
+                "inregion_pushed_out": iout}))
+    return 0
+
+
 def diag(args):
     """Per cell and position: test z^2 (today's std) by the test speed over the training
     windows' largest, and the held-out designs' mean z^2 in the training speeds' top bins."""
@@ -201,13 +252,15 @@ def plots(args):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("diag", "verdict", "plots"))
-    ap.add_argument("dirs", nargs="+")
+    ap.add_argument("what", choices=("diag", "verdict", "plots", "pooled"))
+    ap.add_argument("dirs", nargs="*")
+    ap.add_argument("--battery", action="append", default=[],
+                    help="pooled: NAME=DIR,DIR,...[:INREGION.jsonl] (repeat per battery)")
     ap.add_argument("--inregion", default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--beds", default=None)
     args = ap.parse_args(argv)
-    return {"diag": diag, "verdict": verdict, "plots": plots}[args.what](args)
+    return {"diag": diag, "verdict": verdict, "plots": plots, "pooled": pooled}[args.what](args)
 
 
 if __name__ == "__main__":
