@@ -217,3 +217,6 @@ def test_on_through_fit_the_file_and_the_cli(tmp_path, capsys):
     (tmp_path / "beyond").mkdir()
     _, _, info = cli_fit_info(tmp_path / "beyond", capsys, toy(seed=0), "--high-speed-noise", "beyond-ml")
     assert "high-speed noise (beyond-ml)" in info and "max(0, v - m) / r" in info
+    (tmp_path / "typical").mkdir()
+    _, _, info = cli_fit_info(tmp_path / "typical", capsys, toy(seed=0), "--high-speed-noise", "typical-ml")
+    assert "high-speed noise (typical-ml)" in info and "max(0, v - r) / r" in info

@@ -786,13 +786,6 @@ def fast_folds(speed: np.ndarray, origin: np.ndarray, span: int, share: float = 
     return [(held, cond)], f"fastest {share:.0%} in some position, gap {span} steps"
 
 
-def high_speed_nll(b, e2, base, unit, phi) -> float:
-    """Gaussian NLL 1/2 sum (log w + e^2 / w) of residuals with variances w = base + unit phi b
-    (constants dropped)."""
-    w = base + unit * (phi @ np.asarray(b, dtype=np.float64))
-    return float(0.5 * np.sum(np.log(w) + e2 / w))
-
-
 def fit_high_speed(e, base, unit: float, phi, delta: float = HIGH_SPEED_DELTA) -> dict:
     """{ml, bound, nll, rise}: b >= 0 maximising the Gaussian likelihood of residuals e with
     variances base + unit phi b (phi (n, P): (v_p / r_p)^2; L-BFGS-B from 0), and per p the
@@ -812,8 +805,9 @@ def fit_high_speed(e, base, unit: float, phi, delta: float = HIGH_SPEED_DELTA) -
 
     r = minimize(f, np.zeros(P), jac=True, method="L-BFGS-B", bounds=[(0.0, HIGH_SPEED_B_MAX)] * P)
     ml = np.clip(r.x, 0.0, HIGH_SPEED_B_MAX)
-    best = min(f(ml)[0], f(np.zeros(P))[0])
-    if f(np.zeros(P))[0] <= f(ml)[0]:
+    at_zero, at_ml = f(np.zeros(P))[0], f(ml)[0]
+    best = min(at_ml, at_zero)
+    if at_zero <= at_ml:
         ml = np.zeros(P)
     bound = ml.copy()
     for p in range(P):
@@ -859,6 +853,7 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
     if "fast" in designs:
         folds_by["fast"] = fast_folds(train_speed, origin, span)
     inp = base.input_noise
+    below = base.with_high_speed(None)      # the variance the term goes on top of
     data = {}
     for name, (folds, how) in folds_by.items():
         if not folds:
@@ -869,8 +864,8 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
         for (held, cond), row in zip(folds, rows):
             y, mean, latent = row[:3]
             e.append((y - mean).cpu().numpy())
-            v.append(base.with_high_speed(None).variance(latent.cpu().numpy(), noise,
-                                                          row[3] if inp else None, train_speed[held]))
+            v.append(below.variance(latent.cpu().numpy(), noise, row[3] if inp else None,
+                                    train_speed[held]))
             V.append(train_speed[held])
             M.append(np.broadcast_to(train_speed[cond].max(0), train_speed[held].shape))
             S.append(np.broadcast_to(np.sqrt(np.mean(train_speed[cond] ** 2, axis=0)), train_speed[held].shape))

@@ -175,11 +175,11 @@ def _brief(exc: Exception, limit: int = 300) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-
 def _check_variant(what: str, value: str, choices) -> None:
     """A calibration term's variant must be one of ``choices`` (or "off", handled by the caller)."""
     if value not in choices:
         raise ModelError(f"{what} must be one of {', '.join(choices)} or off, got {value!r}")
+
 
 class DynamicsModel:
     """A GP model of y_k (forward: target_{k+1} - target_k; inverse: target_k) on history windows."""
@@ -524,7 +524,7 @@ class DynamicsModel:
         (``calibration.high_speed_calibration``; nothing stored: ``calibrate`` stores one)."""
         return cal.high_speed_calibration(self.gp, origin, *self._fold_span_columns(),
                                           self.input_groups, self.spec.positions, self.config.dt,
-                                          base.with_high_speed(None), rule, variants=variants)
+                                          base, rule, variants=variants)
 
     def window_speeds(self, X, span: int | None = None) -> np.ndarray:
         """(n, positions) |x_p,k - x_p,k-span| / (span dt) at windows X (``calibration.window_speeds``)."""

@@ -238,8 +238,9 @@ def format_info(info: dict) -> str:
         if fast:
             parts = ", ".join(f"{p} b = {b:.3g} at r = {r:.3g} {p} units per s" for p, b, r in
                               zip(fast["positions"], fast["b"], fast["r"]))
-            phi = ("(max(0, v - m) / r)^2, m the training windows' largest speed"
-                   if fast.get("form") == "beyond" else "(v / r)^2")
+            phi = {"beyond": "(max(0, v - m) / r)^2, m the training windows' largest speed",
+                   "typical": "(max(0, v - r) / r)^2, 0 up to the training windows' RMS speed"
+                   }.get(fast.get("form"), "(v / r)^2")
             lines.append(f"            high-speed noise ({fast['variant']}): variance + {fast['unit']:.3g} "
                          f"x sum b {phi}; {parts}")
         floor = c.get("variance_floor")
