@@ -140,37 +140,38 @@ def pooled(args):
                  if inr else [])
         batteries.append((name, rows, lines))
     rng = np.random.default_rng(0)
+    rows = [r for _, rs, _ in batteries for r in rs]
+    lines = [x for _, _, li in batteries for x in li] or None
+    of = {r[0]: b for b, rs, _ in batteries for r in rs}       # run directory -> its battery
     for kind in ("pi", "sp"):
         for variant in VARIANTS:
-            rs = [(b, r) for b, rows, _ in batteries for r in rows if r[2] == kind]
-            li = [(b, x) for b, _, lines in batteries for x in lines if x["kind"] == kind]
-            if not rs or not all(variant in r[3]["by_high_speed"] for _, r in rs) \
-                    or not all(variant in x["by_high_speed"] for _, x in li):
+            rs = [r for r in rows if r[2] == kind]
+            if not rs or not all(variant in r[3]["by_high_speed"] for r in rs) \
+                    or not all(variant in x["by_high_speed"] for x in lines or ()):
                 continue
-            cov = lambda e: e["coverage_2sigma"]
-            var = lambda e: e["by_high_speed"][variant]
-            out = [f"{b} {r[0]} {r[1]}" for b, r in rs if inside(cov(r[3])) and not inside(cov(var(r[3])))]
-            iout = [f"{b} {x['seed']} {x['test']}" for b, x in li if inside(cov(x)) and not inside(cov(var(x)))]
-            clusters = sorted({(b, r[0]) for b, r in rs})
-            d = {c: [var(r[3])["nlpd"] - r[3]["nlpd"] for b, r in rs if (b, r[0]) == c] for c in clusters}
-            draws = []
-            for _ in range(2000):
-                pick = rng.integers(0, len(clusters), len(clusters))
-                draws.append(float(np.mean(np.concatenate([d[clusters[i]] for i in pick]))))
-            change = float(np.mean(np.concatenate(list(d.values()))))
+            v = verdict_kind(rows, lines, kind, variant)    # the counts, over every battery at once
+            d = {}                      # (battery, run directory) -> its cells' NLPD change
+            for r in rs:
+                d.setdefault((of[r[0]], r[0]), []).append(r[3]["by_high_speed"][variant]["nlpd"]
+                                                          - r[3]["nlpd"])
+            clusters = sorted(d)
+            draws = [float(np.mean(np.concatenate([d[clusters[i]] for i in
+                                                   rng.integers(0, len(clusters), len(clusters))])))
+                     for _ in range(2000)]
+            by_battery = {}
+            for r in rs:
+                by_battery.setdefault(of[r[0]], []).append(r[3]["by_high_speed"][variant]["nlpd"]
+                                                           - r[3]["nlpd"])
             print(json.dumps({
                 "kind": kind, "variant": variant, "batteries": [b for b, _, _ in batteries],
-                "cells": len(rs), "in_range": [sum(inside(cov(r[3])) for _, r in rs),
-                                               sum(inside(cov(var(r[3]))) for _, r in rs)],
-                "pushed_out": out, "mean_nlpd_change": change,
+                "cells": v["cells"], "in_range": v["in_range"], "pushed_out": v["pushed_out"],
+                "mean_nlpd_change": v["mean_nlpd"][1] - v["mean_nlpd"][0],
                 "mean_nlpd_change_95": [float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))],
-                "per_battery_nlpd_change": {b: float(np.mean([var(r[3])["nlpd"] - r[3]["nlpd"]
-                                                               for bb, r in rs if bb == b]))
-                                            for b, _, _ in batteries},
-                "worst_cell_rise": float(max(x for v in d.values() for x in v)),
-                "inregion_cells": len(li),
-                "inregion_in_range": [sum(inside(cov(x)) for _, x in li), sum(inside(cov(var(x))) for _, x in li)],
-                "inregion_pushed_out": iout}))
+                "per_battery_nlpd_change": {b: float(np.mean(by_battery[b])) for b, _, _ in batteries},
+                "worst_cell_rise": v["worst_nlpd_rise"],
+                "inregion_cells": v.get("inregion_cells", 0),
+                "inregion_in_range": v.get("inregion_in_range", [0, 0]),
+                "inregion_pushed_out": v.get("inregion_pushed_out", [])}))
     return 0
 
 
