@@ -306,8 +306,7 @@ def score_bed(bed: Bed, kinds: Sequence[str] = MODEL_KINDS, *, max_points: int =
                 by_low[variant] = {**variance_scores(mean, v_ls, y),
                                    **{k: entry[k] for k in ("scale", "a", "s", "norm", "by_fold",
                                                             "by_speed")}}
-            v_default = calib.variance(latent, noise, term, speed if calib.low_speed or calib.high_speed
-                                       else None)   # what one_step_scores scored
+            v_default = calib.variance(latent, noise, term, speed)   # what one_step_scores scored
             by_high, std_high = {}, {}
             t_hs = time.perf_counter()
             measured_high = model.measure_high_speed(origin, calib) if high_speed else {}
