@@ -357,6 +357,33 @@ def held_out_predictions(gp, folds, groups=None):
     return out
 
 
+def held_out_residuals(gp, folds_by: dict, groups, payload) -> dict:
+    """{design: (e, *arrays, how)} over ``folds_by`` ({design: (folds, how)}, empty designs
+    skipped): per fold the held-out residuals e = y - mean of the GP conditioned on the fold's
+    other windows (``held_out_predictions``, with the windows' ``input_term`` where ``groups`` is
+    given) and the arrays ``payload(held, cond, latent, term)`` returns (latent as numpy, term
+    None without ``groups``; its first a variance), each concatenated over the folds and kept
+    where e and that variance are finite; a design with no such window is left out. The one loop
+    of the low- and high-speed calibrations."""
+    data = {}
+    for name, (folds, how) in folds_by.items():
+        if not folds:
+            continue
+        with torch.no_grad():
+            rows = held_out_predictions(gp, folds, groups)
+        e, parts = [], []
+        for (held, cond), row in zip(folds, rows):
+            y, mean, latent = row[:3]
+            e.append((y - mean).cpu().numpy())
+            parts.append(payload(held, cond, latent.cpu().numpy(), row[3] if groups is not None else None))
+        e = np.concatenate(e)
+        arrays = [np.concatenate(a) for a in zip(*parts)]
+        ok = np.isfinite(e) & np.isfinite(arrays[0])
+        if ok.any():
+            data[name] = (e[ok], *(a[ok] for a in arrays), how)
+    return data
+
+
 def held_out_rmse(gp, folds) -> float:
     """RMS of y - mean over every held-out window of ``folds`` (``held_out_predictions``,
     pooled; the targets' units)."""
@@ -684,22 +711,9 @@ def low_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, po
     Xall = gp.X.cpu().numpy()
     train_speed = window_speeds(Xall, groups, dt)
     grid = speed_grid(train_speed)
-    data = {}
-    for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
-        if not folds:
-            continue
-        with torch.no_grad():
-            rows = held_out_predictions(gp, folds, groups if inp else None)
-        e, u, V = [], [], []
-        for (held, _cond), row in zip(folds, rows):
-            y, mean, latent = row[:3]
-            e.append((y - mean).cpu().numpy())
-            u.append(latent.cpu().numpy() + (row[3] @ s_in if inp else 0.0))
-            V.append(train_speed[held])
-        e, u, V = (np.concatenate(a) for a in (e, u, V))
-        ok = np.isfinite(e) & np.isfinite(u)
-        if ok.any():
-            data[name] = (e[ok], u[ok], V[ok], how)
+    data = held_out_residuals(   # per design: (e, u = latent [+ term s], speeds, how)
+        gp, design_folds(gp, origin, span, columns, designs), groups if inp else None,
+        lambda held, _cond, latent, term: (latent + (term @ s_in if inp else 0.0), train_speed[held]))
     if not data:
         return {}
     pooled = [np.concatenate([d[i] for d in data.values()]) for i in range(3)]
@@ -854,23 +868,15 @@ def high_speed_calibration(gp, origin: np.ndarray, span: int, columns, groups, p
         folds_by["fast"] = fast_folds(train_speed, origin, span)
     inp = base.input_noise
     below = base.with_high_speed(None)      # the variance the term goes on top of
+    def payload(held, cond, latent, term):   # the variance below, the speeds, each form's edge
+        V = train_speed[held]
+        return (below.variance(latent, noise, term, V), V,
+                np.broadcast_to(train_speed[cond].max(0), V.shape),
+                np.broadcast_to(np.sqrt(np.mean(train_speed[cond] ** 2, axis=0)), V.shape))
     data = {}
-    for name, (folds, how) in folds_by.items():
-        if not folds:
-            continue
-        with torch.no_grad():
-            rows = held_out_predictions(gp, folds, groups if inp else None)
-        e, v, V, M, S = [], [], [], [], []
-        for (held, cond), row in zip(folds, rows):
-            y, mean, latent = row[:3]
-            e.append((y - mean).cpu().numpy())
-            v.append(below.variance(latent.cpu().numpy(), noise, row[3] if inp else None,
-                                    train_speed[held]))
-            V.append(train_speed[held])
-            M.append(np.broadcast_to(train_speed[cond].max(0), train_speed[held].shape))
-            S.append(np.broadcast_to(np.sqrt(np.mean(train_speed[cond] ** 2, axis=0)), train_speed[held].shape))
-        e, v, V, M, S = (np.concatenate(a) for a in (e, v, V, M, S))
-        ok = np.isfinite(e) & np.isfinite(v) & (v > 0)
+    for name, (e, v, V, M, S, how) in held_out_residuals(gp, folds_by, groups if inp else None,
+                                                         payload).items():
+        ok = v > 0
         if ok.any():
             data[name] = (e[ok], v[ok], V[ok], {"beyond": M[ok], "typical": S[ok], "all": None}, how)
     if not data:
