@@ -19,10 +19,12 @@ added after the first battery) and typical-ml (phi = (max(0, v - s) / r)^2, s th
 added after the third); the verdict scores each that every run has. Met by pi beyond-ml
 only, and again on fresh quick seeds 3-5, but not on fresh full 2 and quick 6-9; sp typical-ml met
 it on quick 10-13 + full 3 and on quick 6-9 + full 2 but missed clause 1 alone on fresh quick 14-17
-+ full 4, and a pooled rule in region on fresh quick 18-21 + full 5 (session 18): off
-(model.HIGH_SPEED = {}). The runs above score every variant on top of the default with the
-library's HIGH_SPEED as it was then ({}): pass --high-speed-noise off to examples/testbeds.py to
-score them on the same default again.
++ full 4, and a pooled rule in region on fresh quick 18-21 + full 5 (session 18); then a pooled
+rule fixed before fresh quick 22-29 + full 6-7 (``pooled``: NLPD interval below 0, the range
+counted once) held, so sp's default is typical-ml (session 19: model.HIGH_SPEED = {"sp":
+"typical-ml"}). The runs above score every variant on top of the default with the library's
+HIGH_SPEED as it was then ({}): pass --high-speed-noise off to examples/testbeds.py to score them
+on the same default again.
 """
 
 from __future__ import annotations

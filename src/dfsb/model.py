@@ -88,15 +88,15 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # Noise that rises with speed (``calibration.high_speed_calibration``): kind -> the variant
 # (``calibration.HIGH_SPEED_VARIANTS``) whose term unit sum_p b_p phi_p(v_p) ``fit`` adds to the
 # calibrated one-step predictive variance; a kind not named has none (docs/decisions.md, "Noise
-# that rises with speed (session 17, speednoise)"): off for every kind. pi "beyond-ml" (its form
-# chosen after a first battery) met the rule there (36 -> 37 of 50 off-region cells, mean NLPD
-# 0.31491 -> 0.31485) and on fresh quick seeds 3-5, but failed on fresh full 2 and quick 6-9 (14 ->
-# 13 of 20 cells in range, quick 8 arm3-tau2 pushed above 0.98, mean NLPD -0.0999 -> -0.0956);
-# sp "typical-ml" met it on two batteries (session 17's fresh seeds; quick 6-9 and full 2) and
-# missed clause 1 alone on fresh quick 14-17 and full 4 (16 -> 16 of 21 in range, none out, mean NLPD
-# lower), then a pooled rule on fresh quick 18-21 and full 5 in region (seed 21 D_sin 0.980 -> 0.981):
-# off by the rules fixed before those runs (docs/testbeds.md, "Form typical replicated")
-HIGH_SPEED: dict[str, str] = {}
+# that rises with speed (session 17, speednoise)" and "The high-speed term for sp (session 19)").
+# sp "typical-ml" (phi_p = (max(0, v_p - s_p) / r_p)^2, s_p the conditioning windows' RMS speed):
+# by the pooled rule fixed before its fresh batteries (quick 22-29, full 6-7; in region seeds
+# 25-34), off region 20 -> 22 of 40 cells in [0.90, 0.98], none pushed out, mean NLPD change
+# -0.0094 (95 % cluster bootstrap -0.0167 to -0.0033), no cell worse by more than 0.005 nats; in
+# region 16 -> 17 of 20, none out. Per battery it had missed single cells at the range's edges
+# (sessions 17-18: quick 14-17 gained none; in region seed 21 D_sin 0.980 -> 0.981). pi stays
+# off: it pushed cells out on two batteries (quick 13 arm3-tau2, full 5 whirl)
+HIGH_SPEED: dict[str, str] = {"sp": "typical-ml"}
 # The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
 # physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
 # to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);
