@@ -28,6 +28,9 @@ thread. Rows:
              L-BFGS training (``train_s``); ``cpu_s``: their CPU seconds (process_time);
              ``"iter": 0`` in the row: the start's seconds alone.
 
+With `--z-trained`, each sparse np row also runs with its inducing windows trained (`dfsb fit
+--optimise-inducing`, as SGPR trains its own), GPyTorch's fit seconds over its own beside it.
+
 Beds: EMPS (train DATA_EMPS.mat, test DATA_EMPS_PULSES.mat, examples/emps/emps.toml, the
 README's `dfsb fit` settings) at n = 2000 and 8400 evenly spread windows and every window: exact
 SP (2000 only), sparse SP as `dfsb fit` does at that n (m = cli.AUTO_INDUCING), sparse np (same
@@ -239,9 +242,10 @@ def emps_rows(out: Path, m: int, ns, exact: bool) -> list[dict]:
 
 
 def np_rows(bed, tag, train, test, fit, cap, m, max_points, out) -> list[dict]:
-    """The sparse np row (ARD RBF on the raw windows), GPyTorch's on the same windows, and the
+    """The sparse np row (ARD RBF on the raw windows), GPyTorch's on the same windows, the
     sparse np with `dfsb fit --model np`'s own R (structured; not a model GPyTorch's RBFKernel
-    holds, so beside the table only: `--structured-np`)."""
+    holds, so beside the table only: `--structured-np`) and the sparse np with its inducing
+    windows trained as GPyTorch trains its own (`dfsb fit --optimise-inducing`: `--z-trained`)."""
     model = str(out / f"{tag}-sparse-np.pt")
     data = [a for f in train for a in ("--data", f)]
     return [{"bed": bed, "label": "sparse np", "engine": "dfsb", "test": test, "model": model,
@@ -250,7 +254,11 @@ def np_rows(bed, tag, train, test, fit, cap, m, max_points, out) -> list[dict]:
              "np_model": model, "train": train, "max_points": max_points, "m": m, "iter": 100},
             {"bed": bed, "label": "sparse np (R structured)", "engine": "dfsb", "test": test,
              "model": model.replace("-np.pt", "-np-structured.pt"),
-             "fit": [*data, *fit, "--model", "np", "--sparse", str(m), *cap]}]
+             "fit": [*data, *fit, "--model", "np", "--sparse", str(m), *cap]},
+            {"bed": bed, "label": "sparse np (Z trained)", "engine": "dfsb", "test": test,
+             "model": model.replace("-np.pt", "-np-z.pt"),
+             "fit": [*data, *fit, "--model", "np", "--r", "identity", "--sparse", str(m), *cap,
+                     "--optimise-inducing"]}]
 
 
 def plant_rows(out: Path, m: int, durations) -> list[dict]:
@@ -284,7 +292,7 @@ def table(rows) -> str:
     head = ("| bed | n | model | m | fit s | wall s | peak MB | test nRMSE | reference | NLPD | "
             "2-sigma cov. | GPyTorch / dfsb np: fit, per evaluation | load |\n"
             "| --- | ---: | --- |" + " ---: |" * 10 + "\n")
-    lines, np_fit = [], {}
+    lines, np_fit, gp_fit = [], {}, {}
     for r in rows:
         key = (r["bed"], r.get("n"))
         if r.get("skipped") or r.get("error"):
@@ -296,6 +304,10 @@ def table(rows) -> str:
         ratio = ""
         if r["engine"] == "gpytorch" and key in np_fit:
             ratio = f"{r['fit_s'] / np_fit[key]:.2f}x, {r['eval_ratio']:.2f}x"
+        if r["engine"] == "gpytorch":
+            gp_fit[key] = r["fit_s"]
+        if r["label"] == "sparse np (Z trained)" and key in gp_fit:   # GPyTorch / this row's fit
+            ratio = f"{gp_fit[key] / r['fit_s']:.2f}x (fit)"
         lines.append(f"| {r['bed']} | {r['n']} | {r['label']} | {r.get('m') or '-'} | "
                      f"{r['fit_s']:.1f} | {_f(r.get('wall_s'), '.1f')} | {r['peak_mb']:.0f} | "
                      f"{r['nrmse']:.4f} | {_f(r['reference_nrmse'], '.4f')} | {r['nlpd']:.2f} | "
@@ -314,6 +326,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-exact", action="store_true", help="no exact SP row")
     ap.add_argument("--structured-np", action="store_true",
                     help="also the sparse np rows with np's default R (structured)")
+    ap.add_argument("--z-trained", action="store_true",
+                    help="also the sparse np rows with their inducing windows trained "
+                         "(dfsb fit --optimise-inducing), GPyTorch's ratio to them beside")
     ap.add_argument("--only", default=None, help="comma list of labels to run")
     args = ap.parse_args(argv)
     if args.row:
@@ -331,6 +346,8 @@ def main(argv=None) -> int:
         rows += plant_rows(args.out, m, [int(s) for s in args.plant_s.split(",")])
     if not args.structured_np:
         rows = [r for r in rows if r["label"] != "sparse np (R structured)"]
+    if not args.z_trained:
+        rows = [r for r in rows if r["label"] != "sparse np (Z trained)"]
     if args.only:
         rows = [r for r in rows if r["label"] in args.only.split(",")]
     done = []

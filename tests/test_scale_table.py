@@ -30,7 +30,7 @@ def plant(tmp_path_factory):
 
 def test_np_and_gpytorch_rows_give_every_column(plant):
     pytest.importorskip("gpytorch")
-    np_row, gpy_row, _ = st.np_rows("plant", "tiny", [str(plant / "s0.npz")], str(plant / "s1.npz"),
+    np_row, gpy_row, *_ = st.np_rows("plant", "tiny", [str(plant / "s0.npz")], str(plant / "s1.npz"),
                                     st.PLANT_TASK, ["--max-points", "0"], 8, None, plant)
     ours = st.run_row(np_row)
     theirs = st.run_row(gpy_row)
@@ -61,8 +61,9 @@ def test_gpytorch_row_is_skipped_without_the_bench_extra(monkeypatch):
 
 def test_rows_are_what_dfsb_fit_runs_by_default(tmp_path):
     rows = st.emps_rows(tmp_path, cli.AUTO_INDUCING, [2000, 8400, 0], exact=True)
-    assert [r["label"] for r in rows[:5]] == ["exact SP", "sparse SP", "sparse np", "GPyTorch SGPR",
-                                             "sparse np (R structured)"]
+    assert [r["label"] for r in rows[:6]] == ["exact SP", "sparse SP", "sparse np", "GPyTorch SGPR",
+                                             "sparse np (R structured)", "sparse np (Z trained)"]
+    assert rows[5]["fit"] == [*rows[2]["fit"], "--optimise-inducing"]   # the same fit, Z trained
     parser = cli.build_parser()
     for r in rows:
         if r["engine"] == "dfsb":       # every row is a valid `dfsb fit` command line
