@@ -2,9 +2,9 @@
 is the 1.92-nat bound of the Gaussian likelihood and covers a known slope as often as a 95 %
 interval should; on windows whose noise rises with speed the term recovers the slope and covers
 windows faster than the training ones that one homoscedastic noise under-covers; with
-homoscedastic noise it stays near off; sp's default ("typical-ml"), off for the other kinds (their
-predictive to the bit, nothing stored, an older file predicts as before); on through fit, the file
-and the CLI."""
+homoscedastic noise it stays near off; pi's and sp's default ("typical-ml"); "off" is the
+predictive without it to the bit (nothing stored, an older file predicts as before); on through
+fit, the file and the CLI."""
 
 import json
 
@@ -135,20 +135,20 @@ def pi_model():
     return fit_physics_toy("pi", high_speed="off")
 
 
-def test_sp_typical_ml_by_default_pi_off():
-    """model.HIGH_SPEED: "typical-ml" for sp (session 19's pooled rule), off for every other kind;
-    sp's default fit carries it (0 up to the training windows' RMS speed), "off" drops it."""
+def test_typical_ml_by_default_for_pi_and_sp():
+    """model.HIGH_SPEED: "typical-ml" for pi and sp (session 19's pooled rules), off for every
+    other kind; a default fit carries it (0 up to the training windows' RMS speed), "off" drops
+    it."""
     from dfsb import model as model_module
-    assert model_module.HIGH_SPEED == {"sp": "typical-ml"}
-    sp = fit_physics_toy("sp")
-    hs = sp.calibration.high_speed
-    assert hs["variant"] == "typical-ml" and hs["form"] == "typical"
+    assert model_module.HIGH_SPEED == {"pi": "typical-ml", "sp": "typical-ml"}
+    for kind in ("pi", "sp"):
+        hs = fit_physics_toy(kind).calibration.high_speed
+        assert hs["variant"] == "typical-ml" and hs["form"] == "typical"
     assert fit_physics_toy("sp", high_speed="off").calibration.high_speed is None
-    assert fit_physics_toy("pi").calibration.high_speed is None
 
 
-def test_off_for_pi_and_beyond_ml_only_above_the_training_speeds(pi_model):
-    """A pi fit (off by default) with "beyond-ml" is the off fit with
+def test_beyond_ml_only_above_the_training_speeds(pi_model):
+    """A pi fit with "beyond-ml" is the off fit with
     the term on top: the same calibration below it, the variance equal at every window no faster
     than the training ones and the off fit's plus unit * the closed-form term elsewhere."""
     model = fit_physics_toy("pi", high_speed="beyond-ml")

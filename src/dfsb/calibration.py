@@ -61,9 +61,9 @@ widens) or f's mean over the training windows (form "mean": the ML-II noise stay
 c_ls: the quantile rule on the held-out z with the factor, floored at 1; form "keep" (m = 1):
 floored at the calibration's own scale (c_in or c) as well, so no window's variance falls.
 
-Noise that rises with speed (``high_speed_calibration``, ``Calibration.high_speed``; sp's default
-"typical-ml", ``model.HIGH_SPEED``; docs/decisions.md, "Noise that rises with speed (session 17,
-speednoise)" and "The high-speed term for sp (session 19)"):
+Noise that rises with speed (``high_speed_calibration``, ``Calibration.high_speed``; pi's and
+sp's default "typical-ml", ``model.HIGH_SPEED``; docs/decisions.md, "Noise that rises with speed
+(session 17, speednoise)" and "The high-speed term for pi and sp (session 19)"):
 the mirror of the low-speed factor for a test run faster than the training data. On top of the
 calibrated variance v_c(x) above (every part of it kept), v(x) = v_c(x) + c^2 n0 sum_p b_p
 (v_p / r_p)^2, v_p the window's speed (``window_speeds``), r_p the RMS speed of position p over

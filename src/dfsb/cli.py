@@ -230,8 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "('bound') or the maximum likelihood ('ml'); 'beyond-*': (v_p - m_p) in place "
                         "of v_p above m_p, the training windows' largest speed, else 0; 'typical-ml': m_p their "
                         "RMS speed; default: dfsb.model.HIGH_SPEED "
-                        "(sp: typical-ml, the others off; docs/decisions.md, ## Noise that rises with speed "
-                        "(session 17, speednoise) and ## The high-speed term for sp (session 19))")
+                        "(pi and sp: typical-ml, the others off; docs/decisions.md, ## Noise that rises with speed "
+                        "(session 17, speednoise) and ## The high-speed term for pi and sp (session 19))")
     p.add_argument("--range-guard", action=argparse.BooleanOptionalAction, default=None,
                    help="np: also refit with every RBF lengthscale bounded at its input's training "
                         "range and keep that fit where it predicts held-out training windows better "

@@ -88,15 +88,16 @@ LOW_SPEED: dict[str, str] = {"sp": "heldout-keep"}
 # Noise that rises with speed (``calibration.high_speed_calibration``): kind -> the variant
 # (``calibration.HIGH_SPEED_VARIANTS``) whose term unit sum_p b_p phi_p(v_p) ``fit`` adds to the
 # calibrated one-step predictive variance; a kind not named has none (docs/decisions.md, "Noise
-# that rises with speed (session 17, speednoise)" and "The high-speed term for sp (session 19)").
-# sp "typical-ml" (phi_p = (max(0, v_p - s_p) / r_p)^2, s_p the conditioning windows' RMS speed):
-# by the pooled rule fixed before its fresh batteries (quick 22-29, full 6-7; in region seeds
-# 25-34), off region 20 -> 22 of 40 cells in [0.90, 0.98], none pushed out, mean NLPD change
-# -0.0094 (95 % cluster bootstrap -0.0167 to -0.0033), no cell worse by more than 0.005 nats; in
-# region 16 -> 17 of 20, none out. Per battery it had missed single cells at the range's edges
-# (sessions 17-18: quick 14-17 gained none; in region seed 21 D_sin 0.980 -> 0.981). pi stays
-# off: it pushed cells out on two batteries (quick 13 arm3-tau2, full 5 whirl)
-HIGH_SPEED: dict[str, str] = {"sp": "typical-ml"}
+# that rises with speed (session 17, speednoise)" and "The high-speed term for pi and sp (session
+# 19)").
+# "typical-ml" (phi_p = (max(0, v_p - s_p) / r_p)^2, s_p the conditioning windows' RMS speed) for
+# pi and sp, each by the pooled rule fixed before its own fresh batteries (sp: quick 22-29, full
+# 6-7, in region seeds 25-34: off region 20 -> 22 of 40 cells in [0.90, 0.98], none pushed out,
+# mean NLPD change -0.0094 [95 % cluster bootstrap -0.0167, -0.0033], in region 16 -> 17 of 20;
+# pi: quick 30-37, full 8-9, in region 35-44: 27 -> 30 of 40, none out, -0.0132 [-0.0263,
+# -0.0049], in region 14 -> 16 of 20). Per battery it had missed single cells at the range's
+# edges (sessions 17-18: quick 14-17 gained none; in region seed 21 D_sin 0.980 -> 0.981)
+HIGH_SPEED: dict[str, str] = {"pi": "typical-ml", "sp": "typical-ml"}
 # The variance-only floor (``ExactGP.variance_floor``): kind -> a margin m (log units; the pruned
 # physics scales raised to start - m, ``gp.raised_scales``) or "profile" (each pruned scale raised
 # to the largest value whose NLL rise on the training data is <= 1.92 nats, ``gp.profile_scales``);
