@@ -21,7 +21,8 @@ only, and again on fresh quick seeds 3-5, but not on fresh full 2 and quick 6-9;
 it on quick 10-13 + full 3 and on quick 6-9 + full 2 but missed clause 1 alone on fresh quick 14-17
 + full 4, and a pooled rule in region on fresh quick 18-21 + full 5 (session 18); then a pooled
 rule fixed before fresh quick 22-29 + full 6-7 (``pooled``: NLPD interval below 0, the range
-counted once) held, so sp's default is typical-ml (session 19: model.HIGH_SPEED = {"sp":
+counted once) held, so sp's default is typical-ml, and the same rule for pi on fresh quick
+30-37 + full 8-9 held too (session 19: model.HIGH_SPEED = {"pi": "typical-ml", "sp":
 "typical-ml"}). The runs above score every variant on top of the default with the library's
 HIGH_SPEED as it was then ({}): pass --high-speed-noise off to examples/testbeds.py to score them
 on the same default again.
