@@ -137,8 +137,7 @@ def pi_model():
 
 def test_typical_ml_by_default_for_pi_and_sp():
     """model.HIGH_SPEED: "typical-ml" for pi and sp (session 19's pooled rules), off for every
-    other kind; a default fit carries it (0 up to the training windows' RMS speed), "off" drops
-    it."""
+    other kind; a default fit carries it, "off" drops it."""
     from dfsb import model as model_module
     assert model_module.HIGH_SPEED == {"pi": "typical-ml", "sp": "typical-ml"}
     for kind in ("pi", "sp"):
