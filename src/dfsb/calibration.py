@@ -365,7 +365,7 @@ def held_out_residuals(gp, folds_by: dict, groups, payload) -> dict:
     given) and the arrays ``payload(held, cond, latent, term)`` returns (latent as numpy, term
     None without ``groups``; its first a variance), each concatenated over the folds and kept
     where e and that variance are finite; a design with no such window is left out. The one loop
-    of the low- and high-speed calibrations."""
+    of the input-noise, low- and high-speed calibrations."""
     data = {}
     for name, (folds, how) in folds_by.items():
         if not folds:
@@ -569,15 +569,12 @@ def input_noise_calibration(gp, origin: np.ndarray, span: int, columns, groups, 
     noise + term s), c_in = max(1, the largest). {} without a fold design."""
     noise = gp.target_noise_var
     data = {}
-    for name, (folds, how) in design_folds(gp, origin, span, columns, designs).items():
-        with torch.no_grad():        # input_term takes its own gradients
-            parts = [((y - mean).cpu().numpy(), latent.cpu().numpy(), term)
-                     for y, mean, latent, term in held_out_predictions(gp, folds, groups)]
-        if parts:
-            e, v, T = (np.concatenate(a) for a in zip(*parts))
-            ok = np.isfinite(e) & np.isfinite(v) & np.all(np.isfinite(T), 1)
-            if ok.any():
-                data[name] = (e[ok], v[ok], T[ok], how)
+    folds_by = design_folds(gp, origin, span, columns, designs)
+    for name, (e, v, T, how) in held_out_residuals(
+            gp, folds_by, groups, lambda _held, _cond, latent, term: (latent, term)).items():
+        ok = np.all(np.isfinite(T), 1)
+        if ok.any():
+            data[name] = (e[ok], v[ok], T[ok], how)
     if not data:
         return {}
     pooled = [np.concatenate([d[i] for d in data.values()]) for i in range(3)]
