@@ -147,8 +147,8 @@ def pooled(args):
     lines = [x for _, _, li in batteries for x in li] or None
     of = {r[0]: b for b, rs, _ in batteries for r in rs}       # run directory -> its battery
     for kind in ("pi", "sp"):
+        rs = [r for r in rows if r[2] == kind]
         for variant in VARIANTS:
-            rs = [r for r in rows if r[2] == kind]
             if not rs or not all(variant in r[3]["by_high_speed"] for r in rs) \
                     or not all(variant in x["by_high_speed"] for x in lines or ()):
                 continue
@@ -161,10 +161,9 @@ def pooled(args):
             draws = [float(np.mean(np.concatenate([d[clusters[i]] for i in
                                                    rng.integers(0, len(clusters), len(clusters))])))
                      for _ in range(2000)]
-            by_battery = {}
-            for r in rs:
-                by_battery.setdefault(of[r[0]], []).append(r[3]["by_high_speed"][variant]["nlpd"]
-                                                           - r[3]["nlpd"])
+            by_battery = {}             # battery -> its cells' changes, in the rows' order
+            for (b, _), changes in d.items():
+                by_battery.setdefault(b, []).extend(changes)
             print(json.dumps({
                 "kind": kind, "variant": variant, "batteries": [b for b, _, _ in batteries],
                 "cells": v["cells"], "in_range": v["in_range"], "pushed_out": v["pushed_out"],
