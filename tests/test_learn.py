@@ -650,6 +650,26 @@ def test_excitations_respect_the_limits(kind):
     assert np.abs(np.diff(u, prepend=0.0)).max() <= P.rate_max * P.dt * (1 + 1e-9)
 
 
+def test_chirp_amplitude_scales_the_sweep(tmp_path, monkeypatch):
+    """``excitation_amplitude`` A: the chirp is A x u_max at most (the same sweep, scaled, where
+    the rate limit does not bind), ``--excitation-amplitude`` reaches the settings, and an
+    amplitude outside (0, 1] is one clear error."""
+    lo, hi = (excitation_setpoints("chirp", 1.5, 3, P, a) for a in (0.15, 0.3))
+    assert np.abs(lo).max() <= 0.15 * P.u_max + 1e-12 and np.abs(lo).max() > 0.12 * P.u_max
+    np.testing.assert_allclose(2 * lo, hi, rtol=1e-9, atol=1e-12)
+    assert np.abs(np.diff(hi, prepend=0.0)).max() <= P.rate_max * P.dt * (1 + 1e-9)
+    import dfsb.learn as dl
+    seen = []
+    monkeypatch.setattr(dl, "learn_command", lambda *a, settings=None, **kw:
+                        seen.append(settings) or {"limit_violations": 0})
+    assert main(["learn", "--kind", "sp", "--excitation-amplitude", "0.45", "--out", str(tmp_path)]) == 0
+    assert main(["learn", "--kind", "sp", "--out", str(tmp_path)]) == 0
+    assert [x.excitation_amplitude for x in seen] == [0.45, LearnSettings().excitation_amplitude]
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(DfsbError, match="excitation_amplitude"):
+            LearnSettings(excitation_amplitude=bad)
+
+
 def test_default_exploration_is_a_short_sweep_within_the_limits(tmp_path):
     """The default episode 0 (the 1.5 s chirp, docs/learn.md) on the plant: 210 set-points in
     the box and the rate limit, a sweep that speeds up (zero crossings of its second half closer

@@ -308,6 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episode 0 (default chirp: a resonance sweep)")
     p.add_argument("--excitation-s", type=float, default=None, metavar="S",
                    help="seconds of episode 0 (default 1.5, at most 10)")
+    p.add_argument("--excitation-amplitude", type=float, default=None, metavar="A",
+                   help="the chirp's amplitude, a share of the set-point box (default 0.8)")
     p.add_argument("--max-points", type=_positive_int, default=None, help="windows per fit (default 800)")
     p.add_argument("--balance", choices=("lqr", "mpc"), default=None,
                    help="near upright: LQR on the model linearised there (default) or the MPC's cost")
@@ -602,7 +604,8 @@ def cmd_learn(args) -> int:
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),
                              ("kicks", args.kicks), ("plan_model", args.plan_model),
                              ("give_up", args.give_up),
-                             ("excitation_s", args.excitation_s)) if v is not None}
+                             ("excitation_s", args.excitation_s),
+                             ("excitation_amplitude", args.excitation_amplitude)) if v is not None}
     s = replace(s, mpc=replace(s.mpc, **mpc), gif=not args.no_gif, **top)
     res = learn_command(args.kind, args.out, physics_path=args.physics, episodes=args.episodes,
                         seed=args.seed, quiet=args.quiet, settings=s)

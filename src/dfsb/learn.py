@@ -50,6 +50,7 @@ class LearnSettings:
 
     excitation: str = "chirp"     # episode 0: "sin" (D_sin), "trw" (D_trw), "chirp" (sweep)
     excitation_s: float = 1.5     # s, episode 0 (<= 10; 1.5 s chosen over 4, 3, 2 on 30 seeds: docs/learn.md)
+    excitation_amplitude: float = 0.8   # the chirp's amplitude, a share of u_max (docs/learn.md)
     episode_s: float = 4.0        # s, each learning episode (<= 4)
     hold_s: float = 3.0           # s within success_tol after the swing-up = success
     success_tol: float = 0.2      # rad
@@ -80,6 +81,8 @@ class LearnSettings:
             raise DfsbError(f"give_up must be never, late or first, not {self.give_up!r}")
         if self.plan_model not in ("model", "physics", "robust"):
             raise DfsbError(f"plan_model must be model, physics or robust, not {self.plan_model!r}")
+        if not 0 < self.excitation_amplitude <= 1:
+            raise DfsbError(f"excitation_amplitude must be in (0, 1], not {self.excitation_amplitude!r}")
         if self.max_episodes < 0 or self.max_points < 10:
             raise DfsbError("max_episodes must be >= 0 and max_points >= 10")
 
@@ -118,10 +121,10 @@ def _truth(env):
     return plant.true_state() if plant is not None and hasattr(plant, "true_state") else None
 
 
-def excitation_setpoints(kind: str, duration: float, seed: int, p) -> np.ndarray:
+def excitation_setpoints(kind: str, duration: float, seed: int, p, amplitude: float = 0.8) -> np.ndarray:
     """Set-points of episode 0: D_sin / D_trw of dfsb.plant.excitation without the taming
-    (which simulates the plant), or a resonance sweep ("chirp": 0.5 -> 2.0 Hz, 0.8 u_max,
-    faded in over 0.5 s, random phase); all within the box and 98 % of the rate limit."""
+    (which simulates the plant), or a resonance sweep ("chirp": 0.5 -> 2.0 Hz, ``amplitude``
+    x u_max, faded in over 0.5 s, random phase); all within the box and 98 % of the rate limit."""
     from .plant.excitation import sum_of_sines, triangle_waves
     from .plant.sim import limit_setpoints
 
@@ -135,7 +138,7 @@ def excitation_setpoints(kind: str, duration: float, seed: int, p) -> np.ndarray
         f0, f1 = 0.5, 2.0
         phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) * t ** 2 / max(t[-1], p.dt)) + rng.uniform(0, 2 * np.pi)
         fade = np.sin(0.5 * np.pi * np.clip(t / 0.5, 0, 1)) ** 2
-        u = 0.8 * p.u_max * fade * np.sin(phase)
+        u = amplitude * p.u_max * fade * np.sin(phase)
         u = limit_setpoints(u, p.replace(rate_max=0.98 * p.rate_max))
     return np.clip(u, -p.u_max, p.u_max)
 
@@ -406,7 +409,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
         obs, _ = env.reset(seed=ep_seed[0])
         log = _Log(obs)
         applied = []
-        for u in excitation_setpoints(s.excitation, s.excitation_s, exc_seed, p):
+        for u in excitation_setpoints(s.excitation, s.excitation_s, exc_seed, p, s.excitation_amplitude):
             u = lim.clamp(float(u), log.sent[-1] if log.sent else 0.0)
             obs, _, _, _, info = env.step(np.array([u]))
             applied.append(info.get("u"))
