@@ -121,7 +121,8 @@ def _truth(env):
     return plant.true_state() if plant is not None and hasattr(plant, "true_state") else None
 
 
-def excitation_setpoints(kind: str, duration: float, seed: int, p, amplitude: float = 0.8) -> np.ndarray:
+def excitation_setpoints(kind: str, duration: float, seed: int, p,
+                         amplitude: float = LearnSettings.excitation_amplitude) -> np.ndarray:
     """Set-points of episode 0: D_sin / D_trw of dfsb.plant.excitation without the taming
     (which simulates the plant), or a resonance sweep ("chirp": 0.5 -> 2.0 Hz, ``amplitude``
     x u_max, faded in over 0.5 s, random phase); all within the box and 98 % of the rate limit."""
