@@ -122,6 +122,13 @@ WAIT_ERR = 0.2           # rad: lqr-wait's default |wrap(theta - pi)| bound (whe
 WAIT_MAX = 70            # steps (0.5 s) lqr-wait waits at most
 EST_STEPS = 25           # steps after the switch of the estimate-error table
 GREY = ("lqr-grey", "oracle-grey")   # session 15's (``Candidates._grey``)
+#   session 21's variants on lqr-grey's fit (``Candidates._grey_variant``): "grey-ztrue" (a
+#   diagnostic: z the simulator's), "grey-zX" (the gain on z = X z^), "grey-mmX" (one gain for
+#   the models at z^ X, z^, z^ / X: ``UM.multi_model_gain``); the filter on lqr-grey's model
+
+
+def _is_grey(name: str) -> bool:
+    return name in GREY or name.startswith("grey-")
 GREY_START = 100          # samples before the switch that lqr-grey's filter starts (0.71 s)
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
@@ -461,8 +468,8 @@ class Candidates:
                     dyn.state_from_history(th, al, sent), M.nearest_upright(th[-1])))[0])
             return lambda th, al, sent, plant: float(-(K @ (UM.augmented_state(dyn, th, al, sent) - np.r_[
                 bal.rest_state(M.nearest_upright(th[-1])), 0.0]))[0])
-        if name in GREY:
-            g = self._grey_at(ctrl, name)
+        if _is_grey(name):
+            g = self._grey_at(ctrl, name) if name in GREY else self._grey_variant(ctrl, name)
             if g is None:                 # no fit or no stabilising gain: the loop's LQR
                 return self.make("lqr", ctrl, k, x, prev)
             return GreyPolicy(g, self.p)
@@ -503,6 +510,40 @@ class Candidates:
                 info["stable"] = False
                 self._grey[key] = None
                 self._grey[(id(ctrl), name, "info")] = info
+        return self._grey[key]
+
+    def _grey_variant(self, ctrl, name):
+        """session 21's variants of lqr-grey (``GREY``'s note): the same fit and filter, the gain
+        designed on z changed (grey-ztrue, grey-zX) or for three z at once (grey-mmX)."""
+        key = (id(ctrl), name)
+        if key not in self._grey:
+            base = self._grey_at(ctrl, "lqr-grey")
+            self._grey[key] = None
+            if base is None:
+                return None
+            p, model, K, Q, info = base
+            dt, zi = self.p.dt, GB.NAMES.index("z")
+
+            def at(z):
+                q = np.array(p, np.float64)
+                q[zi] = min(max(z, GB.LO[zi]), GB.HI[zi])
+                return GB.GreyModel(q, ctrl.dyn, dt)
+            try:
+                if name == "grey-ztrue":
+                    K = at(GB.plant_values(self.p)[zi]).lqr(ctrl.s, dt)
+                elif name.startswith("grey-mm"):
+                    x = float(name[len("grey-mm"):])
+                    ms = [at(p[zi] * x), model, at(p[zi] / x)]
+                    Qw, R, N = model.lqr_weights(ctrl.s, dt)
+                    K = UM.multi_model_gain([(m.A, m.B[:, None]) for m in ms], Qw, R, N, K[None])
+                    if K is None:
+                        return None
+                    K = K[0]
+                else:
+                    K = at(p[zi] * float(name[len("grey-z"):])).lqr(ctrl.s, dt)
+            except (ValueError, np.linalg.LinAlgError):
+                return None
+            self._grey[key] = (p, model, K, Q, info)
         return self._grey[key]
 
     def _wait(self, ctrl, max_err: float, max_rate: float):
@@ -789,7 +830,7 @@ class Brancher:
             rec["robust"] = {n: self.cands._gains[(id(ctrl), n)][2] for n in self.names if n in ROBUST}
             rec["pred"] = UM.prediction_errors(self.cands.affine(ctrl, self.names), ctrl.dyn.state_from_history,
                                                th, al, sent, i0, n, PRED_HORIZON)
-        g_names = [n for n in self.names if n in GREY]
+        g_names = [n for n in self.names if _is_grey(n)]
         if g_names:                       # the grey box's fit and its controller's radius on the plant
             t = self.cands._oracle.setdefault(False, oracle_terms(self.cands.p, ctrl.s))
             V = E.encoder_variance(self.cands.p)
@@ -996,7 +1037,7 @@ def _grey_table(main, names) -> None:
     linearised plant (held split by it), the fitted parameters against the config's
     (``GB.plant_values``, a diagnostic), the arm's estimate error, and the alpha -> theta
     response at upright against the plant's (``GB.alpha_to_theta``)."""
-    g = [n for n in names if n in GREY]
+    g = [n for n in names if _is_grey(n)]
     rg = [r for r in main if r.get("grey")]
     if not g or not rg:
         return

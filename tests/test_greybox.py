@@ -30,15 +30,18 @@ def sin_data():
 
 
 def test_fit_on_the_plant_recovers_the_compliance(sin_data):
-    """From MuJoCo's measured alpha and theta only: the spring's frequency within 20 % of
-    sqrt(k_c / J0_hat), the pendulum's gravity and coupling terms within 10 % of the config's."""
+    """From MuJoCo's measured alpha and theta only (a run that whirls over the top, max |theta|
+    8.1 rad): every parameter near the config's (``plant_values``): the spring's frequency, the
+    coupling and gravity terms within 5 %, the damping ratio z within 10 %, the pendulum's
+    viscous and Coulomb friction within 20 %.  Before session 21 the hidden arm state left out the
+    arm row's inertia change and Coriolis terms (``arm_states``' sigma): z 0.82, rho 1.10, c 0."""
     tr, truth = sin_data
     p, info = GB.fit([tr], P.dt)
     ref = GB.plant_values(P)
     assert info["cost"] < info["cost0"]
-    assert abs(p[0] / ref[0] - 1) < 0.2                  # w
-    assert abs(p[4] / ref[4] - 1) < 0.1                  # kappa
-    assert abs(p[5] / ref[5] - 1) < 0.1                  # g0
+    ratio = dict(zip(GB.NAMES, p / np.where(ref == 0, 1.0, ref)))
+    for name, tol in (("w", 0.05), ("rho", 0.05), ("kappa", 0.05), ("g0", 0.05), ("z", 0.1), ("c", 0.2), ("fc", 0.2)):
+        assert abs(ratio[name] - 1) < tol, (name, ratio[name])
     # the arm estimate behind the compliance beats taking it as the wrist (beta = alpha)
     al, th = tr.columns["alpha"], tr.columns["theta"]
     beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt)
@@ -49,7 +52,8 @@ def test_fit_on_the_plant_recovers_the_compliance(sin_data):
 def test_structure_with_the_config_values_predicts_the_plant(sin_data):
     """The model with the simulator's config values (``plant_values``), driven by the measured
     alpha, predicts MuJoCo's theta 15 samples ahead within 0.05 rad (RMS over starts), and the arm
-    from ``arm_states`` follows the true beta (the twist beta - alpha to a third)."""
+    from ``arm_states`` follows the true beta (the twist beta - alpha to a twentieth, and five
+    times closer than without the arm row's sigma terms)."""
     tr, truth = sin_data
     data = GB.Data.from_trajectories([tr], P.dt)
     p = GB.plant_values(P)
@@ -59,9 +63,14 @@ def test_structure_with_the_config_values_predicts_the_plant(sin_data):
                  < GB.NEAR, GB.NEAR_W, 1.0)
     assert np.sqrt(np.mean((r[:, -1] / np.sqrt(w)) ** 2)) < 0.05
     al, th = tr.columns["alpha"], tr.columns["theta"]
-    beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt)
     tw = np.asarray(truth["beta"]) - np.asarray(truth["alpha"])
-    assert np.sqrt(np.mean((beta - np.asarray(truth["beta"])) ** 2)) < np.sqrt(np.mean(tw ** 2)) / 3
+    rms = {}
+    for sigma in (0.0, GB._sigma(p)):         # without and with the arm row's sigma terms
+        beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt, sigma=sigma)
+        rms[sigma] = np.sqrt(np.mean((beta - np.asarray(truth["beta"])) ** 2))
+    # measured: 0.011 rad without, 0.0009 with (twist 0.043 RMS)
+    assert rms[GB._sigma(p)] < np.sqrt(np.mean(tw ** 2)) / 20
+    assert rms[GB._sigma(p)] < rms[0.0] / 5
 
 
 def test_sampled_upright_model_is_the_nonlinear_step(tiny):  # noqa: F811

@@ -20,10 +20,11 @@ p = (w, z, d, rho, kappa, g0, c, fc, eta), identified from the loop's measured t
 
 1. equation error (variable projection): on a grid of (w, z, d, rho), the least-squares
    (kappa, g0, c, fc, eta) of theta''_k (second differences) on the terms above, beta'' the
-   spring's response to the measured alpha (``arm_states``);
+   spring's response to the measured alpha (``arm_states`` with sigma = 0: the arm row's
+   inertia change and Coriolis term left out, as kappa is not known yet);
 2. multi-step output error from the N_STARTS best grid points (the best kept) (``scipy.optimize.least_squares``): from
-   every start k, the hidden arm state (beta, beta') from ``arm_states`` (the spring driven by the
-   measured alpha and the reaction rho cos(theta_j) theta''_j of the measured pendulum), theta_k
+   every start k, the hidden arm state (beta, beta') from ``arm_states`` (the arm row driven by the
+   measured alpha and the measured pendulum, its sigma terms included), theta_k
    measured and theta'_k its central difference; RK4 over H samples with the measured alpha;
    residuals theta_sim - theta_meas over the H steps, weighted NEAR_W where the start is within
    NEAR rad of upright.
@@ -87,17 +88,37 @@ def second_diff(x: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
-def arm_states(w, z, d, rho, alpha, theta, dt):
-    """(beta, beta', beta'') of the spring driven by a = alpha(t - d) (first-order hold) and the
-    measured reaction r = rho (cos(theta) theta'' - sin(theta) theta'^2) (central differences,
-    held over each sample: the mean of its ends), from rest at the first sample:
-    beta'' = -w^2 (beta - a) - 2 z w (beta' - a') - r (the arm's inertia change sigma sin^2 and
-    its Coriolis term left out here: a linear time-invariant filter)."""
-    a = delayed(alpha, d) - alpha[0]
-    v = np.r_[np.diff(a), 0.0] / dt
+def arm_states(w, z, d, rho, alpha, theta, dt, sigma: float = 0.0, iterations: int = 2):
+    """(beta, beta', beta'') of the arm row of the module docstring's model driven by
+    a = alpha(t - d) (first-order hold) and the measured pendulum (central differences):
+
+        beta'' = -w^2 (beta - a) - 2 z w (beta' - a') - r,
+        r = rho (cos(theta) theta'' - sin(theta) theta'^2) + sigma sin^2(theta) beta''
+            + 2 sigma sin(theta) cos(theta) beta' theta',
+
+    from rest at the first sample.  r is held over each sample (the mean of its ends); its beta
+    terms (the arm's inertia change and Coriolis term, sigma = rho / kappa) are taken from the
+    previous solution, ``iterations`` times from the linear time-invariant filter that leaves
+    them out (sigma = 0: that filter alone, as before session 21).  Leaving them out biased
+    every fit on large swings: episode 0's 1.5 s chirp gave z 0.54 and rho 0.17 (median
+    |log ratio| to ``plant_values``, seeds 100-111), two iterations 0.03 and 0.005
+    (docs/learn.md, "The hidden arm state's missing terms (session 21, lead)")."""
     thd = np.zeros_like(theta)
     thd[1:-1] = (theta[2:] - theta[:-2]) / (2 * dt)
     r = rho * (np.cos(theta) * second_diff(theta, dt) - np.sin(theta) * thd * thd)
+    beta, bd, bdd = _spring_response(w, z, d, alpha, r, dt)
+    if sigma:
+        s, c = np.sin(theta), np.cos(theta)
+        for _ in range(iterations):
+            beta, bd, bdd = _spring_response(w, z, d, alpha, r + sigma * (s * s * bdd + 2 * s * c * bd * thd), dt)
+    return beta, bd, bdd
+
+
+def _spring_response(w, z, d, alpha, r, dt):
+    """``arm_states``' linear filter: the spring from rest driven by a = alpha(t - d) and the
+    reaction r (held over each sample: the mean of its ends)."""
+    a = delayed(alpha, d) - alpha[0]
+    v = np.r_[np.diff(a), 0.0] / dt
     r = 0.5 * (r + np.r_[r[1:], r[-1]])
     Mc = np.zeros((5, 5))
     Mc[0, 1] = 1.0
@@ -107,14 +128,18 @@ def arm_states(w, z, d, rho, alpha, theta, dt):
     Phi, G = E[:2, :2], E[:2, 2:]
     U = np.stack([a, v, r])
     xs = np.zeros((2, len(a)))
-    num, den = scipy.signal.ss2tf(Phi, G[:, :1], np.eye(2), np.zeros((2, 1)))
     for j in range(3):
         num, den = scipy.signal.ss2tf(Phi, G[:, j:j + 1], np.eye(2), np.zeros((2, 1)))
         for o in range(2):
             xs[o] += scipy.signal.lfilter(num[o], den, U[j])
-    beta, bd = xs[0] + alpha[0], xs[1]
+    bd = xs[1]
     bdd = -w * w * (xs[0] - a) - 2 * z * w * (bd - v) - r
-    return beta, bd, bdd
+    return xs[0] + alpha[0], bd, bdd
+
+
+def _sigma(p) -> float:
+    """sigma = rho / kappa (0 where kappa is 0), as ``accel`` reads it."""
+    return float(p[3] / p[4]) if p[4] != 0 else 0.0
 
 
 def accel(p, x, a, v):
@@ -163,7 +188,7 @@ def residuals(p, data: Data, starts, horizon: int) -> np.ndarray:
         by.setdefault(i, []).append(k)
     for i, ks in by.items():
         al, th = data.segs[i]
-        beta, bd, _ = arm_states(p[0], p[1], p[2], p[3], al, th, dt)
+        beta, bd, _ = arm_states(p[0], p[1], p[2], p[3], al, th, dt, sigma=_sigma(p))
         ad = delayed(al, p[2])
         ks = np.asarray(ks)
         thd = (th[ks + 1] - th[ks - 1]) / (2 * dt)
@@ -302,17 +327,21 @@ class GreyModel:
         self.A, self.B, self.c = A, B, cc
         self.Phi, self.G0, self.G1 = Phi, G0, G1
 
-    def lqr(self, s, dt: float) -> np.ndarray:
-        """K (n,) of the DARE with the loop's weights (``lqr_terms``'): q_theta (theta - pi)^2
-        + q_speed theta'^2 + q_alpha alpha_k^2 + r_rate ((u_k - u_{k-1}) / dt)^2
-        + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u_k^2 (+ 1e-6 |s|^2)."""
+    def lqr_weights(self, s, dt: float):
+        """(Q, R, N) of ``lqr``'s stage cost s'Qs + 2 s'N u + u'Ru on this model's state."""
         n = self.n
         e = np.eye(n + 1)
         th, thd, al, u1, u2, uk = e[2], e[3], e[self.ia], e[self.iu], e[self.iu + 1], e[n]
         terms = [(s.lqr_q_theta, th), (s.lqr_q_speed, thd), (s.lqr_q_alpha, al),
                  (s.lqr_r_rate / dt ** 2, uk - u1), (s.lqr_r_acc / dt ** 4, uk - 2 * u1 + u2), (1e-3, uk)]
         Qz = sum(wt * np.outer(v, v) for wt, v in terms) + 1e-6 * np.diag(np.r_[np.ones(n), 0.0])
-        Q, R, N = Qz[:n, :n], Qz[n:, n:], Qz[:n, n:]
+        return Qz[:n, :n], Qz[n:, n:], Qz[:n, n:]
+
+    def lqr(self, s, dt: float) -> np.ndarray:
+        """K (n,) of the DARE with the loop's weights (``lqr_terms``'): q_theta (theta - pi)^2
+        + q_speed theta'^2 + q_alpha alpha_k^2 + r_rate ((u_k - u_{k-1}) / dt)^2
+        + r_acc ((u_k - 2 u_{k-1} + u_{k-2}) / dt^2)^2 + 1e-3 u_k^2 (+ 1e-6 |s|^2)."""
+        Q, R, N = self.lqr_weights(s, dt)
         Bm = self.B[:, None]
         P = scipy.linalg.solve_discrete_are(self.A, Bm, Q, R, s=N)
         K = np.linalg.solve(R + Bm.T @ P @ Bm, Bm.T @ P @ self.A + N.T)[0]
@@ -354,7 +383,7 @@ class GreyEKF:
 
     def start(self, th, al, j0: int):
         th, al = np.asarray(th[:j0 + 1], np.float64), np.asarray(al[:j0 + 1], np.float64)
-        beta, bd, _ = arm_states(*self.p[:4], al, th, self.dt)
+        beta, bd, _ = arm_states(*self.p[:4], al, th, self.dt, sigma=_sigma(self.p))
         thd = (th[-1] - th[-2]) / self.dt if len(th) > 1 else 0.0
         self.x = np.array([beta[-1], bd[-1], th[-1], thd])
         self.P = np.diag([1e-4, 1e-2, self.V, 1e-2])
@@ -424,12 +453,11 @@ class GreyBalance:
         f.run_to(theta, alpha, len(theta) - 1)
         self.ms.append(1e3 * (time.process_time() - t0))
 
-    def u(self, theta, alpha, sent, target: float) -> float:
-        self.observe(theta, alpha)
-        t0 = time.process_time()
+    def state(self, alpha, sent, target: float):
+        """s^ of the class docstring (theta about ``target``), or None before the filter starts."""
         m, x = self.model, self.ekf.x
-        if x is None:                     # fewer than 3 samples: nothing to balance on yet
-            return 0.0
+        if x is None:
+            return None
         s = np.zeros(m.n)
         s[:4] = x
         s[2] = x[2] - target
@@ -437,9 +465,40 @@ class GreyBalance:
         s[m.ia:m.iu] = np.asarray(alpha, dtype=np.float64)[idx]
         j = len(sent) - 1 - np.arange(m.nu)
         s[m.iu:] = [sent[i] if i >= 0 else 0.0 for i in j]
+        return s
+
+    def u(self, theta, alpha, sent, target: float) -> float:
+        self.observe(theta, alpha)
+        t0 = time.process_time()
+        s = self.state(alpha, sent, target)
+        if s is None:                     # fewer than 3 samples: nothing to balance on yet
+            return 0.0
         u = float(-(self.K @ s))
         self.ms[-1] += 1e3 * (time.process_time() - t0)
         return u
+
+    def catches(self, alpha, sent, target: float, u_prev: float, limits, settings) -> bool:
+        """The basin check on this model (``MPCSettings.grey_switch``), the filter already at the
+        newest sample: from s^, ``settings.basin_steps`` steps of the sampled upright model
+        s+ = A s + B u + c under u = -K s clamped to the box and the rate limit from ``u_prev``;
+        True where |theta - target| stays below ``basin_stay`` and ends below ``basin_end`` at a
+        rate below ``basin_end_speed`` (``mpc.Balance.catches``' test on this model)."""
+        z = self.state(alpha, sent, target)
+        if z is None:
+            return False
+        m, st = self.model, settings
+        A, B, c, K = m.A, m.B, m.c, self.K
+        step, um = limits.rate_max * limits.dt, limits.u_max
+        u = float(u_prev)
+        for _ in range(st.basin_steps):
+            v = -float(K @ z)
+            u = min(max(u + min(max(v - u, -step), step), -um), um)
+            if st.basin_box < 1.0 and abs(u) >= st.basin_box * um:
+                return False
+            z = A @ z + B * u + c
+            if not abs(z[2]) < st.basin_stay:    # NaN fails too
+                return False
+        return abs(z[2]) < st.basin_end and abs(z[3]) < st.basin_end_speed
 
 
 def steady_gain(model: GreyModel, Q, V: float) -> np.ndarray:
