@@ -130,28 +130,24 @@ def _grey(dyn):
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(meas=st.lists(st.tuples(measurement, measurement), min_size=1, max_size=25),
-       stale=st.lists(st.integers(0, 4), min_size=1, max_size=25), switch=st.sampled_from(["basin", "angle"]),
-       grey_switch=st.booleans())
-def test_grey_balance_setpoints_never_leave_the_limits(tiny, meas, stale, switch, grey_switch):
+       stale=st.lists(st.integers(0, 4), min_size=1, max_size=25), switch=st.sampled_from(["basin", "angle"]))
+def test_grey_balance_setpoints_never_leave_the_limits(tiny, meas, stale, switch):
     """grey_balance: whatever the measurements (garbage, NaN, stale repeats), every set-point is
-    in the box and within one rate step of the last (the basin check on the history model or,
-    grey_switch, on the grey box)."""
-    ctrl = _controller(tiny, budget_ms=None, switch=switch, grey_balance=True, grey_switch=grey_switch)
+    in the box and within one rate step of the last."""
+    ctrl = _controller(tiny, budget_ms=None, switch=switch, grey_balance=True)
     ctrl.grey = _grey(tiny)
     ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
     _play_measurements(ctrl, meas, stale)
 
 
-@pytest.mark.parametrize("grey_switch", [False, True])
-def test_grey_balance_takes_over_at_upright_and_holds_the_plant(tiny, grey_switch):
-    """grey_balance on MuJoCo's plant from upright + 0.05 rad: the basin check (the history
-    model's, or grey_switch: the grey box's, once its filter has started) switches at once, the set-points are the grey box's
-    (clamped), and the pendulum stays within 0.1 rad for 2 s."""
+def test_grey_balance_takes_over_at_upright_and_holds_the_plant(tiny):
+    """grey_balance on MuJoCo's plant from upright + 0.05 rad: the basin check switches at once,
+    the set-points are the grey box's (clamped), and the pendulum stays within 0.1 rad for 2 s."""
     from dfsb.plant.sim import FurutaPlant
 
     plant = FurutaPlant(P, seed=3)
     obs = plant.reset(initial_theta=math.pi + 0.05)
-    ctrl = _controller(tiny, budget_ms=None, grey_balance=True, grey_switch=grey_switch)
+    ctrl = _controller(tiny, budget_ms=None, grey_balance=True)
     ctrl.grey = _grey(tiny)
     ctrl.start(ctrl.U, ctrl.X, math.pi, 20)
     worst = 0.0
@@ -159,8 +155,7 @@ def test_grey_balance_takes_over_at_upright_and_holds_the_plant(tiny, grey_switc
         u = ctrl.act(float(obs[1]), float(obs[0]))
         obs = plant.step(u)
         worst = max(worst, abs(plant.true_state()[2] - math.pi))
-    # grey_switch: the filter starts at the third sample, so the check can pass from there on
-    assert set(ctrl.phases[2 if grey_switch else 0:]) == {"lqr"} and ctrl.grey.ms
+    assert set(ctrl.phases) == {"lqr"} and ctrl.grey.ms
     assert worst < 0.1
 
 

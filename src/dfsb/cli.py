@@ -321,9 +321,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="balance with the LQR on a grey-box upright model with the wrist's compliance as a "
                         "hidden state, fitted each episode, and its Kalman filter (default on; "
                         "--no-grey-balance: the LQR on the learned history model)")
-    p.add_argument("--grey-switch", action=argparse.BooleanOptionalAction, default=None,
-                   help="with the grey-box balance: switch to it when its own model, under its gain and "
-                        "the limits, catches the filter's estimate (default off: the history model's check)")
     p.add_argument("--basin-model", choices=("linear", "nonlinear", "mean"), default=None,
                    help="the basin check's simulation: the LQR's linearisation (default), the model "
                         "it was linearised from in full (the SP's physics part), or the planner's mean")
@@ -601,8 +598,7 @@ def cmd_learn(args) -> int:
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),
                              ("precision", args.precision), ("alternate", args.alternate),
-                             ("grey_balance", args.grey_balance), ("grey_switch", args.grey_switch))
-           if v is not None}
+                             ("grey_balance", args.grey_balance)) if v is not None}
     if args.budget_ms is not None:
         mpc["budget_ms"] = args.budget_ms or None
     top = {k: v for k, v in (("excitation", args.excitation), ("max_points", args.max_points),

@@ -167,9 +167,6 @@ class MPCSettings:
     #                               fed its extended Kalman filter run at every step; the switch
     #                               (basin check) stays the history model's; False: the LQR on the
     #                               history model (before session 15)
-    grey_switch: bool = False     # with grey_balance: the basin check on the grey-box model under its
-    #                               own gain, from its filter's estimate (``GreyBalance.catches``),
-    #                               instead of the history model's
 
     def __post_init__(self):
         if self.switch not in ("basin", "angle"):
@@ -766,10 +763,7 @@ class MPCController:
                 catch = k >= self.k_up // 2 and abs(err) < self.s.switch_tol
             elif abs(err) < self.s.basin_stay:
                 c0, w0 = self.clock(), time.perf_counter()
-                if self.grey is not None and self.s.grey_switch:
-                    catch = self.grey.catches(self.alpha, self.sent, tgt, prev, self.lim, self.s)
-                else:
-                    catch = self._bal.catches(x, prev, tgt)
+                catch = self._bal.catches(x, prev, tgt)
                 self._pre_c, self._pre_w = self.clock() - c0, time.perf_counter() - w0
                 self.basin_ms.append(1e3 * self._pre_c)
             else:

@@ -477,29 +477,6 @@ class GreyBalance:
         self.ms[-1] += 1e3 * (time.process_time() - t0)
         return u
 
-    def catches(self, alpha, sent, target: float, u_prev: float, limits, settings) -> bool:
-        """The basin check on this model (``MPCSettings.grey_switch``), the filter already at the
-        newest sample: from s^, ``settings.basin_steps`` steps of the sampled upright model
-        s+ = A s + B u + c under u = -K s clamped to the box and the rate limit from ``u_prev``;
-        True where |theta - target| stays below ``basin_stay`` and ends below ``basin_end`` at a
-        rate below ``basin_end_speed`` (``mpc.Balance.catches``' test on this model)."""
-        z = self.state(alpha, sent, target)
-        if z is None:
-            return False
-        m, st = self.model, settings
-        A, B, c, K = m.A, m.B, m.c, self.K
-        step, um = limits.rate_max * limits.dt, limits.u_max
-        u = float(u_prev)
-        for _ in range(st.basin_steps):
-            v = -float(K @ z)
-            u = min(max(u + min(max(v - u, -step), step), -um), um)
-            if st.basin_box < 1.0 and abs(u) >= st.basin_box * um:
-                return False
-            z = A @ z + B * u + c
-            if not abs(z[2]) < st.basin_stay:    # NaN fails too
-                return False
-        return abs(z[2]) < st.basin_end and abs(z[3]) < st.basin_end_speed
-
 
 def steady_gain(model: GreyModel, Q, V: float) -> np.ndarray:
     """L (4,) of the linear filter of the model's [beta, beta', phi, phi'] on phi at its steady
