@@ -60,6 +60,9 @@ plant's own delay):
   (a diagnostic) the same structure with the simulator's config values (``greybox.plant_values``).
   Each record's ``grey``: the fit and the LTI controller's spectral radius on the simulator's
   linearised plant (docs/learn.md, "An upright model with the compliance (session 15, greybox)");
+  ``grey-ztrue`` (a diagnostic), ``grey-zX``, ``grey-mmX``: lqr-grey's fit and filter, the gain
+  on the simulator's z, on X times the fitted z, or one gain for z X, z, z / X (docs/learn.md,
+  "The hidden arm state's missing terms (session 21, lead)");
 - ``A+B@N`` (e.g. ``lqr+oracle@105``; ``oracle-firstN`` = oracle+lqr@N, ``lqr-firstN`` =
   lqr+oracle@N): candidate A's set-points for the first N steps, then B's (which phase of a
   catch a controller loses).
