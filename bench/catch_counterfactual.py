@@ -60,8 +60,9 @@ plant's own delay):
   (a diagnostic) the same structure with the simulator's config values (``greybox.plant_values``).
   Each record's ``grey``: the fit and the LTI controller's spectral radius on the simulator's
   linearised plant (docs/learn.md, "An upright model with the compliance (session 15, greybox)");
-  ``grey-ztrue`` (a diagnostic), ``grey-zX``, ``grey-mmX``: lqr-grey's fit and filter, the gain
-  on the simulator's z, on X times the fitted z, or one gain for z X, z, z / X (docs/learn.md,
+  ``grey-ztrue`` (a diagnostic), ``grey-zX``, ``grey-mmX``, ``grey-w:KEY=VALUE``: lqr-grey's fit
+  and filter, the gain on the simulator's z, on X times the fitted z, for z X, z, z / X at once,
+  or with one LQR weight of ``MPCSettings`` changed (docs/learn.md,
   "The hidden arm state's missing terms (session 21, lead)");
 - ``A+B@N`` (e.g. ``lqr+oracle@105``; ``oracle-firstN`` = oracle+lqr@N, ``lqr-firstN`` =
   lqr+oracle@N): candidate A's set-points for the first N steps, then B's (which phase of a
@@ -534,6 +535,9 @@ class Candidates:
             try:
                 if name == "grey-ztrue":
                     K = at(GB.plant_values(self.p)[zi]).lqr(ctrl.s, dt)
+                elif name.startswith("grey-w:"):   # grey-w:KEY=VALUE: the gain with one LQR weight changed
+                    key, val = name[len("grey-w:"):].split("=")
+                    K = model.lqr(replace(ctrl.s, **{key: float(val)}), dt)
                 elif name.startswith("grey-mm"):
                     x = float(name[len("grey-mm"):])
                     ms = [at(p[zi] * x), model, at(p[zi] / x)]
