@@ -125,14 +125,8 @@ EKF_START = 100          # samples before the switch that lqr-ekf's filter start
 WAIT_ERR = 0.2           # rad: lqr-wait's default |wrap(theta - pi)| bound (where lqr held 6 of 13 in run d, 0-29)
 WAIT_MAX = 70            # steps (0.5 s) lqr-wait waits at most
 EST_STEPS = 25           # steps after the switch of the estimate-error table
-GREY = ("lqr-grey", "oracle-grey")   # session 15's (``Candidates._grey``)
-#   session 21's variants on lqr-grey's fit (``Candidates._grey_variant``): "grey-ztrue" (a
-#   diagnostic: z the simulator's), "grey-zX" (the gain on z = X z^), "grey-mmX" (one gain for
-#   the models at z^ X, z^, z^ / X: ``UM.multi_model_gain``); the filter on lqr-grey's model
-
-
-def _is_grey(name: str) -> bool:
-    return name in GREY or name.startswith("grey-")
+GREY = ("lqr-grey", "oracle-grey")   # session 15's (``Candidates._grey``); session 21's variants
+#   on lqr-grey's fit and filter are named "grey-..." (``Candidates._grey_variant``)
 GREY_START = 100          # samples before the switch that lqr-grey's filter starts (0.71 s)
 PRED_HORIZON = 20         # steps of the open-loop prediction check on the oracle's branch
 AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-point rate weight
@@ -140,6 +134,11 @@ AGILE = {"lqr_r_rate": 1e-4, "lqr_r_acc": 0.0}   # the -agile oracles: the set-p
 
 
 # --------------------------------------------------------------------------- candidates
+
+
+def _is_grey(name: str) -> bool:
+    """lqr-grey, oracle-grey and session 21's grey-... variants."""
+    return name in GREY or name.startswith("grey-")
 
 
 def oracle_terms(params, s: M.MPCSettings) -> dict:
@@ -517,8 +516,10 @@ class Candidates:
         return self._grey[key]
 
     def _grey_variant(self, ctrl, name):
-        """session 21's variants of lqr-grey (``GREY``'s note): the same fit and filter, the gain
-        designed on z changed (grey-ztrue, grey-zX) or for three z at once (grey-mmX)."""
+        """session 21's variants of lqr-grey: the same fit and filter, the gain designed on z
+        changed (grey-ztrue: the simulator's, a diagnostic; grey-zX: X times the fitted z), for
+        z X, z, z / X at once (grey-mmX: ``UM.multi_model_gain``), or with one LQR weight of
+        ``MPCSettings`` changed (grey-w:KEY=VALUE)."""
         key = (id(ctrl), name)
         if key not in self._grey:
             base = self._grey_at(ctrl, "lqr-grey")
@@ -536,8 +537,8 @@ class Candidates:
                 if name == "grey-ztrue":
                     K = at(GB.plant_values(self.p)[zi]).lqr(ctrl.s, dt)
                 elif name.startswith("grey-w:"):   # grey-w:KEY=VALUE: the gain with one LQR weight changed
-                    key, val = name[len("grey-w:"):].split("=")
-                    K = model.lqr(replace(ctrl.s, **{key: float(val)}), dt)
+                    weight, val = name[len("grey-w:"):].split("=")
+                    K = model.lqr(replace(ctrl.s, **{weight: float(val)}), dt)
                 elif name.startswith("grey-mm"):
                     x = float(name[len("grey-mm"):])
                     ms = [at(p[zi] * x), model, at(p[zi] / x)]
