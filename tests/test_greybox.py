@@ -42,9 +42,9 @@ def test_fit_on_the_plant_recovers_the_compliance(sin_data):
     ratio = dict(zip(GB.NAMES, p / np.where(ref == 0, 1.0, ref)))
     for name, tol in (("w", 0.05), ("rho", 0.05), ("kappa", 0.05), ("g0", 0.05), ("z", 0.1), ("c", 0.2), ("fc", 0.2)):
         assert abs(ratio[name] - 1) < tol, (name, ratio[name])
-    # the arm estimate behind the compliance beats taking it as the wrist (beta = alpha)
+    # the arm estimate behind the compliance (as the fit builds it) beats taking it as the wrist (beta = alpha)
     al, th = tr.columns["alpha"], tr.columns["theta"]
-    beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt)
+    beta, _, _ = GB.arm_states(*p[:4], al, th, P.dt, sigma=GB._sigma(p))
     tb, ta = np.asarray(truth["beta"]), np.asarray(truth["alpha"])
     assert np.sqrt(np.mean((beta - tb) ** 2)) < 0.5 * np.sqrt(np.mean((ta - tb) ** 2))
 

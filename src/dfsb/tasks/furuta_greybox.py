@@ -106,35 +106,41 @@ def arm_states(w, z, d, rho, alpha, theta, dt, sigma: float = 0.0, iterations: i
     thd = np.zeros_like(theta)
     thd[1:-1] = (theta[2:] - theta[:-2]) / (2 * dt)
     r = rho * (np.cos(theta) * second_diff(theta, dt) - np.sin(theta) * thd * thd)
-    beta, bd, bdd = _spring_response(w, z, d, alpha, r, dt)
+    respond = _spring_response(w, z, d, alpha, dt)
+    beta, bd, bdd = respond(r)
     if sigma:
         s, c = np.sin(theta), np.cos(theta)
         for _ in range(iterations):
-            beta, bd, bdd = _spring_response(w, z, d, alpha, r + sigma * (s * s * bdd + 2 * s * c * bd * thd), dt)
+            beta, bd, bdd = respond(r + sigma * (s * s * bdd + 2 * s * c * bd * thd))
     return beta, bd, bdd
 
 
-def _spring_response(w, z, d, alpha, r, dt):
-    """``arm_states``' linear filter: the spring from rest driven by a = alpha(t - d) and the
-    reaction r (held over each sample: the mean of its ends)."""
+def _spring_response(w, z, d, alpha, dt):
+    """``arm_states``' linear filter: the spring from rest driven by a = alpha(t - d) and a
+    reaction r, as a function of r (held over each sample: the mean of its ends) -> (beta,
+    beta', beta''); the sampled filter and the response to a are computed once."""
     a = delayed(alpha, d) - alpha[0]
     v = np.r_[np.diff(a), 0.0] / dt
-    r = 0.5 * (r + np.r_[r[1:], r[-1]])
     Mc = np.zeros((5, 5))
     Mc[0, 1] = 1.0
     Mc[1] = [-w * w, -2 * z * w, w * w, 2 * z * w, -1.0]
     Mc[2, 3] = 1.0
     E = scipy.linalg.expm(Mc * dt)
     Phi, G = E[:2, :2], E[:2, 2:]
-    U = np.stack([a, v, r])
-    xs = np.zeros((2, len(a)))
-    for j in range(3):
-        num, den = scipy.signal.ss2tf(Phi, G[:, j:j + 1], np.eye(2), np.zeros((2, 1)))
+    tfs = [scipy.signal.ss2tf(Phi, G[:, j:j + 1], np.eye(2), np.zeros((2, 1))) for j in range(3)]
+    driven = np.zeros((2, len(a)))
+    for (num, den), u in zip(tfs[:2], (a, v)):
         for o in range(2):
-            xs[o] += scipy.signal.lfilter(num[o], den, U[j])
-    bd = xs[1]
-    bdd = -w * w * (xs[0] - a) - 2 * z * w * (bd - v) - r
-    return xs[0] + alpha[0], bd, bdd
+            driven[o] += scipy.signal.lfilter(num[o], den, u)
+
+    def respond(r):
+        r = 0.5 * (r + np.r_[r[1:], r[-1]])
+        num, den = tfs[2]
+        xs = driven + np.stack([scipy.signal.lfilter(num[o], den, r) for o in range(2)])
+        bd = xs[1]
+        bdd = -w * w * (xs[0] - a) - 2 * z * w * (bd - v) - r
+        return xs[0] + alpha[0], bd, bdd
+    return respond
 
 
 def _sigma(p) -> float:
