@@ -27,7 +27,7 @@ from dfsb.control.mpc import (Balance, BalanceQP, MPCController, MPCSettings, Se
                               upright_errors)
 from dfsb.plant.excitation import run_excitation
 from dfsb.plant.params import FurutaParams
-from dfsb.tasks.furuta import SwingupSettings, swingup_costs
+from dfsb.tasks.furuta import SwingupSettings, plan_swingup, swingup_costs
 
 P = FurutaParams()
 LIM = SetpointLimits.from_params(P)
@@ -668,6 +668,25 @@ def test_chirp_amplitude_scales_the_sweep(tmp_path, monkeypatch):
     for bad in (0.0, 1.5, float("nan")):
         with pytest.raises(DfsbError, match="excitation_amplitude"):
             LearnSettings(excitation_amplitude=bad)
+
+
+def test_arm_end_weight_plans_arrive_with_the_arm_nearer_its_centre(tiny):
+    """``SwingupSettings.q_alpha_end`` (measured in the loop in session 22, docs/learn.md; off by
+    default): on the same model and budget the plan with the weight ends with the arm nearer the
+    centre of its box than the plan without it, and the loop's replans (``_task_costs``) pay the
+    same terminal weight."""
+    from dataclasses import replace
+    from dfsb.learn import _task_costs
+
+    s = LearnSettings().swing
+    ends = {}
+    for q in (0.0, 50.0):
+        plan = plan_swingup(tiny, P, replace(s, max_iter=10, q_alpha_end=q), compiled=True)
+        ends[q] = abs(plan.X[-1, tiny.i_alpha])
+    assert ends[50.0] < 0.75 * ends[0.0]
+    _, t1 = _task_costs(tiny, replace(s, q_alpha_end=50.0), P)(math.pi)
+    _, t0 = _task_costs(tiny, replace(s, q_alpha_end=0.0), P)(math.pi)
+    assert t1.Qf[tiny.i_alpha, tiny.i_alpha] - t0.Qf[tiny.i_alpha, tiny.i_alpha] == 50.0
 
 
 def test_default_exploration_is_a_short_sweep_within_the_limits(tmp_path):
