@@ -144,7 +144,7 @@ def _spring_response(w, z, d, alpha, dt):
 
 
 def _sigma(p) -> float:
-    """sigma = rho / kappa (0 where kappa is 0), as ``accel`` reads it."""
+    """sigma = rho / kappa (0 where kappa is 0): ``accel``'s and, through ``arm_states``, the fit's."""
     return float(p[3] / p[4]) if p[4] != 0 else 0.0
 
 
@@ -153,7 +153,7 @@ def accel(p, x, a, v):
     w, z, _, rho, kappa, g0, c, fc, eta = p
     b, bd, th, thd = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     s, cs = np.sin(th), np.cos(th)
-    sig = rho / kappa if kappa != 0 else 0.0
+    sig = _sigma(p)
     spring = -w * w * (b - a) - 2 * z * w * (bd - v) + rho * s * thd * thd - 2 * sig * s * cs * bd * thd
     pend = -g0 * s - c * thd - fc * np.tanh(thd / FC_V) + eta * bd * bd * s * cs
     m11 = 1.0 + sig * s * s
