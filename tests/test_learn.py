@@ -6,6 +6,7 @@ definition (hypothesis) for the set-points.
 """
 
 import json
+from dataclasses import replace
 import math
 
 import gymnasium as gym
@@ -20,7 +21,7 @@ from dfsb.cli import main
 from dfsb.control.costs import _grad_hess_rows
 from dfsb.experiments import make_model
 from dfsb.errors import DfsbError
-from dfsb.learn import LearnSettings, excitation_setpoints, kick, learn
+from dfsb.learn import LearnSettings, _task_costs, excitation_setpoints, kick, learn
 from dfsb.control import PlanningDynamics
 from dfsb.control.mpc import (Balance, BalanceQP, MPCController, MPCSettings, SetpointLimits, TaskCost,
                               balance_candidates, lqr_terms, lqr_upright, nearest_upright,
@@ -675,9 +676,6 @@ def test_arm_end_weight_plans_arrive_with_the_arm_nearer_its_centre(tiny):
     default): on the same model and budget the plan with the weight ends with the arm nearer the
     centre of its box than the plan without it, and the loop's replans (``_task_costs``) pay the
     same terminal weight."""
-    from dataclasses import replace
-    from dfsb.learn import _task_costs
-
     s = LearnSettings().swing
     ends = {}
     for q in (0.0, 50.0):
