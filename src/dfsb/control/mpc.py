@@ -92,6 +92,8 @@ class MPCSettings:
     """Replanning, balance and risk settings of ``MPCController`` (docs/learn.md)."""
 
     horizon: int = 40             # receding horizon in the balance phase (steps of dt)
+    approach_horizon: int = 0     # swing-up: the horizon shrinks to the planned arrival k_up, never below
+    #                               this many steps; the stages past k_up carry the balance terms (0: off)
     iterations: int = 1           # iLQG iterations per replan (real-time iteration); with anytime: at least
     anytime: float = 0.0          # > 0: further iterations on the same replan while the step's compute
     #                               (CPU, the basin check included) plus the longest iteration so far stays
@@ -851,6 +853,8 @@ class MPCController:
             if tgt != self._cost_target:
                 self._costs_for(tgt)
         Hh = self.k_up - k if k < self.k_up else s.horizon   # swing-up: shrink to k_up (no balance stages)
+        if k < self.k_up and Hh < s.approach_horizon:       # ... or past it, with balance stages there
+            Hh = s.approach_horizon
         j0 = k - self.plan_k
         U0 = self.U[min(j0, len(self.U) - 1):]
         U0 = np.concatenate([U0, np.full(max(Hh - len(U0), 0), U0[-1])])[:Hh]
