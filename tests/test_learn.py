@@ -624,6 +624,32 @@ def test_late_replan_plays_the_previous_plan(tiny):
     assert ctrl2.misses == 0 and ctrl2.phases == ["mpc"]
 
 
+
+@pytest.mark.parametrize("approach", [0, 12])
+def test_approach_horizon_plans_past_the_arrival_with_balance_stages(tiny, monkeypatch, approach):
+    """Before the planned arrival k_up (20 here) the replan's horizon is k_up - k, or
+    ``approach_horizon`` where that is longer; the stages from k_up - k on carry the balance
+    terms (weights 1), the ones before none; the plan's length is the horizon."""
+    import dfsb.control.mpc as mpc_module
+
+    seen = []
+
+    class Spy(TaskCost):
+        def __init__(self, dyn, penalty, H, first_balance, *a, **k):
+            super().__init__(dyn, penalty, H, first_balance, *a, **k)
+            seen.append((H, first_balance, self.w[:, 0].copy()))
+
+    monkeypatch.setattr(mpc_module, "TaskCost", Spy)
+    ctrl = _controller(tiny, budget_ms=None, approach_horizon=approach)
+    for k in range(16):
+        ctrl.act(0.3 * k / 16, 0.0)
+    for k, (H, first, w) in enumerate(seen):
+        assert first == 20 - k
+        assert H == max(20 - k, approach)
+        assert w[:first].sum() == 0 and np.all(w[first:] == 1.0)
+    assert len(ctrl.U) == max(20 - 15, approach)
+    assert ctrl.violations == 0
+
 # ------------------------------------------------------------------ env, kicks, loop
 
 

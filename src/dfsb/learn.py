@@ -475,6 +475,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
                 "balance_model": bal_name, "upright_rmse": bal_err,
                 "switches": [{"step": a, "error": b, "rate": c, "jump": d} for a, b, c, d in ctrl.switches],
                 "jump_refusals": ctrl.jump_refusals,
+                "disturbance_abs_max": (float(np.max(np.abs(ctrl.disturbances)))
+                                        if ctrl.disturbances else None),
                 "basin_ms_median": _pct(ctrl.basin_ms, 50), "basin_ms_p99": _pct(ctrl.basin_ms, 99),
                 "balance_qp_ms_median": _pct(getattr(ctrl, "balance_qp_ms", []), 50),
                 "balance_qp_ms_p99": _pct(getattr(ctrl, "balance_qp_ms", []), 99),
@@ -491,6 +493,7 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
             })
             log.plan_theta = X[:, 0].copy()
             log.phases = list(ctrl.phases)
+            log.disturbances = list(ctrl.disturbances)
             logs.append(log)
             # keep the data (up to the success; the kick phase is not training data)
             n_keep = summ["counted_steps"] if ok else summ["steps"]
@@ -528,6 +531,8 @@ def learn(env, kind: str, out, *, physics=None, settings: LearnSettings | None =
         if getattr(lg, "phases", None):   # per step: 0 MPC, 1 stale plan, 2 LQR
             code = {"mpc": 0, "stale": 1, "lqr": 2}
             arrays[f"ep{i}_phase"] = np.asarray([code.get(ph, 3) for ph in lg.phases], dtype=np.int8)
+        if getattr(lg, "disturbances", None):   # disturbance_gain: the estimate d per step
+            arrays[f"ep{i}_disturbance"] = np.asarray(lg.disturbances)
         if lg.truth:                      # the simulator's state (diagnosis only, never planned on)
             arrays[f"ep{i}_truth"] = np.asarray(lg.truth)
     np.savez_compressed(out / "episodes.npz", **arrays)

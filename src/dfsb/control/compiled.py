@@ -945,6 +945,7 @@ class CompiledPlanner:
         self.precision = precision
         self._M, self._work, self.centres = _pack_mean(dyn._mean, precision)
         self._S = _pack_step(dyn)
+        self._theta_offset0 = float(self._S[9][dyn.i_theta])
         SAB = np.concatenate([dyn.A, dyn.B], 1)               # S = [A B], (n, n + 1)
         Sr, Sc = np.nonzero(SAB)
         self._Sjac = (Sr.astype(np.int64), Sc.astype(np.int64), SAB[Sr, Sc].copy())
@@ -952,6 +953,11 @@ class CompiledPlanner:
                     np.zeros(n + 1), np.zeros(n), np.zeros(4))
         self._no_extra = (np.zeros((1, n + 1)), np.zeros((1, n + 1, n + 1)))
         self.set_costs(running, terminal)
+
+    def set_theta_offset(self, d: float) -> None:
+        """Every compiled step (rollouts, plans) adds ``d`` to Delta theta from now on (0: the
+        model's own step; ``MPCSettings.disturbance_gain``).  The gradients do not change."""
+        self._S[9][self.dyn.i_theta] = self._theta_offset0 + float(d)
 
     def set_costs(self, running, terminal: QuadraticTerminalCost) -> None:
         """Swap the costs (e.g. another target, or the replan's ``TaskCost``), keeping the

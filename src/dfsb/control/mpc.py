@@ -94,6 +94,10 @@ class MPCSettings:
     horizon: int = 40             # receding horizon in the balance phase (steps of dt)
     approach_horizon: int = 0     # swing-up: the horizon shrinks to the planned arrival k_up, never below
     #                               this many steps; the stages past k_up carry the balance terms (0: off)
+    disturbance_gain: float = 0.0 # > 0 (offset-free MPC): d <- (1 - g) d + g r each MPC step, r the model's
+    #                               one-step miss on the measured theta (clipped to disturbance_clip); every
+    #                               replan's predicted step adds d to Delta theta (compiled planner only); 0: off
+    disturbance_clip: float = 5e-3  # rad per step: |r| at most this (a stale or broken reading moves d little)
     iterations: int = 1           # iLQG iterations per replan (real-time iteration); with anytime: at least
     anytime: float = 0.0          # > 0: further iterations on the same replan while the step's compute
     #                               (CPU, the basin check included) plus the longest iteration so far stays
@@ -654,6 +658,10 @@ class MPCController:
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.balance_qp_ms = []         # balance_qp_horizon > 0: per constrained balance step, CPU ms
         self.jump_refusals = 0          # switch_jump > 0: catches deferred for their jump
+        self.disturbance, self._x_prev = 0.0, None   # disturbance_gain: the estimate d, the last state
+        self.disturbances = []          # disturbance_gain: d at each step (after its update)
+        if getattr(self, "_compiled", None):
+            self._compiled.set_theta_offset(0.0)
         if self.grey is not None:       # grey_balance: its filter from this episode's first sample
             self.grey.reset()
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate, the
@@ -759,6 +767,8 @@ class MPCController:
             self.pending = None
         err = wrap_angle(self.theta[-1] - math.pi)
         self._pre_c = self._pre_w = 0.0
+        if self.s.disturbance_gain > 0:
+            self._observe_disturbance(x)
         if self._bal is not None and self.mode != "lqr":
             tgt = nearest_upright(self.theta[-1])
             if self.s.switch == "angle":
@@ -821,6 +831,28 @@ class MPCController:
             return self._send(self._planned(k, x), prev)
         self.phases.append("mpc")
         return self._send(self._planned(k, x), prev)
+
+    def _observe_disturbance(self, x: np.ndarray) -> None:
+        """disturbance_gain = g > 0: d <- (1 - g) d + g clip(theta_k - theta^(x_{k-1}, u_{k-1}), c), with
+        theta^ the model's one-step prediction without d (offset-free MPC: a constant disturbance on
+        Delta theta, estimated from the measured misses), then every replan predicts with d.  Off in the
+        LQR phase; its compute counts in the step's (as the basin check's)."""
+        prev_x, self._x_prev = self._x_prev, x
+        planner = self._planner() if self.s.compiled else None
+        if prev_x is None or self.mode == "lqr" or not self.sent or planner is None:
+            self.disturbances.append(self.disturbance)
+            return
+        c0, w0 = self.clock(), time.perf_counter()
+        i = self.dyn.i_theta
+        X, _ = planner.rollout(prev_x, np.array([self.sent[-1]]))
+        miss = float(x[i] - (X[0, 1, i] - self.disturbance))
+        if math.isfinite(miss):
+            c, g = self.s.disturbance_clip, self.s.disturbance_gain
+            self.disturbance = (1.0 - g) * self.disturbance + g * min(max(miss, -c), c)
+            planner.set_theta_offset(self.disturbance)
+        self.disturbances.append(self.disturbance)
+        self._pre_c += self.clock() - c0
+        self._pre_w += time.perf_counter() - w0
 
     def _balance_qp(self, x: np.ndarray, prev: float) -> float:
         """balance_qp_horizon > 0: this step's constrained balance set-point, its compute (with
