@@ -179,6 +179,27 @@ def test_simulate_equals_planning_dynamics(problem):
     assert np.abs(cp.simulate(x0, G) - dyn.simulate(x0, G)).max() < 1e-10
 
 
+def test_theta_offset_adds_to_every_predicted_step(problem):
+    """set_theta_offset(d): each compiled step is the reference step with d added to theta
+    (x_{k+1} = f(x_k, u_k) + d e_theta, rollouts and plans alike); 0 gives the model's own back."""
+    dyn, _, _, cp, U = problem
+    x0 = dyn.rest_state(0.4, 0.05)
+    d = 1.7e-3
+    ref = [x0]
+    for u in U:
+        nxt = dyn.step_numpy(ref[-1][None], np.array([[u]]))[0]
+        nxt[dyn.i_theta] += d
+        ref.append(nxt)
+    try:
+        cp.set_theta_offset(d)
+        X, _ = cp.rollout(x0, U)
+        assert np.abs(X[0] - np.array(ref)).max() < 1e-10
+        assert np.abs(cp.simulate(x0, U[None])[0] - np.array(ref)).max() < 1e-10
+    finally:
+        cp.set_theta_offset(0.0)
+    assert np.abs(cp.rollout(x0, U)[0][0] - dyn.simulate(x0, U)[0]).max() < 1e-10
+
+
 def test_jacobians_equal_finite_differences_and_the_exact_ones(problem):
     dyn, _, _, cp, U = problem
     X = dyn.simulate(dyn.rest_state(0.2), U)[0][:-1]

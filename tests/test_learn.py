@@ -650,6 +650,34 @@ def test_approach_horizon_plans_past_the_arrival_with_balance_stages(tiny, monke
     assert len(ctrl.U) == max(20 - 15, approach)
     assert ctrl.violations == 0
 
+@pytest.mark.parametrize("miss, gain", [(1e-3, 0.2), (2e-2, 0.5), (-4e-3, 0.05)])
+def test_disturbance_estimate_is_the_ema_of_the_models_clipped_miss(tiny, miss, gain):
+    """A plant that is the model plus a constant ``miss`` on each step's Delta theta: after m
+    updates (from the second step on) d = c (1 - (1 - g)^m), c the miss clipped to
+    ``disturbance_clip``, and the replans predict with it (each planned step's theta is the
+    model's step + d); gain 0 keeps d at 0."""
+    ctrl = _controller(tiny, budget_ms=None, disturbance_gain=gain)
+    dyn = tiny
+    x = dyn.rest_state()
+    steps = 12
+    for k in range(steps):
+        u = ctrl.act(x[dyn.i_theta], x[dyn.i_alpha])
+        x = dyn.step_numpy(x[None], np.array([[u]]))[0]
+        x[dyn.i_theta] += miss
+    c = max(min(miss, ctrl.s.disturbance_clip), -ctrl.s.disturbance_clip)
+    m = steps - 1
+    assert ctrl.disturbance == pytest.approx(c * (1 - (1 - gain) ** m), rel=1e-6, abs=1e-12)
+    assert len(ctrl.disturbances) == steps and ctrl.violations == 0
+    j = len(ctrl.sent) - 1 - ctrl.plan_k          # the last replan (after its step's update) on
+    X, U = np.asarray(ctrl.X), np.asarray(ctrl.U)
+    nxt = dyn.step_numpy(X[j:j + 1], U[j:j + 1, None])[0]
+    assert X[j + 1, dyn.i_theta] - nxt[dyn.i_theta] == pytest.approx(ctrl.disturbances[-1], abs=1e-9)
+    off = _controller(tiny, budget_ms=None)
+    for k in range(3):
+        off.act(0.01 * k, 0.0)
+    assert off.disturbance == 0.0 and off.disturbances == []
+
+
 # ------------------------------------------------------------------ env, kicks, loop
 
 

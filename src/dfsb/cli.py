@@ -333,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window-lqr", type=float, default=None, metavar="R",
                    help="swing-up replans pay the balance LQR's cost-to-go on the stage where the plan "
                         "enters the basin window, R x the terminal angle term for an angle offset (0: off)")
+    p.add_argument("--disturbance-gain", type=float, default=None, metavar="G",
+                   help="offset-free replans: an average (weight G per step) of the model's one-step "
+                        "miss on the measured angle is added to every predicted step (0: off, the default)")
     p.add_argument("--plan-model", choices=("model", "physics", "robust"), default=None,
                    help="swing-up on the model (default), its physics part, or the plan of lower "
                         "worst-case cost on both")
@@ -593,7 +596,7 @@ def cmd_learn(args) -> int:
     mpc = {k: v for k, v in (("balance", args.balance), ("risk", args.risk), ("switch", args.switch),
                              ("balance_model", args.balance_model), ("basin_model", args.basin_model),
                              ("terminal_lqr", args.terminal_lqr), ("window_lqr", args.window_lqr),
-                             ("switch_jump", args.switch_jump),
+                             ("switch_jump", args.switch_jump), ("disturbance_gain", args.disturbance_gain),
                              ("rescue_iter", args.rescue_iter),
                              ("rescue_spread", args.rescue_spread), ("iterations", args.iterations),
                              ("anytime", args.anytime), ("anytime_max", args.anytime_max),

@@ -199,6 +199,11 @@ class MPCSettings:
             raise DfsbError(f"switch_jump must be >= 0, got {self.switch_jump!r}")
         if not self.window_lqr >= 0:
             raise DfsbError(f"window_lqr must be >= 0, got {self.window_lqr!r}")
+        if not 0 <= self.disturbance_gain <= 1 or not self.disturbance_clip > 0:
+            raise DfsbError(f"disturbance_gain must be in [0, 1] and disturbance_clip > 0, got "
+                            f"{self.disturbance_gain!r} and {self.disturbance_clip!r}")
+        if self.approach_horizon < 0:
+            raise DfsbError(f"approach_horizon must be >= 0, got {self.approach_horizon!r}")
         if self.balance_qp_horizon < 0:
             raise DfsbError(f"balance_qp_horizon must be >= 0, got {self.balance_qp_horizon!r}")
         if self.horizon < 2 or self.iterations < 1:
