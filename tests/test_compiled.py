@@ -200,6 +200,29 @@ def test_theta_offset_adds_to_every_predicted_step(problem):
     assert np.abs(cp.rollout(x0, U)[0][0] - dyn.simulate(x0, U)[0]).max() < 1e-10
 
 
+def test_stage_offsets_add_to_their_stages_only(problem):
+    """set_stage_offsets(D): stage k < len(D) of a rollout adds D[k] to its step's theta, later
+    stages none; the line search's candidates and the plans step the same way; empty: none."""
+    dyn, rc, tc, cp, U = problem
+    x0 = dyn.rest_state(0.4, 0.05)
+    D = 1e-3 * np.cos(np.arange(H // 2))
+    ref = [x0]
+    for k, u in enumerate(U):
+        nxt = dyn.step_numpy(ref[-1][None], np.array([[u]]))[0]
+        nxt[dyn.i_theta] += D[k] if k < len(D) else 0.0
+        ref.append(nxt)
+    try:
+        cp.set_stage_offsets(D)
+        X, _ = cp.rollout(x0, U)
+        assert np.abs(X[0] - np.array(ref)).max() < 1e-10
+        K = np.zeros((H, dyn.n))
+        Xs, _, _ = cp.search(x0, U, X[0], np.zeros(H), K, [1.0], -P.u_max, P.u_max)
+        assert np.abs(Xs[0] - X[0]).max() < 1e-12
+    finally:
+        cp.set_stage_offsets(np.zeros(0))
+    assert np.abs(cp.rollout(x0, U)[0][0] - dyn.simulate(x0, U)[0]).max() < 1e-10
+
+
 def test_jacobians_equal_finite_differences_and_the_exact_ones(problem):
     dyn, _, _, cp, U = problem
     X = dyn.simulate(dyn.rest_state(0.2), U)[0][:-1]
@@ -476,6 +499,8 @@ def test_kernels_stay_in_bounds(tmp_path):
         "U = 0.3 * np.sin(np.arange(8.0))\n"
         "for reg in ('control', 'state'):\n"
         "    cp.plan(dyn.rest_state(0.2), U, -P.u_max, P.u_max, max_iter=2, reg=reg)\n"
+        "cp.set_stage_offsets(np.full(5, 1e-3))   # shorter than the plan: the later stages have none\n"
+        "cp.plan(dyn.rest_state(0.2), U, -P.u_max, P.u_max, max_iter=2)\n"
         "print('in bounds')\n")
     env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path), OMP_NUM_THREADS="1",
                PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1] / "src"),

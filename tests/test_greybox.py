@@ -126,3 +126,60 @@ def test_ekf_tracks_the_arm_and_the_pendulum_rate(sin_data):
     rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
     assert rms(eb) < rms(tw) / 3
     assert rms(et) < rms(ed)
+
+
+def test_compiled_theta_path_is_the_rk4_steps():
+    """theta_path (compiled) equals ``rk4`` stepped in numpy under the same wrist angles."""
+    p = GB.plant_values(P)
+    x0 = np.array([0.1, 0.5, 2.0, 6.0])
+    a = 0.3 * np.sin(np.arange(121) * 0.05)
+    x, ref = x0.copy(), [x0[2]]
+    for j in range(120):
+        x = GB.rk4(p, x, a[j], a[j + 1], P.dt)
+        ref.append(x[2])
+    assert np.abs(GB.theta_path(p, x0, a, P.dt) - np.array(ref)).max() < 1e-12
+
+
+def test_grey_guide_offsets_are_the_grey_step_minus_the_models(tiny, sin_data):  # noqa: F811
+    """MPCSettings.grey_guide: the replan's stage offsets D_j are the grey box's Delta theta (numpy
+    ``rk4`` from its filter's state, under the model's predicted alpha delayed by d) minus the
+    model's own (``PlanningDynamics.simulate``, the reference step) along the warm start; planned
+    with them, each stage's theta is the model's step + D_j."""
+    from dfsb.control.mpc import MPCController, SetpointLimits
+    from dfsb.tasks.furuta import swingup_costs
+    from test_learn import TINY_SWING
+
+    tr, _ = sin_data
+    dyn = tiny
+    lim = SetpointLimits.from_params(P)
+    grey = GB.GreyBalance.fit([tr], dyn, MPCSettings(), encoder_variance(P), P.dt)
+    assert grey is not None
+    ctrl = MPCController(dyn, lim, lambda tgt: swingup_costs(dyn, TINY_SWING, P.dt, P.rate_max, tgt),
+                         MPCSettings(horizon=8, alphas=(1.0,), budget_ms=None, grey_guide=True))
+    ctrl.grey = grey
+    H = 20
+    U = 0.3 * np.sin(np.arange(H) * 0.2)
+    ctrl.start(U, dyn.simulate(dyn.rest_state(), U)[0], math.pi, H)
+    al, th = np.asarray(tr.columns["alpha"]), np.asarray(tr.columns["theta"])
+    for k in range(6):                         # measured samples of a real run, the filter behind them
+        ctrl.theta, ctrl.alpha = list(th[:40 + k]), list(al[:40 + k])
+        ctrl.sent = list(np.asarray(tr.columns["u"])[:39 + k])
+        grey.observe(ctrl.theta, ctrl.alpha)
+    x = dyn.state_from_history(ctrl.theta, ctrl.alpha, ctrl.sent)
+    planner = ctrl._planner()
+    U0 = 0.2 * np.cos(np.arange(H) * 0.3)
+    ctrl._grey_offsets(planner, x, U0)
+    X0 = dyn.simulate(x, U0)[0]
+    a = GB.delayed(np.r_[al[42:45], X0[1:, dyn.i_alpha]], grey.p[2])[2:]   # the last 3 measured, then predicted
+    g, ref = grey.ekf.x.copy(), [grey.ekf.x[2]]
+    for j in range(H):
+        g = GB.rk4(grey.p, g, a[j], a[j + 1], P.dt)
+        ref.append(g[2])
+    D = np.diff(ref) - np.diff(X0[:, dyn.i_theta])
+    assert np.abs(planner._D - D).max() < 1e-9 and np.abs(D).max() > 1e-6
+    Xp, _ = planner.rollout(x, U0)
+    for j in range(H):
+        step = dyn.step_numpy(Xp[0, j:j + 1], U0[j:j + 1, None])[0]
+        assert Xp[0, j + 1, dyn.i_theta] - step[dyn.i_theta] == pytest.approx(D[j], abs=1e-9)
+    planner.set_stage_offsets(np.zeros(0))
+    assert np.abs(planner.rollout(x, U0)[0][0] - X0).max() < 1e-10

@@ -58,6 +58,16 @@ def _njit(f=None, *, fastmath=False):
     return nb.njit(cache=True, fastmath=fastmath, nogil=True)(f) if nb is not None else f
 
 
+_KERNELS = {}
+
+
+def _njit_kernel(f):
+    """``f`` compiled once per process (for kernels defined elsewhere, e.g. the grey box's RK4)."""
+    if f not in _KERNELS:
+        _KERNELS[f] = _njit(f)
+    return _KERNELS[f]
+
+
 # reassociation lets LLVM vectorise the sums over centres and weights (rounding-level change)
 _REASSOC = {"reassoc", "contract"}
 
@@ -481,9 +491,10 @@ def _step(x, u, out, Gz, want_grad, S, M, work):
 
 
 @_njit
-def _rollout(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, feedback, X, Uo, Gz, want_grad, S, M, work):
+def _rollout(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, feedback, X, Uo, Gz, want_grad, S, M, work, D):
     """Closed-loop rollouts u_k = clamp(U_k + alpha k_k + K_k (x_k - Xbar_k)) for every alpha
-    (``ilqg.rollout``); with want_grad (one alpha) also the GP mean's gradients along it."""
+    (``ilqg.rollout``); with want_grad (one alpha) also the GP mean's gradients along it.  D: per
+    stage k < len(D), added to the step's theta (``set_stage_offsets``)."""
     H = Ubar.shape[0]
     n = x0.shape[0]
     for a in range(alphas.shape[0]):
@@ -498,6 +509,8 @@ def _rollout(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, feedback, X, Uo, Gz, want
             u = min(max(u, lo[k]), hi[k])
             Uo[a, k] = u
             _step(X[a, k], u, X[a, k + 1], Gz[k if want_grad else 0], want_grad, S, M, work)
+            if k < D.shape[0]:
+                X[a, k + 1, S[10]] += D[k]
 
 
 @_njit
@@ -557,7 +570,7 @@ def _terminal_quadratic(x, Qf, xref):
 
 
 @_njit
-def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w, gmax, off, Sw,
+def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, D, C, r, w, gmax, off, Sw,
             Qf, xref, cutoff, adaptive, out, steps):
     """The line search's candidates (``_rollout`` with gains) with their costs (``_costs``) in one
     pass, each stopped as soon as its running cost so far exceeds ``cutoff`` (out = inf): every
@@ -585,6 +598,8 @@ def _search(x0, Ubar, Xbar, kff, Kfb, alphas, lo, hi, X, Uo, S, M, work, C, r, w
                 pruned = True
                 break
             _step(X[a, k], u, X[a, k + 1], Gz[0], False, S, M, work)
+            if k < D.shape[0]:
+                X[a, k + 1, S[10]] += D[k]
             steps[a] = k + 1
         if pruned:
             out[a] = np.inf
@@ -946,6 +961,7 @@ class CompiledPlanner:
         self._M, self._work, self.centres = _pack_mean(dyn._mean, precision)
         self._S = _pack_step(dyn)
         self._theta_offset0 = float(self._S[9][dyn.i_theta])
+        self._D = np.zeros(0)                                  # per-stage theta offsets (none)
         SAB = np.concatenate([dyn.A, dyn.B], 1)               # S = [A B], (n, n + 1)
         Sr, Sc = np.nonzero(SAB)
         self._Sjac = (Sr.astype(np.int64), Sc.astype(np.int64), SAB[Sr, Sc].copy())
@@ -958,6 +974,11 @@ class CompiledPlanner:
         """Every compiled step (rollouts, plans) adds ``d`` to Delta theta from now on (0: the
         model's own step; ``MPCSettings.disturbance_gain``).  The gradients do not change."""
         self._S[9][self.dyn.i_theta] = self._theta_offset0 + float(d)
+
+    def set_stage_offsets(self, D) -> None:
+        """Stage k (< len(D)) of every rollout and plan from now on adds D[k] to its step's
+        Delta theta (``MPCSettings.grey_guide``); an empty D: none.  The gradients do not change."""
+        self._D = np.ascontiguousarray(D, dtype=np.float64).reshape(-1)
 
     def set_costs(self, running, terminal: QuadraticTerminalCost) -> None:
         """Swap the costs (e.g. another target, or the replan's ``TaskCost``), keeping the
@@ -1008,7 +1029,7 @@ class CompiledPlanner:
         _rollout(x0, U, np.ascontiguousarray(Xbar, dtype=np.float64),
                  np.ascontiguousarray(k, dtype=np.float64).reshape(-1), np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n),
                  alphas, self._box(u_min, H), self._box(u_max, H), feedback, X, Uo, Gz, gradients,
-                 self._S, self._M, self._work)
+                 self._S, self._M, self._work, self._D)
         return (X, Uo, Gz) if gradients else (X, Uo)
 
     def simulate(self, x0, G) -> np.ndarray:
@@ -1069,7 +1090,7 @@ class CompiledPlanner:
         _search(np.ascontiguousarray(x0, dtype=np.float64).reshape(-1), U, np.ascontiguousarray(X),
                 np.ascontiguousarray(k, dtype=np.float64).reshape(-1),
                 np.ascontiguousarray(K, dtype=np.float64).reshape(-1, n), alphas,
-                self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work,
+                self._box(u_min, H), self._box(u_max, H), Xc, Uc, self._S, self._M, self._work, self._D,
                 *self._C, self._stage_weights(H), self._T[0], self._T[2], float(cutoff),
                 self._risk is None and bool(np.isfinite(cutoff)), out, self.search_steps)
         if self._risk is not None:

@@ -98,6 +98,9 @@ class MPCSettings:
     #                               one-step miss on the measured theta (clipped to disturbance_clip); every
     #                               replan's predicted step adds d to Delta theta (compiled planner only); 0: off
     disturbance_clip: float = 5e-3  # rad per step: |r| at most this (a stale or broken reading moves d little)
+    grey_guide: bool = False      # MPC replans: stage k's Delta theta offset by the grey box's (grey_balance's
+    #                               filter state, the warm start's predicted alpha) minus the model's along the
+    #                               warm start (compiled planner only; needs the grey balance)
     iterations: int = 1           # iLQG iterations per replan (real-time iteration); with anytime: at least
     anytime: float = 0.0          # > 0: further iterations on the same replan while the step's compute
     #                               (CPU, the basin check included) plus the longest iteration so far stays
@@ -663,6 +666,9 @@ class MPCController:
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.balance_qp_ms = []         # balance_qp_horizon > 0: per constrained balance step, CPU ms
         self.jump_refusals = 0          # switch_jump > 0: catches deferred for their jump
+        if self.s.grey_guide:           # compile the grey box's path before any replan is timed (the rollout: below)
+            from ..tasks.furuta_greybox import theta_path
+            theta_path(np.r_[1.0, 0.1, 0.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0], np.zeros(4), np.zeros(2), self.lim.dt)
         self.disturbance, self._x_prev = 0.0, None   # disturbance_gain: the estimate d, the last state
         self.disturbances = []          # disturbance_gain: d at each step (after its update)
         if getattr(self, "_compiled", None):
@@ -677,6 +683,8 @@ class MPCController:
             except DfsbError:           # no stabilising LQR on this model: the MPC balances
                 self._bal = None
         self._costs_for(self.target)
+        if self.s.grey_guide and self.s.compiled and self._planner() is not None:
+            self._planner().rollout(self.X[0], self.U[:2])   # grey_guide's plain rollout, compiled untimed
 
     def _costs_for(self, target):
         rc, tc = self.costs_for(target)
@@ -837,6 +845,28 @@ class MPCController:
         self.phases.append("mpc")
         return self._send(self._planned(k, x), prev)
 
+    def _grey_offsets(self, planner, x: np.ndarray, U0: np.ndarray) -> None:
+        """grey_guide: D_j = (theta^g_{j+1} - theta^g_j) - (theta_{j+1} - theta_j) along the warm start
+        U0, theta the model's rollout from x and theta^g the grey box's (``furuta_greybox.theta_path``)
+        from the grey balance's filter state [beta, beta', theta, theta'] under the rollout's alpha
+        (the measured alpha before it, delayed by the grey box's d); the planner's stage offsets
+        (``CompiledPlanner.set_stage_offsets``), none where the filter has not started."""
+        from ..tasks import furuta_greybox as greybox
+
+        planner.set_stage_offsets(np.zeros(0))
+        g = self.grey
+        if g is None or g.ekf.x is None or not np.isfinite(U0).all():
+            return
+        X0 = planner.rollout(x, U0)[0][0]
+        i, ia = self.dyn.i_theta, self.dyn.i_alpha
+        past = np.asarray(self.alpha[-3:], dtype=np.float64)
+        past = np.r_[np.full(3 - len(past), past[0]), past]
+        a = greybox.delayed(np.r_[past, X0[1:, ia]], float(g.p[2]))[2:]
+        th = greybox.theta_path(g.p, g.ekf.x, a, self.lim.dt)
+        D = np.diff(th) - np.diff(X0[:, i])
+        if np.isfinite(D).all():
+            planner.set_stage_offsets(D)
+
     def _observe_disturbance(self, x: np.ndarray) -> None:
         """disturbance_gain = g > 0: d <- (1 - g) d + g clip(theta_k - theta^(x_{k-1}, u_{k-1}), c), with
         theta^ the model's one-step prediction without d (offset-free MPC: a constant disturbance on
@@ -908,6 +938,8 @@ class MPCController:
                  if s.anytime > 0 and s.budget_ms is not None else math.inf)
         fast = planner is not None and np.abs(x).max() < MAX_ANGLE and np.isfinite(U0).all()
         alt = s.alternate and fast and k < self.k_up - s.alternate_min_steps
+        if s.grey_guide and fast:         # within the replan's time
+            self._grey_offsets(planner, x, U0)
         if s.anytime > 0 and not alt:   # anytime: this step's compute (basin check included) up to anytime x budget
             max_iter = max(s.iterations, s.anytime_max)
             stop_at = None if math.isinf(t_end) else t_end

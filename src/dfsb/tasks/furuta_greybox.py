@@ -176,6 +176,59 @@ def rk4(p, x, a0, a1, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def theta_path(p, x0, a, dt: float) -> np.ndarray:
+    """theta_0..theta_H of the model by RK4 from x0 = [beta, beta', theta, theta'] under a
+    (H + 1,), the (delayed) wrist angle at each sample (first-order hold): ``rk4`` step by step,
+    compiled (the MPC's ``grey_guide`` runs it at every replan; equal to ``rk4`` to rounding)."""
+    from ..control.compiled import _njit_kernel
+
+    out = np.empty(len(a))
+    _njit_kernel(_theta_path)(np.asarray(p, dtype=np.float64), np.asarray(x0, dtype=np.float64),
+                              np.ascontiguousarray(a, dtype=np.float64), float(dt), out)
+    return out
+
+
+def _theta_path(p, x0, a, dt, out):
+    w, z, rho, kappa, g0, c, fc, eta = p[0], p[1], p[3], p[4], p[5], p[6], p[7], p[8]
+    sig = rho / kappa if kappa != 0.0 else 0.0
+    x = x0.copy()
+    k1, k2, k3, k4, xt = np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    out[0] = x[2]
+    for j in range(a.shape[0] - 1):
+        a0, a1 = a[j], a[j + 1]
+        v = (a1 - a0) / dt
+        am = 0.5 * (a0 + a1)
+        for stage in range(4):
+            if stage == 0:
+                for i in range(4):
+                    xt[i] = x[i]
+                aa = a0
+            elif stage == 1:
+                for i in range(4):
+                    xt[i] = x[i] + 0.5 * dt * k1[i]
+                aa = am
+            elif stage == 2:
+                for i in range(4):
+                    xt[i] = x[i] + 0.5 * dt * k2[i]
+                aa = am
+            else:
+                for i in range(4):
+                    xt[i] = x[i] + dt * k3[i]
+                aa = a1
+            b, bd, th, thd = xt[0], xt[1], xt[2], xt[3]
+            s, cs = math.sin(th), math.cos(th)
+            spring = -w * w * (b - aa) - 2 * z * w * (bd - v) + rho * s * thd * thd - 2 * sig * s * cs * bd * thd
+            pend = -g0 * s - c * thd - fc * math.tanh(thd / FC_V) + eta * bd * bd * s * cs
+            m11 = 1.0 + sig * s * s
+            det = m11 - rho * kappa * cs * cs
+            kk = k1 if stage == 0 else (k2 if stage == 1 else (k3 if stage == 2 else k4))
+            kk[0], kk[1] = bd, (spring - rho * cs * pend) / det
+            kk[2], kk[3] = thd, (m11 * pend - kappa * cs * spring) / det
+        for i in range(4):
+            x[i] = x[i] + dt / 6.0 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
+        out[j + 1] = x[2]
+
+
 def _starts(data: Data, horizon: int):
     out = []
     for i, (al, th) in enumerate(data.segs):
