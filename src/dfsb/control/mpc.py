@@ -671,8 +671,9 @@ class MPCController:
             theta_path(np.r_[1.0, 0.1, 0.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0], np.zeros(4), np.zeros(2), self.lim.dt)
         self.disturbance, self._x_prev = 0.0, None   # disturbance_gain: the estimate d, the last state
         self.disturbances = []          # disturbance_gain: d at each step (after its update)
-        if getattr(self, "_compiled", None):
+        if getattr(self, "_compiled", None):   # a restarted controller: no offsets carried over
             self._compiled.set_theta_offset(0.0)
+            self._compiled.set_stage_offsets(np.zeros(0))
         if self.grey is not None:       # grey_balance: its filter from this episode's first sample
             self.grey.reset()
         self.switches = []              # per switch to the LQR: (step, |theta - upright|, rate, the
