@@ -58,16 +58,6 @@ def _njit(f=None, *, fastmath=False):
     return nb.njit(cache=True, fastmath=fastmath, nogil=True)(f) if nb is not None else f
 
 
-_KERNELS = {}
-
-
-def _njit_kernel(f):
-    """``f`` compiled once per process (for kernels defined elsewhere, e.g. the grey box's RK4)."""
-    if f not in _KERNELS:
-        _KERNELS[f] = _njit(f)
-    return _KERNELS[f]
-
-
 # reassociation lets LLVM vectorise the sums over centres and weights (rounding-level change)
 _REASSOC = {"reassoc", "contract"}
 
