@@ -666,9 +666,6 @@ class MPCController:
         self.basin_ms, self._pre_c, self._pre_w = [], 0.0, 0.0
         self.balance_qp_ms = []         # balance_qp_horizon > 0: per constrained balance step, CPU ms
         self.jump_refusals = 0          # switch_jump > 0: catches deferred for their jump
-        if self.s.grey_guide:           # compile the grey box's path before any replan is timed (the rollout: below)
-            from ..tasks.furuta_greybox import theta_path
-            theta_path(np.r_[1.0, 0.1, 0.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0], np.zeros(4), np.zeros(2), self.lim.dt)
         self.disturbance, self._x_prev = 0.0, None   # disturbance_gain: the estimate d, the last state
         self.disturbances = []          # disturbance_gain: d at each step (after its update)
         if getattr(self, "_compiled", None):   # a restarted controller: no offsets carried over
@@ -684,8 +681,12 @@ class MPCController:
             except DfsbError:           # no stabilising LQR on this model: the MPC balances
                 self._bal = None
         self._costs_for(self.target)
-        if self.s.grey_guide and self.s.compiled and self._planner() is not None:
-            self._planner().rollout(self.X[0], self.U[:2])   # grey_guide's plain rollout, compiled untimed
+        if self.s.grey_guide:           # compile its kernels before any replan is timed
+            from ..tasks.furuta_greybox import theta_path
+            theta_path(np.r_[1.0, 0.1, 0.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0], np.zeros(4), np.zeros(2), self.lim.dt)
+            planner = self._planner() if self.s.compiled else None
+            if planner is not None:
+                planner.rollout(self.X[0], self.U[:2])   # the plain rollout of _grey_offsets
 
     def _costs_for(self, target):
         rc, tc = self.costs_for(target)
